@@ -1,0 +1,36 @@
+# make demo  — set up .venv and run the main job (the paper's dataset and its Figure 4)
+# make test  — set up .venv and run the tests and the linter
+# make bench — simulator benchmark table
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= out
+# Where pip finds the CPU build of torch. Empty: pip's configured indexes (this machine has the CPU
+# wheel in /opt/wheels). Elsewhere: TORCH_INDEX=https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?=
+
+.PHONY: setup demo test lint bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -c 'import sys; sys.exit("trajcast needs Python >= 3.11") if sys.version_info < (3, 11) else None'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+demo: setup
+	$(BIN)/trajcast simulate --profile paper-quadrotor --flights 100 --duration 10 --seed 0 --out $(OUT)/paper-dataset
+	$(BIN)/trajcast simulate --profile paper-quadrotor --scenario paper-fig4 --flights 1 --seed 4 --format csv --out $(OUT)/paper-fig4
+	$(BIN)/trajcast plot flight $(OUT)/paper-fig4/flight_0000.csv --out $(OUT)/figure4.png
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/trajcast bench sim
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -1,0 +1,1 @@
+"""Trajectory models, training, fine-tuning and the model registry (built in the models issue)."""

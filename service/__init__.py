@@ -1,0 +1,1 @@
+"""The FastAPI service and the MAVLink bridge (built in the service and MAVLink issues)."""

@@ -1,0 +1,156 @@
+"""The ``trajcast`` command line. Bad input ends with one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from trajcast import __version__
+from trajcast.errors import TrajcastError
+
+log = logging.getLogger("trajcast")
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        sys.stderr.write(f"trajcast: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from err
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="trajcast", description="Trajectory forecasts for small quadrotors.")
+    parser.add_argument("--version", action="version", version=f"trajcast {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sim = sub.add_parser("simulate", help="generate a dataset of simulated flights")
+    sim.add_argument("--profile", default="paper-quadrotor", help="vehicle profile name or .toml path (default: paper-quadrotor)")
+    sim.add_argument("--flights", type=_positive_int, default=100, help="number of flights (default: 100)")
+    sim.add_argument("--duration", type=_seconds, default=None, help="seconds per flight (default: the scenario's)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    sim.add_argument("--scenario", default="smooth-turn", help="scenario name (default: smooth-turn, the paper's dataset)")
+    sim.add_argument("--substeps", type=_positive_int, default=1, help="plant substeps per 0.01 s control period")
+    sim.add_argument("--format", choices=("npz", "csv"), default="npz", help="npz arrays, or one standard flight CSV per flight")
+    sim.add_argument("--out", required=True, type=Path, help="output directory")
+    sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    plot = sub.add_parser("plot", help="draw figures")
+    plot_sub = plot.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    pf = plot_sub.add_parser("flight", help="desired vs actual, tracking error and wind of one flight (Figure 4)")
+    pf.add_argument("file", type=Path, help="a flight CSV, or a dataset directory / flights.npz")
+    pf.add_argument("--flight", type=int, default=0, help="flight index within a dataset (default: 0)")
+    pf.add_argument("--out", required=True, type=Path, help="output PNG")
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    bs = bench_sub.add_parser("sim", help="simulator throughput, batched vs per-vehicle reference")
+    bs.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    bs.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
+    return parser
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sim.dataset import DatasetFormat, generate
+    from sim.params import load_profile
+    from sim.simulator import SimConfig
+
+    profile = load_profile(args.profile)
+    dataset = generate(
+        profile,
+        args.flights,
+        args.duration,
+        seed=args.seed,
+        scenario=args.scenario,
+        config=SimConfig(substeps=args.substeps),
+        progress=not args.no_progress and sys.stderr.isatty(),
+    )
+    out = dataset.save(args.out, DatasetFormat(args.format))
+    err = [f.tracking_error_m().mean() for f in dataset.flights()]
+    print(f"wrote {dataset.n_flights} flights x {dataset.t_s.size} samples ({args.scenario}, {profile.name}) to {out}")
+    print(f"mean tracking error {sum(err) / len(err):.3f} m")
+    return 0
+
+
+def _cmd_plot_flight(args: argparse.Namespace) -> int:
+    from sim.dataset import Dataset
+    from sim.flight import Flight
+    from sim.plot import plot_flight
+
+    path: Path = args.file
+    if path.suffix.lower() == ".csv":
+        flight = Flight.from_csv(path)
+        title = f"{path.name}"
+    else:
+        flight = Dataset.load(path).flight(args.flight)
+        title = f"{path} flight {args.flight}"
+    out = plot_flight(flight, args.out, title=f"{title}: desired vs actual, tracking error, wind")
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    from sim.bench import peak_rss_mib, rows_as_dicts, run_bench
+
+    rows = run_bench(quick=args.quick)
+    if args.json:
+        print(json.dumps({"rows": rows_as_dicts(rows), "peak_rss_mib": peak_rss_mib()}, indent=2))
+        return 0
+    header = f"{'case':<40} {'implementation':<22} {'vehicles':>8} {'steps':>7} {'seconds':>9} {'vehicle-steps/s':>16} {'peak MiB':>9}"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        rate = f"{r.vehicle_steps_per_s:,.0f}" if r.vehicle_steps_per_s else "-"
+        print(f"{r.case:<40} {r.implementation:<22} {r.vehicles:>8} {r.steps:>7} {r.seconds:>9.4f} {rate:>16} {r.peak_traced_mib:>9.1f}")
+    by_b = {}
+    for r in rows:
+        if r.case.startswith("step"):
+            by_b.setdefault(r.vehicles, {})[r.implementation] = r.vehicle_steps_per_s
+    for b, v in sorted(by_b.items()):
+        if len(v) == 2:
+            print(f"B={b}: batched / reference = {v['batched kernel'] / v['per-vehicle reference']:,.0f}x")
+    print(f"process peak RSS {peak_rss_mib():.0f} MiB")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    handlers = {"simulate": _cmd_simulate, "plot": _cmd_plot_flight, "bench": _cmd_bench_sim}
+    try:
+        return handlers[args.command](args)
+    except TrajcastError as err:
+        sys.stderr.write(f"trajcast: error: {err}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write("trajcast: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,22 @@
+"""Domain errors. Lower layers raise these; the CLI turns them into one line and exit code 2,
+the service (later) into HTTP 4xx. Each message names the field or input at fault."""
+
+
+class TrajcastError(Exception):
+    """Base class for every error a user can cause with bad input."""
+
+
+class ProfileError(TrajcastError):
+    """A vehicle profile is unknown, incomplete or has an invalid value."""
+
+
+class ScenarioError(TrajcastError):
+    """A scenario name or its parameters are invalid."""
+
+
+class DatasetError(TrajcastError):
+    """A dataset or flight file cannot be read or written."""
+
+
+class ConfigError(TrajcastError):
+    """A simulation or generation parameter is out of range."""
