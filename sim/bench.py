@@ -1,8 +1,10 @@
 """``trajcast bench sim``: simulator throughput and memory, batched kernel beside the reference.
 
 Each row runs in this process, one after the other, on the same machine state. Vehicle-steps/s
-counts control periods (0.01 s) of one vehicle, the Dryden wind included. Peak memory is the
-largest traced allocation during the row (numpy's buffers included), and the process's peak RSS.
+counts control periods (0.01 s) of one vehicle, the Dryden wind included. Timed runs are not traced;
+"peak MiB" is the largest allocation traced (numpy's buffers included) during one more untimed
+call, plus for the kernel the state and setpoint arrays it works on. The process's peak RSS is
+printed at the end.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import resource
 import time
 import tracemalloc
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -20,6 +23,8 @@ from sim.mobility import SmoothTurnConfig, smooth_turn
 from sim.params import load_profile
 from sim.simulator import CHUNK_STEPS, DT_S, initial_states
 from sim.wind import DrydenConfig, DrydenWind
+
+REPEATS = 3
 
 
 @dataclass
@@ -33,6 +38,16 @@ class BenchRow:
     peak_traced_mib: float
 
 
+def _traced_peak(fn: Callable[[], object]) -> int:
+    """Peak bytes allocated while fn runs (numpy's buffers are traced too); timed runs are untraced."""
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
 def _batched(b: int, steps: int, profile: str) -> BenchRow:
     p = load_profile(profile)
     rngs = flight_rngs(1, b)
@@ -42,16 +57,17 @@ def _batched(b: int, steps: int, profile: str) -> BenchRow:
     state = initial_states(traj, [p] * b)
     packed = kernel.pack_params([p] * b, DT_S)
     kernel.run(state.copy(), refs[:, :2], packed, wind, 0.0, DT_S)  # compile / warm up
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    done = 0
-    while done < steps:
-        kernel.run(state, refs, packed, wind, done * DT_S, DT_S)
-        done += refs.shape[1]
-    el = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return BenchRow(f"step B={b}", "batched kernel", b, done, el, b * done / el, peak / 2**20)
+    out = (np.empty((b, refs.shape[1], 3)), np.empty((b, refs.shape[1], 3)))
+    el = float("inf")
+    for _ in range(REPEATS):  # best of: the machine is shared
+        t0 = time.perf_counter()
+        done = 0
+        while done < steps:
+            kernel.run(state, refs, packed, wind, done * DT_S, DT_S, out=out)
+            done += refs.shape[1]
+        el = min(el, time.perf_counter() - t0)
+    peak = _traced_peak(lambda: kernel.run(state, refs, packed, wind, done * DT_S, DT_S))
+    return BenchRow(f"step B={b} (best of {REPEATS})", "batched kernel", b, done, el, b * done / el, (peak + refs.nbytes + state.nbytes) / 2**20)
 
 
 def _reference(b: int, steps: int, profile: str) -> BenchRow:
@@ -62,40 +78,40 @@ def _reference(b: int, steps: int, profile: str) -> BenchRow:
     refs = traj.as_refs().tolist()
     states = initial_states(traj, [p] * b).tolist()
     winds = [wind.select(slice(i, i + 1)) for i in range(b)]
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    for k in range(steps):
+
+    def advance(k: int) -> None:
         t = k * DT_S
         for i in range(b):  # the per-vehicle reference: one vehicle at a time, by design
             w = winds[i].velocity_enu(t, np.asarray(states[i][:3]))[0]
             states[i] = dynamics.step(states[i], refs[i][k % CHUNK_STEPS], w, p, DT_S)
+
+    t0 = time.perf_counter()
+    for k in range(steps):
+        advance(k)
     el = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return BenchRow(f"step B={b}", "per-vehicle reference", b, steps, el, b * steps / el, peak / 2**20)
+    peak = _traced_peak(lambda: advance(steps))
+    return BenchRow(f"step B={b} (one run)", "per-vehicle reference", b, steps, el, b * steps / el, peak / 2**20)
 
 
 def _paper_dataset(repeats: int) -> BenchRow:
     p = load_profile("paper-quadrotor")
     generate(p, 2, 0.5, seed=0)  # warm up
     best = float("inf")
-    tracemalloc.start()
     for _ in range(repeats):
         t0 = time.perf_counter()
         generate(p, 100, 10.0, seed=0)
         best = min(best, time.perf_counter() - t0)
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
+    peak = _traced_peak(lambda: generate(p, 100, 10.0, seed=0))
     return BenchRow(f"paper dataset 100 x 10 s (best of {repeats})", "batched kernel", 100, 1000, best, 100 * 1000 / best, peak / 2**20)
 
 
 def run_bench(quick: bool = False, profile: str = "paper-quadrotor") -> list[BenchRow]:
     scale = 0.1 if quick else 1.0
-    cases = [(1, 20_000, 2_000), (100, 5_000, 50), (10_000, 1_000, 2)]
+    cases = [(1, 20_000, 2_000), (100, 5_000, 50), (10_000, 2_048, 2)]
     rows: list[BenchRow] = []
     t0 = time.perf_counter()
     kernel.run(  # the first call compiles the kernel (or loads it from numba's cache)
-        [*np.zeros((1, dynamics.N_STATE)), 0, 0, 10, 0, 0, 0, 0, 0, 0, 0, 0, 0, 9.8, 0, 0, 0],
+        np.array([dynamics.hover_state([0.0, 0.0, 10.0], 0.0, load_profile(profile))]),
         np.zeros((1, 1, dynamics.N_REF)),
         kernel.pack_params([load_profile(profile)], DT_S),
         DrydenWind.calm(1),
@@ -103,10 +119,14 @@ def run_bench(quick: bool = False, profile: str = "paper-quadrotor") -> list[Ben
         DT_S,
     )
     rows.append(BenchRow("compile or cache load", "batched kernel", 1, 1, time.perf_counter() - t0, 0.0, 0.0))
-    for b, steps_batched, steps_ref in cases:
-        rows.append(_batched(b, max(CHUNK_STEPS, int(steps_batched * scale)), profile))
-        rows.append(_reference(b, max(1, int(steps_ref * scale)), profile))
-    rows.append(_paper_dataset(1 if quick else 5))
+    # The batched rows run before the reference ones: the reference's millions of small Python
+    # objects leave the allocator in a state that costs the kernel's large arrays page faults.
+    batched = [_batched(b, max(CHUNK_STEPS, int(n * scale)), profile) for b, n, _ in cases]
+    batched.append(_paper_dataset(1 if quick else 5))
+    reference = [_reference(b, max(1, int(n * scale)), profile) for b, _, n in cases]
+    for i in range(len(cases)):
+        rows += [batched[i], reference[i]]
+    rows.append(batched[-1])
     return rows
 
 

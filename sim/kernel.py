@@ -146,9 +146,12 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
                 vel_fb = s[3 + i] + p[P_GROUND] * w[i]
                 acc[i] = p[P_KP + i] * (r[i] - pos_meas) + p[P_KD + i] * (r[3 + i] - vel_fb) + p[P_FF] * r[6 + i]
             phi, theta, psi = s[6], s[7], s[8]
-            cos_tilt = max(math.cos(phi) * math.cos(theta), MIN_COS_TILT)
-            thrust = min(max(acc[2] + g, MIN_THRUST_FRACTION_G * g) / cos_tilt, p[P_TMAX] * g)
+            # One set of trigonometric values serves the controller and the plant's first substep.
+            sphi, cphi = math.sin(phi), math.cos(phi)
+            sth, cth = math.sin(theta), math.cos(theta)
             sp, cp = math.sin(psi), math.cos(psi)
+            cos_tilt = max(cphi * cth, MIN_COS_TILT)
+            thrust = min(max(acc[2] + g, MIN_THRUST_FRACTION_G * g) / cos_tilt, p[P_TMAX] * g)
             tilt = p[P_TILT]
             phi_d = min(max((-sp * acc[0] + cp * acc[1]) / thrust, -tilt), tilt)
             theta_d = min(max((-cp * acc[0] - sp * acc[1]) / thrust, -tilt), tilt)
@@ -161,10 +164,12 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
             s[13] += p[P_LAG_Q] * (u2 - s[13])
             s[14] += p[P_LAG_Q] * (u3 - s[14])
             s[15] += p[P_LAG_Q] * (u4 - s[15])
-            for _ in range(substeps):
-                sphi, cphi = math.sin(s[6]), math.cos(s[6])
-                sth, cth = math.sin(s[7]), math.cos(s[7])
-                spsi, cpsi = math.sin(s[8]), math.cos(s[8])
+            for sub in range(substeps):
+                if sub > 0:
+                    sphi, cphi = math.sin(s[6]), math.cos(s[6])
+                    sth, cth = math.sin(s[7]), math.cos(s[7])
+                    sp, cp = math.sin(s[8]), math.cos(s[8])
+                spsi, cpsi = sp, cp
                 f = s[12]
                 ax = -(cphi * sth * cpsi + sphi * spsi) * f - p[P_DRAG] / m * s[3]
                 ay = (-cphi * sth * spsi + sphi * cpsi) * f - p[P_DRAG + 1] / m * s[4]
@@ -189,12 +194,17 @@ def run(
     dt_s: float,
     substeps: int = 1,
     noise: NDArray[np.float64] | None = None,
+    out: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Typed front of :func:`run_steps`; returns (true positions, wind), each (B, K, 3)."""
+    """Typed front of :func:`run_steps`; returns (true positions, wind), each (B, K, 3), written
+    into ``out`` when given (C-contiguous arrays of that shape)."""
     n_vehicles, n_steps = refs.shape[0], refs.shape[1]
-    assert state.shape == (n_vehicles, N_STATE) and refs.shape[2] == N_REF
-    out_pos = np.empty((n_vehicles, n_steps, 3))
-    out_wind = np.empty((n_vehicles, n_steps, 3))
+    if state.shape != (n_vehicles, N_STATE) or refs.shape[2] != N_REF:
+        raise ValueError(f"state {state.shape} / refs {refs.shape} do not match (B, {N_STATE}) / (B, K, {N_REF})")
+    if out is None:
+        out_pos, out_wind = np.empty((n_vehicles, n_steps, 3)), np.empty((n_vehicles, n_steps, 3))
+    else:
+        out_pos, out_wind = out
     noise_arr = np.zeros((n_vehicles, 0, 3)) if noise is None else np.ascontiguousarray(noise, dtype=float)
     run_steps(
         state,

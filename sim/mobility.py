@@ -25,6 +25,8 @@ from numpy.typing import NDArray
 
 from trajcast.errors import ConfigError
 
+MAX_SEGMENTS = 1_000_000
+
 
 @dataclass
 class DesiredTrajectory:
@@ -115,8 +117,8 @@ def _arc(
 
 
 def _outside_m(p: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """How far (m) each point (M, 2) lies outside the box; 0 inside."""
-    return np.max(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0), axis=1)
+    """How far (m) each point (M, 2) lies beyond each of the box's four sides (M, 4); 0 inside."""
+    return np.concatenate([np.maximum(lo - p, 0.0), np.maximum(p - hi, 0.0)], axis=1)
 
 
 def smooth_turn(cfg: SmoothTurnConfig, duration_s: float, dt_s: float, rngs: list[np.random.Generator]) -> DesiredTrajectory:
@@ -145,6 +147,8 @@ def _horizontal(cfg: SmoothTurnConfig, t: NDArray[np.float64], duration_s: float
     seg_start, seg_p, seg_h, seg_k = [], [], [], []
     t_now, recover = 0.0, False
     while t_now < duration_s:
+        if len(seg_start) > MAX_SEGMENTS:
+            raise ConfigError(f"smooth-turn: more than {MAX_SEGMENTS} segments; is the region too small for the speed?")
         if recover:
             to_centre = math.atan2(centre[1] - p[1], centre[0] - p[0])
             dh = math.remainder(to_centre - h, 2.0 * math.pi)
@@ -158,7 +162,7 @@ def _horizontal(cfg: SmoothTurnConfig, t: NDArray[np.float64], duration_s: float
             taus = np.linspace(0.0, tau, n_check)
             pts = _arc(p, h, kappa, v, taus)[0]
             out = _outside_m(pts, lo, hi)
-            bad = np.nonzero(out > out[0] + 1e-9)[0]
+            bad = np.nonzero(np.any(out > out[0] + 1e-9, axis=1))[0]  # leaving, or further out than at the start
             if bad.size:  # cut where it would leave the shrunk region, then turn back
                 tau = float(taus[bad[0] - 1])
                 recover = True
