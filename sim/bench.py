@@ -57,6 +57,7 @@ def _batched(b: int, steps: int, profile: str) -> BenchRow:
     state = initial_states(traj, [p] * b)
     packed = kernel.pack_params([p] * b, DT_S)
     kernel.run(state.copy(), refs[:, :2], packed, wind, 0.0, DT_S)  # compile / warm up
+    # Throughput only: the same CHUNK_STEPS setpoints are replayed while time advances.
     out = (np.empty((b, refs.shape[1], 3)), np.empty((b, refs.shape[1], 3)))
     el = float("inf")
     for _ in range(REPEATS):  # best of: the machine is shared
@@ -119,8 +120,8 @@ def run_bench(quick: bool = False, profile: str = "paper-quadrotor") -> list[Ben
         DT_S,
     )
     rows.append(BenchRow("compile or cache load", "batched kernel", 1, 1, time.perf_counter() - t0, 0.0, 0.0))
-    # The batched rows run before the reference ones: the reference's millions of small Python
-    # objects leave the allocator in a state that costs the kernel's large arrays page faults.
+    # All batched rows run first, then the reference rows, so the kernel rows see the same process
+    # state in every run; run-to-run spread on the shared cores is still about +-20 %.
     batched = [_batched(b, max(CHUNK_STEPS, int(n * scale)), profile) for b, n, _ in cases]
     batched.append(_paper_dataset(1 if quick else 5))
     reference = [_reference(b, max(1, int(n * scale)), profile) for b, _, n in cases]
