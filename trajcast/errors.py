@@ -20,3 +20,15 @@ class DatasetError(TrajcastError):
 
 class ConfigError(TrajcastError):
     """A simulation or generation parameter is out of range."""
+
+
+class FlightLogError(TrajcastError):
+    """A flight log (CSV, ULog, tlog) lacks the data needed, or its data are invalid."""
+
+
+class RegistryError(TrajcastError):
+    """A model artifact is unknown, corrupt, tampered with, or cannot be written."""
+
+
+class ModelError(TrajcastError):
+    """A model configuration or training/prediction request is invalid."""
