@@ -59,3 +59,14 @@ def wrap_angle_array_rad(angle_rad: ArrayLike) -> NDArray[np.float64]:
     """Vectorised :func:`wrap_angle_rad`, result in (-pi, pi]."""
     a = np.asarray(angle_rad, dtype=float)
     return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def yaw_ned_to_enu_rad(yaw_ned_rad: ArrayLike) -> NDArray[np.float64]:
+    """Heading NED (from north, clockwise, as MAVLink and PX4 log it) -> yaw ENU (from east,
+    counter-clockwise): ``pi/2 - yaw``, wrapped to (-pi, pi]. Elementwise; NaN stays NaN."""
+    return wrap_angle_array_rad(np.pi / 2.0 - np.asarray(yaw_ned_rad, dtype=float))
+
+
+def yaw_enu_to_ned_rad(yaw_enu_rad: ArrayLike) -> NDArray[np.float64]:
+    """Yaw ENU -> heading NED; the same reflection, it is its own inverse."""
+    return yaw_ned_to_enu_rad(yaw_enu_rad)
