@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajcast import __version__
+from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_train
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
@@ -72,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs = bench_sub.add_parser("sim", help="simulator throughput, batched vs per-vehicle reference")
     bs.add_argument("--json", action="store_true", help="print JSON instead of a table")
     bs.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
+    add_model_commands(sub, _Parser)
     return parser
 
 
@@ -141,7 +143,16 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    handlers = {"simulate": _cmd_simulate, "plot": _cmd_plot_flight, "bench": _cmd_bench_sim}
+    handlers = {
+        "simulate": _cmd_simulate,
+        "plot": _cmd_plot_flight,
+        "bench": _cmd_bench_sim,
+        "train": cmd_train,
+        "finetune": cmd_finetune,
+        "predict": cmd_predict,
+        "evaluate": cmd_evaluate,
+        "models": cmd_models,
+    }
     try:
         return handlers[args.command](args)
     except TrajcastError as err:

@@ -1,0 +1,138 @@
+"""Ours: a translation-invariant MLP that predicts the displacement, trained on open-loop rollouts.
+
+The paper's formulation feeds absolute positions scaled to the training range, so a model trained
+over +-100 m at 10-60 m altitude meets a 1 m-high indoor flight far outside its inputs; and it is
+trained one step ahead, so its small one-step errors compound when its predictions are fed back.
+This family fixes both:
+
+- **Translation invariant.** Every position input is relative to the current position p(t): the
+  setpoints pos_d(tau) - p(t) and the past positions p(tau) - p(t) over a strided history
+  tau = t, t - s, ..., t - (K-1)s; plus the wind at t and (sin, cos) of psi_d(t). Moving a whole
+  flight in space changes nothing the model sees.
+- **Displacement out.** The output is the step p(t+1) - p(t) as a correction to the recent mean
+  velocity (p(t) - p(t-s)) / s, z-scored; the model only learns how the motion changes.
+- **Linear core, nonlinear residual.** The correction is linear(features) + MLP(features). The
+  linear part starts as the least-squares one-step predictor (an ARX model of the closed loop, solved
+  in closed form when the scaling is fitted); the MLP's output layer starts at zero. A PD-controlled
+  quadrotor is close to linear, and the ARX core alone is stable in open loop where an MLP trained
+  one step ahead is not (measured: README).
+- **Trained where it is used.** After a one-step warm-up the training loss is the position error of
+  open-loop rollouts over a horizon of H steps (models/train.py), which is what p_h = N asks for.
+
+Shapes: K = history_points, s = stride, L = (K-1)s + 1 rows of raw X in a window::
+
+    window (B, L, 10) -> features (B, 3K + 3(K-1) + 5) -> MLP -> (B, 3) z-scored step correction
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from models.base import POS, POS_D, PSI_D, WIND
+from models.scaling import Standardizer
+from trajcast.errors import ModelError
+
+
+@dataclass(frozen=True)
+class DeltaConfig:
+    history_points: int = 8  # K
+    stride: int = 3  # s, in model steps
+    hidden: int = 64
+    layers: int = 2
+    dt_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.history_points < 2 or self.stride < 1 or self.hidden < 1 or self.layers < 1:
+            raise ModelError(f"delta model needs history_points >= 2 and stride, hidden, layers >= 1, got {self}")
+
+    @property
+    def window(self) -> int:
+        return (self.history_points - 1) * self.stride + 1
+
+    @property
+    def n_features(self) -> int:
+        return 3 * self.history_points + 3 * (self.history_points - 1) + 5
+
+
+class DeltaMLP(nn.Module):
+    family: ClassVar[str] = "delta-mlp"
+
+    def __init__(self, config: DeltaConfig = DeltaConfig()) -> None:
+        super().__init__()
+        self.config = config
+        self.history = config.window
+        self.dt_s = config.dt_s
+        # rows of the window the features use, newest first: L-1, L-1-s, ..., 0
+        self.register_buffer("rows", torch.arange(config.window - 1, -1, -config.stride), persistent=False)
+        self.in_norm = Standardizer(config.n_features)
+        self.out_norm = Standardizer(3)
+        dims = [config.n_features] + [config.hidden] * config.layers
+        blocks: list[nn.Module] = []
+        for a, b in itertools.pairwise(dims):
+            blocks += [nn.Linear(a, b), nn.SiLU()]
+        self.linear = nn.Linear(config.n_features, 3)  # the ARX part, solved by least squares in fit
+        self.net = nn.Sequential(*blocks, nn.Linear(dims[-1], 3))  # the nonlinear residual, starts at zero
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def hparams(self) -> dict[str, Any]:
+        return asdict(self.config)
+
+    # --- features -------------------------------------------------------------------------------
+
+    def features(self, window: torch.Tensor) -> torch.Tensor:
+        # window (B, L, 10) raw -> (B, n_features)
+        pts = window[:, self.rows]  # (B, K, 10), newest first
+        p_now = pts[:, :1, POS]  # (B, 1, 3)
+        setpoints = (pts[:, :, POS_D] - p_now).flatten(1)  # (B, 3K)
+        past = (pts[:, 1:, POS] - p_now).flatten(1)  # (B, 3(K-1))
+        psi = pts[:, 0, PSI_D]
+        return torch.cat([setpoints, past, pts[:, 0, WIND], torch.sin(psi)[:, None], torch.cos(psi)[:, None]], dim=1)
+
+    def base_step(self, window: torch.Tensor) -> torch.Tensor:
+        """The prior: the mean step over the last stride, (B, 3)."""
+        s = self.config.stride
+        return (window[:, -1, POS] - window[:, -1 - s, POS]) / s
+
+    @torch.no_grad()
+    def fit_normalisation(self, xs: list[torch.Tensor], max_windows: int = 200_000) -> None:
+        """xs: each training flight's raw rows (N_i, 10). Fits the feature and output z-scores on
+        (a sample of) the flights' windows."""
+        from models.base import windows
+
+        w = torch.cat([windows(x[None], self.history)[0, :-1] for x in xs])  # (M, L, 10)
+        nxt = torch.cat([x[1:, POS] for x in xs])  # (M, 3)
+        if w.shape[0] > max_windows:
+            idx = torch.randperm(w.shape[0], generator=torch.Generator().manual_seed(0))[:max_windows]
+            w, nxt = w[idx], nxt[idx]
+        feats = self.features(w)
+        self.in_norm.fit(feats)
+        self.out_norm.fit(nxt - w[:, -1, POS] - self.base_step(w))
+        # the linear part: the least-squares one-step predictor (an ARX model of the closed loop)
+        f = torch.cat([self.in_norm(feats).double(), torch.ones(feats.shape[0], 1, dtype=torch.float64)], dim=1)
+        y = self.targets(w, nxt).double()
+        sol = torch.linalg.lstsq(f, y).solution  # (n_features + 1, 3)
+        self.linear.weight.copy_(sol[:-1].T.float())
+        self.linear.bias.copy_(sol[-1].float())
+
+    # --- prediction -----------------------------------------------------------------------------
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        # window (B, L, 10) raw -> (B, 3) z-scored correction to the base step
+        f = self.in_norm(self.features(window))  # (B, n_features)
+        return self.linear(f) + self.net(f)
+
+    def targets(self, window: torch.Tensor, next_pos: torch.Tensor) -> torch.Tensor:
+        return self.out_norm(next_pos - window[:, -1, POS] - self.base_step(window))
+
+    def scale(self, window: torch.Tensor) -> torch.Tensor:
+        return window  # features are built inside forward
+
+    def next_position(self, window: torch.Tensor) -> torch.Tensor:
+        # window (B, L, 10) raw -> (B, 3) metres
+        return window[:, -1, POS] + self.base_step(window) + self.out_norm.inverse(self.forward(window))

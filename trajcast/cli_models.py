@@ -1,0 +1,197 @@
+"""The model commands of the CLI: train, finetune, predict, evaluate, models list/show, reproduce, bench.
+
+Output goes to stdout; errors are :class:`~trajcast.errors.TrajcastError` and become one line on
+stderr with exit code 2 in :mod:`trajcast.cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+MODES = ("open-loop", "one-step")
+
+
+def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) -> None:
+    def registry_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--registry", type=Path, default=None, help="model registry directory (default: $TRAJCAST_REGISTRY or the per-user data directory)")
+
+    tr = sub.add_parser("train", help="train a model for a vehicle type and register it")
+    tr.add_argument("--vehicle-type", required=True, help="vehicle type name to register the model under")
+    src = tr.add_mutually_exclusive_group(required=True)
+    src.add_argument("--dataset", type=Path, help="a dataset directory written by 'trajcast simulate'")
+    src.add_argument("--flight", type=Path, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
+    tr.add_argument("--arch", default="delta", help="model architecture: delta (ours, default), mlp, lstm (the paper's)")
+    tr.add_argument("--preset", default="fast", help="training preset: fast (default), paper, quick")
+    tr.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    registry_arg(tr)
+
+    ft = sub.add_parser("finetune", help="fine-tune a registered model on a few flights of a vehicle type (the hybrid framework)")
+    ft.add_argument("--vehicle-type", required=True, help="vehicle type name to register the fine-tuned model under")
+    ft.add_argument("--base", default="paper-quadrotor", help="base model TYPE[@VERSION] (default: paper-quadrotor)")
+    ft.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog); repeatable")
+    ft.add_argument("--preset", default="fast", help="preset whose fine-tuning variant to use: fast (default), paper, quick")
+    ft.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    ft.add_argument("--no-progress", action="store_true", help="no progress bar")
+    registry_arg(ft)
+
+    pr = sub.add_parser("predict", help="predict a flight's positions from its setpoints (and wind)")
+    pr.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
+    pr.add_argument("--flight", type=Path, required=True, help="a flight log (.csv, .ulg, .tlog)")
+    pr.add_argument("--mode", required=True, choices=MODES, help="open-loop (only the initial position is known) or one-step")
+    pr.add_argument("--out", type=Path, required=True, help="output CSV: t,x,y,z and interval columns when the model has them")
+    registry_arg(pr)
+
+    ev = sub.add_parser("evaluate", help="errors of a model on a flight in both modes, beside the baselines")
+    ev.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
+    ev.add_argument("--flight", type=Path, required=True, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
+    ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    registry_arg(ev)
+
+    mo = sub.add_parser("models", help="registered models")
+    mo_sub = mo.add_subparsers(dest="what", required=True, parser_class=parser_class)
+    ml = mo_sub.add_parser("list", help="list every registered model")
+    ml.add_argument("--json", action="store_true", help="print JSON")
+    registry_arg(ml)
+    ms = mo_sub.add_parser("show", help="show one model's metadata")
+    ms.add_argument("spec", help="TYPE[@VERSION]")
+    registry_arg(ms)
+
+
+# --- handlers -------------------------------------------------------------------------------------
+
+
+def _registry(args: argparse.Namespace) -> Any:
+    from models.registry import open_registry
+
+    return open_registry(args.registry)
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return not getattr(args, "no_progress", False) and sys.stderr.isatty()
+
+
+def _summary(tm: Any) -> str:
+    m = tm.metadata["metrics"]
+    parts = [f"{tm.spec} ({tm.family}, preset {tm.metadata['preset']}, step {tm.dt_s:g} s)"]
+    if m.get("val_one_step_mse_m2") is not None:
+        parts.append(f"validation RMSE one-step {m['val_one_step_mse_m2'] ** 0.5:.4f} m, open-loop {m['val_open_loop_mse_m2'] ** 0.5:.4f} m")
+    parts.append(f"trained in {tm.metadata['training']['seconds']:.1f} s")
+    return "; ".join(parts)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from models import pipeline
+    from models.families import resolve_family
+    from models.registry import validate_vehicle_type
+    from models.train import get_preset
+    from sim.dataset import Dataset
+
+    validate_vehicle_type(args.vehicle_type)
+    family = resolve_family(args.arch)
+    preset = get_preset(args.preset)
+    if args.dataset is not None:
+        ds = Dataset.load(args.dataset)
+        flights = ds.flights()
+        for f in flights:
+            f.meta["source"] = str(args.dataset)
+        extra = {
+            "dataset": {
+                "path": str(args.dataset),
+                "profile": ds.metadata.get("profile", {}).get("name"),
+                "scenario": ds.metadata.get("scenario"),
+                "seed": ds.metadata.get("seed"),
+            }
+        }
+    else:
+        from models.logs import read_log
+
+        flights = [read_log(p) for p in args.flight]
+        extra = {}
+    tm = pipeline.fit(family, flights, preset, seed=args.seed, progress=_progress(args), extra=extra)
+    pipeline.save(_registry(args), args.vehicle_type, tm)
+    print(f"saved {_summary(tm)}")
+    return 0
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    from models import pipeline
+    from models.registry import validate_vehicle_type
+    from models.train import get_preset
+
+    validate_vehicle_type(args.vehicle_type)
+    preset = get_preset(args.preset)
+    reg = _registry(args)
+    base = pipeline.load(reg, args.base)
+    flights = pipeline.read_for_model(args.flight, base.dt_s)
+    tm = pipeline.finetune(base, flights, preset, seed=args.seed, progress=_progress(args))
+    pipeline.save(reg, args.vehicle_type, tm)
+    print(f"saved {_summary(tm)}, fine-tuned from {base.spec}")
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from models import pipeline
+    from models.predict import predict_flights, write_prediction_csv
+
+    tm = pipeline.load(_registry(args), args.vehicle_type)
+    flights = pipeline.read_for_model([args.flight], tm.dt_s)
+    from models.base import Mode
+
+    preds = predict_flights(tm, flights, Mode(args.mode))
+    rows = write_prediction_csv(args.out, preds, with_intervals=tm.calibration is not None)
+    print(f"wrote {rows} rows ({args.mode}, {tm.spec}, step {tm.dt_s:g} s, {len(flights)} segment(s)) to {args.out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from models import pipeline
+    from models.evaluate import evaluate
+
+    tm = pipeline.load(_registry(args), args.vehicle_type)
+    flights = pipeline.read_for_model(args.flight, tm.dt_s)
+    result = evaluate(tm.model, flights, tm.calibration)
+    result["model"] = tm.spec
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"{tm.spec} ({tm.family}) on {len(flights)} segment(s), {result['duration_s']:.1f} s at {tm.dt_s:g} s")
+    print(f"{'mode':<10} {'predictor':<20} {'RMSE m':>9} {'mean m':>9} {'max m':>9}")
+    for mode in MODES:
+        entry = result[mode]
+        for name, s in [("model", entry["model"]), *entry["baselines"].items()]:
+            print(f"{mode:<10} {name:<20} {s['rmse_m']:>9.4f} {s['mean_m']:>9.4f} {s['max_m']:>9.4f}")
+        if "interval_coverage" in entry:
+            print(f"{mode:<10} {'90% interval hits':<20} {entry['interval_coverage']:>9.3f}")
+    return 0
+
+
+def cmd_models(args: argparse.Namespace) -> int:
+    reg = _registry(args)
+    if args.what == "list":
+        infos = reg.list()
+        if args.json:
+            print(json.dumps([_info_json(i) for i in infos], indent=2))
+            return 0
+        if not infos:
+            print(f"no models in {reg.root}")
+            return 0
+        print(f"{'model':<28} {'source':<8} {'family':<11} {'step s':>7} {'parent':<24} {'created':<20} problem")
+        for i in infos:
+            m = i.metadata
+            print(
+                f"{i.spec:<28} {i.source:<8} {m.get('family', '-'):<11} {m.get('dt_s', float('nan')):>7.3g} {m.get('parent') or '-':<24} "
+                f"{str(m.get('created_utc', '-'))[:19]:<20} {i.problem or ''}"
+            )
+        return 0
+    info = reg.resolve(args.spec)
+    print(json.dumps(_info_json(info), indent=2))
+    return 0
+
+
+def _info_json(info: Any) -> dict[str, Any]:
+    return {"spec": info.spec, "source": info.source, "path": str(info.path), "problem": info.problem, "metadata": info.metadata}
