@@ -42,8 +42,8 @@ from trajcast.errors import ModelError
 class DeltaConfig:
     history_points: int = 8  # K
     stride: int = 3  # s, in model steps
-    hidden: int = 64
-    layers: int = 2
+    hidden: int = 32
+    layers: int = 1
     dt_s: float = 0.01
 
     def __post_init__(self) -> None:
@@ -136,3 +136,63 @@ class DeltaMLP(nn.Module):
     def next_position(self, window: torch.Tensor) -> torch.Tensor:
         # window (B, L, 10) raw -> (B, 3) metres
         return window[:, -1, POS] + self.base_step(window) + self.out_norm.inverse(self.forward(window))
+
+    # --- the fast open-loop path ----------------------------------------------------------------
+
+    @torch.inference_mode()
+    def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:
+        """Open-loop rollout, equal to the generic loop of models.base up to float rounding.
+
+        Every input is affine in the raw rows, so the first layer (linear part and MLP together)
+        splits into a part of the known future (setpoints, wind, yaw), computed for a block of steps
+        at once, and a part of the K past positions, the only thing computed step by step:
+
+            z(t) = E(t) + P(t) @ Wp,   P(t) = [p(t), p(t-s), ..., p(t-(K-1)s)]   (B, 3K)
+
+        Positions are taken relative to each vehicle's p(0) first, so float32 keeps millimetres
+        anywhere in the world. x (B, N, 10) -> (B, N, 3).
+        """
+        cfg = self.config
+        K, s, L = cfg.history_points, cfg.stride, self.history
+        b, n, _ = x.shape
+        origin = x[:, :1, POS].clone()  # (B, 1, 3)
+        xr = x.clone()
+        xr[..., POS_D] -= origin
+        xr[..., POS] -= origin
+        # first layer of the linear part and of the MLP, stacked: W (3 + H, F), bias (3 + H,), on raw features
+        first = self.net[0]
+        w_all = torch.cat([self.linear.weight, first.weight]) / self.in_norm.std  # (3 + H, F), per-feature scaling folded in
+        b_all = torch.cat([self.linear.bias, first.bias]) - w_all @ self.in_norm.mean
+        w_sp = w_all[:, : 3 * K].reshape(-1, K, 3)  # on pos_d(tau_j) - p(t)
+        w_past = w_all[:, 3 * K : 3 * K + 3 * (K - 1)].reshape(-1, K - 1, 3)  # on p(tau_j) - p(t), j >= 1
+        w_exo = w_all[:, 3 * K + 3 * (K - 1) :]  # on wind(t), sin, cos psi_d(t)
+        # position part: coefficient of p(t - j s) for j = 0..K-1
+        w_pos = torch.cat([-(w_sp.sum(1) + w_past.sum(1))[:, None], w_past], dim=1)  # (3 + H, K, 3)
+        wp = w_pos.reshape(w_pos.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
+        w_sp_flat = w_sp.reshape(w_sp.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
+
+        xp = torch.cat([xr[:, :1].expand(-1, L - 1, -1), xr], dim=1)  # (B, L-1+N, 10): row t at t + L - 1
+        sp_all = xp[..., POS_D].contiguous()  # (B, L-1+N, 3)
+        pos = xp[..., POS].transpose(0, 1).contiguous()  # (L-1+N, B, 3), time-major; overwritten from n_known on
+        lags = torch.arange(0, K * s, s)  # 0, s, ..., (K-1)s back from the newest row
+        out_std, out_mean = self.out_norm.std, self.out_norm.mean
+        hidden = list(self.net[1:])
+        block = 256
+        for t0 in range(n_known - 1, n - 1, block):
+            t1 = min(t0 + block, n - 1)
+            rows = torch.arange(t0, t1) + L - 1  # rows of the newest sample for t = t0..t1-1
+            sp = sp_all[:, rows[:, None] - lags].reshape(b, t1 - t0, 3 * K)  # (B, T, 3K)
+            psi = xp[:, rows, 9]
+            exo = torch.cat([xp[:, rows][..., 6:9], torch.sin(psi)[..., None], torch.cos(psi)[..., None]], dim=-1)  # (B, T, 5)
+            e_blk = (sp @ w_sp_flat + exo @ w_exo.T + b_all).transpose(0, 1).contiguous()  # (T, B, 3 + H)
+            for k, r in enumerate(rows.tolist()):
+                p_hist = pos.index_select(0, r - lags).transpose(0, 1).reshape(b, 3 * K)  # (B, 3K), newest first
+                z = torch.addmm(e_blk[k], p_hist, wp)  # (B, 3 + H)
+                h = z[:, 3:]
+                for layer in hidden:
+                    h = layer(h)
+                corr = (z[:, :3] + h) * out_std + out_mean  # (B, 3), the step correction in metres
+                p_now = pos[r]
+                pos[r + 1] = p_now + (p_now - pos[r - s]) / s + corr
+        pos = pos.transpose(0, 1)
+        return pos[:, L - 1 :] + origin

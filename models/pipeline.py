@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from torch import nn
 
 from models import families
@@ -125,6 +126,7 @@ def fit(
     dt_s = flights_step_s(flights)
     hp = dict(hparams or {})
     hp.setdefault("dt_s", round(dt_s, 9))
+    torch.manual_seed(seed)  # the initial weights too: the same data and seed give the same model
     model = families.build(family, hp)
     data = at_step(flights, model.dt_s)
     report = train(model, data, preset, seed=seed, progress=progress)

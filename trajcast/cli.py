@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajcast import __version__
-from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_train
+from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
@@ -152,6 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "predict": cmd_predict,
         "evaluate": cmd_evaluate,
         "models": cmd_models,
+        "reproduce": cmd_reproduce,
     }
     try:
         return handlers[args.command](args)

@@ -52,6 +52,13 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
     registry_arg(ev)
 
+    rp = sub.add_parser("reproduce", help="the paper's experiments end to end: dataset, training, figures 5, 6, 9-11 and a results table")
+    rp.add_argument("--out", type=Path, required=True, help="output directory for results.json, results.md and the PNG figures")
+    rp.add_argument("--quick", action="store_true", help="a small configuration that runs in about a minute")
+    rp.add_argument("--real-flights", type=Path, default=None, help="folder of the real flights (default: ../shared/flights/nanobench next to the checkout)")
+    rp.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     mo = sub.add_parser("models", help="registered models")
     mo_sub = mo.add_subparsers(dest="what", required=True, parser_class=parser_class)
     ml = mo_sub.add_parser("list", help="list every registered model")
@@ -167,6 +174,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             print(f"{mode:<10} {name:<20} {s['rmse_m']:>9.4f} {s['mean_m']:>9.4f} {s['max_m']:>9.4f}")
         if "interval_coverage" in entry:
             print(f"{mode:<10} {'90% interval hits':<20} {entry['interval_coverage']:>9.3f}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from models.reproduce import ReproduceConfig, quick_config, reproduce
+
+    real = args.real_flights
+    if real is None:
+        real = Path(__file__).resolve().parents[1].parent / "shared" / "flights" / "nanobench"
+    config = quick_config(real, args.seed) if args.quick else replace(ReproduceConfig(), real_flights_dir=real, seed=args.seed)
+    results = reproduce(args.out, config, progress=_progress(args))
+    print((args.out / "results.md").read_text(encoding="utf-8"))
+    print(f"wrote results.json, results.md and figures to {args.out}")
+    if "skipped" in results["hybrid_real"]:
+        print(f"note: {results['hybrid_real']['skipped']}")
     return 0
 
 
