@@ -120,6 +120,25 @@ class DeltaMLP(nn.Module):
         self.linear.weight.copy_(sol[:-1].T.float())
         self.linear.bias.copy_(sol[-1].float())
 
+    @torch.no_grad()
+    def refit_linear(self, xs: list[torch.Tensor], ridge: float) -> None:
+        """Fine-tuning in closed form: the linear part's least squares on new flights ``xs``, pulled
+        toward the current (pretrained) weights: argmin ||F W - Y||^2 / n + ridge ||W - W0||^2, with the
+        feature scaling and the MLP residual kept as they are. ridge = 0 is the new data alone."""
+        from models.base import windows
+
+        w = torch.cat([windows(x[None], self.history)[0, :-1] for x in xs])  # (M, L, 10)
+        nxt = torch.cat([x[1:, POS] for x in xs])
+        f = self.in_norm(self.features(w))
+        y = (self.targets(w, nxt) - self.net(f)).double()  # what the linear part must explain
+        f1 = torch.cat([f.double(), torch.ones(f.shape[0], 1, dtype=torch.float64)], dim=1)
+        w0 = torch.cat([self.linear.weight.T, self.linear.bias[None]]).double()  # (n_features + 1, 3)
+        n = f1.shape[0]
+        a = f1.T @ f1 / n + ridge * torch.eye(f1.shape[1], dtype=torch.float64)
+        sol = torch.linalg.lstsq(a, f1.T @ y / n + ridge * w0).solution
+        self.linear.weight.copy_(sol[:-1].T.float())
+        self.linear.bias.copy_(sol[-1].float())
+
     # --- prediction -----------------------------------------------------------------------------
 
     def forward(self, window: torch.Tensor) -> torch.Tensor:

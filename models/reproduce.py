@@ -160,8 +160,8 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
             else:
                 tm = pipeline.fit("paper-lstm", train_flights, replace(preset, max_seconds=config.sweep_max_seconds), hparams={"window": T}, seed=config.seed)
             r = evaluate(tm.model, [test])
-            for mode in lstm_mse:
-                lstm_mse[mode].append(r[mode]["model"]["mse_m2"])
+            for mode, values in lstm_mse.items():
+                values.append(r[mode]["model"]["mse_m2"])
         mlp = {m: sim_eval["paper-mlp"][m]["model"]["mse_m2"] for m in ("one-step", "open-loop")}
         figures.figure5(list(config.windows_t), lstm_mse, mlp, out_dir / "figure5_mse_vs_T.png")
         best = {m: int(config.windows_t[int(np.argmin(v))]) for m, v in lstm_mse.items()}

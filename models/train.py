@@ -278,6 +278,10 @@ def train(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=preset.lr * 0.05) if preset.cosine else None
 
     report = TrainReport(preset.name, 0.0, 0, 0, math.nan, None, None, "finished")
+    if not fit_normalisation and hasattr(model, "refit_linear"):
+        ridge_log: dict[str, float] = {}
+        _ridge_refit(model, train_flights, val_flights, ridge_log)
+        report.history.append(ridge_log)
     best_val, best_state, bad_epochs = math.inf, None, 0
     bar = _bar(progress, preset.epochs, f"train {model.family}")
     stopped = "finished"
@@ -332,6 +336,35 @@ def train(
     report.stopped = stopped
     report.seconds = time.perf_counter() - t_start
     return report
+
+
+RIDGE_GRID = (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+
+
+def _ridge_refit(model: nn.Module, train_flights: Sequence[Flight], val_flights: Sequence[Flight], out: dict[str, float]) -> None:
+    """Fine-tuning's first step for families with a linear core: refit it on the new data with a
+    ridge toward the pretrained weights, the ridge chosen by the open-loop error on validation
+    (or kept as pretrained, whichever is best). Without validation flights the middle of the grid is used."""
+    xs = [torch.from_numpy(flight_inputs(f)).float() for f in train_flights]
+    pretrained = copy.deepcopy(model.state_dict())
+    if not val_flights:
+        model.refit_linear(xs, RIDGE_GRID[len(RIDGE_GRID) // 2])
+        out["ridge"] = RIDGE_GRID[len(RIDGE_GRID) // 2]
+        return
+    best = (validation_mse(model, val_flights, open_loop=True), math.inf)
+    out["ridge_pretrained_val_open_loop_mse_m2"] = best[0]
+    for ridge in RIDGE_GRID:
+        model.load_state_dict(pretrained)
+        model.refit_linear(xs, ridge)
+        val = validation_mse(model, val_flights, open_loop=True)
+        out[f"ridge_{ridge:g}_val_open_loop_mse_m2"] = val
+        if math.isfinite(val) and val < best[0]:
+            best = (val, ridge)
+    model.load_state_dict(pretrained)
+    if math.isfinite(best[1]):
+        model.refit_linear(xs, best[1])
+    out["ridge"] = best[1]
+    log.info("ridge refit: chose %s (val open-loop mse %.3g m^2)", best[1], best[0])
 
 
 def _train_rollout(
