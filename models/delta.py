@@ -33,7 +33,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from models.base import POS, POS_D, PSI_D, WIND
+from models.base import POS, POS_D, PSI_D, WIND, pad_front
 from models.scaling import Standardizer
 from trajcast.errors import ModelError
 
@@ -175,9 +175,6 @@ class DeltaMLP(nn.Module):
         K, s, L = cfg.history_points, cfg.stride, self.history
         b, n, _ = x.shape
         origin = x[:, :1, POS].clone()  # (B, 1, 3)
-        xr = x.clone()
-        xr[..., POS_D] -= origin
-        xr[..., POS] -= origin
         # first layer of the linear part and of the MLP, stacked: W (3 + H, F), bias (3 + H,), on raw features
         first = self.net[0]
         w_all = torch.cat([self.linear.weight, first.weight]) / self.in_norm.std  # (3 + H, F), per-feature scaling folded in
@@ -190,28 +187,32 @@ class DeltaMLP(nn.Module):
         wp = w_pos.reshape(w_pos.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
         w_sp_flat = w_sp.reshape(w_sp.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
 
-        xp = torch.cat([xr[:, :1].expand(-1, L - 1, -1), xr], dim=1)  # (B, L-1+N, 10): row t at t + L - 1
-        sp_all = xp[..., POS_D].contiguous()  # (B, L-1+N, 3)
-        pos = xp[..., POS].transpose(0, 1).contiguous()  # (L-1+N, B, 3), time-major; overwritten from n_known on
+        # row t of the flight is row t + L - 1 of these, the first row repeated in front (models.base)
+        sp_all = pad_front(x[..., POS_D] - origin, L - 1)  # (B, R, 3) setpoints relative to p(0)
+        pos = pad_front(x[..., POS] - origin, L - 1)  # (B, R, 3) positions, overwritten from n_known on
+        psi = pad_front(x[..., PSI_D : PSI_D + 1], L - 1)
+        exo = torch.cat([pad_front(x[..., WIND], L - 1), torch.sin(psi), torch.cos(psi)], dim=-1)  # (B, R, 5)
         lags = torch.arange(0, K * s, s)  # 0, s, ..., (K-1)s back from the newest row
-        out_std, out_mean = self.out_norm.std, self.out_norm.mean
-        hidden = list(self.net[1:])
+        if len(self.net) == 3:  # one hidden layer: the fused numba loop of models.delta_kernel
+            from models.delta_kernel import delta_rollout
+
+            weights = (w_sp_flat, wp, w_exo.T, b_all, self.net[2].weight, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
+            arrays = [t.detach().float().contiguous().numpy() for t in weights]
+            pos = pos.float().contiguous()
+            delta_rollout(pos.numpy(), sp_all.float().contiguous().numpy(), exo.float().contiguous().numpy(), n_known - 1 + L - 1, *arrays, lags.numpy(), s)
+            return pos[:, L - 1 :].to(x.dtype) + origin
         block = 256
         for t0 in range(n_known - 1, n - 1, block):
             t1 = min(t0 + block, n - 1)
             rows = torch.arange(t0, t1) + L - 1  # rows of the newest sample for t = t0..t1-1
             sp = sp_all[:, rows[:, None] - lags].reshape(b, t1 - t0, 3 * K)  # (B, T, 3K)
-            psi = xp[:, rows, 9]
-            exo = torch.cat([xp[:, rows][..., 6:9], torch.sin(psi)[..., None], torch.cos(psi)[..., None]], dim=-1)  # (B, T, 5)
-            e_blk = (sp @ w_sp_flat + exo @ w_exo.T + b_all).transpose(0, 1).contiguous()  # (T, B, 3 + H)
-            for k, r in enumerate(rows.tolist()):
-                p_hist = pos.index_select(0, r - lags).transpose(0, 1).reshape(b, 3 * K)  # (B, 3K), newest first
-                z = torch.addmm(e_blk[k], p_hist, wp)  # (B, 3 + H)
+            e_blk = sp @ w_sp_flat + exo[:, rows] @ w_exo.T + b_all  # (B, T, 3 + H)
+            for k, r in enumerate(rows.tolist()):  # any depth: the same in torch ops
+                p_hist = pos[:, r - lags].reshape(b, 3 * K)  # (B, 3K), newest first
+                z = torch.addmm(e_blk[:, k], p_hist, wp)  # (B, 3 + H)
                 h = z[:, 3:]
-                for layer in hidden:
+                for layer in self.net[1:]:
                     h = layer(h)
-                corr = (z[:, :3] + h) * out_std + out_mean  # (B, 3), the step correction in metres
-                p_now = pos[r]
-                pos[r + 1] = p_now + (p_now - pos[r - s]) / s + corr
-        pos = pos.transpose(0, 1)
+                p_now = pos[:, r]
+                pos[:, r + 1] = p_now + (p_now - pos[:, r - s]) / s + (z[:, :3] + h) * self.out_norm.std + self.out_norm.mean
         return pos[:, L - 1 :] + origin

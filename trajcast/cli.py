@@ -73,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     bs = bench_sub.add_parser("sim", help="simulator throughput, batched vs per-vehicle reference")
     bs.add_argument("--json", action="store_true", help="print JSON instead of a table")
     bs.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
+    model_benches = {"train": "training and fine-tuning time per model family and preset", "rollout": "open-loop rollout and one-step speed per family"}
+    for what, text in model_benches.items():
+        bm = bench_sub.add_parser(what, help=text)
+        bm.add_argument("--json", action="store_true", help="print JSON instead of a table")
+        bm.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     add_model_commands(sub, _Parser)
     return parser
 
@@ -116,6 +121,19 @@ def _cmd_plot_flight(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "sim":
+        return _cmd_bench_sim(args)
+    from models.bench import bench_rollout, bench_train, print_rows
+
+    rows = bench_train(quick=args.quick) if args.what == "train" else bench_rollout(quick=args.quick)
+    if args.json:
+        print(json.dumps({"rows": [r.to_json() for r in rows]}, indent=2))
+    else:
+        print_rows(rows)
+    return 0
+
+
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
     from sim.bench import peak_rss_mib, rows_as_dicts, run_bench
 
@@ -146,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {
         "simulate": _cmd_simulate,
         "plot": _cmd_plot_flight,
-        "bench": _cmd_bench_sim,
+        "bench": _cmd_bench,
         "train": cmd_train,
         "finetune": cmd_finetune,
         "predict": cmd_predict,

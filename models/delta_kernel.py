@@ -1,0 +1,83 @@
+"""The compiled inner loop of the delta model's open-loop rollout (numba, parallel over vehicles).
+
+Why compiled: at B = 1,000 one step of the rollout is about ten small torch ops, and each costs 10 to
+60 us on these 2-core machines whatever its size, so a torch loop cannot go below about 0.5 ms a
+step, i.e. 3 s for 60 s of flight at 100 Hz; the target is 1 s (``trajcast bench rollout`` prints
+both). What remains per vehicle and step after :meth:`models.delta.DeltaMLP.rollout_fast` has
+folded the known future into ``e`` is small dense arithmetic, which the loop below does in float32
+with the vehicle's history in cache.
+
+Everything of a step is fused here, the known future (setpoints, wind, yaw) included, so nothing of
+size B x N x H is ever materialised: at B = 1,000 such torch intermediates are tens of MB per block,
+and on these machines their memory traffic alone costs more than the arithmetic.
+
+Shapes (R = L-1+N rows, K history points, H hidden units, D = 3 + H)::
+
+    pos   (B, R, 3)  positions relative to p(0), vehicle-major; rows r0+1 .. R-1 are written
+    spd   (B, R, 3)  setpoints relative to p(0)
+    exo   (B, R, 5)  wind (3), sin psi_d, cos psi_d
+    w_sp, wp (3K, D) first-layer weights (linear part and hidden layer stacked) on the setpoints and
+                     on the positions [p(t), p(t-s), ..., p(t-(K-1)s)]
+    w_exo (5, D), b (D,), w_out (3, H), b_out (3,), out_std (3,), out_mean (3,), lags (K,)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc"})
+def delta_rollout(
+    pos: NDArray[np.float32],
+    spd: NDArray[np.float32],
+    exo: NDArray[np.float32],
+    r0: int,
+    w_sp: NDArray[np.float32],
+    wp: NDArray[np.float32],
+    w_exo: NDArray[np.float32],
+    b: NDArray[np.float32],
+    w_out: NDArray[np.float32],
+    b_out: NDArray[np.float32],
+    out_std: NDArray[np.float32],
+    out_mean: NDArray[np.float32],
+    lags: NDArray[np.int64],
+    stride: int,
+) -> None:
+    """Open loop from row r0 (the last known position) to the end: writes pos[:, r0+1:]."""
+    n_veh, n_rows, _ = pos.shape
+    width = b.shape[0]
+    n_hidden = width - 3
+    n_lags = lags.shape[0]
+    n_exo = exo.shape[2]
+    inv_s = np.float32(1.0 / stride)
+    for v in numba.prange(n_veh):
+        z = np.empty(width, np.float32)
+        h = np.empty(n_hidden, np.float32)
+        for r in range(r0, n_rows - 1):
+            for o in range(width):
+                z[o] = b[o]
+            for i in range(n_exo):
+                xv = exo[v, r, i]
+                for o in range(width):
+                    z[o] += xv * w_exo[i, o]
+            for j in range(n_lags):
+                rr = r - lags[j]
+                for c in range(3):
+                    pv = pos[v, rr, c]
+                    sv = spd[v, rr, c]
+                    row = 3 * j + c
+                    for o in range(width):
+                        z[o] += pv * wp[row, o] + sv * w_sp[row, o]
+            for o in range(n_hidden):
+                x = z[3 + o]
+                h[o] = x / (np.float32(1.0) + math.exp(-x))  # SiLU
+            for c in range(3):
+                acc = z[c] + b_out[c]
+                for o in range(n_hidden):
+                    acc += w_out[c, o] * h[o]
+                p_now = pos[v, r, c]
+                pos[v, r + 1, c] = p_now + (p_now - pos[v, r - stride, c]) * inv_s + acc * out_std[c] + out_mean[c]
