@@ -79,6 +79,10 @@ class DeltaMLP(nn.Module):
         self.net = nn.Sequential(*blocks, nn.Linear(dims[-1], 3))  # the nonlinear residual, starts at zero
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+        # the range of the first hidden layer's pre-activations seen in training (fit_bounds); outside
+        # it the residual extrapolates flat, so far from its data the model falls back to its linear core
+        self.register_buffer("pre_lo", torch.full((config.hidden,), -torch.inf))
+        self.register_buffer("pre_hi", torch.full((config.hidden,), torch.inf))
 
     def hparams(self) -> dict[str, Any]:
         return asdict(self.config)
@@ -130,7 +134,7 @@ class DeltaMLP(nn.Module):
         w = torch.cat([windows(x[None], self.history)[0, :-1] for x in xs])  # (M, L, 10)
         nxt = torch.cat([x[1:, POS] for x in xs])
         f = self.in_norm(self.features(w))
-        y = (self.targets(w, nxt) - self.net(f)).double()  # what the linear part must explain
+        y = (self.targets(w, nxt) - self.residual(f)).double()  # what the linear part must explain
         f1 = torch.cat([f.double(), torch.ones(f.shape[0], 1, dtype=torch.float64)], dim=1)
         w0 = torch.cat([self.linear.weight.T, self.linear.bias[None]]).double()  # (n_features + 1, 3)
         n = f1.shape[0]
@@ -141,10 +145,34 @@ class DeltaMLP(nn.Module):
 
     # --- prediction -----------------------------------------------------------------------------
 
+    def residual(self, f: torch.Tensor) -> torch.Tensor:
+        # f (B, n_features) z-scored -> (B, 3): the MLP, its first pre-activations clamped to the training range
+        z = torch.clamp(self.net[0](f), self.pre_lo, self.pre_hi)  # (B, H)
+        return self.net[1:](z)
+
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         # window (B, L, 10) raw -> (B, 3) z-scored correction to the base step
         f = self.in_norm(self.features(window))  # (B, n_features)
-        return self.linear(f) + self.net(f)
+        return self.linear(f) + self.residual(f)
+
+    @torch.no_grad()
+    def fit_bounds(self, xs: list[torch.Tensor], margin: float = 0.1, union: bool = False, max_windows: int = 200_000) -> None:
+        """Set the clamp of the first hidden layer to the range its pre-activations take on the
+        flights ``xs`` (each (N_i, 10) raw), widened by ``margin`` of that range on each side; with
+        ``union`` (fine-tuning) the range already set is kept too."""
+        from models.base import windows
+
+        w = torch.cat([windows(x[None], self.history)[0] for x in xs])  # (M, L, 10)
+        if w.shape[0] > max_windows:
+            w = w[torch.randperm(w.shape[0], generator=torch.Generator().manual_seed(0))[:max_windows]]
+        z = self.net[0](self.in_norm(self.features(w)))  # (M, H)
+        lo, hi = z.min(0).values, z.max(0).values
+        pad = margin * (hi - lo)
+        lo, hi = lo - pad, hi + pad
+        if union:
+            lo, hi = torch.minimum(lo, self.pre_lo), torch.maximum(hi, self.pre_hi)
+        self.pre_lo.copy_(lo)
+        self.pre_hi.copy_(hi)
 
     def targets(self, window: torch.Tensor, next_pos: torch.Tensor) -> torch.Tensor:
         return self.out_norm(next_pos - window[:, -1, POS] - self.base_step(window))
@@ -196,7 +224,7 @@ class DeltaMLP(nn.Module):
         if len(self.net) == 3:  # one hidden layer: the fused numba loop of models.delta_kernel
             from models.delta_kernel import delta_rollout
 
-            weights = (w_sp_flat, wp, w_exo.T, b_all, self.net[2].weight, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
+            weights = (w_sp_flat, wp, w_exo.T, b_all, self.pre_lo, self.pre_hi, self.net[2].weight, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
             arrays = [t.detach().float().contiguous().numpy() for t in weights]
             pos = pos.float().contiguous()
             delta_rollout(pos.numpy(), sp_all.float().contiguous().numpy(), exo.float().contiguous().numpy(), n_known - 1 + L - 1, *arrays, lags.numpy(), s)
@@ -210,7 +238,7 @@ class DeltaMLP(nn.Module):
             for k, r in enumerate(rows.tolist()):  # any depth: the same in torch ops
                 p_hist = pos[:, r - lags].reshape(b, 3 * K)  # (B, 3K), newest first
                 z = torch.addmm(e_blk[:, k], p_hist, wp)  # (B, 3 + H)
-                h = z[:, 3:]
+                h = torch.clamp(z[:, 3:], self.pre_lo, self.pre_hi)
                 for layer in self.net[1:]:
                     h = layer(h)
                 p_now = pos[:, r]

@@ -18,7 +18,7 @@ Shapes (R = L-1+N rows, K history points, H hidden units, D = 3 + H)::
     exo   (B, R, 5)  wind (3), sin psi_d, cos psi_d
     w_sp, wp (3K, D) first-layer weights (linear part and hidden layer stacked) on the setpoints and
                      on the positions [p(t), p(t-s), ..., p(t-(K-1)s)]
-    w_exo (5, D), b (D,), w_out (3, H), b_out (3,), out_std (3,), out_mean (3,), lags (K,)
+    w_exo (5, D), b (D,), pre_lo, pre_hi (H,) the clamp of the hidden pre-activations, w_out (3, H), b_out (3,), out_std (3,), out_mean (3,), lags (K,)
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ def delta_rollout(
     wp: NDArray[np.float32],
     w_exo: NDArray[np.float32],
     b: NDArray[np.float32],
+    pre_lo: NDArray[np.float32],
+    pre_hi: NDArray[np.float32],
     w_out: NDArray[np.float32],
     b_out: NDArray[np.float32],
     out_std: NDArray[np.float32],
@@ -73,7 +75,7 @@ def delta_rollout(
                     for o in range(width):
                         z[o] += pv * wp[row, o] + sv * w_sp[row, o]
             for o in range(n_hidden):
-                x = z[3 + o]
+                x = min(max(z[3 + o], pre_lo[o]), pre_hi[o])
                 h[o] = x / (np.float32(1.0) + math.exp(-x))  # SiLU
             for c in range(3):
                 acc = z[c] + b_out[c]

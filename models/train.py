@@ -48,6 +48,7 @@ class Preset:
     patience: int = 0  # epochs without improvement before stopping; 0 = never stop early
     samples_per_epoch: int | None = None  # None = every window once per epoch
     rollout_horizons: tuple[int, ...] = ()  # H per rollout stage, in model steps
+    rollout_only: bool = False  # families trained in open loop skip the one-step epochs (their init is already the one-step fit)
     rollout_iters: int = 0  # iterations per rollout stage
     rollout_batch: int = 64
     rollout_lr: float = 1e-3
@@ -65,8 +66,9 @@ PRESETS: dict[str, Preset] = {
         cosine=True,
         val_fraction=0.1,
         patience=4,
-        rollout_horizons=(25, 100),
-        rollout_iters=250,
+        rollout_horizons=(25, 100, 300),
+        rollout_only=True,
+        rollout_iters=120,
         rollout_batch=64,
         rollout_lr=5e-4,
         max_seconds=55.0,
@@ -96,6 +98,7 @@ PRESETS: dict[str, Preset] = {
         patience=2,
         samples_per_epoch=20_000,
         rollout_horizons=(20,),
+        rollout_only=True,
         rollout_iters=30,
         rollout_batch=32,
         rollout_lr=5e-4,
@@ -278,14 +281,15 @@ def train(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=preset.lr * 0.05) if preset.cosine else None
 
     report = TrainReport(preset.name, 0.0, 0, 0, math.nan, None, None, "finished")
-    if not fit_normalisation and hasattr(model, "refit_linear"):
+    if hasattr(model, "refit_linear"):
         ridge_log: dict[str, float] = {}
-        _ridge_refit(model, train_flights, val_flights, ridge_log)
+        _ridge_refit(model, train_flights, val_flights, ridge_log, scratch=fit_normalisation)
         report.history.append(ridge_log)
     best_val, best_state, bad_epochs = math.inf, None, 0
-    bar = _bar(progress, preset.epochs, f"train {model.family}")
+    n_epochs = 0 if open_loop_family and preset.rollout_only else preset.epochs
+    bar = _bar(progress, n_epochs, f"train {model.family}") if n_epochs else None
     stopped = "finished"
-    for epoch in range(preset.epochs):
+    for epoch in range(n_epochs):
         model.train()
         order = torch.randperm(data.n_samples, generator=gen)[:per_epoch]
         running, n_batches = 0.0, 0
@@ -330,6 +334,8 @@ def train(
     if open_loop_family and time.perf_counter() < deadline:
         stopped = _train_rollout(model, data, val_flights, preset, gen, deadline, report, progress) or stopped
     model.eval()
+    if hasattr(model, "fit_bounds"):  # the residual's training range (models/delta.py)
+        model.fit_bounds([torch.from_numpy(flight_inputs(f)).float() for f in train_flights], union=not fit_normalisation)
     if val_flights:
         report.val_one_step_mse_m2 = validation_mse(model, val_flights, open_loop=False)
         report.val_open_loop_mse_m2 = validation_mse(model, val_flights, open_loop=True)
@@ -338,29 +344,40 @@ def train(
     return report
 
 
-RIDGE_GRID = (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+RIDGE_GRID = (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)  # fine-tuning: pull toward the pretrained linear core
+SCRATCH_RIDGE_GRID = (0.0, 1e-7, 1e-6, 1e-5, 1e-4)  # training from scratch: pull toward zero
 
 
-def _ridge_refit(model: nn.Module, train_flights: Sequence[Flight], val_flights: Sequence[Flight], out: dict[str, float]) -> None:
-    """Fine-tuning's first step for families with a linear core: refit it on the new data with a
-    ridge toward the pretrained weights, the ridge chosen by the open-loop error on validation
-    (or kept as pretrained, whichever is best). Without validation flights the middle of the grid is used."""
+def _ridge_refit(model: nn.Module, train_flights: Sequence[Flight], val_flights: Sequence[Flight], out: dict[str, float], *, scratch: bool = False) -> None:
+    """Choose the linear core of a family that has one (``refit_linear``) by its open-loop error on
+    the validation flights, over a grid of ridges. Fine-tuning refits it on the new data pulled toward
+    the pretrained weights (keeping them counts as a candidate); from scratch, it is the one-step
+    least-squares ARX fit pulled toward zero, because the unregularised fit of a closed loop from
+    noise-free, strongly collinear features can be unstable when its predictions are fed back
+    (measured: README). Without validation flights the grid's middle is used."""
     xs = [torch.from_numpy(flight_inputs(f)).float() for f in train_flights]
-    pretrained = copy.deepcopy(model.state_dict())
+    grid = SCRATCH_RIDGE_GRID if scratch else RIDGE_GRID
+    if scratch:
+        with torch.no_grad():
+            model.linear.weight.zero_()
+            model.linear.bias.zero_()
+    start = copy.deepcopy(model.state_dict())
     if not val_flights:
-        model.refit_linear(xs, RIDGE_GRID[len(RIDGE_GRID) // 2])
-        out["ridge"] = RIDGE_GRID[len(RIDGE_GRID) // 2]
+        model.refit_linear(xs, grid[len(grid) // 2])
+        out["ridge"] = grid[len(grid) // 2]
         return
-    best = (validation_mse(model, val_flights, open_loop=True), math.inf)
-    out["ridge_pretrained_val_open_loop_mse_m2"] = best[0]
-    for ridge in RIDGE_GRID:
-        model.load_state_dict(pretrained)
+    best = (math.inf, math.inf)
+    if not scratch:
+        best = (validation_mse(model, val_flights, open_loop=True), math.inf)
+        out["ridge_pretrained_val_open_loop_mse_m2"] = best[0]
+    for ridge in grid:
+        model.load_state_dict(start)
         model.refit_linear(xs, ridge)
         val = validation_mse(model, val_flights, open_loop=True)
         out[f"ridge_{ridge:g}_val_open_loop_mse_m2"] = val
         if math.isfinite(val) and val < best[0]:
             best = (val, ridge)
-    model.load_state_dict(pretrained)
+    model.load_state_dict(start)
     if math.isfinite(best[1]):
         model.refit_linear(xs, best[1])
     out["ridge"] = best[1]
