@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -165,7 +166,7 @@ def _metadata(
     extra: dict[str, Any] | None,
 ) -> dict[str, Any]:
     scalers = {name: m.to_json() for name, m in model.named_modules() if hasattr(m, "to_json") and name}
-    return {
+    return _finite_or_none({
         "family": model.family,
         "hparams": model.hparams(),
         "dt_s": float(model.dt_s),
@@ -180,7 +181,18 @@ def _metadata(
         "calibration": cal.to_json(),
         "calibrated_on": cal_on,
         **(extra or {}),
-    }
+    })
+
+
+def _finite_or_none(value: Any) -> Any:
+    """JSON has no inf or NaN (an unstable validation rollout gives them): they are stored as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_none(v) for v in value]
+    return value
 
 
 # --- registry ---------------------------------------------------------------------------------------

@@ -229,7 +229,8 @@ class TrainReport:
     seconds: float
     epochs: int
     rollout_iters: int
-    train_loss: float
+    train_loss: float | None  # last one-step epoch's mean loss (None: no one-step epochs)
+    rollout_loss: float | None  # last rollout iteration's loss, in LOSS_SCALE_M^2 (None: no rollout stage)
     val_one_step_mse_m2: float | None
     val_open_loop_mse_m2: float | None
     stopped: str  # why training ended
@@ -280,7 +281,7 @@ def train(
     total_steps = steps_per_epoch * preset.epochs
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=preset.lr * 0.05) if preset.cosine else None
 
-    report = TrainReport(preset.name, 0.0, 0, 0, math.nan, None, None, "finished")
+    report = TrainReport(preset.name, 0.0, 0, 0, None, None, None, None, "finished")
     if hasattr(model, "refit_linear"):
         ridge_log: dict[str, float] = {}
         _ridge_refit(model, train_flights, val_flights, ridge_log, scratch=fit_normalisation)
@@ -416,6 +417,7 @@ def _train_rollout(
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             report.rollout_iters += 1
+            report.rollout_loss = loss.item()
             if bar is not None:
                 bar.update(1)
             last = it == preset.rollout_iters - 1
