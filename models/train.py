@@ -52,6 +52,7 @@ class Preset:
     rollout_iters: int = 0  # iterations per rollout stage
     rollout_batch: int = 64
     rollout_lr: float = 1e-3
+    rollout_min_gain: float = 0.05  # a rollout-trained state replaces the best one only if it lowers the validation error by this fraction
     val_every: int = 50  # rollout iterations between validations
     max_seconds: float = math.inf  # wall-clock cap on the whole training
 
@@ -62,10 +63,10 @@ PRESETS: dict[str, Preset] = {
         "fast",
         batch_size=256,
         lr=2e-3,
-        epochs=25,
+        epochs=60,
         cosine=True,
         val_fraction=0.1,
-        patience=4,
+        patience=8,
         rollout_horizons=(25, 100, 300),
         rollout_only=True,
         rollout_iters=120,
@@ -395,7 +396,11 @@ def _train_rollout(
     report: TrainReport,
     progress: bool,
 ) -> str | None:
-    """Rollout stages: minimise the open-loop position error over H steps; keep the best on validation."""
+    """Rollout stages: minimise the open-loop position error over H steps; keep the best on validation.
+
+    A state is kept only if it beats the best so far by ``rollout_min_gain``: measured on the paper
+    dataset, rollout training moves the validation error by a percent or two while it can change the
+    error on other scenarios by metres (the README), so a change within the noise is not taken."""
     opt = torch.optim.Adam(model.parameters(), lr=preset.rollout_lr, betas=preset.betas, eps=preset.eps)
     best_val = validation_mse(model, val_flights, open_loop=True) if val_flights else math.inf
     best_state = copy.deepcopy(model.state_dict())
@@ -424,7 +429,7 @@ def _train_rollout(
             if val_flights and ((it + 1) % preset.val_every == 0 or last):
                 val = validation_mse(model, val_flights, open_loop=True)
                 report.history.append({"rollout_horizon": horizon, "iter": it + 1, "loss": loss.item(), "val_open_loop_mse_m2": val})
-                if val < best_val:
+                if val < best_val * (1.0 - preset.rollout_min_gain):
                     best_val, best_state = val, copy.deepcopy(model.state_dict())
             if time.perf_counter() > deadline:
                 stopped = "time limit"
