@@ -1,6 +1,7 @@
 # make demo  — set up .venv and run the main job (the paper's dataset and its Figure 4)
 # make test  — set up .venv and run the tests and the linter
 # make bench — simulator benchmark table
+# make pretrained — rebuild the models shipped in models/pretrained (about 2 minutes)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -9,7 +10,7 @@ OUT ?= out
 # wheel in /opt/wheels). Elsewhere: TORCH_INDEX=https://download.pytorch.org/whl/cpu
 TORCH_INDEX ?=
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench pretrained clean
 
 setup: $(VENV)/.installed
 
@@ -31,6 +32,19 @@ test: setup
 
 bench: setup
 	$(BIN)/trajcast bench sim
+
+# The shipped models, made by trajcast's own commands: paper-quadrotor pretrained on the paper's
+# dataset; bebop-like fine-tuned from it on one 100 s flight of field trajectory 1 (the hybrid
+# framework). Built in a scratch registry, then copied over models/pretrained.
+PRETRAIN := $(OUT)/pretrained-build
+pretrained: setup
+	rm -rf $(PRETRAIN)
+	$(BIN)/trajcast simulate --profile paper-quadrotor --flights 100 --duration 10 --seed 0 --no-progress --out $(PRETRAIN)/paper-dataset
+	$(BIN)/trajcast simulate --profile bebop-like --scenario paper-field1 --flights 1 --seed 2 --format csv --no-progress --out $(PRETRAIN)/bebop-field1
+	$(BIN)/trajcast train --registry $(PRETRAIN)/registry --vehicle-type paper-quadrotor --dataset $(PRETRAIN)/paper-dataset --preset fast --no-progress
+	$(BIN)/trajcast finetune --registry $(PRETRAIN)/registry --vehicle-type bebop-like --base paper-quadrotor@1 --flight $(PRETRAIN)/bebop-field1/flight_0000.csv --no-progress
+	rm -rf models/pretrained
+	cp -r $(PRETRAIN)/registry models/pretrained
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

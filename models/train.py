@@ -5,8 +5,9 @@ Presets (``--preset``):
 - ``paper``: section IV.A.1 exactly: Adam(eta 1e-3, beta 0.9/0.999, eps 1e-8), e = 8 epochs, batch 5,
   one-step targets, no validation.
 - ``fast``: batch 256, Adam 2e-3 with cosine decay, a validation split (10 % of the flights, or the
-  last 20 % of each flight when there are fewer than 5), early stopping on the validation error; then,
-  for families trained in open loop (``delta-mlp``), rollout training over H steps.
+  last 10 % of each flight when there are fewer than 5), up to 60 epochs with early stopping on the
+  validation error. Families with a linear core (``delta-mlp``) instead start from its ridge-chosen
+  least-squares fit and are trained on open-loop rollouts only (25, 100, 300 steps).
 - ``finetune``: ``fast`` with a lower rate and fewer steps, starting from a trained model and keeping
   its scaling (the hybrid framework of IV.B).
 - ``quick``: a few seconds, for tests and ``reproduce --quick``.
