@@ -10,12 +10,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajcast import __version__
-from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train
+from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
 
 EXIT_USAGE = 2
+MODEL_COMMANDS = frozenset({"train", "finetune", "predict", "evaluate", "models", "reproduce"})
 
 
 class _Parser(argparse.ArgumentParser):
@@ -173,6 +174,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "reproduce": cmd_reproduce,
     }
     try:
+        if args.command in MODEL_COMMANDS or (args.command == "bench" and args.what != "sim"):
+            configure_torch()
         return handlers[args.command](args)
     except TrajcastError as err:
         sys.stderr.write(f"trajcast: error: {err}\n")
