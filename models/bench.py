@@ -55,7 +55,9 @@ def bench_train(quick: bool = False) -> list[Row]:
     rows: list[Row] = []
     base: dict[str, pipeline.TrainedModel] = {}
     for preset_name in presets:
-        for fam in FAMILIES:
+        # the paper's preset (batch 5, 8 epochs, no time cap) on the standard NN only: on the LSTM it
+        # is about 145,000 optimiser steps of 22 cells, tens of minutes on these machines
+        for fam in FAMILIES if preset_name != "paper" else ("paper-mlp",):
             t0 = time.perf_counter()
             tm = pipeline.fit(fam, flights, get_preset(preset_name))
             dt = time.perf_counter() - t0
