@@ -120,7 +120,7 @@ class DeltaMLP(nn.Module):
         # the linear part: the least-squares one-step predictor (an ARX model of the closed loop)
         f = torch.cat([self.in_norm(feats).double(), torch.ones(feats.shape[0], 1, dtype=torch.float64)], dim=1)
         y = self.targets(w, nxt).double()
-        sol = torch.linalg.lstsq(f, y).solution  # (n_features + 1, 3)
+        sol = torch.linalg.lstsq(f, y, driver="gelsd").solution  # (n_features + 1, 3)
         self.linear.weight.copy_(sol[:-1].T.float())
         self.linear.bias.copy_(sol[-1].float())
 
@@ -139,7 +139,7 @@ class DeltaMLP(nn.Module):
         w0 = torch.cat([self.linear.weight.T, self.linear.bias[None]]).double()  # (n_features + 1, 3)
         n = f1.shape[0]
         a = f1.T @ f1 / n + ridge * torch.eye(f1.shape[1], dtype=torch.float64)
-        sol = torch.linalg.lstsq(a, f1.T @ y / n + ridge * w0).solution
+        sol = torch.linalg.lstsq(a, f1.T @ y / n + ridge * w0, driver="gelsd").solution
         self.linear.weight.copy_(sol[:-1].T.float())
         self.linear.bias.copy_(sol[-1].float())
 

@@ -138,13 +138,18 @@ class Calibration:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Calibration:
+        # a half-width stored as null was not finite (JSON has no inf: models.pipeline stores it as null):
+        # read back as an unbounded interval
+        def width(v: Any) -> float:
+            return math.inf if v is None else float(v)
+
         try:
             return cls(
                 float(d["level"]),
                 float(d["dt_s"]),
-                tuple(float(v) for v in d["one_step_m"]),
+                tuple(width(v) for v in d["one_step_m"]),
                 float(d["bin_s"]),
-                tuple(tuple(float(v) for v in r) for r in d["open_loop_m"]),
+                tuple(tuple(width(v) for v in r) for r in d["open_loop_m"]),
             )
         except (KeyError, TypeError, ValueError) as err:
             raise ModelError(f"invalid calibration in model metadata: {err}") from err

@@ -370,6 +370,7 @@ def _ridge_refit(model: nn.Module, train_flights: Sequence[Flight], val_flights:
         out["ridge"] = grid[len(grid) // 2]
         return
     best = (math.inf, math.inf)
+    best_state = start
     if not scratch:
         best = (validation_mse(model, val_flights, open_loop=True), math.inf)
         out["ridge_pretrained_val_open_loop_mse_m2"] = best[0]
@@ -379,10 +380,13 @@ def _ridge_refit(model: nn.Module, train_flights: Sequence[Flight], val_flights:
         val = validation_mse(model, val_flights, open_loop=True)
         out[f"ridge_{ridge:g}_val_open_loop_mse_m2"] = val
         if math.isfinite(val) and val < best[0]:
-            best = (val, ridge)
-    model.load_state_dict(start)
-    if math.isfinite(best[1]):
-        model.refit_linear(xs, best[1])
+            best, best_state = (val, ridge), copy.deepcopy(model.state_dict())  # keep what was validated
+    if scratch and not math.isfinite(best[1]):  # every candidate diverged: the grid's middle, not no core at all
+        model.load_state_dict(start)
+        model.refit_linear(xs, grid[len(grid) // 2])
+        best = (math.inf, grid[len(grid) // 2])
+    else:
+        model.load_state_dict(best_state)
     out["ridge"] = best[1]
     log.info("ridge refit: chose %s (val open-loop mse %.3g m^2)", best[1], best[0])
 
