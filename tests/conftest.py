@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,3 +56,127 @@ def run_cli(*args: str, cwd: Path | None = None, timeout_s: float = 300.0) -> su
 @pytest.fixture(scope="session")
 def cli():
     return run_cli
+
+
+# --- models: a tiny dataset and small models, built once per session ------------------------------
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _torch_one_thread() -> None:
+    """One intra-op thread for torch in the test process (when a collected module imported it).
+
+    The models are tiny, so a second thread buys little; on a 2-core machine that is busy with
+    something else, torch's spinning worker threads made a 0.2 s LSTM training take 13 s."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def tiny_flights(quad: VehicleParams) -> list:
+    """Six 3 s flights of the paper's quadrotor (100 Hz): small enough to train on in a second."""
+    from sim.dataset import generate
+
+    return generate(quad, 6, duration_s=3.0, seed=0).flights()
+
+
+@pytest.fixture(scope="session")
+def tiny_preset():
+    """The quick preset cut down further: two epochs, five rollout iterations."""
+    from dataclasses import replace
+
+    from models.train import PRESETS
+
+    return replace(PRESETS["quick"], epochs=2, rollout_iters=5, max_seconds=5.0)
+
+
+@pytest.fixture(scope="session")
+def trained(tiny_flights: list, tiny_preset) -> dict:
+    """One small model of every family fitted on ``tiny_flights``: {family: TrainedModel}.
+
+    Shared by many tests: never modify these models in place (copy them first)."""
+    from models import pipeline
+    from models.families import FAMILIES
+
+    return {family: pipeline.fit(family, tiny_flights, tiny_preset, seed=0) for family in FAMILIES}
+
+
+@pytest.fixture(scope="session")
+def sim_flights(quad: VehicleParams) -> list:
+    """Twelve 5 s smooth-turn flights of the paper's quadrotor (seed 0): the simulation study in small."""
+    from sim.dataset import generate
+
+    return generate(quad, 12, duration_s=5.0, seed=0).flights()
+
+
+@pytest.fixture(scope="session")
+def heldout_flights(quad: VehicleParams) -> list:
+    """Eight 3 s flights of the paper's quadrotor from a seed no training set uses (7)."""
+    from sim.dataset import generate
+
+    return generate(quad, 8, duration_s=3.0, seed=7).flights()
+
+
+def start_cli(*args: str, stdout: Path, stderr: Path, cwd: Path | None = None) -> subprocess.Popen[bytes]:
+    """Start ``trajcast`` in a fresh interpreter in the background, as :func:`run_cli` runs it; its
+    output goes to the files ``stdout`` and ``stderr``. The caller waits for it (or kills it)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "trajcast.cli", *args]
+    with stdout.open("wb") as out, stderr.open("wb") as err:
+        return subprocess.Popen(cmd, stdout=out, stderr=err, cwd=cwd or REPO, env=env)
+
+
+# --- `trajcast reproduce --quick`, started as soon as the tests are collected -----------------------
+#
+# It takes about a minute (tests/test_cli_models.py checks what it writes). Started right after
+# collection, and only when a selected test uses the ``reproduce_quick`` fixture, it runs on the
+# second core beside the other tests instead of after them.
+
+
+@dataclass
+class ReproduceRun:
+    proc: subprocess.Popen[bytes]
+    root: Path
+    out: Path  # --out
+    stdout: Path
+    stderr: Path
+
+
+_REPRODUCE_RUNS: list[ReproduceRun] = []
+
+
+def _start_reproduce() -> ReproduceRun:
+    """``--real-flights`` names an empty folder: the real-data stage is skipped with a note, here as
+    on any machine without ../shared/flights (with them it adds about 25 s)."""
+    root = Path(tempfile.mkdtemp(prefix="trajcast-reproduce-"))
+    out, no_real = root / "out", root / "no-real-flights"
+    no_real.mkdir()
+    args = ("reproduce", "--out", str(out), "--quick", "--real-flights", str(no_real), "--no-progress")
+    run = ReproduceRun(start_cli(*args, stdout=root / "stdout", stderr=root / "stderr"), root, out, root / "stdout", root / "stderr")
+    _REPRODUCE_RUNS.append(run)
+    return run
+
+
+def _stop_reproduce(run: ReproduceRun) -> None:
+    if run.proc.poll() is None:  # not waited for: a test failed first, or the session was cut short
+        run.proc.kill()
+        run.proc.wait()
+    shutil.rmtree(run.root, ignore_errors=True)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    if session.config.option.collectonly:
+        return
+    if any("reproduce_quick" in getattr(item, "fixturenames", ()) for item in session.items):
+        _start_reproduce()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    while _REPRODUCE_RUNS:
+        _stop_reproduce(_REPRODUCE_RUNS.pop())
+
+
+@pytest.fixture(scope="session")
+def reproduce_quick() -> ReproduceRun:
+    """The ``trajcast reproduce --out DIR --quick`` run of this session, started at collection."""
+    return _REPRODUCE_RUNS[0] if _REPRODUCE_RUNS else _start_reproduce()
