@@ -35,15 +35,15 @@ bench: setup
 
 # The shipped models, made by trajcast's own commands: paper-quadrotor pretrained on the paper's
 # dataset; bebop-like fine-tuned from it on one 100 s flight of field trajectory 1 (the hybrid
-# framework). Built in a scratch registry, then copied over models/pretrained.
+# framework). The shipped ones are removed first (so versions start at 1 and the base is the new
+# model), the new ones are built in a scratch registry and copied to models/pretrained.
 PRETRAIN := $(OUT)/pretrained-build
 pretrained: setup
-	rm -rf $(PRETRAIN)
+	rm -rf $(PRETRAIN) models/pretrained
 	$(BIN)/trajcast simulate --profile paper-quadrotor --flights 100 --duration 10 --seed 0 --no-progress --out $(PRETRAIN)/paper-dataset
 	$(BIN)/trajcast simulate --profile bebop-like --scenario paper-field1 --flights 1 --seed 2 --format csv --no-progress --out $(PRETRAIN)/bebop-field1
 	$(BIN)/trajcast train --registry $(PRETRAIN)/registry --vehicle-type paper-quadrotor --dataset $(PRETRAIN)/paper-dataset --preset fast --no-progress
 	$(BIN)/trajcast finetune --registry $(PRETRAIN)/registry --vehicle-type bebop-like --base paper-quadrotor@1 --flight $(PRETRAIN)/bebop-field1/flight_0000.csv --no-progress
-	rm -rf models/pretrained
 	cp -r $(PRETRAIN)/registry models/pretrained
 
 clean:
