@@ -135,6 +135,23 @@ def predict_open_loop(model: TrajectoryModel, x: torch.Tensor, n_known: int = 1)
     return xp[:, h - 1 :, POS].clone()
 
 
+class GenericLoop:
+    """A model seen through the TrajectoryModel protocol only: without its ``rollout_fast``,
+    :func:`predict_open_loop` runs the generic loop on it (for benchmarks and tests of a fast path)."""
+
+    def __init__(self, model: TrajectoryModel) -> None:
+        self.model = model
+        self.history = model.history
+        self.dt_s = model.dt_s
+        self.family = model.family
+
+    def next_position(self, window: torch.Tensor) -> torch.Tensor:
+        return self.model.next_position(window)
+
+    def hparams(self) -> dict[str, Any]:
+        return self.model.hparams()
+
+
 def predict(model: TrajectoryModel, x: torch.Tensor, mode: Mode, n_known: int = 1) -> torch.Tensor:
     if mode is Mode.ONE_STEP:
         return predict_one_step(model, x)

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from models import pipeline
-from models.base import FlightBatch, Mode, predict, predict_open_loop
+from models.base import FlightBatch, GenericLoop, Mode, predict, predict_open_loop
 from models.train import get_preset
 from sim.dataset import generate
 from sim.params import load_profile
@@ -98,7 +98,7 @@ def bench_rollout(quick: bool = False, repeats: int = 3) -> list[Row]:
         sec = _best_of(lambda m=model, xb=xb: predict_open_loop(m, xb), repeats)
         rows.append(Row(f"open loop, {n_veh} vehicles x {dur_s:g} s", fam, sec, note, n_veh * n_steps / sec))
         if fam == "delta-mlp":
-            generic = _GenericLoop(model)
+            generic = GenericLoop(model)
             xg = x[:, : steps // 10 + 1]
             sec_g = _best_of(lambda g=generic, xg=xg: predict_open_loop(g, xg), 1)
             n_g = xg.shape[1] - 1
@@ -111,20 +111,6 @@ def bench_rollout(quick: bool = False, repeats: int = 3) -> list[Row]:
         sec = _best_of(lambda m=model, xb=xb: predict(m, xb, Mode.ONE_STEP), repeats)
         rows.append(Row(f"one step, batched ({xb.shape[0]} vehicles x {dur_s:g} s)", fam, sec, "predictions/s", xb.shape[0] * steps / sec))
     return rows
-
-
-class _GenericLoop(torch.nn.Module):
-    """The delta model without its fast path: the step-by-step loop of models.base, for comparison."""
-
-    def __init__(self, model: torch.nn.Module) -> None:
-        super().__init__()
-        self.inner = model
-        self.history = model.history
-        self.dt_s = model.dt_s
-        self.family = model.family
-
-    def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        return self.inner.next_position(window)
 
 
 def print_rows(rows: list[Row]) -> None:

@@ -13,11 +13,13 @@ This family fixes both:
   velocity (p(t) - p(t-s)) / s, z-scored; the model only learns how the motion changes.
 - **Linear core, nonlinear residual.** The correction is linear(features) + MLP(features). The
   linear part starts as the least-squares one-step predictor (an ARX model of the closed loop, solved
-  in closed form when the scaling is fitted); the MLP's output layer starts at zero. A PD-controlled
+  in closed form by ``refit_linear``, its ridge chosen by open-loop validation error in
+  models/train.py); the MLP's output layer starts at zero. A PD-controlled
   quadrotor is close to linear, and the ARX core alone is stable in open loop where an MLP trained
   one step ahead is not (measured: README).
-- **Trained where it is used.** After a one-step warm-up the training loss is the position error of
-  open-loop rollouts over a horizon of H steps (models/train.py), which is what p_h = N asks for.
+- **Trained where it is used.** From the ARX start, the training loss is the position error of
+  open-loop rollouts over H steps (models/train.py; no one-step epochs in the ``fast`` and ``quick``
+  presets), which is what p_h = N asks for.
 
 Shapes: K = history_points, s = stride, L = (K-1)s + 1 rows of raw X in a window::
 
@@ -75,7 +77,7 @@ class DeltaMLP(nn.Module):
         blocks: list[nn.Module] = []
         for a, b in itertools.pairwise(dims):
             blocks += [nn.Linear(a, b), nn.SiLU()]
-        self.linear = nn.Linear(config.n_features, 3)  # the ARX part, solved by least squares in fit
+        self.linear = nn.Linear(config.n_features, 3)  # the ARX part, solved by least squares (refit_linear)
         self.net = nn.Sequential(*blocks, nn.Linear(dims[-1], 3))  # the nonlinear residual, starts at zero
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
@@ -117,12 +119,9 @@ class DeltaMLP(nn.Module):
         feats = self.features(w)
         self.in_norm.fit(feats)
         self.out_norm.fit(nxt - w[:, -1, POS] - self.base_step(w))
-        # the linear part: the least-squares one-step predictor (an ARX model of the closed loop)
-        f = torch.cat([self.in_norm(feats).double(), torch.ones(feats.shape[0], 1, dtype=torch.float64)], dim=1)
-        y = self.targets(w, nxt).double()
-        sol = torch.linalg.lstsq(f, y, driver="gelsd").solution  # (n_features + 1, 3)
-        self.linear.weight.copy_(sol[:-1].T.float())
-        self.linear.bias.copy_(sol[-1].float())
+        # the linear part starts at zero: models.train fits it with refit_linear, its ridge chosen on validation
+        self.linear.weight.zero_()
+        self.linear.bias.zero_()
 
     @torch.no_grad()
     def refit_linear(self, xs: list[torch.Tensor], ridge: float) -> None:

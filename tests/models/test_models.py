@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from models import families
-from models.base import POS, POS_D, FlightBatch, Mode, flight_inputs, predict_one_step, predict_open_loop, windows
+from models.base import POS, POS_D, FlightBatch, GenericLoop, Mode, flight_inputs, predict_one_step, predict_open_loop, windows
 from models.delta import DeltaMLP
 from models.evaluate import BASELINES, baseline, calibrate, coverage, error_stats, evaluate
 from models.families import FAMILIES
@@ -24,23 +24,6 @@ from trajcast.errors import ModelError
 
 FAMILY_NAMES = sorted(FAMILIES)
 SHIFT_M = (250.0, -130.0, 40.0)  # a translation of a whole flight, ENU metres
-
-
-class GenericLoop:
-    """A model seen through the TrajectoryModel protocol only: without ``rollout_fast``,
-    :func:`models.base.predict_open_loop` runs its generic torch loop on it."""
-
-    def __init__(self, model: Any) -> None:
-        self.model = model
-        self.history = model.history
-        self.dt_s = model.dt_s
-        self.family = model.family
-
-    def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        return self.model.next_position(window)
-
-    def hparams(self) -> dict[str, Any]:
-        return self.model.hparams()
 
 
 def _shifted(flight: Flight, shift: np.ndarray) -> Flight:
