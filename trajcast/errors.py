@@ -32,3 +32,15 @@ class RegistryError(TrajcastError):
 
 class ModelError(TrajcastError):
     """A model configuration or training/prediction request is invalid."""
+
+
+class FleetError(TrajcastError):
+    """A fleet scenario, vehicle declaration or network target is invalid."""
+
+
+class BridgeError(TrajcastError):
+    """A MAVLink listener address or bridge setting is invalid, or a vehicle is unknown."""
+
+
+class RecorderError(TrajcastError):
+    """The flight database cannot be opened or written, or a recorded flight is unknown."""
