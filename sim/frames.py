@@ -70,3 +70,88 @@ def yaw_ned_to_enu_rad(yaw_ned_rad: ArrayLike) -> NDArray[np.float64]:
 def yaw_enu_to_ned_rad(yaw_enu_rad: ArrayLike) -> NDArray[np.float64]:
     """Yaw ENU -> heading NED; the same reflection, it is its own inverse."""
     return yaw_ned_to_enu_rad(yaw_enu_rad)
+
+
+# --- attitude: ENU / body FLU (the simulator) <-> NED / body FRD (MAVLink) ------------------------
+
+
+def attitude_enu_to_ned_rad(roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_rad: ArrayLike) -> tuple[NDArray[np.float64], ...]:
+    """ZYX Euler angles of a body FLU in ENU -> the same attitude as FRD in NED (what ATTITUDE
+    carries): roll is unchanged, pitch changes sign, yaw becomes the heading pi/2 - yaw. Its own
+    inverse. Angular rates convert with the same signs (p, -q, -r)."""
+    return np.asarray(roll_rad, dtype=float), -np.asarray(pitch_rad, dtype=float), yaw_ned_to_enu_rad(yaw_rad)
+
+
+# --- geodetic (WGS-84) <-> ECEF <-> local ENU -------------------------------------------------------
+
+WGS84_A_M = 6378137.0  # semi-major axis
+WGS84_F = 1.0 / 298.257223563  # flattening
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
+WGS84_B_M = WGS84_A_M * (1.0 - WGS84_F)
+_EP2 = WGS84_E2 / (1.0 - WGS84_E2)  # second eccentricity squared
+
+
+def geodetic_to_ecef_m(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> NDArray[np.float64]:
+    """WGS-84 latitude, longitude (degrees) and height above the ellipsoid (m) -> ECEF (..., 3) m."""
+    lat = np.radians(np.asarray(lat_deg, dtype=float))
+    lon = np.radians(np.asarray(lon_deg, dtype=float))
+    h = np.asarray(alt_m, dtype=float)
+    sin_lat = np.sin(lat)
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * sin_lat**2)  # prime vertical radius of curvature
+    x = (n + h) * np.cos(lat) * np.cos(lon)
+    y = (n + h) * np.cos(lat) * np.sin(lon)
+    z = (n * (1.0 - WGS84_E2) + h) * sin_lat
+    return np.stack(np.broadcast_arrays(x, y, z), axis=-1)
+
+
+def ecef_to_geodetic(ecef_m: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """ECEF (..., 3) m -> (lat_deg, lon_deg, alt_m) on WGS-84; Bowring's closed form refined by two
+    fixed-point iterations (far below a millimetre from the ground to orbit)."""
+    p_ecef = np.asarray(ecef_m, dtype=float)
+    x, y, z = p_ecef[..., 0], p_ecef[..., 1], p_ecef[..., 2]
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    theta = np.arctan2(z * WGS84_A_M, p * WGS84_B_M)
+    lat = np.arctan2(z + _EP2 * WGS84_B_M * np.sin(theta) ** 3, p - WGS84_E2 * WGS84_A_M * np.cos(theta) ** 3)
+    for _ in range(2):
+        h = _height_m(p, z, lat)
+        n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
+    h = _height_m(p, z, lat)
+    return np.degrees(lat), np.degrees(lon), h
+
+
+def _height_m(p: NDArray[np.float64], z: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Height above the ellipsoid of a point at distance p from the axis and z from the equator,
+    at latitude lat; well conditioned at every latitude, the poles included."""
+    s, c = np.sin(lat), np.cos(lat)
+    return p * c + z * s - WGS84_A_M * np.sqrt(1.0 - WGS84_E2 * s**2)
+
+
+def enu_rotation(lat0_deg: float, lon0_deg: float) -> NDArray[np.float64]:
+    """(3, 3) rows: the east, north and up unit vectors at (lat0, lon0) in ECEF."""
+    lat, lon = math.radians(lat0_deg), math.radians(lon0_deg)
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+
+
+class LocalFrame:
+    """A local ENU tangent frame at a WGS-84 reference point; exact both ways (through ECEF)."""
+
+    def __init__(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
+        if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0 and math.isfinite(alt_m)):
+            raise ValueError(f"reference point out of range: lat {lat_deg}, lon {lon_deg}, alt {alt_m}")
+        self.lat_deg, self.lon_deg, self.alt_m = float(lat_deg), float(lon_deg), float(alt_m)
+        self._origin = geodetic_to_ecef_m(lat_deg, lon_deg, alt_m)
+        self._rot = enu_rotation(lat_deg, lon_deg)
+
+    def to_enu_m(self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> NDArray[np.float64]:
+        """Geodetic -> (..., 3) ENU metres from the reference point."""
+        return (geodetic_to_ecef_m(lat_deg, lon_deg, alt_m) - self._origin) @ self._rot.T
+
+    def to_geodetic(self, pos_enu_m: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(..., 3) ENU metres -> (lat_deg, lon_deg, alt_m)."""
+        return ecef_to_geodetic(np.asarray(pos_enu_m, dtype=float) @ self._rot + self._origin)
+
+    def __repr__(self) -> str:
+        return f"LocalFrame(lat_deg={self.lat_deg}, lon_deg={self.lon_deg}, alt_m={self.alt_m})"

@@ -1,0 +1,611 @@
+"""The MAVLink 2 side of the simulated fleet: what each vehicle sends and how it answers commands.
+
+Every vehicle has its own UDP socket, its own system id (component 1), its own sequence numbers,
+and speaks like PX4 SITL: telemetry streams at PX4's Onboard-link rates (changeable with
+MAV_CMD_SET_MESSAGE_INTERVAL), COMMAND_ACK for every command addressed to it, replies to whoever
+sent the command. As PX4 does, the messages a vehicle has due in one period leave in one UDP
+datagram. The frame conversions (ENU -> NED, local -> WGS-84) happen here, through
+:mod:`sim.frames`; :mod:`sim.fleet` knows nothing of MAVLink.
+"""
+
+from __future__ import annotations
+
+import enum
+import errno
+import logging
+import math
+import selectors
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim.fleet import CommandResult, Fleet
+from sim.frames import (
+    attitude_enu_to_ned_rad,
+    ecef_to_geodetic,
+    enu_rotation,
+    enu_to_ned,
+    geodetic_to_ecef_m,
+    ned_to_enu,
+    yaw_enu_to_ned_rad,
+    yaw_ned_to_enu_rad,
+)
+from sim.px4 import FlightMode, LandedState, split_custom_mode
+
+log = logging.getLogger(__name__)
+
+COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
+MAX_DATAGRAM_BYTES = 1400  # below a 1500-byte MTU, as PX4 keeps its UDP packets
+PEER_TIMEOUT_S = 10.0  # a client that sent nothing for this long gets no more streams
+MAX_PEERS = 8
+
+
+class Stream(enum.IntEnum):
+    """The telemetry a vehicle streams; the value is the MAVLink message id."""
+
+    HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+    SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+    GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
+    ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    POSITION_TARGET_LOCAL_NED = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+    WIND_COV = mavlink.MAVLINK_MSG_ID_WIND_COV
+    HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+    EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+
+
+# PX4's Onboard link defaults (Hz). WIND_COV and GPS_RAW_INT are not in the issue's list: 5 Hz and
+# 1 Hz are our choice, low enough not to matter for load.
+DEFAULT_RATES_HZ: dict[Stream, float] = {
+    Stream.HEARTBEAT: 1.0,
+    Stream.SYS_STATUS: 5.0,
+    Stream.GPS_RAW_INT: 1.0,
+    Stream.ATTITUDE: 100.0,
+    Stream.LOCAL_POSITION_NED: 30.0,
+    Stream.GLOBAL_POSITION_INT: 50.0,
+    Stream.POSITION_TARGET_LOCAL_NED: 10.0,
+    Stream.WIND_COV: 5.0,
+    Stream.HOME_POSITION: 0.5,
+    Stream.EXTENDED_SYS_STATE: 5.0,
+}
+STREAMS = tuple(DEFAULT_RATES_HZ)
+ON_REQUEST = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, *[int(s) for s in STREAMS]}  # MAV_CMD_REQUEST_MESSAGE
+
+# SYS_STATUS sensor bits a healthy small quadrotor reports present, enabled and healthy.
+SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+)
+PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0, release
+FORCE_ARM_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces it
+
+_PARAM_IDS = (mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET)
+_AUTO_FLAGS = mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+
+
+def parse_udp_target(text: str) -> tuple[str, int]:
+    """``udp:HOST:PORT`` (or ``udpout:``) -> (host, port); ValueError with the reason otherwise."""
+    scheme, _, rest = text.partition(":")
+    host, _, port_text = rest.rpartition(":")
+    if scheme not in ("udp", "udpout") or not host or not port_text.isdigit() or not (0 < int(port_text) < 65536):
+        raise ValueError(f"target must look like udp:HOST:PORT, got {text!r}")
+    return host, int(port_text)
+
+
+@dataclass
+class LinkStats:
+    datagrams_sent: int = 0
+    messages_sent: int = 0
+    bytes_sent: int = 0
+    send_errors: int = 0
+    messages_received: int = 0
+    commands: int = 0
+    bad_input: int = 0
+    by_stream: dict[int, int] = field(default_factory=dict)
+
+
+class FleetLink:
+    """The MAVLink endpoints of a :class:`~sim.fleet.Fleet`: one UDP socket per vehicle.
+
+    ``targets[i]`` is where vehicle i streams to. Call :meth:`poll` to read and answer commands,
+    :meth:`send_due` once per period after :meth:`Fleet.step`.
+    """
+
+    def __init__(self, fleet: Fleet, targets: list[tuple[str, int]], bind_host: str = "0.0.0.0", boot_offset_ms: NDArray[np.int64] | None = None) -> None:
+        if len(targets) != fleet.n:
+            raise ValueError(f"{len(targets)} targets for {fleet.n} vehicles")
+        self.fleet = fleet
+        self.targets = list(targets)
+        self.stats = LinkStats()
+        b = fleet.n
+        self.mav = [mavlink.MAVLink(None, srcSystem=v.sysid, srcComponent=COMPONENT_ID) for v in fleet.vehicles]
+        for m in self.mav:
+            m.robust_parsing = True
+        self.sysids = [v.sysid for v in fleet.vehicles]
+        self.interval_s = np.array([[1.0 / DEFAULT_RATES_HZ[s] for s in STREAMS]] * b)
+        # stagger the first sends so that 100 vehicles' heartbeats do not leave in one burst
+        self.next_s = np.random.default_rng(0).uniform(0.0, 1.0, size=(b, 1)) * self.interval_s
+        self.peers: list[dict[tuple[str, int], float]] = [{} for _ in range(b)]
+        self.boot_offset_ms = np.zeros(b, dtype=np.int64) if boot_offset_ms is None else np.asarray(boot_offset_ms, dtype=np.int64)
+        homes = np.array([(v.home_lat_deg, v.home_lon_deg, v.home_alt_m) for v in fleet.vehicles])
+        self._home_ecef = geodetic_to_ecef_m(homes[:, 0], homes[:, 1], homes[:, 2])
+        self._home_rot = np.array([enu_rotation(v.home_lat_deg, v.home_lon_deg) for v in fleet.vehicles])  # (B, 3, 3)
+        self.selector = selectors.DefaultSelector()
+        self.socks: list[socket.socket] = []
+        for i in range(b):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            s.bind((bind_host, 0))
+            s.setblocking(False)
+            self.socks.append(s)
+            self.selector.register(s, selectors.EVENT_READ, i)
+        self._out = [bytearray() for _ in range(b)]
+
+    def close(self) -> None:
+        self.selector.close()
+        for s in self.socks:
+            s.close()
+
+    # --- time ---------------------------------------------------------------------------------------
+
+    def time_boot_ms(self, i: int) -> int:
+        return int(self.fleet.t_s * 1000.0) + int(self.boot_offset_ms[i])
+
+    def time_usec(self, i: int) -> int:
+        return int(self.fleet.t_s * 1e6) + int(self.boot_offset_ms[i]) * 1000
+
+    # --- receiving --------------------------------------------------------------------------------------
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait up to timeout_s for datagrams; read and handle everything that arrived."""
+        for key, _ in self.selector.select(timeout=max(0.0, timeout_s)):
+            i = key.data
+            sock = self.socks[i]
+            while True:
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except BlockingIOError:
+                    break
+                except OSError as err:  # e.g. ICMP port unreachable reported on a later call
+                    if err.errno not in (errno.ECONNREFUSED, errno.ECONNRESET):
+                        log.warning("vehicle %d: receive failed: %s", self.sysids[i], err)
+                    break
+                self._on_datagram(i, data, addr)
+
+    def _on_datagram(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
+        if addr != self.targets[i]:
+            peers = self.peers[i]
+            if addr in peers or len(peers) < MAX_PEERS:
+                peers[addr] = time.monotonic()
+        try:
+            msgs = self.mav[i].parse_buffer(data) or []
+        except mavlink.MAVError as err:
+            self.stats.bad_input += 1
+            log.debug("vehicle %d: unparsable datagram from %s: %s", self.sysids[i], addr, err)
+            return
+        for msg in msgs:
+            self.stats.messages_received += 1
+            if msg.get_type() == "BAD_DATA":
+                self.stats.bad_input += 1
+                continue
+            try:
+                self._on_message(i, msg, addr)
+            except (ValueError, OverflowError) as err:  # a value out of range in a client's message
+                self.stats.bad_input += 1
+                log.info("vehicle %d: ignored %s from %s: %s", self.sysids[i], msg.get_type(), addr, err)
+
+    def _for_me(self, i: int, msg: mavlink.MAVLink_message) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.sysids[i]) and tc in (0, COMPONENT_ID)
+
+    def _on_message(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        mid = msg.get_msgId()
+        if mid in (mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT):
+            if self._for_me(i, msg):
+                self.stats.commands += 1
+                self._on_command(i, msg, addr)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            if self._for_me(i, msg):
+                self._on_setpoint(i, msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:  # a request: answer with our clock
+                self._reply(i, self.mav[i].timesync_encode(self.time_usec(i) * 1000, msg.ts1), addr)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_MODE:
+            if msg.target_system in (0, self.sysids[i]):
+                self._set_px4_mode(i, msg.custom_mode)
+        elif mid in _PARAM_IDS and self._for_me(i, msg):
+            self._on_param(i, msg, addr)
+
+    def _on_command(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        f = self.fleet
+        cmd = msg.command
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        is_int = msg.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_INT
+        p7 = float(msg.z) if is_int else float(msg.param7)
+        p1 = p[0]
+        follow_up: list[mavlink.MAVLink_message] = []
+        result: CommandResult
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p1):
+                result = CommandResult.DENIED
+            else:
+                result = f.arm(i, p1 >= 0.5, force=round(p[1]) == FORCE_ARM_MAGIC if math.isfinite(p[1]) else False)
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            result = f.takeoff(i, p7)  # NaN (unused): MIS_TAKEOFF_ALT above home
+        elif cmd == mavlink.MAV_CMD_NAV_LAND:
+            result = f.land(i)
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            if not (math.isfinite(p1) and int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and math.isfinite(p[1])):
+                result = CommandResult.DENIED
+            else:
+                sub = int(p[2]) if math.isfinite(p[2]) else 0
+                result = self._set_px4_mode(i, (int(p[1]) << 16) | (sub << 24))
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(i, p1, p[1])
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
+            result = CommandResult.ACCEPTED if math.isfinite(p1) else CommandResult.DENIED
+            if result is CommandResult.ACCEPTED:
+                follow_up.append(self.mav[i].message_interval_encode(int(p1), self._interval_us(i, int(p1))))
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(p1) if math.isfinite(p1) else -1
+            result = CommandResult.ACCEPTED if mid in ON_REQUEST else CommandResult.DENIED
+            if result is CommandResult.ACCEPTED:
+                follow_up.append(self._message(i, mid))
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result = CommandResult.ACCEPTED
+            follow_up.append(self._message(i, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+        elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            result = CommandResult.ACCEPTED
+            follow_up.append(self._message(i, mavlink.MAVLINK_MSG_ID_HOME_POSITION))
+        else:
+            result = CommandResult.UNSUPPORTED
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        ack = self.mav[i].command_ack_encode(cmd, int(result), 0, 0, src_sys, src_comp)
+        self._reply(i, ack, addr)
+        for m in follow_up:
+            self._reply(i, m, addr)
+        log.debug("vehicle %d: command %d from %s -> %s", self.sysids[i], cmd, addr, result.name)
+
+    def _set_px4_mode(self, i: int, custom: int) -> CommandResult:
+        main, sub = split_custom_mode(custom)
+        mode = FlightMode.from_px4(main, sub)
+        return CommandResult.DENIED if mode is None else self.fleet.set_mode(i, mode)
+
+    def _set_interval(self, i: int, msg_id: float, interval_us: float) -> CommandResult:
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)):
+            return CommandResult.DENIED
+        try:
+            k = STREAMS.index(Stream(int(msg_id)))
+        except ValueError:
+            return CommandResult.DENIED  # a message this vehicle does not stream
+        if interval_us < 0:
+            self.interval_s[i, k] = math.inf  # -1: stop the stream
+        elif interval_us == 0:
+            self.interval_s[i, k] = 1.0 / DEFAULT_RATES_HZ[STREAMS[k]]
+        else:
+            self.interval_s[i, k] = max(interval_us * 1e-6, self.fleet.dt_s)  # at most once per period
+        self.next_s[i, k] = self.fleet.t_s + min(self.interval_s[i, k], 1e9)
+        return CommandResult.ACCEPTED
+
+    def _interval_us(self, i: int, msg_id: int) -> int:
+        try:
+            k = STREAMS.index(Stream(msg_id))
+        except ValueError:
+            return 0  # not streamed
+        v = self.interval_s[i, k]
+        return -1 if math.isinf(v) else round(v * 1e6)
+
+    def _on_setpoint(self, i: int, msg: mavlink.MAVLink_message) -> None:
+        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            self.stats.bad_input += 1
+            log.info("vehicle %d: setpoint in frame %d ignored (only MAV_FRAME_LOCAL_NED)", self.sysids[i], msg.coordinate_frame)
+            return
+        vals = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz], dtype=float)
+        mask = int(msg.type_mask)
+        # an axis whose value is not finite counts as ignored, whatever the mask says
+        for k in range(9):
+            if not math.isfinite(vals[k]):
+                vals[k] = 0.0
+                mask |= 1 << k
+        pos, vel, acc = ned_to_enu(vals[0:3]), ned_to_enu(vals[3:6]), ned_to_enu(vals[6:9])
+        enu_mask = mask & ~0x1FF
+        for group in range(3):  # NED bit order (N, E, D) -> ENU (E, N, U): swap the first two
+            n, e, d = (mask >> (3 * group)) & 1, (mask >> (3 * group + 1)) & 1, (mask >> (3 * group + 2)) & 1
+            enu_mask |= (e | (n << 1) | (d << 2)) << (3 * group)
+        yaw = float(yaw_ned_to_enu_rad(msg.yaw)) if math.isfinite(msg.yaw) else 0.0
+        if not math.isfinite(msg.yaw):
+            enu_mask |= 1024
+        rate = -float(msg.yaw_rate) if math.isfinite(msg.yaw_rate) else 0.0
+        if not math.isfinite(msg.yaw_rate):
+            enu_mask |= 2048
+        self.fleet.set_offboard_setpoint(i, pos, vel, acc, yaw, rate, enu_mask)
+
+    def _on_param(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        """A small PX4 parameter table (the ones the simulator uses), read and written as floats."""
+        names = sorted(self.fleet.settings)
+        mid = msg.get_msgId()
+        if mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            wanted = names
+        else:
+            name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace").rstrip("\x00")
+            if mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ and name not in self.fleet.settings and 0 <= msg.param_index < len(names):
+                name = names[msg.param_index]
+            if name not in self.fleet.settings:
+                return  # PX4 stays silent about unknown parameters
+            if mid == mavlink.MAVLINK_MSG_ID_PARAM_SET and math.isfinite(msg.param_value):
+                self.fleet.settings[name] = float(msg.param_value)
+            wanted = [name]
+        for name in wanted:
+            value = self.mav[i].param_value_encode(name.encode(), self.fleet.settings[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name))
+            self._reply(i, value, addr)
+
+    # --- sending ---------------------------------------------------------------------------------------
+
+    def _reply(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        self._sendto(i, msg.pack(self.mav[i]), addr)
+        self.stats.messages_sent += 1
+
+    def _sendto(self, i: int, data: bytes | bytearray, addr: tuple[str, int]) -> None:
+        try:
+            self.socks[i].sendto(data, addr)
+            self.stats.datagrams_sent += 1
+            self.stats.bytes_sent += len(data)
+        except OSError as err:  # nobody listening (ECONNREFUSED), buffer full: telemetry is best effort
+            self.stats.send_errors += 1
+            if err.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
+                log.warning("vehicle %d: send to %s failed: %s", self.sysids[i], addr, err)
+
+    def send_due(self) -> int:
+        """Send every stream that is due at the fleet's current time; returns messages sent."""
+        t = self.fleet.t_s
+        due = self.next_s <= t + 1e-9
+        if not due.any():
+            return 0
+        self.next_s = np.where(due, np.maximum(self.next_s + self.interval_s, t), self.next_s)
+        snap = _Snapshot(self)
+        now = time.monotonic()
+        sent = 0
+        for i in np.flatnonzero(due.any(axis=1)).tolist():
+            out = self._out[i]
+            mav = self.mav[i]
+            for k in np.flatnonzero(due[i]).tolist():
+                data = snap.message(i, STREAMS[k]).pack(mav)
+                if len(out) + len(data) > MAX_DATAGRAM_BYTES:
+                    self._flush(i, out, now)
+                out += data
+                sent += 1
+            self._flush(i, out, now)
+        self.stats.messages_sent += sent
+        return sent
+
+    def _flush(self, i: int, out: bytearray, now: float) -> None:
+        if not out:
+            return
+        self._sendto(i, out, self.targets[i])
+        peers = self.peers[i]
+        for addr, seen in list(peers.items()):
+            if now - seen > PEER_TIMEOUT_S:
+                del peers[addr]
+            else:
+                self._sendto(i, out, addr)
+        out.clear()
+
+    def _message(self, i: int, msg_id: int) -> mavlink.MAVLink_message:
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            sysid = self.sysids[i]
+            return self.mav[i].autopilot_version_encode(
+                CAPABILITIES, PX4_VERSION, PX4_VERSION, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, 0x7472616A63617374 ^ sysid, [sysid, *([0] * 17)]
+            )
+        return _Snapshot(self).message(i, Stream(msg_id))
+
+    def home_geodetic(self, pos_enu_m: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(B, 3) local ENU of each vehicle (home origin) -> WGS-84 (lat_deg, lon_deg, alt_m)."""
+        ecef = np.einsum("bij,bi->bj", self._home_rot, pos_enu_m) + self._home_ecef
+        return ecef_to_geodetic(ecef)
+
+
+class _Snapshot:
+    """The fleet's state at one instant in MAVLink's units and frames, computed once per period
+    for all vehicles (numpy), read per message."""
+
+    def __init__(self, link: FleetLink) -> None:
+        f = link.fleet
+        self.link = link
+        self.f = f
+        self.pos_ned = enu_to_ned(f.pos_m)
+        self.vel_ned = enu_to_ned(f.vel_m_s)
+        self.wind_ned = enu_to_ned(f.wind_m_s)
+        roll, pitch, yaw = attitude_enu_to_ned_rad(*f.attitude_rad.T)
+        self.att = np.column_stack([roll, pitch, yaw])
+        rates = f.rates_rad_s
+        self.rates = np.column_stack([rates[:, 0], -rates[:, 1], -rates[:, 2]])
+        ref = f.ref
+        self.sp = np.column_stack([enu_to_ned(ref[:, 0:3]), enu_to_ned(ref[:, 3:6]), enu_to_ned(ref[:, 6:9]), yaw_enu_to_ned_rad(ref[:, 9]), -ref[:, 10]])
+        self._geo: tuple[NDArray[np.float64], ...] | None = None
+
+    @property
+    def geo(self) -> tuple[NDArray[np.float64], ...]:
+        if self._geo is None:
+            self._geo = self.link.home_geodetic(self.f.pos_m)
+        return self._geo
+
+    def message(self, i: int, stream: Stream) -> mavlink.MAVLink_message:
+        return _ENCODERS[stream](self, i, self.link.mav[i])
+
+
+def _heartbeat(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    f = s.f
+    mode = FlightMode(int(f.mode[i]))
+    armed = bool(f.armed[i])
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _AUTO_FLAGS
+    if armed:
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
+    return mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode.custom_mode, status, 3)
+
+
+def _sys_status(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    return mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 250, 16200, 1200 if s.f.armed[i] else 50, 95, 0, 0, 0, 0, 0, 0)
+
+
+def _gps_raw_int(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    lat, lon, alt = s.geo
+    v = s.vel_ned[i]
+    speed = math.hypot(v[0], v[1])
+    cog = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000 if speed > 0.1 else 65535
+    return mav.gps_raw_int_encode(s.link.time_usec(i), 3, round(lat[i] * 1e7), round(lon[i] * 1e7), round(alt[i] * 1000), 80, 120, round(speed * 100), cog, 12)
+
+
+def _attitude(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    a, r = s.att[i].tolist(), s.rates[i].tolist()
+    return mav.attitude_encode(s.link.time_boot_ms(i), a[0], a[1], a[2], r[0], r[1], r[2])
+
+
+def _local_position(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    p, v = s.pos_ned[i].tolist(), s.vel_ned[i].tolist()
+    return mav.local_position_ned_encode(s.link.time_boot_ms(i), p[0], p[1], p[2], v[0], v[1], v[2])
+
+
+def _global_position(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    lat, lon, alt = s.geo
+    v = s.vel_ned[i]
+    hdg = round(math.degrees(s.att[i, 2]) % 360.0 * 100) % 36000
+    return mav.global_position_int_encode(
+        s.link.time_boot_ms(i),
+        round(lat[i] * 1e7),
+        round(lon[i] * 1e7),
+        round(alt[i] * 1000),
+        round(s.f.pos_m[i, 2] * 1000),
+        round(v[0] * 100),
+        round(v[1] * 100),
+        round(v[2] * 100),
+        hdg,
+    )
+
+
+def _position_target(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    sp = s.sp[i].tolist()
+    return mav.position_target_local_ned_encode(s.link.time_boot_ms(i), mavlink.MAV_FRAME_LOCAL_NED, 0, *sp)
+
+
+def _wind_cov(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    w = s.wind_ned[i].tolist()
+    alt = s.f.vehicles[i].home_alt_m + float(s.f.pos_m[i, 2])
+    return mav.wind_cov_encode(s.link.time_usec(i), w[0], w[1], w[2], 0.0, 0.0, alt, 0.0, 0.0)
+
+
+def _home_position(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    v = s.f.vehicles[i]
+    lat, lon, alt = round(v.home_lat_deg * 1e7), round(v.home_lon_deg * 1e7), round(v.home_alt_m * 1000)
+    return mav.home_position_encode(lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, s.link.time_usec(i))
+
+
+def _extended_sys_state(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(s.f.landed_state[i]))
+
+
+_ENCODERS: dict[Stream, Callable[[_Snapshot, int, mavlink.MAVLink], mavlink.MAVLink_message]] = {
+    Stream.HEARTBEAT: _heartbeat,
+    Stream.SYS_STATUS: _sys_status,
+    Stream.GPS_RAW_INT: _gps_raw_int,
+    Stream.ATTITUDE: _attitude,
+    Stream.LOCAL_POSITION_NED: _local_position,
+    Stream.GLOBAL_POSITION_INT: _global_position,
+    Stream.POSITION_TARGET_LOCAL_NED: _position_target,
+    Stream.WIND_COV: _wind_cov,
+    Stream.HOME_POSITION: _home_position,
+    Stream.EXTENDED_SYS_STATE: _extended_sys_state,
+}
+assert set(_ENCODERS) == set(STREAMS)
+_ = LandedState  # re-exported for readers of EXTENDED_SYS_STATE
+
+
+@dataclass
+class RunStats:
+    """How well a run kept real time."""
+
+    periods: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    late_periods: int = 0  # periods that started more than one period behind schedule
+    max_lag_s: float = 0.0
+    busy_s: float = 0.0  # time spent working (not waiting)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def load(self) -> float:
+        return self.busy_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def run(
+    fleet: Fleet,
+    link: FleetLink,
+    *,
+    speedup: float = 1.0,
+    duration_s: float | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+    clock: Callable[[], float] = time.monotonic,
+) -> RunStats:
+    """Fly the fleet in real time (times ``speedup``) until ``should_stop()`` or ``duration_s`` of
+    fleet time. Each period: commands in, mode logic and physics, telemetry out; then wait for the
+    next period's wall-clock start while listening for commands."""
+    if not (speedup > 0 and math.isfinite(speedup)):
+        raise ValueError(f"speedup must be a positive number, got {speedup}")
+    period_wall_s = fleet.dt_s / speedup
+    # One batched kernel call per 0.01 s period is too little work to share out: numba's worker
+    # threads would only add wake-up latency and spin (measured: 57 % vs 128 % CPU for 100 vehicles).
+    numba.set_num_threads(1)
+    stats = RunStats()
+    t0 = clock()
+    k = 0
+    sim0 = fleet.t_s
+    while not should_stop() and (duration_s is None or fleet.t_s - sim0 < duration_s - 1e-9):
+        start = clock()
+        link.poll(0.0)
+        fleet.step()
+        link.send_due()
+        k += 1
+        done = clock()
+        stats.busy_s += done - start
+        due = t0 + k * period_wall_s
+        lag = done - due
+        stats.max_lag_s = max(stats.max_lag_s, lag)
+        if lag > period_wall_s:
+            stats.late_periods += 1
+        while True:  # listen for commands until the next period is due
+            remaining = due - clock()
+            if remaining <= 0:
+                break
+            link.poll(remaining)
+    stats.periods = k
+    stats.wall_s = clock() - t0
+    stats.sim_s = fleet.t_s - sim0
+    return stats

@@ -1,0 +1,133 @@
+"""Live MAVLink commands: ``trajcast fleet`` and the fleet / ingest benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+from typing import Any
+
+from trajcast.errors import FleetError
+
+log = logging.getLogger(__name__)
+
+
+def _speedup(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
+    if not (0.01 <= value <= 1000.0):
+        raise argparse.ArgumentTypeError(f"must be in [0.01, 1000], got {value}")
+    return value
+
+
+def _vehicles(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
+    if not (1 <= value <= 255):
+        raise argparse.ArgumentTypeError(f"must be in 1..255 (one MAVLink system id each), got {value}")
+    return value
+
+
+def _target(text: str) -> tuple[str, int]:
+    from sim.mavlink_fleet import parse_udp_target
+
+    try:
+        return parse_udp_target(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], bench_sub: Any) -> None:
+    fl = sub.add_parser("fleet", help="simulated PX4-like quadrotors speaking MAVLink 2 over UDP")
+    fl.add_argument("--vehicles", type=_vehicles, default=None, help="number of vehicles (default: the scenario's, or 1)")
+    fl.add_argument("--profile", default="paper-quadrotor", help="vehicle profile for vehicles that do not name one (default: paper-quadrotor)")
+    fl.add_argument("--target", type=_target, default=("127.0.0.1", 14550), help="where the vehicles send: udp:HOST:PORT (default: udp:127.0.0.1:14550)")
+    fl.add_argument("--port-per-vehicle", action="store_true", help="vehicle i sends to PORT + i (PX4 SITL's API ports 14540 + i)")
+    fl.add_argument("--scenario", default=None, help="a shipped scenario name (converging, smooth-turn) or a .toml file; default: idle vehicles")
+    fl.add_argument("--speedup", type=_speedup, default=1.0, help="fleet time per wall-clock time (default: 1, real time)")
+    fl.add_argument("--duration", type=float, default=None, help="stop after this many seconds of fleet time (default: run until stopped)")
+    fl.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind to (default: 0.0.0.0)")
+    fl.add_argument("--seed", type=int, default=0, help="random seed of position noise (default: 0)")
+
+    bf = bench_sub.add_parser("fleet", help="simulated vehicles in one process: can they keep real time at PX4's default rates?")
+    bf.add_argument("--vehicles", type=int, nargs="+", default=[10, 50, 100, 150], help="fleet sizes to run (default: 10 50 100 150)")
+    bf.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds per size (default: 10)")
+    bf.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    from sim.fleet import Fleet
+    from sim.fleet_scenario import load_scenario
+    from sim.mavlink_fleet import FleetLink, run
+
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise FleetError(f"--duration must be a positive number of seconds, got {args.duration}")
+    scenario = load_scenario(args.scenario, args.vehicles, args.profile)
+    host, port = args.target
+    targets = [(host, port + k if args.port_per_vehicle else port) for k in range(len(scenario.vehicles))]
+    if any(p > 65535 for _, p in targets):
+        raise FleetError(f"--port-per-vehicle: port {targets[-1][1]} out of range")
+    fleet = Fleet(scenario.vehicles, scenario.wind, seed=args.seed)
+    try:
+        link = FleetLink(fleet, targets, bind_host=args.bind)
+    except OSError as err:
+        raise FleetError(f"cannot open the vehicles' UDP sockets on {args.bind}: {err}") from err
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping the fleet", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    sysids = [v.sysid for v in scenario.vehicles]
+    where = f"udp:{host}:{port}" + (f"..{port + len(sysids) - 1}" if args.port_per_vehicle else "")
+    ids = f"sysids {sysids[0]}..{sysids[-1]}"
+    print(f"fleet: {len(sysids)} vehicle(s), scenario {scenario.name}, {ids}, sending to {where}, speed-up {args.speedup:g}", flush=True)
+    if scenario.expect_loss is not None:
+        e = scenario.expect_loss
+        print(f"fleet: expect sysids {e.sysids[0]} and {e.sysids[1]} to lose separation ({e.h_sep_m:g} m / {e.v_sep_m:g} m) at t = {e.t_s:g} s", flush=True)
+    try:
+        stats = run(fleet, link, speedup=args.speedup, duration_s=args.duration, should_stop=stop.is_set)
+    finally:
+        link.close()
+    print(
+        f"fleet: stopped after {stats.sim_s:.1f} s fleet time in {stats.wall_s:.1f} s; real-time factor {stats.realtime_factor / args.speedup:.3f}, "
+        f"{link.stats.messages_sent} messages sent, {link.stats.commands} commands, {stats.late_periods} late periods",
+        flush=True,
+    )
+    return 0
+
+
+def cmd_bench_fleet(args: argparse.Namespace) -> int:
+    from sim.bench_fleet import bench_fleet
+
+    if any(not (1 <= n <= 255) for n in args.vehicles):
+        raise FleetError("--vehicles: each size must be in 1..255")
+    if not (args.seconds > 0 and math.isfinite(args.seconds)):
+        raise FleetError(f"--seconds must be positive, got {args.seconds}")
+    rows = bench_fleet(args.vehicles, args.seconds)
+    if args.json:
+        print(json.dumps({"rows": rows}, indent=2))
+        return 0
+    header = (
+        f"{'vehicles':>8} {'wall s':>7} {'fleet s':>8} {'real-time':>9} {'late %':>7} {'max lag ms':>10} "
+        f"{'CPU %':>6} {'msg/s sent':>11} {'expected':>9} {'datagrams/s':>11}"
+    )
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(
+            f"{r['vehicles']:>8} {r['wall_s']:>7.1f} {r['fleet_s']:>8.1f} {r['realtime_factor']:>9.3f} {r['late_pct']:>7.2f} {r['max_lag_ms']:>10.1f} "
+            f"{r['cpu_pct']:>6.0f} {r['msg_per_s']:>11,.0f} {r['expected_msg_per_s']:>9,.0f} {r['datagrams_per_s']:>11,.0f}"
+        )
+    sys.stdout.flush()
+    return 0
