@@ -1,0 +1,646 @@
+"""The MAVLink bridge: UDP listeners in, live vehicle tracks out, flights recorded.
+
+Each listener thread reads datagrams in batches (non-blocking ``recvfrom_into`` into one buffer
+until the socket is empty), decodes the batch in one compiled call (:mod:`service.bridge.decode`)
+and applies it to the tracks (:mod:`service.bridge.tracks`). A vehicle is one (source address,
+sysid, compid); one sysid heard from two addresses is two vehicles, and counted as a conflict.
+
+What the service reads (:meth:`Bridge.vehicles`, :meth:`Bridge.vehicle`, :meth:`Bridge.history`)
+is in the shared local ENU frame around the bridge's reference point (metres, z up) on the service
+clock (``time.monotonic`` seconds unless a clock is given). A vehicle's LOCAL_POSITION_NED and
+setpoints are placed in that frame through its local origin: HOME_POSITION's geodetic point minus
+its local x, y, z, or, before a HOME_POSITION arrives, the latest GLOBAL_POSITION_INT minus the
+LOCAL_POSITION_NED of the same moment. Without LOCAL_POSITION_NED, GLOBAL_POSITION_INT is used.
+Altitudes are AMSL throughout (the frame treats them as heights, which is exact enough locally).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
+from service.bridge.decode import FrameDecoder
+from service.bridge.recorder import FlightRecorder
+from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
+from sim.px4 import FlightMode, LandedState, split_custom_mode
+from trajcast.errors import BridgeError
+
+log = logging.getLogger(__name__)
+
+BATCH_BYTES = 4 << 20  # one receive batch at most: 4 MiB
+BATCH_DATAGRAMS = 8192
+MAX_DATAGRAM = 65535
+DEFAULT_RCVBUF_BYTES = 8 << 20
+MAINTENANCE_PERIOD_S = 0.5
+GCS_SYSID, GCS_COMPID = 254, 190  # the bridge's own MAVLink identity when it asks for streams
+# What the bridge asks each vehicle for (msg id -> Hz) when request_streams is on.
+REQUESTED_RATES_HZ = {
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
+    mavlink.MAVLINK_MSG_ID_WIND_COV: 5.0,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+}
+
+
+class LinkState(enum.Enum):
+    LIVE = "live"  # a HEARTBEAT within stale_after_s
+    STALE = "stale"  # heard from, but no HEARTBEAT for stale_after_s (dropped after drop_after_s)
+    NO_HEARTBEAT = "no_heartbeat"  # other messages but never a HEARTBEAT
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """``udpin:HOST:PORT`` (or ``udp:``) -> (host, port)."""
+    scheme, _, rest = text.partition(":")
+    host, _, port = rest.rpartition(":")
+    if scheme not in ("udpin", "udp") or not host or not port.isdigit() or not (0 <= int(port) < 65536):
+        raise BridgeError(f"listen address must look like udpin:HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+@dataclass(frozen=True)
+class TypeRule:
+    """Map vehicles to a registry vehicle type: every given field must match."""
+
+    vehicle_type: str
+    sysid: int | None = None
+    mav_type: int | None = None  # HEARTBEAT.type
+    autopilot: int | None = None  # HEARTBEAT.autopilot
+    vendor_id: int | None = None  # AUTOPILOT_VERSION
+    product_id: int | None = None
+
+
+@dataclass(frozen=True)
+class VehicleTypeMap:
+    rules: tuple[TypeRule, ...] = ()
+    default: str = "paper-quadrotor"
+
+    def resolve(self, sysid: int, mav_type: float, autopilot: float, vendor: float, product: float) -> str:
+        have = {"sysid": sysid, "mav_type": mav_type, "autopilot": autopilot, "vendor_id": vendor, "product_id": product}
+        for rule in self.rules:
+            if all(getattr(rule, k) is None or getattr(rule, k) == v for k, v in have.items()):
+                return rule.vehicle_type
+        return self.default
+
+
+@dataclass
+class BridgeSettings:
+    listen: list[tuple[str, int]] = field(default_factory=lambda: [("0.0.0.0", 14550)])
+    stale_after_s: float = 3.0
+    drop_after_s: float = 60.0
+    reference: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m; None: the first vehicle's home
+    type_map: VehicleTypeMap = field(default_factory=VehicleTypeMap)
+    request_streams: bool = False
+    rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES
+    record_db: str | None = None  # SQLite file for flight recording; None: no recording
+    record_gap_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.stale_after_s < self.drop_after_s):
+            raise BridgeError(f"need 0 < stale_after_s < drop_after_s, got {self.stale_after_s}, {self.drop_after_s}")
+        if not self.listen:
+            raise BridgeError("at least one listen address is needed")
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    """One tracked vehicle as the service shows it; positions in the shared ENU frame."""
+
+    uid: str
+    sysid: int
+    compid: int
+    address: str
+    vehicle_type: str
+    link_state: LinkState
+    armed: bool
+    mode: str  # PX4 mode name, or "custom:<n>"
+    landed_state: LandedState
+    mav_type: int | None
+    autopilot: int | None
+    position_enu_m: tuple[float, float, float] | None
+    velocity_enu_m_s: tuple[float, float, float] | None
+    position_t_s: float | None
+    setpoint_enu_m: tuple[float, float, float] | None
+    setpoint_velocity_enu_m_s: tuple[float, float, float] | None
+    setpoint_yaw_rad: float | None
+    wind_enu_m_s: tuple[float, float, float] | None
+    last_heartbeat_age_s: float | None
+    data_age_s: float
+    messages: int
+    reboots: int
+    out_of_order: int
+    position_source: str  # "local", "global" or "none"
+
+
+@dataclass(frozen=True)
+class VehicleHistory:
+    """A vehicle's recent past on a uniform grid (service clock), shared ENU frame."""
+
+    uid: str
+    t_s: NDArray[np.float64]  # (N,)
+    pos_enu_m: NDArray[np.float64]  # (N, 3)
+    setpoint_enu_m: NDArray[np.float64]  # (N, 3); NaN where no setpoint was known
+    setpoint_vel_enu_m_s: NDArray[np.float64]  # (N, 3)
+    yaw_sp_rad: NDArray[np.float64]  # (N,) ENU yaw
+    wind_enu_m_s: NDArray[np.float64]  # (N, 3); zeros where unknown (see wind_known)
+    wind_known: bool
+
+
+@dataclass
+class _Track:
+    slot: int
+    source: int
+    sysid: int
+    compid: int
+    address: tuple[str, int]
+    listener: int
+    recorded_t_s: float = -math.inf
+    streams_requested: bool = False
+
+    @property
+    def uid(self) -> str:
+        return f"{self.sysid}:{self.compid}@{self.address[0]}:{self.address[1]}"
+
+
+@dataclass
+class BridgeCounters:
+    datagrams: int = 0
+    batches: int = 0
+    vehicles_seen: int = 0
+    vehicles_dropped: int = 0
+    sysid_conflicts: int = 0  # a (sysid, compid) heard from a second address
+    receive_errors: int = 0
+
+
+class Bridge:
+    """Listens on UDP, tracks vehicles, records flights. Start with :meth:`start`, stop with
+    :meth:`stop` (or use as a context manager). :meth:`ingest` is the same path without sockets."""
+
+    def __init__(self, settings: BridgeSettings | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.settings = settings or BridgeSettings()
+        self.clock = clock
+        self.store = T.TrackStore()
+        self.decoder = FrameDecoder()
+        self.counters = BridgeCounters()
+        self._lock = threading.RLock()
+        self._tracks: dict[int, _Track] = {}  # vehicle key -> track
+        self._by_uid: dict[str, _Track] = {}
+        self._free_slots: list[int] = []
+        self._next_slot = 0
+        self._sources: dict[tuple[str, int], int] = {}
+        self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, listener)
+        self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
+        self._socks: list[socket.socket] = []
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self.recorder: FlightRecorder | None = None
+        self._gcs = mavlink.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+
+    # --- life cycle ------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Bind every listener (BridgeError if one cannot), start the receive and upkeep threads."""
+        for host, port in self.settings.listen:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                _set_rcvbuf(sock, self.settings.rcvbuf_bytes)
+                sock.bind((host, port))
+            except OSError as err:
+                sock.close()
+                self.stop()
+                raise BridgeError(f"cannot listen on udpin:{host}:{port}: {err}") from err
+            sock.setblocking(False)
+            self._socks.append(sock)
+        if self.settings.record_db:
+            self.recorder = FlightRecorder(self.settings.record_db, gap_s=self.settings.record_gap_s)
+        for k, sock in enumerate(self._socks):
+            t = threading.Thread(target=self._receive_loop, args=(k, sock), name=f"mavlink-rx-{k}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        t = threading.Thread(target=self._upkeep_loop, name="mavlink-upkeep", daemon=True)
+        t.start()
+        self._threads.append(t)
+        log.info("MAVLink bridge listening on %s", ", ".join(f"udpin:{h}:{p}" for h, p in self.listen_addresses))
+
+    @property
+    def listen_addresses(self) -> list[tuple[str, int]]:
+        return [s.getsockname() for s in self._socks]
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=timeout_s)
+            if t.is_alive():
+                log.warning("bridge thread %s did not stop within %.1f s", t.name, timeout_s)
+        self._threads.clear()
+        for s in self._socks:
+            s.close()
+        self._socks.clear()
+        if self.recorder is not None:
+            self.record_now()
+            self.recorder.close(timeout_s)
+            self.recorder = None
+
+    def __enter__(self) -> Bridge:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- ingest ----------------------------------------------------------------------------------------
+
+    def _receive_loop(self, listener: int, sock: socket.socket) -> None:
+        buf = bytearray(BATCH_BYTES)
+        mv = memoryview(buf)
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        offsets = np.zeros(BATCH_DATAGRAMS, dtype=np.int64)
+        sizes = np.zeros(BATCH_DATAGRAMS, dtype=np.int64)
+        sources = np.zeros(BATCH_DATAGRAMS, dtype=np.int32)
+        limit = BATCH_BYTES - MAX_DATAGRAM
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([sock], [], [], 0.2)
+            except (OSError, ValueError):  # closed under us during stop
+                return
+            if not ready:
+                continue
+            n = off = 0
+            while n < BATCH_DATAGRAMS and off <= limit:
+                try:
+                    nbytes, addr = sock.recvfrom_into(mv[off:], MAX_DATAGRAM)
+                except BlockingIOError:
+                    break
+                except OSError as err:
+                    self.counters.receive_errors += 1
+                    log.debug("receive error on listener %d: %s", listener, err)
+                    break
+                src = self._sources.get(addr)
+                if src is None:
+                    src = self._new_source(addr, listener)
+                offsets[n], sizes[n], sources[n] = off, nbytes, src
+                off += nbytes
+                n += 1
+            if n:
+                self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock())
+
+    def _new_source(self, addr: tuple[str, int], listener: int) -> int:
+        with self._lock:
+            src = self._sources.get(addr)
+            if src is None:
+                src = len(self._source_addr)
+                self._source_addr.append((addr, listener))
+                self._sources[addr] = src
+            return src
+
+    def ingest(self, datagrams: Sequence[bytes], addresses: Sequence[tuple[str, int]], now_s: float | None = None) -> None:
+        """Ingest datagrams as if received now from the given addresses (tests, replays)."""
+        if len(datagrams) != len(addresses):
+            raise ValueError("one address per datagram")
+        if not datagrams:
+            return
+        sizes = np.array([len(d) for d in datagrams], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        sources = np.array([self._sources.get(a) if a in self._sources else self._new_source(a, -1) for a in addresses], dtype=np.int32)
+        buf = np.frombuffer(b"".join(datagrams), dtype=np.uint8)
+        self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s)
+
+    def _ingest_arrays(self, buf: NDArray[np.uint8], offsets: NDArray[np.int64], sizes: NDArray[np.int64], sources: NDArray[np.int32], now_s: float) -> None:
+        with self._lock:
+            batch = self.decoder.decode(buf, offsets, sizes, sources)
+            self.counters.datagrams += len(offsets)
+            self.counters.batches += 1
+            if batch.n == 0:
+                return
+            keys = T.vehicle_keys(batch.meta)
+            uniq, inverse = np.unique(keys, return_inverse=True)
+            slot_of = np.empty(uniq.size, dtype=np.int64)
+            for k, key in enumerate(uniq.tolist()):
+                track = self._tracks.get(key)
+                if track is None:
+                    track = self._new_track(key, now_s)
+                slot_of[k] = track.slot
+            slots = slot_of[inverse]
+            self.store.apply(batch.meta, batch.values, slots, np.full(batch.n, now_s))
+
+    def _new_track(self, key: int, now_s: float) -> _Track:
+        source, sysid, compid = key >> 16, (key >> 8) & 0xFF, key & 0xFF
+        addr, listener = self._source_addr[source]
+        if any(t.sysid == sysid and t.compid == compid for t in self._tracks.values()):
+            self.counters.sysid_conflicts += 1
+            log.warning("system %d:%d heard from a second address %s:%d; tracked as another vehicle", sysid, compid, *addr)
+        slot = self._free_slots.pop() if self._free_slots else self._next_slot
+        if slot == self._next_slot:
+            self._next_slot += 1
+        self.store.reset_slot(slot, now_s)
+        track = _Track(slot, source, sysid, compid, addr, listener)
+        self._tracks[key] = track
+        self._by_uid[track.uid] = track
+        self.counters.vehicles_seen += 1
+        log.info("new vehicle %s", track.uid)
+        return track
+
+    # --- upkeep: liveness, stream requests, recording -------------------------------------------------
+
+    def _upkeep_loop(self) -> None:
+        while not self._stop.wait(MAINTENANCE_PERIOD_S):
+            try:
+                self.upkeep()
+            except Exception:  # the upkeep must go on; the error is a bug to read in the log
+                log.exception("bridge upkeep failed")
+
+    def upkeep(self) -> None:
+        """Drop vehicles silent for drop_after_s, ask new ones for streams, record flights."""
+        now = self.clock()
+        with self._lock:
+            latest = self.store.latest
+            for key, track in list(self._tracks.items()):
+                if now - latest[track.slot, T.L_LAST_MSG] > self.settings.drop_after_s:
+                    del self._tracks[key]
+                    del self._by_uid[track.uid]
+                    self._free_slots.append(track.slot)
+                    self.counters.vehicles_dropped += 1
+                    log.info("vehicle %s dropped: silent for %.0f s", track.uid, now - latest[track.slot, T.L_LAST_MSG])
+            pending = [t for t in self._tracks.values() if self.settings.request_streams and not t.streams_requested and t.listener >= 0]
+        for track in pending:
+            self._request_streams(track)
+        if self.recorder is not None:
+            self.record_now()
+
+    def _request_streams(self, track: _Track) -> None:
+        if track.listener >= len(self._socks):
+            return
+        sock = self._socks[track.listener]
+        out = bytearray()
+        for msg_id, hz in REQUESTED_RATES_HZ.items():
+            cmd = self._gcs.command_long_encode(track.sysid, track.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            out += cmd.pack(self._gcs)
+        try:
+            sock.sendto(out, track.address)
+            track.streams_requested = True
+        except OSError as err:
+            log.info("cannot ask %s for streams: %s", track.uid, err)
+
+    def record_now(self) -> int:
+        """Hand every vehicle's position samples since the last call to the recorder; rows written."""
+        if self.recorder is None:
+            return 0
+        total = 0
+        with self._lock:
+            tracks = list(self._tracks.values())
+        for track in tracks:
+            with self._lock:
+                rows = self._recording_rows(track)
+                armed = self._armed(track.slot)
+                vtype = self._vehicle_type(track)
+            if rows is None or rows.shape[0] == 0:
+                continue
+            track.recorded_t_s = float(rows[-1, 0])
+            self.recorder.append(track.uid, vtype, armed, rows)
+            total += rows.shape[0]
+        return total
+
+    def _recording_rows(self, track: _Track) -> NDArray[np.float64] | None:
+        """(N, 11) flight-CSV rows (t, x_d, y_d, z_d, psi_d, x, y, z, w_x, w_y, w_z) of the position
+        samples newer than the last recorded one."""
+        series = self._positions(track)
+        if series is None:
+            return None
+        t, pos, _vel, _src = series
+        new = t > track.recorded_t_s
+        if not np.any(new):
+            return np.empty((0, 11))
+        t, pos = t[new], pos[new]
+        sp_t, sp_pos, _sp_vel, sp_yaw = self._setpoints(track)
+        rows = np.full((t.size, 11), np.nan)
+        rows[:, 0] = t
+        rows[:, 5:8] = pos
+        if sp_t.size:
+            k = np.searchsorted(sp_t, t, side="right") - 1  # the setpoint in force at each sample
+            ok = k >= 0
+            rows[ok, 1:4] = sp_pos[k[ok]]
+            rows[ok, 4] = sp_yaw[k[ok]]
+        w_t, wind = self._winds(track)
+        rows[:, 8:11] = _interp_rows(t, w_t, wind) if w_t.size else 0.0
+        return rows
+
+    # --- reading -------------------------------------------------------------------------------------
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        """The shared ENU frame (None until a reference point is known)."""
+        return self._frame
+
+    def _ensure_frame(self, s: int) -> LocalFrame | None:
+        if self._frame is not None:
+            return self._frame
+        lt = self.store.latest[s]
+        if not np.isnan(lt[T.L_HOME_T]):
+            self._frame = LocalFrame(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+        else:
+            gp = self.store.ring(s, 1)
+            if gp.shape[0]:
+                self._frame = LocalFrame(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT])
+        if self._frame is not None:
+            log.info("shared ENU frame: %r", self._frame)
+        return self._frame
+
+    def _origin_enu(self, s: int) -> NDArray[np.float64] | None:
+        """Vehicle s's local NED origin in the shared ENU frame."""
+        frame = self._ensure_frame(s)
+        if frame is None:
+            return None
+        lt = self.store.latest[s]
+        if not np.isnan(lt[T.L_HOME_T]):
+            home = frame.to_enu_m(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+            return home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
+        gp, lp = self.store.ring(s, 1), self.store.ring(s, 0)
+        if not (gp.shape[0] and lp.shape[0]):
+            return None
+        k = int(np.argmin(np.abs(lp[:, T.LP_T] - gp[-1, T.GP_T])))
+        return frame.to_enu_m(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT]) - ned_to_enu(lp[k, T.LP_X : T.LP_Z + 1])
+
+    def _positions(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str] | None:
+        s = track.slot
+        lp = self.store.ring(s, 0)
+        origin = self._origin_enu(s)
+        if lp.shape[0] and origin is not None:
+            return lp[:, T.LP_T], origin + ned_to_enu(lp[:, T.LP_X : T.LP_Z + 1]), ned_to_enu(lp[:, T.LP_VX : T.LP_VZ + 1]), "local"
+        gp = self.store.ring(s, 1)
+        frame = self._ensure_frame(s)
+        if gp.shape[0] and frame is not None:
+            pos = frame.to_enu_m(gp[:, T.GP_LAT], gp[:, T.GP_LON], gp[:, T.GP_ALT])
+            return gp[:, T.GP_T], np.atleast_2d(pos), ned_to_enu(gp[:, T.GP_VX : T.GP_VZ + 1]), "global"
+        return None
+
+    def _setpoints(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Setpoint times, positions and velocities (shared ENU; NaN for ignored axes) and ENU yaw."""
+        s = track.slot
+        sp = self.store.ring(s, 2)
+        origin = self._origin_enu(s)
+        sp = sp[sp[:, T.SP_FRAME] == mavlink.MAV_FRAME_LOCAL_NED] if sp.shape[0] else sp
+        if not sp.shape[0] or origin is None:
+            empty = np.empty((0, 3))
+            return np.empty(0), empty, empty, np.empty(0)
+        mask = sp[:, T.SP_MASK].astype(np.int64)
+        ned = sp[:, T.SP_X : T.SP_Z + 1].copy()
+        vel = sp[:, T.SP_VX : T.SP_VZ + 1].copy()
+        for axis in range(3):
+            ned[(mask & (1 << axis)) != 0, axis] = np.nan
+            vel[(mask & (8 << axis)) != 0, axis] = 0.0
+        yaw = np.where((mask & 1024) != 0, np.nan, yaw_ned_to_enu_rad(sp[:, T.SP_YAW]))
+        return sp[:, T.SP_T], origin + ned_to_enu(ned), ned_to_enu(vel), yaw
+
+    def _winds(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        wd = self.store.ring(track.slot, 3)
+        if not wd.shape[0]:
+            return np.empty(0), np.empty((0, 3))
+        return wd[:, T.W_T], ned_to_enu(wd[:, T.W_X : T.W_Z + 1])
+
+    def _armed(self, s: int) -> bool:
+        bm = self.store.latest[s, T.L_BASE_MODE]
+        return bool(not np.isnan(bm) and int(bm) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def _vehicle_type(self, track: _Track) -> str:
+        lt = self.store.latest[track.slot]
+        return self.settings.type_map.resolve(track.sysid, lt[T.L_TYPE], lt[T.L_AUTOPILOT], lt[T.L_VENDOR], lt[T.L_PRODUCT])
+
+    def _link_state(self, s: int, now: float) -> LinkState:
+        hb = self.store.latest[s, T.L_LAST_HB]
+        if np.isnan(hb):
+            return LinkState.NO_HEARTBEAT
+        return LinkState.LIVE if now - hb < self.settings.stale_after_s else LinkState.STALE
+
+    def _info(self, track: _Track, now: float) -> VehicleInfo:
+        s = track.slot
+        lt = self.store.latest[s]
+        pos = self._positions(track)
+        sp_t, sp_pos, sp_vel, sp_yaw = self._setpoints(track)
+        w_t, wind = self._winds(track)
+        custom = lt[T.L_CUSTOM_MODE]
+        mode = "unknown"
+        if not np.isnan(custom):
+            main, sub = split_custom_mode(int(custom))
+            fm = FlightMode.from_px4(main, sub) if lt[T.L_AUTOPILOT] == mavlink.MAV_AUTOPILOT_PX4 else None
+            mode = fm.px4_name if fm is not None and fm.custom_mode == int(custom) else f"custom:{int(custom)}"
+        landed_code = -1 if np.isnan(lt[T.L_LANDED]) else int(lt[T.L_LANDED])
+        landed = LandedState(landed_code) if landed_code in LandedState._value2member_map_ else LandedState.UNDEFINED
+
+        def tup(v: NDArray[np.float64]) -> tuple[float, float, float]:
+            return (float(v[0]), float(v[1]), float(v[2]))
+
+        hb = lt[T.L_LAST_HB]
+        return VehicleInfo(
+            uid=track.uid,
+            sysid=track.sysid,
+            compid=track.compid,
+            address=f"{track.address[0]}:{track.address[1]}",
+            vehicle_type=self._vehicle_type(track),
+            link_state=self._link_state(s, now),
+            armed=self._armed(s),
+            mode=mode,
+            landed_state=landed,
+            mav_type=None if np.isnan(lt[T.L_TYPE]) else int(lt[T.L_TYPE]),
+            autopilot=None if np.isnan(lt[T.L_AUTOPILOT]) else int(lt[T.L_AUTOPILOT]),
+            position_enu_m=tup(pos[1][-1]) if pos else None,
+            velocity_enu_m_s=tup(pos[2][-1]) if pos else None,
+            position_t_s=float(pos[0][-1]) if pos else None,
+            setpoint_enu_m=tup(sp_pos[-1]) if sp_t.size else None,
+            setpoint_velocity_enu_m_s=tup(sp_vel[-1]) if sp_t.size else None,
+            setpoint_yaw_rad=float(sp_yaw[-1]) if sp_t.size and np.isfinite(sp_yaw[-1]) else None,
+            wind_enu_m_s=tup(wind[-1]) if w_t.size else None,
+            last_heartbeat_age_s=None if np.isnan(hb) else now - hb,
+            data_age_s=now - lt[T.L_LAST_MSG],
+            messages=int(lt[T.L_MESSAGES]),
+            reboots=int(lt[T.L_REBOOTS]),
+            out_of_order=int(lt[T.L_OUT_OF_ORDER]),
+            position_source=pos[3] if pos else "none",
+        )
+
+    def vehicles(self) -> list[VehicleInfo]:
+        """Every tracked vehicle (not yet dropped), by sysid then address."""
+        now = self.clock()
+        with self._lock:
+            infos = [self._info(t, now) for t in self._tracks.values()]
+        return sorted(infos, key=lambda v: (v.sysid, v.compid, v.address))
+
+    def _track(self, uid: str) -> _Track:
+        track = self._by_uid.get(uid)
+        if track is None:
+            raise BridgeError(f"unknown vehicle {uid!r}")
+        return track
+
+    def vehicle(self, uid: str) -> VehicleInfo:
+        with self._lock:
+            return self._info(self._track(uid), self.clock())
+
+    def history(self, uid: str, duration_s: float, step_s: float) -> VehicleHistory:
+        """The last ``duration_s`` of a vehicle resampled every ``step_s`` (linear for position and
+        wind, the setpoint in force for setpoints), ending at its newest position sample."""
+        if not (duration_s > 0 and step_s > 0 and duration_s / step_s <= 100_000):
+            raise BridgeError(f"history needs duration_s > 0 and step_s > 0, got {duration_s}, {step_s}")
+        with self._lock:
+            track = self._track(uid)
+            pos = self._positions(track)
+            if pos is None:
+                raise BridgeError(f"vehicle {uid!r} has sent no position yet")
+            t, p, _v, _src = pos
+            sp_t, sp_pos, sp_vel, sp_yaw = self._setpoints(track)
+            w_t, wind = self._winds(track)
+        n = max(1, math.floor(min(duration_s, t[-1] - t[0]) / step_s + 1e-9) + 1)
+        grid = t[-1] - step_s * np.arange(n)[::-1]
+        out_pos = _interp_rows(grid, t, p)
+        sp = np.full((n, 3), np.nan)
+        spv = np.zeros((n, 3))
+        yaw = np.full(n, np.nan)
+        if sp_t.size:
+            k = np.searchsorted(sp_t, grid, side="right") - 1
+            ok = k >= 0
+            sp[ok], spv[ok], yaw[ok] = sp_pos[k[ok]], sp_vel[k[ok]], sp_yaw[k[ok]]
+        wnd = _interp_rows(grid, w_t, wind) if w_t.size else np.zeros((n, 3))
+        return VehicleHistory(uid, grid, out_pos, sp, spv, yaw, wnd, bool(w_t.size))
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            c = self.decoder.counters
+            return {
+                "decoder": c.__dict__,
+                "apply": dict(zip(("applied", "out_of_order", "reboots", "ignored"), self.store.counters.tolist(), strict=True)),
+                "bridge": self.counters.__dict__.copy(),
+                "vehicles": len(self._tracks),
+                "recorder": self.recorder.stats if self.recorder is not None else None,
+            }
+
+
+def _interp_rows(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """np.interp per column: (N,) times, samples (M,), (M, K) -> (N, K); held at the ends."""
+    return np.column_stack([np.interp(t, tp, fp[:, k]) for k in range(fp.shape[1])])
+
+
+def _set_rcvbuf(sock: socket.socket, size: int) -> None:
+    """Ask for a big receive buffer; as root SO_RCVBUFFORCE passes net.core.rmem_max."""
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    if force is not None:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, force, size)
+            return
+        except PermissionError:
+            pass
+        except OSError as err:
+            log.debug("SO_RCVBUFFORCE failed: %s", err)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
