@@ -188,7 +188,7 @@ class Fleet:
 
     def set_mode(self, i: int, mode: FlightMode) -> CommandResult:
         if mode is FlightMode.OFFBOARD and self.t_s - self.offboard_t_s[i] > self.settings["COM_OF_LOSS_T"]:
-            return CommandResult.DENIED  # PX4: offboard needs a setpoint stream first
+            return CommandResult.TEMPORARILY_REJECTED  # PX4: offboard needs a setpoint stream first
         if mode is FlightMode.MISSION and not self.scripted[i]:
             return CommandResult.DENIED
         if mode is FlightMode.TAKEOFF:

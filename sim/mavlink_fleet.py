@@ -44,6 +44,8 @@ COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1
 MAX_DATAGRAM_BYTES = 1400  # below a 1500-byte MTU, as PX4 keeps its UDP packets
 PEER_TIMEOUT_S = 10.0  # a client that sent nothing for this long gets no more streams
 MAX_PEERS = 8
+MAX_CATCH_UP_PERIODS = 10  # behind by more than this many periods, the schedule slips instead of bursting
+HEARTBEAT_MAX_WALL_S = 1.0  # whatever the speed-up, a HEARTBEAT at least this often in wall-clock time
 
 
 class Stream(enum.IntEnum):
@@ -61,8 +63,8 @@ class Stream(enum.IntEnum):
     EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 
 
-# PX4's Onboard link defaults (Hz). WIND_COV and GPS_RAW_INT are not in the issue's list: 5 Hz and
-# 1 Hz are our choice, low enough not to matter for load.
+# PX4's Onboard link defaults (Hz; PX4 SITL's API link on 14540 runs in Onboard mode), in fleet
+# time. GPS_RAW_INT (PX4: every new fix) is sent at 1 Hz.
 DEFAULT_RATES_HZ: dict[Stream, float] = {
     Stream.HEARTBEAT: 1.0,
     Stream.SYS_STATUS: 5.0,
@@ -71,7 +73,7 @@ DEFAULT_RATES_HZ: dict[Stream, float] = {
     Stream.LOCAL_POSITION_NED: 30.0,
     Stream.GLOBAL_POSITION_INT: 50.0,
     Stream.POSITION_TARGET_LOCAL_NED: 10.0,
-    Stream.WIND_COV: 5.0,
+    Stream.WIND_COV: 10.0,
     Stream.HOME_POSITION: 0.5,
     Stream.EXTENDED_SYS_STATE: 5.0,
 }
@@ -93,6 +95,7 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_AHRS
     | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's is_armable
 )
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -103,6 +106,8 @@ CAPABILITIES = (
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0, release
 FORCE_ARM_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces it
 
+_STATE_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_SET_MODE)
+_HEARTBEAT_K = STREAMS.index(Stream.HEARTBEAT)
 _PARAM_IDS = (mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET)
 _AUTO_FLAGS = mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
 
@@ -235,6 +240,9 @@ class FleetLink:
         elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:  # a request: answer with our clock
                 self._reply(i, self.mav[i].timesync_encode(self.time_usec(i) * 1000, msg.ts1), addr)
+        elif mid == mavlink.MAVLINK_MSG_ID_PING:
+            if msg.target_system == 0:  # a ping request: answer it to the sender, as PX4 does
+                self._reply(i, self.mav[i].ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()), addr)
         elif mid == mavlink.MAVLINK_MSG_ID_SET_MODE:
             if msg.target_system in (0, self.sysids[i]):
                 self._set_px4_mode(i, msg.custom_mode)
@@ -289,6 +297,8 @@ class FleetLink:
         self._reply(i, ack, addr)
         for m in follow_up:
             self._reply(i, m, addr)
+        if result is CommandResult.ACCEPTED and cmd in _STATE_COMMANDS:
+            self.next_s[i, _HEARTBEAT_K] = f.t_s  # announce the new mode or arming state at once, as PX4 does
         log.debug("vehicle %d: command %d from %s -> %s", self.sysids[i], cmd, addr, result.name)
 
     def _set_px4_mode(self, i: int, custom: int) -> CommandResult:
@@ -526,7 +536,7 @@ def _home_position(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLin
 
 
 def _extended_sys_state(s: _Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
-    return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(s.f.landed_state[i]))
+    return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, int(s.f.landed_state[i]))
 
 
 _ENCODERS: dict[Stream, Callable[[_Snapshot, int, mavlink.MAVLink], mavlink.MAVLink_message]] = {
@@ -555,6 +565,7 @@ class RunStats:
     late_periods: int = 0  # periods that started more than one period behind schedule
     max_lag_s: float = 0.0
     busy_s: float = 0.0  # time spent working (not waiting)
+    slipped_s: float = 0.0  # wall time given up when the fleet fell more than a few periods behind
 
     @property
     def realtime_factor(self) -> float:
@@ -584,9 +595,15 @@ def run(
     # threads would only add wake-up latency and spin (measured: 57 % vs 128 % CPU for 100 vehicles).
     numba.set_num_threads(1)
     stats = RunStats()
+    # In slow motion a HEARTBEAT per second of fleet time would be rarer than clients allow (MAVSDK
+    # drops a link after 3 s of wall-clock time without one): keep at least one per wall second.
+    hb = link.interval_s[:, _HEARTBEAT_K]
+    link.interval_s[:, _HEARTBEAT_K] = np.minimum(hb, HEARTBEAT_MAX_WALL_S * speedup)
+    sim0 = fleet.t_s
+    fleet.step()  # the first period loads the compiled kernels (up to a second): not on the clock
+    link.send_due()
     t0 = clock()
     k = 0
-    sim0 = fleet.t_s
     while not should_stop() and (duration_s is None or fleet.t_s - sim0 < duration_s - 1e-9):
         start = clock()
         link.poll(0.0)
@@ -600,6 +617,10 @@ def run(
         stats.max_lag_s = max(stats.max_lag_s, lag)
         if lag > period_wall_s:
             stats.late_periods += 1
+        if lag > MAX_CATCH_UP_PERIODS * period_wall_s:  # fell far behind: slip the schedule rather than burst to catch up
+            t0 += lag
+            stats.slipped_s += lag
+            due = done
         while True:  # listen for commands until the next period is due
             remaining = due - clock()
             if remaining <= 0:

@@ -10,6 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajcast import __version__
+from trajcast.cli_flights import add_flight_commands, cmd_flights
+from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
 from trajcast.errors import TrajcastError
 
@@ -80,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
         bm.add_argument("--json", action="store_true", help="print JSON instead of a table")
         bm.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     add_model_commands(sub, _Parser)
+    add_flight_commands(sub, _Parser)
+    add_live_commands(sub, _Parser, bench_sub)
     return parser
 
 
@@ -125,6 +129,10 @@ def _cmd_plot_flight(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "sim":
         return _cmd_bench_sim(args)
+    if args.what == "fleet":
+        return cmd_bench_fleet(args)
+    if args.what == "ingest":
+        return cmd_bench_ingest(args)
     from models.bench import bench_rollout, bench_train, print_rows
 
     rows = bench_train(quick=args.quick) if args.what == "train" else bench_rollout(quick=args.quick)
@@ -172,9 +180,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "evaluate": cmd_evaluate,
         "models": cmd_models,
         "reproduce": cmd_reproduce,
+        "flights": cmd_flights,
+        "fleet": cmd_fleet,
     }
     try:
-        if args.command in MODEL_COMMANDS or (args.command == "bench" and args.what != "sim"):
+        if args.command in MODEL_COMMANDS or (args.command == "bench" and args.what in ("train", "rollout")):
             configure_torch()
         return handlers[args.command](args)
     except TrajcastError as err:

@@ -63,6 +63,38 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     bf.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
+    bi = bench_sub.add_parser("ingest", help="sustained MAVLink ingest on loopback: the bridge vs plain pymavlink, loss and CPU")
+    bi.add_argument("--vehicles", type=int, nargs="+", default=[250, 500, 1000], help="simulated vehicles per run (default: 250 500 1000)")
+    bi.add_argument("--seconds", type=float, default=5.0, help="seconds of traffic per run (default: 5)")
+    bi.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def cmd_bench_ingest(args: argparse.Namespace) -> int:
+    from service.bridge.bench_ingest import bench_ingest
+
+    if any(not (1 <= n <= 2000) for n in args.vehicles):
+        raise FleetError("--vehicles: each size must be in 1..2000")
+    if not (0 < args.seconds <= 600):
+        raise FleetError(f"--seconds must be in (0, 600], got {args.seconds}")
+    rows = bench_ingest(args.vehicles, args.seconds)
+    if args.json:
+        print(json.dumps({"rows": rows}, indent=2))
+        return 0
+    header = (
+        f"{'implementation':<10} {'vehicles':>8} {'offered msg/s':>13} {'sent msg/s':>11} {'received msg/s':>14} {'loss %':>7} "
+        f"{'kernel drops':>12} {'tracked':>7} {'rx CPU %':>8} {'tx CPU %':>8} {'datagrams/s':>11}"
+    )
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        print(
+            f"{r['implementation']:<10} {r['vehicles']:>8} {r['offered_msg_per_s']:>13,.0f} {r['sent_msg_per_s']:>11,.0f} {r['received_msg_per_s']:>14,.0f} "
+            f"{r['loss_pct']:>7.2f} {r['kernel_drops']:>12} {r['vehicles_tracked']:>7} {r['receiver_cpu_pct']:>8.0f} {r['sender_cpu_pct']:>8.0f} "
+            f"{r['datagrams_per_s']:>11,.0f}"
+        )
+    return 0
+
+
 def cmd_fleet(args: argparse.Namespace) -> int:
     from sim.fleet import Fleet
     from sim.fleet_scenario import load_scenario

@@ -106,6 +106,9 @@ class BridgeSettings:
     type_map: VehicleTypeMap = field(default_factory=VehicleTypeMap)
     request_streams: bool = False
     rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES
+    # Sockets per listen address (SO_REUSEPORT): the kernel spreads senders over them by address, so
+    # each adds a receive buffer to absorb bursts, and their threads decode in parallel.
+    receivers: int = 2
     record_db: str | None = None  # SQLite file for flight recording; None: no recording
     record_gap_s: float = 10.0
 
@@ -114,6 +117,8 @@ class BridgeSettings:
             raise BridgeError(f"need 0 < stale_after_s < drop_after_s, got {self.stale_after_s}, {self.drop_after_s}")
         if not self.listen:
             raise BridgeError("at least one listen address is needed")
+        if not 1 <= self.receivers <= 16:
+            raise BridgeError(f"receivers must be in 1..16, got {self.receivers}")
 
 
 @dataclass(frozen=True)
@@ -194,7 +199,8 @@ class Bridge:
         self.settings = settings or BridgeSettings()
         self.clock = clock
         self.store = T.TrackStore()
-        self.decoder = FrameDecoder()
+        self.decoder = FrameDecoder()  # for ingest(); every receiver thread has its own
+        self._rx_decoders: list[FrameDecoder] = []
         self.counters = BridgeCounters()
         self._lock = threading.RLock()
         self._tracks: dict[int, _Track] = {}  # vehicle key -> track
@@ -205,6 +211,7 @@ class Bridge:
         self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, listener)
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
         self._socks: list[socket.socket] = []
+        self._listener_of: list[int] = []  # socket index -> listen address index
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self.recorder: FlightRecorder | None = None
@@ -214,22 +221,29 @@ class Bridge:
 
     def start(self) -> None:
         """Bind every listener (BridgeError if one cannot), start the receive and upkeep threads."""
-        for host, port in self.settings.listen:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                _set_rcvbuf(sock, self.settings.rcvbuf_bytes)
-                sock.bind((host, port))
-            except OSError as err:
-                sock.close()
-                self.stop()
-                raise BridgeError(f"cannot listen on udpin:{host}:{port}: {err}") from err
-            sock.setblocking(False)
-            self._socks.append(sock)
+        self._warm_up()
+        for k, (host, port) in enumerate(self.settings.listen):
+            bound = port
+            for _ in range(self.settings.receivers):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    if self.settings.receivers > 1:
+                        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+                    _set_rcvbuf(sock, self.settings.rcvbuf_bytes)
+                    sock.bind((host, bound))
+                except OSError as err:
+                    sock.close()
+                    self.stop()
+                    raise BridgeError(f"cannot listen on udpin:{host}:{port}: {err}") from err
+                bound = sock.getsockname()[1]  # port 0: the others join the port the first one got
+                sock.setblocking(False)
+                self._socks.append(sock)
+                self._listener_of.append(k)
         if self.settings.record_db:
             self.recorder = FlightRecorder(self.settings.record_db, gap_s=self.settings.record_gap_s)
         for k, sock in enumerate(self._socks):
-            t = threading.Thread(target=self._receive_loop, args=(k, sock), name=f"mavlink-rx-{k}", daemon=True)
+            self._rx_decoders.append(FrameDecoder())
+            t = threading.Thread(target=self._receive_loop, args=(k, sock, self._rx_decoders[-1]), name=f"mavlink-rx-{k}", daemon=True)
             t.start()
             self._threads.append(t)
         t = threading.Thread(target=self._upkeep_loop, name="mavlink-upkeep", daemon=True)
@@ -237,9 +251,22 @@ class Bridge:
         self._threads.append(t)
         log.info("MAVLink bridge listening on %s", ", ".join(f"udpin:{h}:{p}" for h, p in self.listen_addresses))
 
+    def _warm_up(self) -> None:
+        """Load (or compile) the decode and apply kernels before any socket is open, so that the
+        first datagrams are not lost while numba compiles."""
+        hb = mavlink.MAVLink(None, srcSystem=1, srcComponent=1).heartbeat_encode(2, 12, 0, 0, 0)
+        data = hb.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
+        buf = np.frombuffer(bytearray(data), dtype=np.uint8)
+        batch = FrameDecoder().decode(buf, np.zeros(1, np.int64), np.array([len(data)], np.int64), np.zeros(1, np.int32))
+        T.TrackStore(capacity=1).apply(batch.meta, batch.values, np.zeros(batch.n, np.int64), np.zeros(batch.n))
+
     @property
     def listen_addresses(self) -> list[tuple[str, int]]:
-        return [s.getsockname() for s in self._socks]
+        """One (host, port) per listen address (its receivers share the port)."""
+        seen: dict[int, tuple[str, int]] = {}
+        for sock, k in zip(self._socks, self._listener_of, strict=True):
+            seen.setdefault(k, sock.getsockname())
+        return [seen[k] for k in sorted(seen)]
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
@@ -251,6 +278,7 @@ class Bridge:
         for s in self._socks:
             s.close()
         self._socks.clear()
+        self._listener_of.clear()
         if self.recorder is not None:
             self.record_now()
             self.recorder.close(timeout_s)
@@ -265,7 +293,7 @@ class Bridge:
 
     # --- ingest ----------------------------------------------------------------------------------------
 
-    def _receive_loop(self, listener: int, sock: socket.socket) -> None:
+    def _receive_loop(self, listener: int, sock: socket.socket, decoder: FrameDecoder) -> None:
         buf = bytearray(BATCH_BYTES)
         mv = memoryview(buf)
         arr = np.frombuffer(buf, dtype=np.uint8)
@@ -297,7 +325,7 @@ class Bridge:
                 off += nbytes
                 n += 1
             if n:
-                self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock())
+                self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock(), decoder)
 
     def _new_source(self, addr: tuple[str, int], listener: int) -> int:
         with self._lock:
@@ -317,12 +345,15 @@ class Bridge:
         sizes = np.array([len(d) for d in datagrams], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         sources = np.array([self._sources.get(a) if a in self._sources else self._new_source(a, -1) for a in addresses], dtype=np.int32)
-        buf = np.frombuffer(b"".join(datagrams), dtype=np.uint8)
-        self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s)
-
-    def _ingest_arrays(self, buf: NDArray[np.uint8], offsets: NDArray[np.int64], sizes: NDArray[np.int64], sources: NDArray[np.int32], now_s: float) -> None:
+        buf = np.frombuffer(bytearray(b"".join(datagrams)), dtype=np.uint8)  # writable, as in the receive loop: one compiled variant
         with self._lock:
-            batch = self.decoder.decode(buf, offsets, sizes, sources)
+            self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s, self.decoder)
+
+    def _ingest_arrays(
+        self, buf: NDArray[np.uint8], offsets: NDArray[np.int64], sizes: NDArray[np.int64], sources: NDArray[np.int32], now_s: float, decoder: FrameDecoder
+    ) -> None:
+        batch = decoder.decode(buf, offsets, sizes, sources)  # outside the lock: receivers decode in parallel
+        with self._lock:
             self.counters.datagrams += len(offsets)
             self.counters.batches += 1
             if batch.n == 0:
@@ -615,11 +646,18 @@ class Bridge:
         wnd = _interp_rows(grid, w_t, wind) if w_t.size else np.zeros((n, 3))
         return VehicleHistory(uid, grid, out_pos, sp, spv, yaw, wnd, bool(w_t.size))
 
+    def decoder_counters(self) -> dict[str, int]:
+        """The decoders' counters summed over the receivers and ingest()."""
+        total: dict[str, int] = dict(self.decoder.counters.__dict__)
+        for d in self._rx_decoders:
+            for k, v in d.counters.__dict__.items():
+                total[k] += v
+        return total
+
     def stats(self) -> dict[str, Any]:
         with self._lock:
-            c = self.decoder.counters
             return {
-                "decoder": c.__dict__,
+                "decoder": self.decoder_counters(),
                 "apply": dict(zip(("applied", "out_of_order", "reboots", "ignored"), self.store.counters.tolist(), strict=True)),
                 "bridge": self.counters.__dict__.copy(),
                 "vehicles": len(self._tracks),

@@ -294,7 +294,7 @@ def _field_value(b: NDArray[np.uint8], i: int, ftype: int) -> float:
     return value
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # receiver threads decode in parallel
 def _decode_datagrams(buf, offsets, sizes, sources, crc_extra, slot_of_id, length, n_fields, field_offset, field_type, counters):
     """Decode every frame of every datagram; returns (status, meta, values, n).
 
