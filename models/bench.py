@@ -9,7 +9,6 @@ machine vary by tens of percent between runs; the rollout rows are best of ``rep
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -20,6 +19,7 @@ from models.base import FlightBatch, GenericLoop, Mode, predict, predict_open_lo
 from models.train import get_preset
 from sim.dataset import generate
 from sim.params import load_profile
+from trajcast.benchutil import best_of
 
 FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")
 
@@ -36,13 +36,6 @@ class Row:
         return asdict(self)
 
 
-def _best_of(fn: Callable[[], Any], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def bench_train(quick: bool = False) -> list[Row]:
@@ -95,20 +88,20 @@ def bench_rollout(quick: bool = False, repeats: int = 3) -> list[Row]:
             xb = x[:, : steps // 10 + 1]
             note = f"measured on {xb.shape[1] - 1} steps"
         n_steps = xb.shape[1] - 1
-        sec = _best_of(lambda m=model, xb=xb: predict_open_loop(m, xb), repeats)
+        sec = best_of(lambda m=model, xb=xb: predict_open_loop(m, xb), repeats)
         rows.append(Row(f"open loop, {n_veh} vehicles x {dur_s:g} s", fam, sec, note, n_veh * n_steps / sec))
         if fam == "delta-mlp":
             generic = GenericLoop(model)
             xg = x[:, : steps // 10 + 1]
-            sec_g = _best_of(lambda g=generic, xg=xg: predict_open_loop(g, xg), 1)
+            sec_g = best_of(lambda g=generic, xg=xg: predict_open_loop(g, xg), 1)
             n_g = xg.shape[1] - 1
             rows.append(Row(f"open loop, {n_veh} vehicles x {dur_s:g} s", "delta-mlp, torch loop", sec_g, f"measured on {n_g} steps", n_veh * n_g / sec_g))
     for fam, model in models.items():
-        sec = _best_of(lambda m=model: predict_open_loop(m, x[:1]), repeats)
+        sec = best_of(lambda m=model: predict_open_loop(m, x[:1]), repeats)
         rows.append(Row(f"open loop, 1 vehicle x {dur_s:g} s (latency)", fam, sec, f"{sec * 1e3:.1f} ms", steps / sec))
     for fam, model in models.items():
         xb = x[: max(1, n_veh // 10)]
-        sec = _best_of(lambda m=model, xb=xb: predict(m, xb, Mode.ONE_STEP), repeats)
+        sec = best_of(lambda m=model, xb=xb: predict(m, xb, Mode.ONE_STEP), repeats)
         rows.append(Row(f"one step, batched ({xb.shape[0]} vehicles x {dur_s:g} s)", fam, sec, "predictions/s", xb.shape[0] * steps / sec))
     return rows
 

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from trajcast import __version__
+from trajcast.argtypes import float_in, int_in
 from trajcast.cli_flights import add_flight_commands, cmd_flights
 from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
@@ -27,24 +28,8 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from err
-    if not (value > 0.0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
-    return value
+_positive_int = int_in(1)
+_seconds = float_in(0.0, what="a positive number of seconds", lo_open=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,17 +13,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+from trajcast.argtypes import int_in
+
 DB_HELP = "flight database (default: $TRAJCAST_FLIGHTS_DB, else ./trajcast-flights.sqlite)"
 
 
-def _flight_id(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a flight id (an integer), got {text!r}") from err
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"flight ids start at 1, got {value}")
-    return value
+_flight_id = int_in(1, what="a flight id (an integer)")
 
 
 def add_flight_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) -> None:

@@ -11,29 +11,14 @@ import sys
 import threading
 from typing import Any
 
+from trajcast.argtypes import float_in, int_in
 from trajcast.errors import FleetError
 
 log = logging.getLogger(__name__)
 
 
-def _speedup(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
-    if not (0.01 <= value <= 1000.0):
-        raise argparse.ArgumentTypeError(f"must be in [0.01, 1000], got {value}")
-    return value
-
-
-def _vehicles(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from err
-    if not (1 <= value <= 255):
-        raise argparse.ArgumentTypeError(f"must be in 1..255 (one MAVLink system id each), got {value}")
-    return value
+_speedup = float_in(0.01, 1000.0)
+_vehicles = int_in(1, 255, "an integer (vehicles, one MAVLink system id each)")
 
 
 def _target(text: str) -> tuple[str, int]:

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from service.bridge.decode import FrameDecoder, pack_datagrams
+from trajcast.benchutil import best_of
 
 logger = logging.getLogger(__name__)
 
@@ -80,13 +80,6 @@ def realistic_capture(n_messages: int, seed: int = 0) -> tuple[list[bytes], list
     return [d for _, _, d in timed], [v for _, v, _ in timed]
 
 
-def _best_of(fn: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def bench_decode(n_messages: int = 200_000) -> list[dict[str, object]]:
@@ -107,7 +100,7 @@ def bench_decode(n_messages: int = 200_000) -> list[dict[str, object]]:
             dec.decode(buf, offsets[sl], sizes[sl], src[sl])
 
     for case, fn, batch in (("FrameDecoder, one batch", whole, len(datagrams)), ("FrameDecoder, batches", small_batches, SMALL_BATCH_DATAGRAMS)):
-        seconds = _best_of(fn, REPEATS)
+        seconds = best_of(fn, REPEATS)
         rows.append({"decoder": case, "batch_datagrams": batch, "messages": n_frames, "seconds": seconds, "msg_per_s": n_frames / seconds})
 
     parsers = {v: mavlink2.MAVLink(None) for v in set(sources)}

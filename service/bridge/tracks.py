@@ -125,16 +125,29 @@ def _service_time(latest: NDArray[np.float64], s: int, t_boot: float, t_recv: fl
 
 
 @numba.njit(cache=True, inline="always")
-def _ring_slot(ring: NDArray[np.float64], head: NDArray[np.int64], count: NDArray[np.int64], s: int, t_boot: float, t: float) -> tuple[int, float]:
-    """Where to write a sample of boot time t_boot into vehicle s's ring, and its service time:
-    (-1, nan) if it is not newer than the ring's last sample (out of order). The service time is
-    kept strictly increasing (an offset that improved must not reorder samples)."""
+def _ring_put(
+    ring: NDArray[np.float64],
+    head: NDArray[np.int64],
+    count: NDArray[np.int64],
+    latest: NDArray[np.float64],
+    s: int,
+    t_boot: float,
+    t_recv: float,
+    counters: NDArray[np.int64],
+) -> int:
+    """Append a sample of boot time t_boot to vehicle s's ring: writes its service time (column 0)
+    and boot time (last column) and returns the row, or -1 (counted) if it is not newer than the
+    ring's last sample. Service times are kept strictly increasing (an offset that improved must
+    not reorder samples)."""
+    t = _service_time(latest, s, t_boot, t_recv, counters)
     n = ring.shape[1]
     c = ring.shape[2]
     if count[s] > 0:
         last = (head[s] - 1) % n
         if t_boot <= ring[s, last, c - 1] and t_boot >= ring[s, last, c - 1] - REBOOT_BACKSTEP_S:
-            return -1, np.nan
+            latest[s, L_OUT_OF_ORDER] += 1.0
+            counters[A_OUT_OF_ORDER] += 1
+            return -1
         if t <= ring[s, last, 0]:
             t = ring[s, last, 0] + 1e-6
     k = head[s]
@@ -143,7 +156,7 @@ def _ring_slot(ring: NDArray[np.float64], head: NDArray[np.int64], count: NDArra
         count[s] += 1
     ring[s, k, 0] = t
     ring[s, k, c - 1] = t_boot
-    return k, t
+    return k
 
 
 @numba.njit(cache=True)
@@ -167,20 +180,14 @@ def _apply(
             for k in range(5):
                 latest[s, L_TYPE + k] = v[C_HB[k]]
         elif msgid == LOCAL_POSITION_NED:
-            tb = v[C_LP[0]] * 1e-3
-            k, _ = _ring_slot(lp, lp_head, lp_count, s, tb, _service_time(latest, s, tb, tr, counters))
+            k = _ring_put(lp, lp_head, lp_count, latest, s, v[C_LP[0]] * 1e-3, tr, counters)
             if k < 0:
-                latest[s, L_OUT_OF_ORDER] += 1.0
-                counters[A_OUT_OF_ORDER] += 1
                 continue
             for c in range(1, 7):
                 lp[s, k, c] = v[C_LP[c]]
         elif msgid == GLOBAL_POSITION_INT:
-            tb = v[C_GP[0]] * 1e-3
-            k, _ = _ring_slot(gp, gp_head, gp_count, s, tb, _service_time(latest, s, tb, tr, counters))
+            k = _ring_put(gp, gp_head, gp_count, latest, s, v[C_GP[0]] * 1e-3, tr, counters)
             if k < 0:
-                latest[s, L_OUT_OF_ORDER] += 1.0
-                counters[A_OUT_OF_ORDER] += 1
                 continue
             gp[s, k, GP_LAT] = v[C_GP[1]] * 1e-7
             gp[s, k, GP_LON] = v[C_GP[2]] * 1e-7
@@ -191,20 +198,14 @@ def _apply(
             gp[s, k, GP_VZ] = v[C_GP[7]] * 1e-2
             gp[s, k, GP_HDG] = v[C_GP[8]] * 1e-2 if v[C_GP[8]] != 65535.0 else np.nan
         elif msgid == POSITION_TARGET_LOCAL_NED:
-            tb = v[C_SP[0]] * 1e-3
-            k, _ = _ring_slot(sp, sp_head, sp_count, s, tb, _service_time(latest, s, tb, tr, counters))
+            k = _ring_put(sp, sp_head, sp_count, latest, s, v[C_SP[0]] * 1e-3, tr, counters)
             if k < 0:
-                latest[s, L_OUT_OF_ORDER] += 1.0
-                counters[A_OUT_OF_ORDER] += 1
                 continue
             for c in range(1, 14):
                 sp[s, k, c] = v[C_SP[c]]
         elif msgid == WIND_COV:
-            tb = v[C_W[0]] * 1e-6
-            k, _ = _ring_slot(wd, wd_head, wd_count, s, tb, _service_time(latest, s, tb, tr, counters))
+            k = _ring_put(wd, wd_head, wd_count, latest, s, v[C_W[0]] * 1e-6, tr, counters)
             if k < 0:
-                latest[s, L_OUT_OF_ORDER] += 1.0
-                counters[A_OUT_OF_ORDER] += 1
                 continue
             for c in range(1, 5):
                 wd[s, k, c] = v[C_W[c]]
