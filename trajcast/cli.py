@@ -12,7 +12,7 @@ from pathlib import Path
 from trajcast import __version__
 from trajcast.argtypes import float_in, int_in
 from trajcast.cli_flights import add_flight_commands, cmd_flights
-from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_fleet
+from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_bridge, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
 from trajcast.errors import TrajcastError
 
@@ -167,6 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "reproduce": cmd_reproduce,
         "flights": cmd_flights,
         "fleet": cmd_fleet,
+        "bridge": cmd_bridge,
     }
     try:
         if args.command in MODEL_COMMANDS or (args.command == "bench" and args.what in ("train", "rollout")):

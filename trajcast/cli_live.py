@@ -42,6 +42,17 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     fl.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind to (default: 0.0.0.0)")
     fl.add_argument("--seed", type=int, default=0, help="random seed of position noise (default: 0)")
 
+    br = sub.add_parser("bridge", help="listen for MAVLink vehicles, track them and record their flights")
+    br.add_argument("--listen", action="append", default=None, help="udpin:HOST:PORT, repeatable (default: udpin:0.0.0.0:14550)")
+    br.add_argument("--db", default=None, help="flight database (default: $TRAJCAST_FLIGHTS_DB, else ./trajcast-flights.sqlite)")
+    br.add_argument("--no-record", action="store_true", help="do not record flights")
+    br.add_argument("--reference", default=None, help="LAT,LON,ALT of the shared ENU frame's origin (default: the first vehicle's home)")
+    br.add_argument("--vehicle-type", action="append", default=[], metavar="SYSID=TYPE", help="registry vehicle type of a system id, repeatable")
+    br.add_argument("--default-vehicle-type", default="paper-quadrotor", help="vehicle type of the others (default: paper-quadrotor)")
+    br.add_argument("--request-streams", action="store_true", help="ask each new vehicle for the streams the forecasts need (SET_MESSAGE_INTERVAL)")
+    br.add_argument("--status-every", type=float_in(0.1, 3600.0), default=5.0, help="seconds between status tables (default: 5)")
+    br.add_argument("--duration", type=float_in(0.0, what="seconds", lo_open=True), default=None, help="stop after this many seconds")
+
     bf = bench_sub.add_parser("fleet", help="simulated vehicles in one process: can they keep real time at PX4's default rates?")
     bf.add_argument("--vehicles", type=int, nargs="+", default=[10, 50, 100, 150], help="fleet sizes to run (default: 10 50 100 150)")
     bf.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds per size (default: 10)")
@@ -78,6 +89,78 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
             f"{r['datagrams_per_s']:>11,.0f}"
         )
     return 0
+
+
+def bridge_settings_from_args(args: argparse.Namespace) -> Any:
+    """BridgeSettings from the ``trajcast bridge`` options (shared with ``trajcast serve`` later)."""
+    from service.bridge.bridge import BridgeSettings, TypeRule, VehicleTypeMap, parse_listen
+    from service.bridge.recorder import default_db_path
+    from trajcast.errors import BridgeError
+
+    listen = [parse_listen(x) for x in (args.listen or ["udpin:0.0.0.0:14550"])]
+    reference = None
+    if args.reference is not None:
+        try:
+            lat, lon, alt = (float(x) for x in args.reference.split(","))
+        except ValueError as err:
+            raise BridgeError(f"--reference must be LAT,LON,ALT, got {args.reference!r}") from err
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+            raise BridgeError(f"--reference out of range: {args.reference}")
+        reference = (lat, lon, alt)
+    rules = []
+    for item in args.vehicle_type:
+        sysid, sep, vtype = item.partition("=")
+        if not sep or not sysid.isdigit() or not (1 <= int(sysid) <= 255) or not vtype:
+            raise BridgeError(f"--vehicle-type must be SYSID=TYPE with SYSID in 1..255, got {item!r}")
+        rules.append(TypeRule(vtype, sysid=int(sysid)))
+    db = None if args.no_record else str(args.db or default_db_path())
+    return BridgeSettings(
+        listen=listen,
+        reference=reference,
+        type_map=VehicleTypeMap(tuple(rules), args.default_vehicle_type),
+        request_streams=args.request_streams,
+        record_db=db,
+    )
+
+
+def cmd_bridge(args: argparse.Namespace) -> int:
+    import time
+
+    from service.bridge.bridge import Bridge
+
+    bridge = Bridge(bridge_settings_from_args(args))
+    stop = threading.Event()
+
+    def _stop(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    bridge.start()
+    where = ", ".join(f"udpin:{h}:{p}" for h, p in bridge.listen_addresses)
+    record = bridge.settings.record_db or "off"
+    print(f"bridge: listening on {where}; recording flights: {record}; Ctrl-C to stop", flush=True)
+    t0 = time.monotonic()
+    try:
+        while not stop.wait(args.status_every):
+            _print_vehicles(bridge)
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+    finally:
+        bridge.stop()
+    st = bridge.stats()
+    print(f"bridge: stopped; {st['decoder']['frames_ok']} messages, {st['bridge']['vehicles_seen']} vehicles seen", flush=True)
+    return 0
+
+
+def _print_vehicles(bridge: Any) -> None:
+    vehicles = bridge.vehicles()
+    print(f"{'vehicle':<28} {'type':<16} {'link':<12} {'mode':<9} {'armed':<5} {'east m':>9} {'north m':>9} {'up m':>7} {'age s':>6}")
+    for v in vehicles:
+        p = v.position_enu_m or (math.nan, math.nan, math.nan)
+        armed = "yes" if v.armed else "no"
+        print(f"{v.uid:<28} {v.vehicle_type:<16} {v.link_state.value:<12} {v.mode:<9} {armed:<5} {p[0]:>9.1f} {p[1]:>9.1f} {p[2]:>7.1f} {v.data_age_s:>6.1f}")
+    print(f"({len(vehicles)} vehicles)", flush=True)
 
 
 def cmd_fleet(args: argparse.Namespace) -> int:
