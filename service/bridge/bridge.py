@@ -203,6 +203,7 @@ class Bridge:
         self._rx_decoders: list[FrameDecoder] = []
         self.counters = BridgeCounters()
         self._lock = threading.RLock()
+        self._record_lock = threading.Lock()
         self._tracks: dict[int, _Track] = {}  # vehicle key -> track
         self._by_uid: dict[str, _Track] = {}
         self._free_slots: list[int] = []
@@ -401,7 +402,12 @@ class Bridge:
         with self._lock:
             latest = self.store.latest
             for key, track in list(self._tracks.items()):
+                if self._frame is None:
+                    self._ensure_frame(track.slot)
                 if now - latest[track.slot, T.L_LAST_MSG] > self.settings.drop_after_s:
+                    if self.recorder is not None:  # its last samples, then the flight ends with the link
+                        self._record_track(track)
+                        self.recorder.end_flight(track.uid)
                     del self._tracks[key]
                     del self._by_uid[track.uid]
                     self._free_slots.append(track.slot)
@@ -431,24 +437,29 @@ class Bridge:
         """Hand every vehicle's position samples since the last call to the recorder; rows written."""
         if self.recorder is None:
             return 0
-        total = 0
         with self._lock:
             tracks = list(self._tracks.values())
-        for track in tracks:
+        return sum(self._record_track(t) for t in tracks)
+
+    def _record_track(self, track: _Track) -> int:
+        recorder = self.recorder
+        if recorder is None:
+            return 0
+        with self._record_lock:  # one caller at a time: rows are handed over exactly once
             with self._lock:
                 rows = self._recording_rows(track)
                 armed = self._armed(track.slot)
                 vtype = self._vehicle_type(track)
             if rows is None or rows.shape[0] == 0:
-                continue
+                return 0
             track.recorded_t_s = float(rows[-1, 0])
-            self.recorder.append(track.uid, vtype, armed, rows)
-            total += rows.shape[0]
-        return total
+            recorder.append(track.uid, vtype, armed, rows)
+            return int(rows.shape[0])
 
     def _recording_rows(self, track: _Track) -> NDArray[np.float64] | None:
         """(N, 11) flight-CSV rows (t, x_d, y_d, z_d, psi_d, x, y, z, w_x, w_y, w_z) of the position
-        samples newer than the last recorded one."""
+        samples newer than the last recorded one. A sample without a known position setpoint keeps
+        NaN there, and the recorder drops it: a flight is only worth recording with its setpoints."""
         series = self._positions(track)
         if series is None:
             return None
@@ -468,6 +479,9 @@ class Bridge:
             rows[ok, 4] = sp_yaw[k[ok]]
         w_t, wind = self._winds(track)
         rows[:, 8:11] = _interp_rows(t, w_t, wind) if w_t.size else 0.0
+        # a yaw setpoint the vehicle leaves free: its own heading (ATTITUDE), else 0
+        heading = self.store.latest[track.slot, T.L_YAW]
+        rows[np.isnan(rows[:, 4]), 4] = 0.0 if np.isnan(heading) else float(yaw_ned_to_enu_rad(heading))
         return rows
 
     # --- reading -------------------------------------------------------------------------------------
@@ -485,8 +499,8 @@ class Bridge:
             self._frame = LocalFrame(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
         else:
             gp = self.store.ring(s, 1)
-            if gp.shape[0]:
-                self._frame = LocalFrame(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT])
+            if gp.shape[0]:  # no home yet: the current fix, at the home's altitude (alt - relative_alt)
+                self._frame = LocalFrame(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)
         return self._frame
@@ -503,7 +517,7 @@ class Bridge:
         gp, lp = self.store.ring(s, 1), self.store.ring(s, 0)
         if not (gp.shape[0] and lp.shape[0]):
             return None
-        k = int(np.argmin(np.abs(lp[:, T.LP_T] - gp[-1, T.GP_T])))
+        k = int(np.argmin(np.abs(lp[:, T.LP_TB] - gp[-1, T.GP_TB])))  # the same moment on the vehicle's own clock
         return frame.to_enu_m(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT]) - ned_to_enu(lp[k, T.LP_X : T.LP_Z + 1])
 
     def _positions(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str] | None:
