@@ -37,7 +37,8 @@ from sim.wind import DrydenWind
 
 GROUND_CONTACT_M = 0.05  # below this height a landing vehicle has touched down
 TAKEOFF_REACHED_M = 0.1  # takeoff ends within this of the target altitude
-LIFTOFF_TARGET_M = 0.3  # an armed vehicle on the ground lifts off when its target is this high
+LIFTOFF_TARGET_M = 0.3  # an armed vehicle on the ground lifts off when its target is this high,
+LIFTOFF_CLIMB_M_S = 0.1  # or when it is asked to climb at least this fast
 
 
 class CommandResult(enum.IntEnum):
@@ -254,8 +255,10 @@ class Fleet:
         self.ref = self._limit(self.ref, target, vmax_up, vmax_dn)
 
         # lift-off and touch-down
-        airborne_target = self.armed & (target[:, 2] > LIFTOFF_TARGET_M)
+        airborne_target = self.armed & ((target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S))
         self.on_ground &= ~airborne_target
+        was_down = self.on_ground.copy()
+        xy_before = self.sim.state[:, :2].copy()
         pos, wind = self.sim.step(self.ref)
         st = self.sim.state
         touch = ~self.on_ground & (st[:, 2] <= GROUND_CONTACT_M) & ((mode == FlightMode.LAND) | (target[:, 2] <= GROUND_CONTACT_M))
@@ -265,8 +268,8 @@ class Fleet:
         st[crashed_low, 2] = 0.0  # the ground stops a vehicle that dips below it while flying
         st[crashed_low, 5] = np.maximum(st[crashed_low, 5], 0.0)
         g = self.on_ground
-        if np.any(g):  # on the ground: level, at rest, at the current horizontal position
-            xy = st[g, :2].copy()
+        if np.any(g):  # on the ground: level, at rest where it stood (or touched down), whatever the wind
+            xy = np.where(was_down[:, None], xy_before, st[:, :2])[g]
             yaw = st[g, 8].copy()
             st[g] = self._ground_state[g]
             st[g, :2], st[g, 8] = xy, yaw
@@ -279,10 +282,12 @@ class Fleet:
 
         # timers: auto-disarm after landing, or armed on the ground without taking off
         land_done = g & self.armed & (t - self.landed_since_s >= s["COM_DISARM_LAND"]) & (self.landed_since_s > self.armed_since_s)
-        idle = g & self.armed & (mode == FlightMode.HOLD) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
+        idle = g & self.armed & (mode != FlightMode.TAKEOFF) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
         for i in np.flatnonzero(land_done | idle):
             self._disarm(int(i))
-        takeoff_done = (mode == FlightMode.TAKEOFF) & ~self.on_ground & (np.abs(st[:, 2] - self.takeoff_alt_m) < TAKEOFF_REACHED_M)
+        # takeoff ends when the climbing reference reaches the altitude (the PD has no integrator: in a
+        # steady vertical wind the vehicle itself settles off it)
+        takeoff_done = (mode == FlightMode.TAKEOFF) & ~self.on_ground & (np.abs(self.ref[:, 2] - self.takeoff_alt_m) < 1e-9)
         for i in np.flatnonzero(takeoff_done):
             self._enter(int(i), FlightMode.HOLD)
             self.hold[i, 2] = self.takeoff_alt_m[i]  # hold the altitude asked for, not where the climb ended

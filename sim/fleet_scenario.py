@@ -103,7 +103,8 @@ def path_table(points: list[list[float]], yaw_rad: float, where: str) -> Setpoin
     p = np.array([_vector(pt, 4, f"{where}[{k}]") for k, pt in enumerate(points)])
     if np.any(np.diff(p[:, 0]) <= 0):
         raise FleetError(f"{where}: the times (first column) must increase strictly")
-    t = np.arange(p[0, 0], p[-1, 0] + 1e-9, TABLE_DT_S)
+    n = math.ceil((p[-1, 0] - p[0, 0]) / TABLE_DT_S - 1e-9) + 1  # the last sample at or after the last waypoint
+    t = p[0, 0] + TABLE_DT_S * np.arange(n)  # np.interp holds the final point beyond it
     pos = np.column_stack([np.interp(t, p[:, 0], p[:, k]) for k in (1, 2, 3)])
     leg_vel = np.diff(p[:, 1:], axis=0) / np.diff(p[:, 0])[:, None]  # (legs, 3)
     leg = np.clip(np.searchsorted(p[:, 0], t, side="right") - 1, 0, len(leg_vel) - 1)
@@ -183,7 +184,13 @@ def load_scenario(name_or_path: str | Path | None, n_vehicles: int | None, profi
     if unknown := set(data) - known:
         raise FleetError(f"{name}: unknown field {sorted(unknown)[0]!r} (known: {', '.join(sorted(known))})")
     ref = tuple(_vector(data.get("reference", list(PX4_SITL_HOME)), 3, f"{name}.reference"))
-    frame = LocalFrame(*ref)
+    try:
+        frame = LocalFrame(*ref)
+    except ValueError as err:
+        raise FleetError(f"{name}.reference: {err}") from err
+    for table in ("wind", "expect"):
+        if table in data and not isinstance(data[table], dict):
+            raise FleetError(f"{name}.{table}: expected a table, got {data[table]!r}")
     vehicles: list[FleetVehicle] = []
     entries = data.get("vehicle", [])
     if not isinstance(entries, list):
@@ -191,9 +198,14 @@ def load_scenario(name_or_path: str | Path | None, n_vehicles: int | None, profi
     vehicle_fields = {"sysid", "profile", "home", "home_enu_m", "start_s", "path", "mission", "seed", "duration_s", "yaw_deg"}
     for k, entry in enumerate(entries):
         where = f"{name}.vehicle[{k}]"
+        if not isinstance(entry, dict):
+            raise FleetError(f"{where}: expected a [[vehicle]] table, got {entry!r}")
         if unknown := set(entry) - vehicle_fields:
             raise FleetError(f"{where}: unknown field {sorted(unknown)[0]!r}")
-        sysid = int(_number(entry.get("sysid", k + 1), f"{where}.sysid"))
+        sysid_value = entry.get("sysid", k + 1)
+        if isinstance(sysid_value, bool) or not isinstance(sysid_value, int):
+            raise FleetError(f"{where}.sysid: expected an integer, got {sysid_value!r}")
+        sysid = sysid_value
         params = _profile(str(entry["profile"]), cache, where) if "profile" in entry else default_params
         start = _number(entry.get("start_s", 0.0), f"{where}.start_s")
         yaw = math.pi / 2 - math.radians(_number(entry.get("yaw_deg", 0.0), f"{where}.yaw_deg"))  # heading -> ENU yaw
@@ -210,8 +222,8 @@ def load_scenario(name_or_path: str | Path | None, n_vehicles: int | None, profi
         lat, lon, alt = _home(entry, frame, where)
         vehicles.append(FleetVehicle(sysid, params, lat, lon, alt, start, table, yaw))
     n_total = len(vehicles) if n_vehicles is None else n_vehicles
-    if name == "idle" and n_vehicles is None:
-        n_total = 1
+    if n_vehicles is None and not vehicles:
+        n_total = 1  # idle, the built-in smooth-turn or a file without vehicles: one vehicle
     if n_total < len(vehicles):
         vehicles = vehicles[:n_total]
     used = {v.sysid for v in vehicles}
@@ -236,16 +248,20 @@ def load_scenario(name_or_path: str | Path | None, n_vehicles: int | None, profi
     expect = None
     if "expect" in data:
         los = data["expect"].get("loss_of_separation")
+        if los is not None and not isinstance(los, dict):
+            raise FleetError(f"{name}.expect.loss_of_separation: expected a table, got {los!r}")
         if los is not None:
             pair = los.get("sysids", [])
-            if not (isinstance(pair, list) and len(pair) == 2):
-                raise FleetError(f"{name}.expect.loss_of_separation.sysids: expected two system ids")
+            if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)):
+                raise FleetError(f"{name}.expect.loss_of_separation.sysids: expected two system ids, got {pair!r}")
             expect = SeparationLoss(
                 (int(pair[0]), int(pair[1])),
                 _number(los.get("t_s"), f"{name}.expect.loss_of_separation.t_s"),
                 _number(los.get("h_sep_m", 50.0), f"{name}.expect.loss_of_separation.h_sep_m"),
                 _number(los.get("v_sep_m", 15.0), f"{name}.expect.loss_of_separation.v_sep_m"),
             )
+    if expect is not None and not set(expect.sysids) <= set(sysids):
+        expect = None  # the pair is not in this (truncated) fleet
     return FleetScenario(name, str(data.get("description", "")), ref, vehicles, _wind(data.get("wind", {}), len(vehicles)), expect)
 
 

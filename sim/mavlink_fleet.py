@@ -206,8 +206,14 @@ class FleetLink:
             peers = self.peers[i]
             if addr in peers or len(peers) < MAX_PEERS:
                 peers[addr] = time.monotonic()
+        parser = self.mav[i]
+        if parser.buf_len() > 0:  # a frame cut short in the last datagram: UDP frames never span datagrams
+            self.stats.bad_input += 1
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            parser.expected_length = mavlink.HEADER_LEN_V1 + 2  # as a fresh parser
         try:
-            msgs = self.mav[i].parse_buffer(data) or []
+            msgs = parser.parse_buffer(data) or []
         except mavlink.MAVError as err:
             self.stats.bad_input += 1
             log.debug("vehicle %d: unparsable datagram from %s: %s", self.sysids[i], addr, err)
@@ -376,8 +382,15 @@ class FleetLink:
 
     # --- sending ---------------------------------------------------------------------------------------
 
+    def _pack(self, i: int, msg: mavlink.MAVLink_message) -> bytes:
+        """Frame a message of vehicle i with its next sequence number (pack() alone does not advance it)."""
+        mav = self.mav[i]
+        data = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return data
+
     def _reply(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
-        self._sendto(i, msg.pack(self.mav[i]), addr)
+        self._sendto(i, self._pack(i, msg), addr)
         self.stats.messages_sent += 1
 
     def _sendto(self, i: int, data: bytes | bytearray, addr: tuple[str, int]) -> None:
@@ -402,9 +415,8 @@ class FleetLink:
         sent = 0
         for i in np.flatnonzero(due.any(axis=1)).tolist():
             out = self._out[i]
-            mav = self.mav[i]
             for k in np.flatnonzero(due[i]).tolist():
-                data = snap.message(i, STREAMS[k]).pack(mav)
+                data = self._pack(i, snap.message(i, STREAMS[k]))
                 if len(out) + len(data) > MAX_DATAGRAM_BYTES:
                     self._flush(i, out, now)
                 out += data

@@ -212,7 +212,7 @@ class _PlainReceiver:
         self.sock.close()
 
 
-def bench_ingest(sizes: list[int], seconds: float) -> list[dict[str, Any]]:
+def bench_ingest(sizes: list[int], seconds: float, receivers: int = 4) -> list[dict[str, Any]]:
     logging.getLogger("service.bridge").setLevel(logging.ERROR)  # copies of a sysid from many sockets are "conflicts"
     capture = capture_traffic()
     per_vehicle = capture.frames_per_s / CAPTURE_VEHICLES
@@ -223,7 +223,7 @@ def bench_ingest(sizes: list[int], seconds: float) -> list[dict[str, Any]]:
             cpu0 = time.process_time()
             t0 = time.monotonic()
             if impl == "bridge":
-                bridge = Bridge(BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0))
+                bridge = Bridge(BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0, receivers=receivers))
                 bridge.start()  # compiles (or loads) the kernels first
                 frames0, applied0, tracked0 = 0, 0, 0
                 target = bridge.listen_addresses[0]

@@ -108,7 +108,7 @@ class BridgeSettings:
     rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES
     # Sockets per listen address (SO_REUSEPORT): the kernel spreads senders over them by address, so
     # each adds a receive buffer to absorb bursts, and their threads decode in parallel.
-    receivers: int = 2
+    receivers: int = 4
     record_db: str | None = None  # SQLite file for flight recording; None: no recording
     record_gap_s: float = 10.0
 
@@ -401,9 +401,9 @@ class Bridge:
         now = self.clock()
         with self._lock:
             latest = self.store.latest
+            if self._frame is None:
+                self._ensure_frame(None)  # from a home, if one has arrived
             for key, track in list(self._tracks.items()):
-                if self._frame is None:
-                    self._ensure_frame(track.slot)
                 if now - latest[track.slot, T.L_LAST_MSG] > self.settings.drop_after_s:
                     if self.recorder is not None:  # its last samples, then the flight ends with the link
                         self._record_track(track)
@@ -491,15 +491,20 @@ class Bridge:
         """The shared ENU frame (None until a reference point is known)."""
         return self._frame
 
-    def _ensure_frame(self, s: int) -> LocalFrame | None:
+    def _ensure_frame(self, s: int | None) -> LocalFrame | None:
+        """The shared frame, chosen on first need when no reference is configured: the home of the
+        vehicle with the lowest system id that has sent HOME_POSITION; while none has, vehicle s's
+        current fix at its home's altitude (GLOBAL_POSITION_INT alt - relative_alt)."""
         if self._frame is not None:
             return self._frame
-        lt = self.store.latest[s]
-        if not np.isnan(lt[T.L_HOME_T]):
+        latest = self.store.latest
+        homes = sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, T.L_HOME_T]))
+        if homes:
+            lt = latest[homes[0][2]]
             self._frame = LocalFrame(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
-        else:
+        elif s is not None:
             gp = self.store.ring(s, 1)
-            if gp.shape[0]:  # no home yet: the current fix, at the home's altitude (alt - relative_alt)
+            if gp.shape[0]:
                 self._frame = LocalFrame(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)

@@ -159,7 +159,7 @@ def _ring_put(
     return k
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # other receivers read their sockets meanwhile
 def _apply(
     meta, values, slots, t_recv, latest, lp, lp_head, lp_count, gp, gp_head, gp_count, sp, sp_head, sp_count, wd, wd_head, wd_count, counters
 ):  # pragma: no cover - compiled
