@@ -41,6 +41,7 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     fl.add_argument("--duration", type=float, default=None, help="stop after this many seconds of fleet time (default: run until stopped)")
     fl.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind to (default: 0.0.0.0)")
     fl.add_argument("--seed", type=int, default=0, help="random seed of position noise (default: 0)")
+    fl.add_argument("--skip", type=float_in(0.0, 3600.0), default=0.0, help="fly the first SKIP seconds of the scenario at once, silently (default: 0)")
 
     br = sub.add_parser("bridge", help="listen for MAVLink vehicles, track them and record their flights")
     br.add_argument("--listen", action="append", default=None, help="udpin:HOST:PORT, repeatable (default: udpin:0.0.0.0:14550)")
@@ -180,6 +181,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         link = FleetLink(fleet, targets, bind_host=args.bind)
     except OSError as err:
         raise FleetError(f"cannot open the vehicles' UDP sockets on {args.bind}: {err}") from err
+    while fleet.t_s < args.skip - 1e-9:  # fast-forward: physics only, nothing sent
+        fleet.step()
     stop = threading.Event()
 
     def _stop(signum: int, _frame: object) -> None:

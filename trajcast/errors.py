@@ -44,3 +44,24 @@ class BridgeError(TrajcastError):
 
 class RecorderError(TrajcastError):
     """The flight database cannot be opened or written, or a recorded flight is unknown."""
+
+
+class AuthError(TrajcastError):
+    """Credentials are missing or invalid (HTTP 401): no token or key, or a token that is malformed,
+    badly signed, expired, for another audience or issuer. ``reason`` is a machine-readable code."""
+
+    def __init__(self, message: str, *, reason: str | None = None) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class ForbiddenError(TrajcastError):
+    """The caller is authenticated but lacks the scope an operation needs (HTTP 403)."""
+
+    def __init__(self, message: str, *, scope: str | None = None) -> None:
+        super().__init__(message)
+        self.scope = scope
+
+
+class ConflictError(TrajcastError):
+    """Conflict detection or alerting input is invalid: array shapes, non-finite values, separation minima, thresholds."""

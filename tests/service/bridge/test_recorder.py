@@ -172,14 +172,14 @@ def test_append_does_not_wait_for_a_blocked_disk(tmp_path: Path) -> None:
         blocker = sqlite3.connect(db, isolation_level=None)
         blocker.execute("BEGIN IMMEDIATE")  # holds the write lock: the writer thread waits in SQLite's busy handler
         try:
-            slowest = 0.0
-            for r in _rows(10 * DT, 3000):
-                t0 = time.perf_counter()
-                rec.append("v", "quad", True, r)
-                slowest = max(slowest, time.perf_counter() - t0)
-            time.sleep(0.3)  # several commit intervals
+            # not a timing test: the appends must all complete while the lock is still held (if an
+            # append waited for the disk it would wait for the ROLLBACK below, which comes later)
+            feeder = threading.Thread(target=lambda: [rec.append("v", "quad", True, r) for r in _rows(10 * DT, 3000)])
+            feeder.start()
+            feeder.join(timeout=30.0)
+            assert not feeder.is_alive(), "append blocked while the database was locked"
+            time.sleep(0.3)  # several commit intervals, still locked
             assert rec.stats["pending_rows"] == 3000 and rec.stats["rows_committed"] == 10
-            assert slowest < 0.1, f"an append took {slowest:.3f} s while the database was locked"
         finally:
             blocker.execute("ROLLBACK")
             blocker.close()
