@@ -14,6 +14,7 @@ from trajcast.argtypes import float_in, int_in
 from trajcast.cli_flights import add_flight_commands, cmd_flights
 from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_bridge, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
+from trajcast.cli_service import add_service_commands, cmd_bench_conflicts, cmd_serve
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
@@ -69,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_model_commands(sub, _Parser)
     add_flight_commands(sub, _Parser)
     add_live_commands(sub, _Parser, bench_sub)
+    add_service_commands(sub, bench_sub)
     return parser
 
 
@@ -118,6 +120,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return cmd_bench_fleet(args)
     if args.what == "ingest":
         return cmd_bench_ingest(args)
+    if args.what == "conflicts":
+        return cmd_bench_conflicts(args)
     from models.bench import bench_rollout, bench_train, print_rows
 
     rows = bench_train(quick=args.quick) if args.what == "train" else bench_rollout(quick=args.quick)
@@ -168,9 +172,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "flights": cmd_flights,
         "fleet": cmd_fleet,
         "bridge": cmd_bridge,
+        "serve": cmd_serve,
     }
     try:
-        if args.command in MODEL_COMMANDS or (args.command == "bench" and args.what in ("train", "rollout")):
+        if args.command in MODEL_COMMANDS or args.command == "serve" or (args.command == "bench" and args.what in ("train", "rollout")):
             configure_torch()
         return handlers[args.command](args)
     except TrajcastError as err:

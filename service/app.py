@@ -1,0 +1,200 @@
+"""The FastAPI application: routers, error shapes, request-size limit, and the service's life cycle
+(bridge, models, the live cycle) in one lifespan with clean cancellation on shutdown."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from models.registry import open_registry
+from service.auth import AuthConfig, Authenticator, AuthMode
+from service.auth import Scope as AuthScope
+from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen
+from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
+from service.jobs import JobManager
+from service.live import LiveCycle, PlanStore
+from service.metrics import Metrics
+from service.routers import conflicts, forecasts, health, jobs, models, vehicles
+from service.settings import ServiceSettings
+from service.state import Services
+from trajcast import __version__
+from trajcast.errors import TrajcastError
+
+log = logging.getLogger(__name__)
+
+AUTH_OFF_NOTICE = "AUTH IS OFF: every request is allowed. Use this only for a local demo."
+
+
+def auth_config(settings: ServiceSettings) -> AuthConfig:
+    if not settings.auth:
+        return AuthConfig(mode=AuthMode.OFF)
+    keys = {key: frozenset(AuthScope(s) for s in scopes.split()) for key, scopes in settings.api_keys.items()}
+    return AuthConfig(
+        mode=AuthMode.JWT,
+        jwks_file=settings.jwks_file,
+        jwks_url=settings.jwks_url,
+        audience=settings.jwt_audience,
+        issuer=settings.jwt_issuer,
+        api_keys=keys,
+    )
+
+
+def _field(loc: tuple[Any, ...]) -> str:
+    parts = [str(p) for p in loc if p not in ("body", "query", "path")]
+    return ".".join(parts) if parts else "body"
+
+
+class BodySizeLimit:
+    """413 for request bodies over ``limit`` bytes, by Content-Length or while streaming."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await _send_413(send, self.limit)
+            return
+        seen = 0
+
+        async def limited() -> dict[str, Any]:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _BodyTooLargeError
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _BodyTooLargeError:
+            await _send_413(send, self.limit)
+
+
+class _BodyTooLargeError(Exception):
+    pass
+
+
+async def _send_413(send: Send, limit: int) -> None:
+    body = f'{{"detail": "request body larger than {limit} bytes"}}'.encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": 413, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
+    rules = tuple(TypeRule(t, sysid=s) for s, t in settings.vehicle_types.items())
+    return BridgeSettings(
+        listen=[parse_listen(x) for x in settings.mavlink],
+        reference=settings.reference,
+        type_map=VehicleTypeMap(rules, settings.default_vehicle_type),
+        request_streams=settings.request_streams,
+        record_db=str(settings.flights_db) if settings.flights_db else None,
+    )
+
+
+def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = None) -> FastAPI:
+    """The application; nothing starts until its lifespan does (uvicorn, or a test client)."""
+    authenticator = Authenticator(auth_config(settings))  # fails fast on a bad JWKS file
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        registry = open_registry(settings.registry)
+        active = ActiveVersions(registry.root / "active.json")
+        engine = ForecastEngine(registry, active)
+        services = Services(
+            settings=settings,
+            engine=engine,
+            batcher=MicroBatcher(engine, settings.batch_wait_s, max_pending=settings.max_concurrent_forecasts),
+            plans=PlanStore(),
+            metrics=Metrics(),
+            jobs=JobManager(registry),
+        )
+        app.state.services = services
+        if not settings.auth:
+            log.warning(AUTH_OFF_NOTICE)
+        tasks: list[asyncio.Task[None]] = []
+        if settings.mavlink:
+            kwargs = {"clock": clock} if clock is not None else {}
+            services.bridge = Bridge(bridge_settings(settings), **kwargs)
+            await asyncio.to_thread(services.bridge.start)
+            services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s)
+            tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
+        # load the default type's model now, so that the first request does not pay for it
+        with contextlib.suppress(TrajcastError):
+            await asyncio.to_thread(engine.model, engine.resolve_spec(settings.default_vehicle_type))
+        services.ready = True
+        try:
+            yield
+        finally:
+            services.ready = False
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
+            services.jobs.shutdown()
+            if services.bridge is not None:
+                await asyncio.to_thread(services.bridge.stop)
+
+    app = FastAPI(
+        title="trajcast",
+        version=__version__,
+        description="Trajectory forecasts and conflict detection for small quadrotors (UTM).",
+        lifespan=lifespan,
+    )
+    app.state.authenticator = authenticator
+    app.state.settings = settings
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        text = "; ".join(f"{_field(tuple(e.get('loc', ())))}: {e.get('msg', 'invalid')}" for e in errors[:5])
+        fields = [{"field": _field(tuple(e.get("loc", ()))), "message": e.get("msg")} for e in errors[:20]]
+        return JSONResponse(status_code=422, content={"detail": text, "errors": fields})
+
+    @app.exception_handler(TrajcastError)
+    async def _domain(_: Request, exc: TrajcastError) -> JSONResponse:
+        return JSONResponse(status_code=400, content={"detail": str(exc)})
+
+    for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router):
+        app.include_router(r)
+    app.add_middleware(BodySizeLimit, limit=settings.max_request_bytes)
+    return app
+
+
+async def _live_loop(services: Services) -> None:
+    """Every live_period_s: re-forecast the live vehicles (in a worker thread) and check conflicts."""
+    assert services.live is not None
+    period = services.settings.live_period_s
+    loop = asyncio.get_running_loop()
+    while True:
+        started = loop.time()
+        try:
+            snap = await asyncio.to_thread(services.live.run_once)
+            s = services.settings
+            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.h_sep_m, s.v_sep_m)
+            services.metrics.live_cycle.observe(snap.duration_s)
+            for level in ("none", "advisory", "caution", "warning"):
+                n = sum(1 for p, lv in services.alerts.levels.items() if lv.name.lower() == level and p)
+                services.metrics.conflicts.labels(level).set(n)
+            log.debug("live cycle: %d forecasts, %d conflicts in %.3f s", len(snap.forecasts), len(found), snap.duration_s)
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # a cycle that fails must not end the loop; the traceback is for the log
+            log.exception("live cycle failed")
+        await asyncio.sleep(max(0.0, period - (loop.time() - started)))

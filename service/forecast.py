@@ -1,0 +1,335 @@
+"""The forecast engine: "where will this vehicle be?" from its recent past and its plan.
+
+A forecast is one open-loop rollout of a registry model (:mod:`models`) on a uniform grid at the
+model's own step: the known past (positions, setpoints, wind) up to ``t_now``, then the setpoints
+ahead (planned, or the last one held / moved on with its velocity feed-forward) and the wind held at
+its last value. Outputs are resampled to the requested step. Models are loaded once per
+(vehicle type, version) and cached; "the active version" of a type is the registry's latest unless
+one was activated (:class:`ActiveVersions`).
+
+Batching: requests of one model with equal grid shapes are stacked and rolled out in one call
+(:meth:`ForecastEngine.forecast_many`); :class:`MicroBatcher` gathers concurrent requests of the
+event loop for a bounded time so that one model call serves many of them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from models.base import Mode, predict_open_loop
+from models.pipeline import TrainedModel, load
+from models.registry import Registry, parse_spec
+from trajcast.errors import RegistryError, TrajcastError
+
+log = logging.getLogger(__name__)
+
+
+class ForecastError(TrajcastError):
+    """A forecast request is inconsistent (times, lengths, horizon)."""
+
+
+class UnknownModelError(TrajcastError):
+    """The vehicle type or version has no model (HTTP 404)."""
+
+
+class OverloadedError(TrajcastError):
+    """Too many forecasts in flight (HTTP 503)."""
+
+
+@dataclass
+class ForecastInput:
+    """One vehicle's forecast request, in the shared ENU frame on one clock (seconds)."""
+
+    t_s: NDArray[np.float64]  # (H,) history times, increasing; the last one is "now"
+    pos_m: NDArray[np.float64]  # (H, 3)
+    setpoint_m: NDArray[np.float64]  # (H, 3) setpoint in force at each history time
+    wind_m_s: NDArray[np.float64] | None = None  # (H, 3); None: calm
+    yaw_sp_rad: NDArray[np.float64] | None = None  # (H,); None: 0
+    plan_t_s: NDArray[np.float64] | None = None  # (P,) planned setpoints ahead, times > now
+    plan_m: NDArray[np.float64] | None = None  # (P, 3)
+    plan_yaw_rad: NDArray[np.float64] | None = None  # (P,)
+    setpoint_vel_m_s: NDArray[np.float64] | None = None  # (3,) without a plan: the last setpoint moves on with it
+    horizon_s: float = 60.0
+    step_s: float = 1.0
+
+
+@dataclass
+class Forecast:
+    t_s: NDArray[np.float64]  # (M,) from now (exclusive) to now + horizon, every step_s
+    pos_m: NDArray[np.float64]  # (M, 3)
+    half_width_m: NDArray[np.float64] | None  # (M, 3) of the 90 % interval, or None
+    setpoint_m: NDArray[np.float64]  # (M, 3) the setpoints assumed: the plain-tracking baseline
+    model: str  # vehicle_type@version
+    level: float | None  # interval level (0.9) or None
+
+
+@dataclass
+class _Loaded:
+    tm: TrainedModel
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class ActiveVersions:
+    """Which version of each vehicle type serves forecasts: a small JSON file beside the registry
+    (written atomically); without an entry, the latest version."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self._active: dict[str, int] = {}
+        if path is not None and path.exists():
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+                self._active = {str(k): int(v) for k, v in data.items()}
+            except (OSError, ValueError, TypeError, AttributeError) as err:
+                raise RegistryError(f"cannot read active versions {path}: {err}") from err
+
+    def get(self, vehicle_type: str) -> int | None:
+        return self._active.get(vehicle_type)
+
+    def set(self, vehicle_type: str, version: int) -> None:
+        self._active[vehicle_type] = int(version)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self._active, sort_keys=True), encoding="utf-8")
+            tmp.replace(self.path)
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self._active)
+
+
+class ForecastEngine:
+    """Loads models from a registry and rolls them out; thread-safe."""
+
+    def __init__(self, registry: Registry, active: ActiveVersions | None = None) -> None:
+        self.registry = registry
+        self.active = active or ActiveVersions(None)
+        self._models: dict[str, _Loaded] = {}
+        self._lock = threading.Lock()
+
+    def resolve_spec(self, vehicle_type: str, version: int | None = None) -> str:
+        """vehicle_type[@version] -> the exact spec that serves it (UnknownModelError if none)."""
+        try:
+            name, _ = parse_spec(vehicle_type)
+        except RegistryError as err:
+            raise UnknownModelError(str(err)) from err
+        versions = self.registry.versions(name)
+        if not versions:
+            raise UnknownModelError(f"no model for vehicle type {name!r}")
+        v = version if version is not None else self.active.get(name) or max(versions)
+        if v not in versions:
+            raise UnknownModelError(f"vehicle type {name!r} has no version {v} (versions: {', '.join(map(str, versions))})")
+        return f"{name}@{v}"
+
+    def model(self, spec: str) -> _Loaded:
+        with self._lock:
+            loaded = self._models.get(spec)
+        if loaded is None:
+            try:
+                tm = load(self.registry, spec)
+            except RegistryError as err:
+                raise UnknownModelError(str(err)) from err
+            loaded = _Loaded(tm)
+            with self._lock:
+                loaded = self._models.setdefault(spec, loaded)
+            log.info("loaded model %s (%s, step %.3g s)", spec, tm.family, tm.dt_s)
+        return loaded
+
+    # --- one model, many vehicles -------------------------------------------------------------------
+
+    def forecast_many(self, spec: str, inputs: Sequence[ForecastInput]) -> list[Forecast]:
+        """Forecasts of several vehicles with one model; stacked into one rollout per grid shape."""
+        loaded = self.model(spec)
+        tm = loaded.tm
+        dt = tm.dt_s
+        history_rows = int(getattr(tm.model, "history", 1))
+        rows = [_grid_rows(inp, dt, history_rows) for inp in inputs]
+        out: list[Forecast | None] = [None] * len(inputs)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for k, (x, n_known, _grid) in enumerate(rows):
+            groups.setdefault((x.shape[0], n_known), []).append(k)
+        for (_n, n_known), members in groups.items():
+            x = torch.from_numpy(np.stack([rows[k][0] for k in members])).float()
+            with loaded.lock, torch.inference_mode():  # torch modules are not re-entrant
+                pred = predict_open_loop(tm.model, x, n_known).double().numpy()  # (B, n, 3)
+            hw = tm.calibration.half_width_m(Mode.OPEN_LOOP, x.shape[1], n_known) if tm.calibration is not None else None
+            for b, k in enumerate(members):
+                out[k] = _output(inputs[k], rows[k], pred[b], hw, spec, tm)
+        return [f for f in out if f is not None]
+
+    def forecast(self, vehicle_type: str, inp: ForecastInput, version: int | None = None) -> Forecast:
+        return self.forecast_many(self.resolve_spec(vehicle_type, version), [inp])[0]
+
+
+def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArray[np.float32], int, NDArray[np.float64]]:
+    """The model's input rows (n, 10) on a grid of step dt, the number of known rows, and the grid."""
+    t = inp.t_s
+    now = float(t[-1])
+    span = min(float(t[-1] - t[0]), (history_rows + 1) * dt)  # the model sees no further back than its window
+    n_past = max(1, math.floor(span / dt + 1e-9)) + 1
+    n_future = math.ceil(inp.horizon_s / dt - 1e-9)
+    grid = now + dt * np.arange(-(n_past - 1), n_future + 1)
+    past = grid[:n_past]
+    x = np.zeros((grid.size, 10), dtype=np.float32)
+    x[:n_past, 3:6] = _interp(past, t, inp.pos_m)
+    x[n_past:, 3:6] = x[n_past - 1, 3:6]  # placeholders, overwritten by the rollout
+    sp = np.empty((grid.size, 3))
+    k = np.clip(np.searchsorted(t, past, side="right") - 1, 0, t.size - 1)
+    sp[:n_past] = inp.setpoint_m[k]
+    yaw = np.zeros(grid.size)
+    if inp.yaw_sp_rad is not None:
+        yaw[:n_past] = inp.yaw_sp_rad[k]
+    future = grid[n_past:]
+    if inp.plan_t_s is not None and inp.plan_m is not None and inp.plan_t_s.size:
+        pt = np.concatenate([[now], inp.plan_t_s])
+        pp = np.vstack([inp.setpoint_m[-1], inp.plan_m])
+        sp[n_past:] = _interp(future, pt, pp)  # straight between planned points, the last one held
+        if inp.plan_yaw_rad is not None:
+            py = np.concatenate([[yaw[n_past - 1]], inp.plan_yaw_rad])
+            yaw[n_past:] = np.interp(future, pt, py)
+        else:
+            yaw[n_past:] = yaw[n_past - 1]
+    else:
+        vel = np.zeros(3) if inp.setpoint_vel_m_s is None else inp.setpoint_vel_m_s
+        sp[n_past:] = inp.setpoint_m[-1] + (future - now)[:, None] * vel
+        yaw[n_past:] = yaw[n_past - 1]
+    x[:, 0:3] = sp
+    x[:, 9] = yaw
+    if inp.wind_m_s is not None:
+        x[:n_past, 6:9] = _interp(past, t, inp.wind_m_s)
+        x[n_past:, 6:9] = x[n_past - 1, 6:9]
+    return x, n_past, grid
+
+
+GridRows = tuple[NDArray[np.float32], int, NDArray[np.float64]]  # model input rows, known rows, grid times
+
+
+def _output(inp: ForecastInput, rows: GridRows, pred: NDArray[np.float64], hw: NDArray[np.float64] | None, spec: str, tm: TrainedModel) -> Forecast:
+    x, _, grid = rows
+    now = float(inp.t_s[-1])
+    m = math.floor(inp.horizon_s / inp.step_s + 1e-9)
+    t_out = now + inp.step_s * np.arange(1, m + 1)
+    pos = _interp(t_out, grid, pred)
+    sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64))
+    half = _interp(t_out, grid, hw) if hw is not None else None
+    level = tm.calibration.level if tm.calibration is not None else None
+    return Forecast(t_out, pos, half, sp, spec, level)
+
+
+def _interp(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Column-wise linear interpolation, held at the ends: (N,), (M,), (M, K) -> (N, K)."""
+    return np.column_stack([np.interp(t, tp, fp[:, k]) for k in range(fp.shape[1])])
+
+
+class MicroBatcher:
+    """Gathers concurrent forecasts of one model for up to ``wait_s`` (or ``max_batch``) and runs
+    them as one rollout in a worker thread, off the event loop. At most ``max_pending`` forecasts
+    wait or run at once; beyond that :class:`OverloadedError`."""
+
+    def __init__(self, engine: ForecastEngine, wait_s: float = 0.002, max_batch: int = 256, max_pending: int = 64) -> None:
+        self.engine = engine
+        self.wait_s = wait_s
+        self.max_batch = max_batch
+        self.max_pending = max_pending
+        self._queues: dict[str, list[tuple[ForecastInput, asyncio.Future[Forecast]]]] = {}
+        self._timers: dict[str, asyncio.TimerHandle] = {}
+        self._pending = 0
+        self.batches = 0
+        self.forecasts = 0
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    async def submit(self, spec: str, inputs: Sequence[ForecastInput]) -> list[Forecast]:
+        if self._pending + len(inputs) > self.max_pending and self._pending > 0:
+            raise OverloadedError(f"{self._pending} forecasts in flight; try again shortly")
+        loop = asyncio.get_running_loop()
+        futures: list[asyncio.Future[Forecast]] = []
+        queue = self._queues.setdefault(spec, [])
+        for inp in inputs:
+            fut: asyncio.Future[Forecast] = loop.create_future()
+            queue.append((inp, fut))
+            futures.append(fut)
+        self._pending += len(inputs)
+        if len(queue) >= self.max_batch:
+            self._flush(spec)
+        elif spec not in self._timers:
+            self._timers[spec] = loop.call_later(self.wait_s, self._flush, spec)
+        try:
+            return list(await asyncio.gather(*futures))
+        finally:
+            self._pending -= len(inputs)
+
+    def _flush(self, spec: str) -> None:
+        timer = self._timers.pop(spec, None)
+        if timer is not None:
+            timer.cancel()
+        batch = self._queues.pop(spec, [])
+        if not batch:
+            return
+        loop = asyncio.get_running_loop()
+        self.batches += 1
+        self.forecasts += len(batch)
+
+        def run() -> list[Forecast]:
+            return self.engine.forecast_many(spec, [inp for inp, _ in batch])
+
+        task = loop.run_in_executor(None, run)
+
+        def done(f: asyncio.Future[list[Forecast]]) -> None:
+            err = f.exception()
+            for k, (_, fut) in enumerate(batch):
+                if fut.done():
+                    continue
+                if err is not None:
+                    fut.set_exception(err)
+                else:
+                    fut.set_result(f.result()[k])
+
+        task.add_done_callback(done)
+
+
+def validate_input(inp: ForecastInput, max_horizon_s: float) -> None:
+    """Consistency checks that pydantic cannot express; ForecastError naming the field."""
+    n = inp.t_s.shape[0]
+    if n < 1:
+        raise ForecastError("history.t_s: at least one sample is needed")
+    if np.any(np.diff(inp.t_s) <= 0):
+        raise ForecastError("history.t_s must increase strictly")
+    for name, arr, shape in (("history.positions", inp.pos_m, (n, 3)), ("history.setpoints", inp.setpoint_m, (n, 3))):
+        if arr.shape != shape:
+            raise ForecastError(f"{name}: expected {shape[0]} rows of 3, got shape {arr.shape}")
+    if inp.wind_m_s is not None and inp.wind_m_s.shape != (n, 3):
+        raise ForecastError(f"history.wind: expected {n} rows of 3, got shape {inp.wind_m_s.shape}")
+    if inp.yaw_sp_rad is not None and inp.yaw_sp_rad.shape != (n,):
+        raise ForecastError(f"history.yaw_setpoints: expected {n} values, got {inp.yaw_sp_rad.shape[0]}")
+    if not (0 < inp.horizon_s <= max_horizon_s):
+        raise ForecastError(f"horizon_s must be in (0, {max_horizon_s:g}], got {inp.horizon_s}")
+    if not (0 < inp.step_s <= inp.horizon_s):
+        raise ForecastError(f"step_s must be in (0, horizon_s], got {inp.step_s}")
+    if inp.horizon_s / inp.step_s > 10_000:
+        raise ForecastError("horizon_s / step_s: at most 10,000 output points")
+    if inp.plan_t_s is not None:
+        if inp.plan_m is None or inp.plan_m.shape != (inp.plan_t_s.size, 3):
+            raise ForecastError("plan: one position of 3 per time")
+        if inp.plan_t_s.size and (inp.plan_t_s[0] <= inp.t_s[-1] or np.any(np.diff(inp.plan_t_s) <= 0)):
+            raise ForecastError("plan.t_s must increase strictly and start after the last history time")
+
+
+def elapsed_ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+

@@ -1,0 +1,24 @@
+"""Prometheus metrics of one service instance (its own registry: no import-time global state)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.forecast_latency = Histogram("trajcast_forecast_latency_seconds", "forecast request latency", ["kind"], buckets=LATENCY_BUCKETS_S, registry=r)
+        self.forecasts = Counter("trajcast_forecasts_total", "forecasts computed", ["kind"], registry=r)
+        self.rejected = Counter("trajcast_requests_rejected_total", "requests shed or refused", ["reason"], registry=r)
+        self.conflicts = Gauge("trajcast_conflicts", "conflicting pairs in the last live cycle", ["alert"], registry=r)
+        self.live_cycle = Histogram("trajcast_live_cycle_seconds", "duration of a live forecast + conflict cycle", buckets=LATENCY_BUCKETS_S, registry=r)
+        self.vehicles = Gauge("trajcast_vehicles", "tracked vehicles", ["link_state"], registry=r)
+        self.ingest = Gauge("trajcast_ingest_total", "bridge ingest counters (monotonic)", ["counter"], registry=r)
+        self.jobs = Gauge("trajcast_jobs", "fine-tune jobs", ["state"], registry=r)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,110 @@
+"""POST /v1/forecasts (one vehicle) and /v1/forecasts/batch (many), stateless."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from fastapi import APIRouter, HTTPException
+
+from service.deps import ReadPrincipal, ServicesDep
+from service.forecast import Forecast, ForecastError, ForecastInput, OverloadedError, UnknownModelError, validate_input
+from service.schemas.requests import BatchForecastRequest, ForecastRequest
+from service.schemas.responses import BatchForecastOut, ForecastOut
+
+router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"])
+
+
+def to_input(req: ForecastRequest) -> ForecastInput:
+    h = req.history
+    inp = ForecastInput(
+        t_s=np.asarray(h.t_s, dtype=float),
+        pos_m=np.asarray(h.positions_m, dtype=float),
+        setpoint_m=np.asarray(h.setpoints_m, dtype=float),
+        wind_m_s=None if h.wind_m_s is None else np.asarray(h.wind_m_s, dtype=float),
+        yaw_sp_rad=None if h.yaw_setpoints_rad is None else np.asarray(h.yaw_setpoints_rad, dtype=float),
+        horizon_s=req.horizon_s,
+        step_s=req.step_s,
+    )
+    now = h.t_s[-1]
+    if req.plan is not None and req.plan.waypoints is not None:
+        inp.plan_t_s = np.array([w.t_s for w in req.plan.waypoints])
+        inp.plan_m = np.array([w.position_m for w in req.plan.waypoints], dtype=float).reshape(-1, 3)
+        if req.plan.waypoints and all(w.yaw_rad is not None for w in req.plan.waypoints):
+            inp.plan_yaw_rad = np.array([w.yaw_rad for w in req.plan.waypoints])
+    elif req.plan is not None and req.plan.speed_waypoints is not None:
+        t, prev = now, np.asarray(h.setpoints_m[-1], dtype=float)
+        times, points = [], []
+        for w in req.plan.speed_waypoints:  # sampled by the service: each leg flown at its speed
+            p = np.asarray(w.position_m, dtype=float)
+            t += max(float(np.linalg.norm(p - prev)) / w.speed_m_s, 1e-3)
+            times.append(t)
+            points.append(p)
+            prev = p
+        inp.plan_t_s, inp.plan_m = np.array(times), np.array(points).reshape(-1, 3)
+    return inp
+
+
+def to_out(req: ForecastRequest, fc: Forecast, latency_ms: float) -> ForecastOut:
+    lower = upper = None
+    if fc.half_width_m is not None and np.all(np.isfinite(fc.half_width_m)):
+        lower = (fc.pos_m - fc.half_width_m).tolist()
+        upper = (fc.pos_m + fc.half_width_m).tolist()
+    return ForecastOut(
+        vehicle_type=req.vehicle_type,
+        model=fc.model,
+        t_s=fc.t_s.tolist(),
+        positions_m=fc.pos_m.tolist(),
+        interval_level=fc.level if lower is not None else None,
+        lower_m=lower,
+        upper_m=upper,
+        baseline_tracking_m=fc.setpoint_m.tolist(),
+        latency_ms=latency_ms,
+    )
+
+
+async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind: str) -> list[ForecastOut]:
+    t0 = time.perf_counter()
+    settings = services.settings
+    prepared = []
+    for k, req in enumerate(reqs):
+        where = f"vehicles[{k}]." if kind == "batch" else ""
+        try:
+            inp = to_input(req)
+            validate_input(inp, settings.max_horizon_s)
+            spec = services.engine.resolve_spec(req.vehicle_type, req.version)
+        except ForecastError as err:
+            raise HTTPException(422, detail=f"{where}{err}") from err
+        except UnknownModelError as err:
+            raise HTTPException(404, detail=f"{where}{err}") from err
+        prepared.append((spec, inp))
+    by_spec: dict[str, list[int]] = {}
+    for k, (spec, _) in enumerate(prepared):
+        by_spec.setdefault(spec, []).append(k)
+    results: list[Forecast | None] = [None] * len(prepared)
+    try:
+        for spec, members in by_spec.items():
+            got = await services.batcher.submit(spec, [prepared[k][1] for k in members])
+            for k, fc in zip(members, got, strict=True):
+                results[k] = fc
+    except OverloadedError as err:
+        services.metrics.rejected.labels("overload").inc()
+        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+    latency_ms = (time.perf_counter() - t0) * 1000.0
+    services.metrics.forecast_latency.labels(kind).observe(latency_ms / 1000.0)
+    services.metrics.forecasts.labels(kind).inc(len(reqs))
+    return [to_out(req, fc, latency_ms) for req, fc in zip(reqs, results, strict=True) if fc is not None]
+
+
+@router.post("", response_model=ForecastOut, summary="forecast one vehicle from its history and plan")
+async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal) -> ForecastOut:
+    return (await run_forecasts(services, [req], "single"))[0]
+
+
+@router.post("/batch", response_model=BatchForecastOut, summary="forecast many vehicles in one call")
+async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal) -> BatchForecastOut:
+    if len(req.vehicles) > services.settings.max_vehicles_per_request:
+        raise HTTPException(413, detail=f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
+    return BatchForecastOut(forecasts=await run_forecasts(services, req.vehicles, "batch"))
+
+

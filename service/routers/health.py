@@ -1,0 +1,41 @@
+"""Liveness, readiness and Prometheus metrics (no auth: probes and scrapers)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Response
+
+from service.deps import ServicesDep
+from service.schemas.responses import HealthOut
+from trajcast import __version__
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=HealthOut, summary="the process is up")
+async def healthz(services: ServicesDep) -> HealthOut:
+    auth = "on" if services.settings.auth else "OFF: every request is allowed (local demo only)"
+    n = len(services.bridge.vehicles()) if services.bridge is not None else 0
+    return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n)
+
+
+@router.get("/readyz", response_model=HealthOut, summary="ready to serve forecasts")
+async def readyz(services: ServicesDep) -> HealthOut:
+    if not services.ready:
+        raise HTTPException(503, detail="starting: models loading")
+    return await healthz(services)
+
+
+@router.get("/metrics", summary="Prometheus metrics")
+async def metrics(services: ServicesDep) -> Response:
+    m = services.metrics
+    if services.bridge is not None:
+        for k, v in services.bridge.decoder_counters().items():
+            m.ingest.labels(k).set(v)
+        counts: dict[str, int] = {}
+        for veh in services.bridge.vehicles():
+            counts[veh.link_state.value] = counts.get(veh.link_state.value, 0) + 1
+        for state in ("live", "stale", "no_heartbeat"):
+            m.vehicles.labels(state).set(counts.get(state, 0))
+    for state, n in services.jobs.counts().items():
+        m.jobs.labels(state).set(n)
+    return Response(m.render(), media_type="text/plain; version=0.0.4")

@@ -1,0 +1,128 @@
+"""Model management: list the registry's vehicle types and versions, activate a version."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Query, Request
+
+from models.registry import ArtifactInfo, parse_spec, validate_vehicle_type
+from service.bridge.recorder import list_flights, load_flight
+from service.deps import AdminPrincipal, ReadPrincipal, ServicesDep
+from service.forecast import UnknownModelError
+from service.routers.jobs import job_out
+from service.schemas.requests import ActivateRequest
+from service.schemas.responses import JobOut, ModelList, ModelVersionOut
+from trajcast.errors import RegistryError, TrajcastError
+
+router = APIRouter(prefix="/v1/models", tags=["models"])
+
+
+def version_out(info: ArtifactInfo, active_spec: str | None) -> ModelVersionOut:
+    meta = info.metadata or {}
+    parent = meta.get("parent")
+    return ModelVersionOut(
+        vehicle_type=info.vehicle_type,
+        version=info.version,
+        family=str(meta.get("family", "?")),
+        dt_s=float(meta.get("dt_s", 0.0)),
+        active=info.spec == active_spec,
+        created_utc=meta.get("created_utc"),
+        parent=parent.get("spec") if isinstance(parent, dict) else (str(parent) if parent else None),
+        metrics=meta.get("metrics") if isinstance(meta.get("metrics"), dict) else None,
+        source=str(getattr(info, "source", "")),
+    )
+
+
+def _active(services: ServicesDep, vehicle_type: str) -> str | None:
+    try:
+        return services.engine.resolve_spec(vehicle_type)
+    except UnknownModelError:
+        return None
+
+
+@router.get("", response_model=ModelList, summary="every vehicle type and version in the registry")
+async def list_models(services: ServicesDep, _: ReadPrincipal) -> ModelList:
+    infos = services.engine.registry.list()
+    actives = {t: _active(services, t) for t in {i.vehicle_type for i in infos}}
+    return ModelList(models=[version_out(i, actives[i.vehicle_type]) for i in infos])
+
+
+@router.get("/{vehicle_type}", response_model=ModelList, summary="the versions of one vehicle type")
+async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) -> ModelList:
+    try:
+        infos = services.engine.registry.list(vehicle_type)
+    except RegistryError as err:
+        raise HTTPException(404, detail=str(err)) from err
+    if not infos:
+        raise HTTPException(404, detail=f"no model for vehicle type {vehicle_type!r}")
+    active = _active(services, vehicle_type)
+    return ModelList(models=[version_out(i, active) for i in infos])
+
+
+@router.post("/{vehicle_type}/activate", response_model=ModelVersionOut, summary="serve forecasts of this type with this version")
+async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDep, _: AdminPrincipal) -> ModelVersionOut:
+    try:
+        spec = services.engine.resolve_spec(vehicle_type, req.version)
+        services.engine.model(spec)  # it must load before it serves
+        info = services.engine.registry.resolve(spec)
+    except (UnknownModelError, RegistryError) as err:
+        raise HTTPException(404, detail=str(err)) from err
+    services.engine.active.set(info.vehicle_type, info.version)
+    return version_out(info, info.spec)
+
+
+FORMATS = {"csv": ".csv", "ulg": ".ulg", "tlog": ".tlog"}
+
+
+@router.post("/{vehicle_type}/finetune", response_model=JobOut, status_code=202, summary="fine-tune a new version from a flight file or recorded flights")
+async def finetune(
+    vehicle_type: str,
+    request: Request,
+    services: ServicesDep,
+    _: AdminPrincipal,
+    base: str | None = Query(None, description="base model TYPE[@VERSION] (default: the active version of this type, else paper-quadrotor)"),
+    format: str | None = Query(None, description="the uploaded body's format: csv, ulg or tlog"),
+    flight_id: list[int] | None = Query(None, description="recorded flights to use instead of an upload (repeatable)"),
+) -> JobOut:
+    try:
+        validate_vehicle_type(vehicle_type)
+    except RegistryError as err:
+        raise HTTPException(422, detail=f"vehicle_type: {err}") from err
+    try:
+        base_spec = services.engine.resolve_spec(*_split(base)) if base else _default_base(services, vehicle_type)
+    except UnknownModelError as err:
+        raise HTTPException(404, detail=f"base: {err}") from err
+    if flight_id:
+        db = services.settings.flights_db
+        if db is None:
+            raise HTTPException(409, detail="flight_id: this service records no flights (set flights_db)")
+        try:
+            known = {f.flight_id for f in list_flights(db)}
+        except TrajcastError as err:
+            raise HTTPException(409, detail=f"flight_id: {err}") from err
+        missing = [i for i in flight_id if i not in known]
+        if missing:
+            raise HTTPException(404, detail=f"flight_id: unknown recorded flight {missing[0]}")
+        ids = list(flight_id)
+        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids])
+        return job_out(job)
+    if format not in FORMATS:
+        raise HTTPException(422, detail="format: give csv, ulg or tlog for the uploaded body (or flight_id for recorded flights)")
+    body = await request.body()
+    if not body:
+        raise HTTPException(422, detail="body: the flight file is empty")
+    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format])
+    return job_out(job)
+
+
+def _split(spec: str) -> tuple[str, int | None]:
+    try:
+        return parse_spec(spec)
+    except RegistryError as err:
+        raise UnknownModelError(str(err)) from err
+
+
+def _default_base(services: ServicesDep, vehicle_type: str) -> str:
+    try:
+        return services.engine.resolve_spec(vehicle_type)
+    except UnknownModelError:
+        return services.engine.resolve_spec("paper-quadrotor")

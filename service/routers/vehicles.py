@@ -1,0 +1,120 @@
+"""Live vehicles from the MAVLink bridge: list, one, declared plan, live forecast."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query
+
+from service.bridge.bridge import VehicleInfo
+from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
+from service.live import DeclaredPlan, forecast_input
+from service.schemas.requests import PlanRequest
+from service.schemas.responses import ForecastOut, PlanOut, VehicleList, VehicleOut
+from trajcast.errors import BridgeError
+
+router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"])
+
+
+def vehicle_out(v: VehicleInfo, has_plan: bool) -> VehicleOut:
+    def vec(x: tuple[float, float, float] | None) -> list[float] | None:
+        return None if x is None else [float(c) for c in x]
+
+    return VehicleOut(
+        id=v.uid,
+        sysid=v.sysid,
+        compid=v.compid,
+        address=v.address,
+        vehicle_type=v.vehicle_type,
+        link_state=v.link_state.value,
+        armed=v.armed,
+        mode=v.mode,
+        landed_state=v.landed_state.name.lower(),
+        position_enu_m=vec(v.position_enu_m),
+        velocity_enu_m_s=vec(v.velocity_enu_m_s),
+        setpoint_enu_m=vec(v.setpoint_enu_m) if v.setpoint_enu_m is not None and np.all(np.isfinite(v.setpoint_enu_m)) else None,
+        wind_enu_m_s=vec(v.wind_enu_m_s),
+        data_age_s=v.data_age_s,
+        last_heartbeat_age_s=v.last_heartbeat_age_s,
+        has_plan=has_plan,
+    )
+
+
+def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
+    """By id ("sysid:compid@host:port"), or by a bare system id when it names one vehicle."""
+    if services.bridge is None:
+        raise HTTPException(404, detail=f"vehicle {vehicle_id!r}: no MAVLink bridge is running")
+    try:
+        return services.bridge.vehicle(vehicle_id)
+    except BridgeError:
+        pass
+    if vehicle_id.isdigit():
+        matches = [v for v in services.bridge.vehicles() if v.sysid == int(vehicle_id)]
+        if len(matches) == 1:
+            return matches[0]
+        if len(matches) > 1:
+            raise HTTPException(409, detail=f"system id {vehicle_id} names {len(matches)} vehicles; use the full id")
+    raise HTTPException(404, detail=f"unknown vehicle {vehicle_id!r}")
+
+
+@router.get("", response_model=VehicleList, summary="live vehicles from the bridge")
+async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
+    if services.bridge is None:
+        return VehicleList(vehicles=[])
+    return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None) for v in services.bridge.vehicles()])
+
+
+@router.get("/{vehicle_id}", response_model=VehicleOut, summary="one live vehicle")
+async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
+    v = find_vehicle(services, vehicle_id)
+    return vehicle_out(v, services.plans.get(v.uid) is not None)
+
+
+@router.put("/{vehicle_id}/plan", response_model=PlanOut, summary="declare the vehicle's plan (time-stamped 4-D waypoints, service clock)")
+async def put_plan(vehicle_id: str, req: PlanRequest, services: ServicesDep, _: WritePrincipal) -> PlanOut:
+    v = find_vehicle(services, vehicle_id)
+    t = np.array([w.t_s for w in req.waypoints])
+    pos = np.array([w.position_m for w in req.waypoints], dtype=float).reshape(-1, 3)
+    yaw = np.array([w.yaw_rad for w in req.waypoints], dtype=float) if all(w.yaw_rad is not None for w in req.waypoints) else None
+    services.plans.put(v.uid, DeclaredPlan(t, pos, yaw))
+    return PlanOut(id=v.uid, waypoints=len(req.waypoints), t_first_s=float(t[0]), t_last_s=float(t[-1]))
+
+
+@router.delete("/{vehicle_id}/plan", status_code=204, summary="forget the vehicle's plan")
+async def delete_plan(vehicle_id: str, services: ServicesDep, _: WritePrincipal) -> None:
+    v = find_vehicle(services, vehicle_id)
+    if not services.plans.delete(v.uid):
+        raise HTTPException(404, detail=f"vehicle {v.uid!r} has no plan")
+
+
+@router.get("/{vehicle_id}/forecast", response_model=ForecastOut, summary="live forecast of one vehicle")
+async def vehicle_forecast(
+    vehicle_id: str,
+    services: ServicesDep,
+    _: ReadPrincipal,
+    horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
+    step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
+) -> ForecastOut:
+    from service.routers.forecasts import to_out
+    from service.schemas.requests import ForecastRequest, History
+
+    v = find_vehicle(services, vehicle_id)
+    if services.bridge is None:
+        raise HTTPException(404, detail="no MAVLink bridge is running")
+    try:
+        spec = services.engine.resolve_spec(v.vehicle_type)
+        dt = services.engine.model(spec).tm.dt_s
+        inp = forecast_input(services.bridge, v, services.plans.get(v.uid), horizon_s, step_s, dt)
+        validate_input(inp, services.settings.max_horizon_s)
+    except UnknownModelError as err:
+        raise HTTPException(404, detail=str(err)) from err
+    except ForecastError as err:
+        raise HTTPException(422, detail=str(err)) from err
+    except BridgeError as err:
+        raise HTTPException(409, detail=str(err)) from err
+    try:
+        [fc] = await services.batcher.submit(spec, [inp])
+    except OverloadedError as err:
+        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+    stub = ForecastRequest(vehicle_type=v.vehicle_type, history=History(t_s=[0.0], positions_m=[[0.0, 0.0, 0.0]], setpoints_m=[[0.0, 0.0, 0.0]]))
+    return to_out(stub, fc, 0.0)

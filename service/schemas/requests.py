@@ -1,0 +1,133 @@
+"""Request bodies. Every number is finite and bounded, every list length-limited; a violation is a
+422 naming the field (FastAPI's validation error, reshaped in :mod:`service.app`)."""
+
+from __future__ import annotations
+
+from itertools import pairwise
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1e7, le=1e7)]
+Time = Annotated[float, Field(allow_inf_nan=False, ge=-1e10, le=1e10)]
+Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
+MAX_POINTS = 20_000
+
+
+def _increasing(values: list[float]) -> bool:
+    return all(b > a for a, b in pairwise(values))
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class History(_Strict):
+    """The vehicle's recent past: times (s, increasing), positions and setpoints (ENU m), optional
+    wind (ENU m/s) and yaw setpoints (rad, ENU)."""
+
+    t_s: Annotated[list[Time], Field(min_length=1, max_length=MAX_POINTS)]
+    positions_m: Annotated[list[Vec3], Field(min_length=1, max_length=MAX_POINTS)]
+    setpoints_m: Annotated[list[Vec3], Field(min_length=1, max_length=MAX_POINTS)]
+    wind_m_s: Annotated[list[Vec3], Field(max_length=MAX_POINTS)] | None = None
+    yaw_setpoints_rad: Annotated[list[Annotated[float, Field(allow_inf_nan=False, ge=-10, le=10)]], Field(max_length=MAX_POINTS)] | None = None
+
+    @model_validator(mode="after")
+    def _lengths(self) -> History:
+        n = len(self.t_s)
+        for name in ("positions_m", "setpoints_m", "wind_m_s", "yaw_setpoints_rad"):
+            value = getattr(self, name)
+            if value is not None and len(value) != n:
+                raise ValueError(f"{name} has {len(value)} entries, t_s has {n}")
+        if not _increasing(self.t_s):
+            raise ValueError("t_s must increase strictly")
+        return self
+
+
+class Waypoint(_Strict):
+    """A 4-D waypoint: where (ENU m) and when (s, same clock as the history)."""
+
+    t_s: Time
+    position_m: Vec3
+    yaw_rad: Annotated[float, Field(allow_inf_nan=False, ge=-10, le=10)] | None = None
+
+
+class SpeedWaypoint(_Strict):
+    """A waypoint reached at a speed: the service times it along the path."""
+
+    position_m: Vec3
+    speed_m_s: Annotated[float, Field(allow_inf_nan=False, gt=0, le=100)]
+
+
+class Plan(_Strict):
+    """Setpoints ahead: time-stamped waypoints, or waypoints with speeds (times derived)."""
+
+    waypoints: Annotated[list[Waypoint], Field(max_length=MAX_POINTS)] | None = None
+    speed_waypoints: Annotated[list[SpeedWaypoint], Field(max_length=MAX_POINTS)] | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> Plan:
+        if (self.waypoints is None) == (self.speed_waypoints is None):
+            raise ValueError("give exactly one of waypoints and speed_waypoints")
+        return self
+
+
+class ForecastRequest(_Strict):
+    vehicle_type: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[a-z0-9][a-z0-9._-]{0,63}$")]
+    version: Annotated[int, Field(ge=1, le=1_000_000)] | None = None
+    history: History
+    plan: Plan | None = None
+    horizon_s: Annotated[float, Field(allow_inf_nan=False, gt=0)] = 60.0
+    step_s: Annotated[float, Field(allow_inf_nan=False, gt=0)] = 1.0
+
+
+class BatchForecastRequest(_Strict):
+    vehicles: Annotated[list[ForecastRequest], Field(min_length=1, max_length=1000)]
+
+
+class PlanRequest(_Strict):
+    """PUT /v1/vehicles/{id}/plan: time-stamped 4-D waypoints on the service clock."""
+
+    waypoints: Annotated[list[Waypoint], Field(min_length=1, max_length=MAX_POINTS)]
+
+    @model_validator(mode="after")
+    def _times_increase(self) -> PlanRequest:
+        t = [w.t_s for w in self.waypoints]
+        if not _increasing(t):
+            raise ValueError("waypoints: t_s must increase strictly")
+        return self
+
+
+class TrajectoryIn(_Strict):
+    """A submitted trajectory for POST /v1/conflicts/check: positions at common times."""
+
+    id: Annotated[str, Field(min_length=1, max_length=128)]
+    positions_m: Annotated[list[Vec3], Field(min_length=2, max_length=MAX_POINTS)]
+    half_width_m: Annotated[list[Vec3], Field(max_length=MAX_POINTS)] | None = None
+    vehicle_type: str | None = None
+
+
+class ConflictCheckRequest(_Strict):
+    t_s: Annotated[list[Time], Field(min_length=2, max_length=MAX_POINTS)]
+    trajectories: Annotated[list[TrajectoryIn], Field(min_length=2, max_length=10_000)]
+    h_sep_m: Annotated[float, Field(allow_inf_nan=False, gt=0, le=100_000)] = 50.0
+    v_sep_m: Annotated[float, Field(allow_inf_nan=False, gt=0, le=100_000)] = 15.0
+    uncertainty: bool = False
+
+    @model_validator(mode="after")
+    def _shapes(self) -> ConflictCheckRequest:
+        n = len(self.t_s)
+        if not _increasing(self.t_s):
+            raise ValueError("t_s must increase strictly")
+        for tr in self.trajectories:
+            if len(tr.positions_m) != n:
+                raise ValueError(f"trajectory {tr.id!r}: {len(tr.positions_m)} positions, t_s has {n}")
+            if tr.half_width_m is not None and len(tr.half_width_m) != n:
+                raise ValueError(f"trajectory {tr.id!r}: {len(tr.half_width_m)} half-widths, t_s has {n}")
+        if len({tr.id for tr in self.trajectories}) != len(self.trajectories):
+            raise ValueError("trajectory ids must be unique")
+        return self
+
+
+class ActivateRequest(_Strict):
+    version: Annotated[int, Field(ge=1, le=1_000_000)]

@@ -1,0 +1,77 @@
+"""The service's settings: one pydantic-settings class, from the environment (``TRAJCAST_*``) or a
+``.env``-style file, validated at start-up so that a bad value stops the service with a message
+naming it instead of failing on the first request."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServiceSettings(BaseSettings):
+    """Every setting of ``trajcast serve``; the environment variable is ``TRAJCAST_`` + the name."""
+
+    model_config = SettingsConfigDict(env_prefix="TRAJCAST_", env_file=None, extra="forbid", frozen=True)
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    mavlink: list[str] = Field(default_factory=list, description="bridge listen addresses, udpin:HOST:PORT")
+    reference: tuple[float, float, float] | None = Field(None, description="lat_deg, lon_deg, alt_m of the shared ENU frame")
+    registry: Path | None = Field(None, description="model registry (default: $TRAJCAST_REGISTRY or the user data dir)")
+    flights_db: Path | None = Field(None, description="SQLite file of recorded flights (None: no recording)")
+    default_vehicle_type: str = "paper-quadrotor"
+    vehicle_types: dict[int, str] = Field(default_factory=dict, description="MAVLink sysid -> vehicle type")
+    request_streams: bool = False
+
+    auth: bool = True  # False only explicitly (the local demo): every request is then allowed
+    jwks_file: Path | None = None
+    jwks_url: str | None = None
+    jwt_audience: str | None = None
+    jwt_issuer: str | None = None
+    api_keys: dict[str, str] = Field(default_factory=dict, description="API key -> space-separated scopes (development)")
+
+    max_horizon_s: float = Field(300.0, gt=0, le=3600)
+    max_history_points: int = Field(20_000, ge=2)
+    max_vehicles_per_request: int = Field(1000, ge=1)
+    max_request_bytes: int = Field(8 << 20, ge=1024)
+    max_concurrent_forecasts: int = Field(64, ge=1, description="forecasts in flight before 503")
+    batch_wait_s: float = Field(0.002, ge=0.0, le=0.1, description="micro-batching: how long a forecast waits for company")
+    live_period_s: float = Field(1.0, gt=0.0, le=60.0)
+    live_horizon_s: float = Field(60.0, gt=0.0, le=600.0)
+    live_step_s: float = Field(1.0, gt=0.0, le=60.0)
+    h_sep_m: float = Field(50.0, gt=0.0)
+    v_sep_m: float = Field(15.0, gt=0.0)
+
+    @field_validator("mavlink")
+    @classmethod
+    def _listen(cls, value: list[str]) -> list[str]:
+        from service.bridge.bridge import parse_listen
+        from trajcast.errors import BridgeError
+
+        for item in value:
+            try:
+                parse_listen(item)
+            except BridgeError as err:
+                raise ValueError(str(err)) from err
+        return value
+
+    @field_validator("reference")
+    @classmethod
+    def _reference(cls, value: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if value is not None and not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180):
+            raise ValueError(f"latitude/longitude out of range: {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _auth_sources(self) -> ServiceSettings:
+        if self.auth:
+            jwt_source = self.jwks_file is not None or self.jwks_url is not None
+            if not jwt_source and not self.api_keys:
+                raise ValueError("auth is on but no JWKS (jwks_file / jwks_url) and no api_keys are set; set one, or turn auth off explicitly")
+            if jwt_source and not self.jwt_audience:
+                raise ValueError("jwt_audience is required with a JWKS")
+        if self.live_step_s > self.live_horizon_s:
+            raise ValueError("live_step_s must not exceed live_horizon_s")
+        return self

@@ -1,0 +1,66 @@
+"""Fixtures of the service tests: the real app under uvicorn on loopback, in a thread."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import uvicorn
+
+from service.app import create_app
+from service.settings import ServiceSettings
+
+READ_KEY = "read-key-0123456789"
+WRITE_KEY = "write-key-0123456789"
+ADMIN_KEY = "admin-key-0123456789"
+KEYS = {READ_KEY: "trajcast.read", WRITE_KEY: "trajcast.write", ADMIN_KEY: "trajcast.admin"}
+START_TIMEOUT_S = 30.0
+
+
+@dataclass
+class Running:
+    base: str
+    settings: ServiceSettings
+    server: uvicorn.Server
+
+    def headers(self, key: str = ADMIN_KEY) -> dict[str, str]:
+        return {"X-API-Key": key}
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def serve(tmp_path: Path) -> Iterator[Callable[..., Running]]:
+    """serve(**settings) -> a running service (stopped at teardown)."""
+    started: list[tuple[uvicorn.Server, threading.Thread]] = []
+
+    def start(**overrides: object) -> Running:
+        values: dict[str, object] = {"api_keys": KEYS, "registry": tmp_path / "registry", "port": 0}
+        values.update(overrides)
+        settings = ServiceSettings(**values)  # type: ignore[arg-type]
+        server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=0, log_level="warning"))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not server.started:
+            if not thread.is_alive() or time.monotonic() > deadline:
+                raise AssertionError("the service did not start")
+            time.sleep(0.02)
+        started.append((server, thread))
+        port = server.servers[0].sockets[0].getsockname()[1]
+        return Running(f"http://127.0.0.1:{port}", settings, server)
+
+    yield start
+    for server, thread in started:
+        server.should_exit = True
+        thread.join(timeout=15)
+        assert not thread.is_alive(), "the service did not stop within 15 s"

@@ -1,0 +1,243 @@
+"""The REST service through real HTTP (uvicorn on loopback): forecasts, auth, bad input, models,
+conflict checks, and the live path with a simulated fleet."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, free_udp_port
+
+TIMEOUT = httpx.Timeout(30.0)
+
+
+def forecast_body(**changes: object) -> dict[str, object]:
+    t = [0.0, 0.5, 1.0]
+    body: dict[str, object] = {
+        "vehicle_type": "paper-quadrotor",
+        "history": {"t_s": t, "positions_m": [[0.0, 0.0, 10.0]] * 3, "setpoints_m": [[0.0, 0.0, 10.0]] * 3},
+        "plan": {"waypoints": [{"t_s": 11.0, "position_m": [50.0, 0.0, 10.0]}]},
+        "horizon_s": 20.0,
+        "step_s": 2.0,
+    }
+    body.update(changes)
+    return body
+
+
+def test_health_says_whether_auth_is_on(serve: Callable[..., Running]) -> None:
+    on = serve()
+    assert httpx.get(f"{on.base}/healthz").json()["auth"] == "on"
+    off = serve(auth=False, api_keys={})
+    health = httpx.get(f"{off.base}/healthz").json()
+    assert health["auth"].startswith("OFF")
+    assert httpx.get(f"{off.base}/v1/vehicles").status_code == 200  # no credentials needed
+    assert httpx.get(f"{on.base}/readyz").status_code == 200
+
+
+def test_forecast_follows_the_plan_with_intervals_and_the_baseline(serve: Callable[..., Running]) -> None:
+    s = serve()
+    r = httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(), headers=s.headers(READ_KEY), timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["model"] == "paper-quadrotor@1"
+    assert out["t_s"] == pytest.approx([1.0 + 2.0 * k for k in range(1, 11)])
+    pos = np.array(out["positions_m"])
+    base = np.array(out["baseline_tracking_m"])
+    assert pos.shape == base.shape == (10, 3)
+    # the plan: from (0, 0, 10) at t = 1 to (50, 0, 10) at t = 11, then held
+    np.testing.assert_allclose(base[:, 0], np.clip(5.0 * (np.array(out["t_s"]) - 1.0), 0, 50), atol=1e-6)
+    assert abs(pos[-1, 0] - 50.0) < 1.0 and abs(pos[-1, 2] - 10.0) < 0.5  # it gets there, and stays
+    assert 10.0 < pos[2, 0] < 30.0  # at t = 7 on its way
+    lo, hi = np.array(out["lower_m"]), np.array(out["upper_m"])
+    assert out["interval_level"] == pytest.approx(0.9)
+    assert np.all(lo <= pos) and np.all(pos <= hi) and np.all(hi - lo > 0)
+
+
+def test_auth_401_and_403(serve: Callable[..., Running]) -> None:
+    s = serve()
+    assert httpx.post(f"{s.base}/v1/forecasts", json=forecast_body()).status_code == 401
+    r = httpx.get(f"{s.base}/v1/vehicles", headers={"X-API-Key": "not-a-key-0123456789"})
+    assert r.status_code == 401 and "WWW-Authenticate" in r.headers
+    check = {"t_s": [0.0, 1.0], "trajectories": [{"id": "a", "positions_m": [[0, 0, 0], [1, 0, 0]]}, {"id": "b", "positions_m": [[0, 0, 0], [1, 0, 0]]}]}
+    assert httpx.post(f"{s.base}/v1/conflicts/check", json=check, headers=s.headers(READ_KEY)).status_code == 403
+    assert httpx.post(f"{s.base}/v1/conflicts/check", json=check, headers=s.headers(WRITE_KEY)).status_code == 200
+    r = httpx.post(f"{s.base}/v1/models/paper-quadrotor/activate", json={"version": 1}, headers=s.headers(WRITE_KEY))
+    assert r.status_code == 403 and "trajcast.admin" in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("changes", "status", "field"),
+    [
+        ({"vehicle_type": "no-such-type"}, 404, "no-such-type"),
+        ({"version": 99}, 404, "version 99"),
+        ({"horizon_s": 10_000.0}, 422, "horizon_s"),
+        ({"step_s": -1.0}, 422, "step_s"),
+        ({"history": {"t_s": [0.0, 0.0], "positions_m": [[0, 0, 0]] * 2, "setpoints_m": [[0, 0, 0]] * 2}}, 422, "t_s"),
+        ({"history": {"t_s": [0.0, 1.0], "positions_m": [[0, 0, 0]], "setpoints_m": [[0, 0, 0]] * 2}}, 422, "positions_m"),
+        ({"history": {"t_s": [0.0], "positions_m": [[0, 0]], "setpoints_m": [[0, 0, 0]]}}, 422, "positions_m"),
+        ({"plan": {"waypoints": [{"t_s": 0.5, "position_m": [1, 2, 3]}]}}, 422, "plan"),
+        ({"unknown_field": 1}, 422, "unknown_field"),
+    ],
+)
+def test_bad_forecast_requests_name_the_field(serve: Callable[..., Running], changes: dict[str, object], status: int, field: str) -> None:
+    s = serve()
+    r = httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(**changes), headers=s.headers(), timeout=TIMEOUT)
+    assert r.status_code == status, r.text
+    assert field in r.json()["detail"]
+
+
+def test_non_finite_numbers_and_big_bodies_are_refused(serve: Callable[..., Running]) -> None:
+    s = serve(max_request_bytes=4096)
+    body = json.dumps(forecast_body()).replace("10.0]", "NaN]", 1)
+    r = httpx.post(f"{s.base}/v1/forecasts", content=body, headers={**s.headers(), "content-type": "application/json"})
+    assert r.status_code == 422 and "positions_m" in r.json()["detail"]
+    big = forecast_body(history={"t_s": [float(k) for k in range(300)], "positions_m": [[0.0, 0.0, 10.0]] * 300, "setpoints_m": [[0.0, 0.0, 10.0]] * 300})
+    r = httpx.post(f"{s.base}/v1/forecasts", json=big, headers=s.headers())
+    assert r.status_code == 413 and "4096" in r.json()["detail"]
+
+
+def test_batch_forecasts_match_single_ones(serve: Callable[..., Running]) -> None:
+    s = serve()
+    one = forecast_body()
+    other = forecast_body(plan={"speed_waypoints": [{"position_m": [0.0, 40.0, 10.0], "speed_m_s": 4.0}]})
+    r = httpx.post(f"{s.base}/v1/forecasts/batch", json={"vehicles": [one, other]}, headers=s.headers(), timeout=TIMEOUT)
+    assert r.status_code == 200, r.text
+    a, b = r.json()["forecasts"]
+    single = httpx.post(f"{s.base}/v1/forecasts", json=one, headers=s.headers(), timeout=TIMEOUT).json()
+    np.testing.assert_allclose(a["positions_m"], single["positions_m"], atol=1e-4)
+    assert np.array(b["positions_m"])[-1, 1] == pytest.approx(40.0, abs=1.0)  # the speed waypoint, reached at t = 11
+    bad = httpx.post(f"{s.base}/v1/forecasts/batch", json={"vehicles": [one, forecast_body(vehicle_type="nope")]}, headers=s.headers())
+    assert bad.status_code == 404 and "vehicles[1]" in bad.json()["detail"]
+
+
+def test_conflict_check_head_on(serve: Callable[..., Running]) -> None:
+    s = serve()
+    t = [float(k) for k in range(61)]
+    a = [[-300.0 + 5.0 * k, 0.0, 30.0] for k in range(61)]
+    b = [[300.0 - 5.0 * k, 10.0, 35.0] for k in range(61)]
+    far = [[0.0, 5000.0, 30.0]] * 61
+    body = {"t_s": t, "trajectories": [{"id": "a", "positions_m": a}, {"id": "b", "positions_m": b}, {"id": "c", "positions_m": far}]}
+    r = httpx.post(f"{s.base}/v1/conflicts/check", json=body, headers=s.headers(WRITE_KEY))
+    assert r.status_code == 200, r.text
+    [c] = r.json()["conflicts"]
+    assert (c["a"], c["b"]) == ("a", "b")
+    expected = (600.0 - np.sqrt(50.0**2 - 10.0**2)) / 10.0  # closing at 10 m/s, 10 m lateral offset
+    assert c["t_first_loss_s"] == pytest.approx(expected, abs=1e-6)
+    assert c["t_cpa_s"] == pytest.approx(60.0, abs=1e-6) and c["h_dist_cpa_m"] == pytest.approx(10.0)
+    bad = dict(body, trajectories=[{"id": "a", "positions_m": a[:10]}, {"id": "b", "positions_m": b}])
+    r = httpx.post(f"{s.base}/v1/conflicts/check", json=bad, headers=s.headers(WRITE_KEY))
+    assert r.status_code == 422 and "trajectory 'a'" in r.json()["detail"]
+
+
+def test_models_list_and_activate(serve: Callable[..., Running]) -> None:
+    s = serve()
+    models = httpx.get(f"{s.base}/v1/models", headers=s.headers(READ_KEY)).json()["models"]
+    types = {(m["vehicle_type"], m["version"]) for m in models}
+    assert {("paper-quadrotor", 1), ("bebop-like", 1)} <= types
+    r = httpx.post(f"{s.base}/v1/models/bebop-like/activate", json={"version": 1}, headers=s.headers(ADMIN_KEY))
+    assert r.status_code == 200 and r.json()["active"] is True
+    r = httpx.post(f"{s.base}/v1/models/bebop-like/activate", json={"version": 7}, headers=s.headers(ADMIN_KEY))
+    assert r.status_code == 404 and "version 7" in r.json()["detail"]
+    assert httpx.get(f"{s.base}/v1/models/no-such-type", headers=s.headers(READ_KEY)).status_code == 404
+
+
+def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[..., Running]) -> None:
+    """The converging pair, fast-forwarded to 40 s of its 60.1 s loss of separation: the service
+    sees both vehicles and reports the pair before the loss happens, with a time to loss near the
+    truth; a live forecast 10 s ahead matches where the vehicle then is."""
+    port = free_udp_port()
+    s = serve(mavlink=[f"udpin:127.0.0.1:{port}"], live_period_s=0.5)
+    skip_s, loss_s = 40.0, 60.1
+    fleet = subprocess.Popen(
+        [sys.executable, "-m", "trajcast.cli", "fleet", "--scenario", "converging", "--target", f"udp:127.0.0.1:{port}", "--skip", str(skip_s)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        vehicles: list[dict[str, object]] = []
+        while time.monotonic() < deadline:
+            vehicles = httpx.get(f"{s.base}/v1/vehicles", headers=s.headers(READ_KEY)).json()["vehicles"]
+            if len(vehicles) == 2 and all(v["position_enu_m"] for v in vehicles):
+                break
+            time.sleep(0.2)
+        assert len(vehicles) == 2, (vehicles, httpx.get(f"{s.base}/metrics").text[-1500:])
+        fleet_t0 = time.monotonic() - 0.5  # roughly when the fleet's clock passed skip_s (it sends at once)
+        assert {v["mode"] for v in vehicles} == {"MISSION"}
+        fc = httpx.get(f"{s.base}/v1/vehicles/1/forecast?horizon_s=10&step_s=1", headers=s.headers(READ_KEY), timeout=TIMEOUT)
+        assert fc.status_code == 200, fc.text
+        predicted_10s = np.array(fc.json()["positions_m"])[-1]
+        t_fc = fc.json()["t_s"][-1]
+        conflict = None
+        while time.monotonic() < deadline + 20.0:
+            got = httpx.get(f"{s.base}/v1/conflicts", headers=s.headers(READ_KEY)).json()["conflicts"]
+            if got:
+                conflict = got[0]
+                seen_at = time.monotonic()
+                break
+            time.sleep(0.25)
+        assert conflict is not None, "no conflict reported"
+        true_remaining = loss_s - skip_s - (seen_at - fleet_t0)
+        assert true_remaining > 0, "reported only after the loss of separation"
+        assert abs(conflict["time_to_loss_s"] - true_remaining) < 3.0, (conflict, true_remaining)
+        # where vehicle 1 is once the forecast's last time has come (the service clock is this
+        # process's time.monotonic: the server runs in a thread of the test)
+        while time.monotonic() < t_fc:
+            time.sleep(0.05)
+        v1 = httpx.get(f"{s.base}/v1/vehicles/1", headers=s.headers(READ_KEY)).json()
+        actual = np.array(v1["position_enu_m"])
+        assert v1["data_age_s"] < 0.5
+        assert np.linalg.norm(predicted_10s - actual) < 2.0, (predicted_10s, actual)
+    finally:
+        fleet.terminate()
+        fleet.wait(timeout=10)
+
+
+
+def _flight_csv(tmp_path: Path) -> bytes:
+    from sim.dataset import generate
+    from sim.params import load_profile
+
+    ds = generate(load_profile("bebop-like"), 1, 20.0, seed=3, scenario="paper-field1")
+    path = tmp_path / "flight.csv"
+    ds.flight(0).to_csv(path)
+    return path.read_bytes()
+
+
+def _wait_job(s: Running, job_id: str, timeout_s: float = 180.0) -> dict[str, object]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        job = httpx.get(f"{s.base}/v1/jobs/{job_id}", headers=s.headers(READ_KEY)).json()
+        if job["state"] in ("succeeded", "failed"):
+            return job
+        time.sleep(0.25)
+    raise AssertionError(f"job {job_id} did not finish in {timeout_s} s")
+
+
+def test_finetune_job_then_activate(serve: Callable[..., Running], tmp_path: Path) -> None:
+    s = serve()
+    url = f"{s.base}/v1/models/my-quad/finetune?base=paper-quadrotor@1&format=csv"
+    bad = httpx.post(url, content=b"t,x\n1,2\n", headers=s.headers(ADMIN_KEY))
+    assert bad.status_code == 202
+    failed = _wait_job(s, bad.json()["id"])
+    assert failed["state"] == "failed" and "missing column" in str(failed["message"])
+    assert httpx.get(f"{s.base}/v1/models/my-quad", headers=s.headers(READ_KEY)).status_code == 404  # nothing saved
+    assert httpx.post(url, content=b"x", headers=s.headers(WRITE_KEY)).status_code == 403
+    r = httpx.post(url, content=_flight_csv(tmp_path), headers=s.headers(ADMIN_KEY))
+    assert r.status_code == 202, r.text
+    job = _wait_job(s, r.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert job["result"] == "my-quad@1" and job["progress"] == 1.0
+    r = httpx.post(f"{s.base}/v1/models/my-quad/activate", json={"version": 1}, headers=s.headers(ADMIN_KEY))
+    assert r.status_code == 200 and r.json()["parent"] == "paper-quadrotor@1"
+    fc = httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(vehicle_type="my-quad"), headers=s.headers(READ_KEY), timeout=TIMEOUT)
+    assert fc.status_code == 200 and fc.json()["model"] == "my-quad@1"
+    assert httpx.get(f"{s.base}/v1/jobs/nope", headers=s.headers(READ_KEY)).status_code == 404
