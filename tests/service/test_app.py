@@ -196,6 +196,27 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
         actual = np.array(v1["position_enu_m"])
         assert v1["data_age_s"] < 0.5
         assert np.linalg.norm(predicted_10s - actual) < 2.0, (predicted_10s, actual)
+        for mode in ("state", "uncertainty"):  # straight lines see the head-on pair too; wider minima, earlier loss
+            other = httpx.get(f"{s.base}/v1/conflicts?mode={mode}", headers=s.headers(READ_KEY)).json()["conflicts"]
+            assert len(other) == 1, (mode, other)
+        wider = httpx.get(f"{s.base}/v1/conflicts?mode=uncertainty", headers=s.headers(READ_KEY)).json()["conflicts"][0]
+        plain = httpx.get(f"{s.base}/v1/conflicts", headers=s.headers(READ_KEY)).json()["conflicts"][0]
+        assert wider["t_first_loss_s"] <= plain["t_first_loss_s"]
+        # a declared plan replaces the extrapolated setpoint in the vehicle's live forecast
+        now = time.monotonic()
+        v2_id = next(v["id"] for v in vehicles if v["sysid"] == 2)
+        v2 = httpx.get(f"{s.base}/v1/vehicles/{v2_id}", headers=s.headers(READ_KEY)).json()
+        up = [v2["position_enu_m"][0], v2["position_enu_m"][1], 80.0]
+        plan = {"waypoints": [{"t_s": now + 15.0, "position_m": up}]}
+        assert httpx.put(f"{s.base}/v1/vehicles/{v2_id}/plan", json=plan, headers=s.headers(READ_KEY)).status_code == 403
+        r = httpx.put(f"{s.base}/v1/vehicles/{v2_id}/plan", json=plan, headers=s.headers(WRITE_KEY))
+        assert r.status_code == 200 and r.json()["waypoints"] == 1
+        planned = httpx.get(f"{s.base}/v1/vehicles/{v2_id}/forecast?horizon_s=30&step_s=5", headers=s.headers(READ_KEY), timeout=TIMEOUT).json()
+        assert np.array(planned["baseline_tracking_m"])[-1, 2] == pytest.approx(80.0, abs=1e-3)
+        assert np.array(planned["positions_m"])[-1, 2] > 70.0
+        assert {v["id"]: v["has_plan"] for v in httpx.get(f"{s.base}/v1/vehicles", headers=s.headers(READ_KEY)).json()["vehicles"]}[v2_id] is True
+        assert httpx.delete(f"{s.base}/v1/vehicles/{v2_id}/plan", headers=s.headers(WRITE_KEY)).status_code == 204
+        assert httpx.delete(f"{s.base}/v1/vehicles/{v2_id}/plan", headers=s.headers(WRITE_KEY)).status_code == 404
     finally:
         fleet.terminate()
         fleet.wait(timeout=10)
