@@ -262,3 +262,35 @@ def test_finetune_job_then_activate(serve: Callable[..., Running], tmp_path: Pat
     fc = httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(vehicle_type="my-quad"), headers=s.headers(READ_KEY), timeout=TIMEOUT)
     assert fc.status_code == 200 and fc.json()["model"] == "my-quad@1"
     assert httpx.get(f"{s.base}/v1/jobs/nope", headers=s.headers(READ_KEY)).status_code == 404
+
+
+def test_finetune_on_a_recorded_flight(serve: Callable[..., Running], tmp_path: Path) -> None:
+    """The bridge records the fleet's flights; a fine-tune job runs on one of them by id."""
+    port = free_udp_port()
+    db = tmp_path / "flights.sqlite"
+    s = serve(mavlink=[f"udpin:127.0.0.1:{port}"], flights_db=db)
+    fleet = subprocess.run(
+        [sys.executable, "-m", "trajcast.cli", "fleet", "--scenario", "converging", "--target", f"udp:127.0.0.1:{port}", "--skip", "30", "--duration", "8"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert fleet.returncode == 0, fleet.stderr
+    from service.bridge.recorder import list_flights
+
+    deadline = time.monotonic() + 10.0
+    flights = []
+    while time.monotonic() < deadline:  # the recorder commits every 0.5 s
+        flights = [f for f in list_flights(db) if f.n_samples > 100]
+        if len(flights) == 2:
+            break
+        time.sleep(0.2)
+    assert len(flights) == 2, flights
+    url = f"{s.base}/v1/models/recorded-quad/finetune?base=paper-quadrotor@1&flight_id={flights[0].flight_id}"
+    assert httpx.post(f"{s.base}/v1/models/recorded-quad/finetune?flight_id=999", headers=s.headers(ADMIN_KEY)).status_code == 404
+    r = httpx.post(url, headers=s.headers(ADMIN_KEY))
+    assert r.status_code == 202, r.text
+    job = _wait_job(s, r.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert job["result"] == "recorded-quad@1"
