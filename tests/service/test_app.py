@@ -294,3 +294,21 @@ def test_finetune_on_a_recorded_flight(serve: Callable[..., Running], tmp_path: 
     job = _wait_job(s, r.json()["id"])
     assert job["state"] == "succeeded", job
     assert job["result"] == "recorded-quad@1"
+
+
+def test_overload_sheds_with_503_instead_of_queueing(serve: Callable[..., Running]) -> None:
+    import asyncio
+
+    s = serve(max_concurrent_forecasts=1, batch_wait_s=0.05)
+
+    async def burst() -> list[httpx.Response]:
+        async with httpx.AsyncClient(timeout=TIMEOUT) as client:
+            return list(await asyncio.gather(*(client.post(f"{s.base}/v1/forecasts", json=forecast_body(), headers=s.headers()) for _ in range(20))))
+
+    responses = asyncio.run(burst())
+    codes = [r.status_code for r in responses]
+    assert set(codes) <= {200, 503}, codes
+    assert 503 in codes and 200 in codes, codes
+    shed = next(r for r in responses if r.status_code == 503)
+    assert shed.headers.get("retry-after") == "1" and "in flight" in shed.json()["detail"]
+    assert httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(), headers=s.headers(), timeout=TIMEOUT).status_code == 200  # and recovers
