@@ -223,7 +223,14 @@ class DeltaMLP(nn.Module):
         if len(self.net) == 3:  # one hidden layer: the fused numba loop of models.delta_kernel
             from models.delta_kernel import delta_rollout
 
-            weights = (w_sp_flat, wp, w_exo.T, b_all, self.pre_lo, self.pre_hi, self.net[2].weight, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
+            w_out = self.net[2].weight
+            if not bool(torch.any(w_out != 0)):  # the residual MLP adds nothing (e.g. the ridge refit kept the ARX core alone):
+                keep = 3  # exactly the same rollout without its hidden layer, ~10x less arithmetic
+                w_sp_flat, wp, w_exo, b_all = w_sp_flat[:, :keep], wp[:, :keep], w_exo[:keep], b_all[:keep]
+                pre_lo, pre_hi, w_out = self.pre_lo[:0], self.pre_hi[:0], w_out[:, :0]
+            else:
+                pre_lo, pre_hi = self.pre_lo, self.pre_hi
+            weights = (w_sp_flat, wp, w_exo.T, b_all, pre_lo, pre_hi, w_out, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
             arrays = [t.detach().float().contiguous().numpy() for t in weights]
             pos = pos.float().contiguous()
             delta_rollout(pos.numpy(), sp_all.float().contiguous().numpy(), exo.float().contiguous().numpy(), n_known - 1 + L - 1, *arrays, lags.numpy(), s)

@@ -29,6 +29,10 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+LOG2E = np.float32(1.4426950408889634)
+LN2 = np.float32(0.6931471805599453)
+C2, C3, C4, C5, C6 = (np.float32(1.0 / math.factorial(k)) for k in range(2, 7))  # exp(f) = sum f^k / k!
+
 
 @numba.njit(cache=True, parallel=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc"})
 def delta_rollout(
@@ -59,6 +63,9 @@ def delta_rollout(
     for v in numba.prange(n_veh):
         z = np.empty(width, np.float32)
         h = np.empty(n_hidden, np.float32)
+        xs = np.empty(n_hidden, np.float32)
+        scale_bits = np.empty(n_hidden, np.int32)
+        scale = scale_bits.view(np.float32)  # 2^n, built from its exponent bits
         for r in range(r0, n_rows - 1):
             for o in range(width):
                 z[o] = b[o]
@@ -74,9 +81,19 @@ def delta_rollout(
                     row = 3 * j + c
                     for o in range(width):
                         z[o] += pv * wp[row, o] + sv * w_sp[row, o]
+            # SiLU x / (1 + exp(-x)), exp in two loops the compiler vectorises (math.exp is a call per
+            # element): exp(-x) = 2^y, y = n + f with n integer and |f| <= 1/2, 2^f by its Taylor
+            # polynomial of degree 6 (relative error < 2e-7, below float32's), 2^n from exponent bits.
             for o in range(n_hidden):
                 x = min(max(z[3 + o], pre_lo[o]), pre_hi[o])
-                h[o] = x / (np.float32(1.0) + math.exp(-x))  # SiLU
+                xs[o] = x
+                y = min(max(-x * LOG2E, np.float32(-126.0)), np.float32(126.0))
+                nf = math.floor(y + np.float32(0.5))
+                f = (y - nf) * LN2
+                h[o] = np.float32(1.0) + f * (np.float32(1.0) + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))))
+                scale_bits[o] = (np.int32(nf) + np.int32(127)) << np.int32(23)
+            for o in range(n_hidden):
+                h[o] = xs[o] / (np.float32(1.0) + h[o] * scale[o])
             for c in range(3):
                 acc = z[c] + b_out[c]
                 for o in range(n_hidden):

@@ -456,3 +456,18 @@ def test_interval_half_widths_follow_the_horizon(trained: dict, conformal_flight
     np.testing.assert_allclose(ol[-1], np.asarray(cal.open_loop_m[-1]) * ((n - 1) * model.dt_s / t_last))
     known = cal.half_width_m(Mode.OPEN_LOOP, n, n_known=10)
     assert np.all(known[:10] == 0) and np.array_equal(known[10], np.asarray(cal.open_loop_m[0]))
+
+
+def test_delta_fast_rollout_without_a_residual_skips_it_exactly(stable_deltas: dict[int, DeltaMLP], heldout_flights: list[Flight]) -> None:
+    """An MLP residual whose output weights are all zero adds nothing: the fused loop then drops the
+    hidden layer, and must still equal the generic loop (which computes it)."""
+    model = copy.deepcopy(stable_deltas[1])
+    with torch.no_grad():
+        model.net[2].weight.zero_()
+    x = FlightBatch.from_flights(heldout_flights).x
+    fast = predict_open_loop(model, x)
+    ref = _reference_open_loop(model, x)
+    assert float((ref[:, -1] - ref[:, 0]).norm(dim=-1).min()) > 1.0
+    assert float((fast - ref).abs().max()) < 1e-3
+    active = predict_open_loop(stable_deltas[1], x)  # not vacuous: the active residual does change the rollout
+    assert float((active - fast).abs().max()) > 1e-4
