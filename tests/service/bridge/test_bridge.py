@@ -148,7 +148,7 @@ class FleetRun:
     bridge: Bridge
     fleet: Fleet
     link: FleetLink
-    offsets: NDArray[np.float64]  # (B, 3) homes in the scenario's frame
+    offsets: NDArray[np.float64]  # (B, 3) homes in the bridge's frame (filled in after the flight)
     homes_e7: list[tuple[int, int, int]]
     reference: tuple[float, float, float]
     # per vehicle, what each message sent last carried (and every LOCAL_POSITION_NED: t_boot_s, pos, vel)
@@ -168,7 +168,7 @@ def converging() -> Iterator[FleetRun]:
     bridge.start()
     link = FleetLink(fleet, [bridge.listen_addresses[0]] * fleet.n, bind_host="127.0.0.1")
     homes = [(e7(v.home_lat_deg), e7(v.home_lon_deg), round(v.home_alt_m * 1000.0)) for v in scenario.vehicles]
-    run = FleetRun(bridge, fleet, link, home_offsets_enu_m(scenario), homes, scenario.reference)
+    run = FleetRun(bridge, fleet, link, np.zeros((fleet.n, 3)), homes, scenario.reference)
     run.lp = [[] for _ in range(fleet.n)]
     run.sp = [np.full(11, np.nan) for _ in range(fleet.n)]
     run.wind = [[] for _ in range(fleet.n)]
@@ -191,6 +191,13 @@ def converging() -> Iterator[FleetRun]:
             link.send_due()
             sent = link.stats.messages_sent
             wait_until(lambda sent=sent: bridge.decoder_counters()["frames_ok"] >= sent, WAIT_S, f"the bridge to decode {sent} messages")
+        # The bridge fixes its frame at the lowest sysid whose HOME_POSITION it holds when the
+        # frame is first needed; under load that may be vehicle 2's (sockets race). Measure the
+        # truth in whichever frame it chose: the scenario's homes, exact, in that frame.
+        bridge.vehicles()
+        frame = bridge.frame
+        assert frame is not None
+        run.offsets = np.array([frame.to_enu_m(v.home_lat_deg, v.home_lon_deg, v.home_alt_m) for v in scenario.vehicles])
         yield run
     finally:
         numba.set_num_threads(numba_threads)
@@ -198,17 +205,22 @@ def converging() -> Iterator[FleetRun]:
         link.close()
 
 
-def test_fleet_scenario_frame_is_vehicle_1_home(converging: FleetRun) -> None:
-    """No reference configured: the bridge's frame is the first home it uses, vehicle 1's, which
-    for the converging scenario is the scenario's reference itself (home_enu_m = 0)."""
+def test_fleet_scenario_frame_is_a_vehicle_home(converging: FleetRun) -> None:
+    """No reference configured: the bridge's frame is a vehicle's home as HOME_POSITION carried it
+    (quantised); the vehicles' homes keep their separation in it, as in the scenario's frame."""
     r = converging
-    np.testing.assert_allclose(r.offsets[0], 0.0, atol=1e-6)
-    lat_e7, lon_e7, alt_mm = r.homes_e7[0]
-    assert r.bridge.vehicles()  # the frame is fixed at the first read
     frame = r.bridge.frame
     assert frame is not None
-    assert (frame.lat_deg, frame.lon_deg, frame.alt_m) == pytest.approx((lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3), abs=1e-12)
-    assert (frame.lat_deg, frame.lon_deg, frame.alt_m) == pytest.approx(r.reference, abs=1e-9)
+    got = (frame.lat_deg, frame.lon_deg, frame.alt_m)
+    homes = [(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3) for lat_e7, lon_e7, alt_mm in r.homes_e7]
+    assert any(got == pytest.approx(h, abs=1e-12) for h in homes), (got, homes)
+    # vehicle 1's home is the scenario's reference
+    np.testing.assert_allclose(home_offsets_enu_m(load_scenario("converging", None, "paper-quadrotor"))[0], 0.0, atol=1e-6)
+    assert homes[0] == pytest.approx(r.reference, abs=1e-7)
+    k = next(i for i, h in enumerate(homes) if got == pytest.approx(h, abs=1e-12))
+    np.testing.assert_allclose(r.offsets[k], 0.0, atol=0.02)  # quantisation of the home: < 1 cm
+    scen = home_offsets_enu_m(load_scenario("converging", None, "paper-quadrotor"))
+    np.testing.assert_allclose(r.offsets[1] - r.offsets[0], scen[1] - scen[0], atol=0.05)
 
 
 def test_fleet_bridge_received_everything(converging: FleetRun) -> None:
@@ -256,7 +268,7 @@ def test_fleet_bridge_state_equals_the_simulated_truth(converging: FleetRun) -> 
         assert (info.reboots, info.out_of_order, info.position_source, info.vehicle_type) == (0, 0, "local", "paper-quadrotor")
         assert info.address == f"127.0.0.1:{r.link.socks[i].getsockname()[1]}"
         assert info.uid == f"{info.sysid}:1@{info.address}"
-    # the two vehicles, 400 m apart at the start, are now converging: 1 east of the reference, 2 far east
+    # the two vehicles, 400 m apart at the start, are now converging: 1 west, 2 far east
     assert infos[1].position_enu_m[0] < infos[2].position_enu_m[0] - 200.0
 
 
@@ -283,7 +295,9 @@ def test_fleet_history_is_a_uniform_grid_following_the_path(converging: FleetRun
         sp_east = h.setpoint_enu_m[:, 0] * direction
         assert np.all(np.diff(sp_east) >= -1e-9)
         assert (sp_east[-1] - sp_east[0]) / 5.0 == pytest.approx(5.0, abs=0.12)
-        np.testing.assert_allclose(h.setpoint_enu_m[:, 2], 30.0 + 5.0 * i, atol=2e-3)
+        # 30 m + 5 m per vehicle in the scenario's frame; in the bridge's, shifted by the home's offset
+        z_local = 30.0 + 5.0 * i - home_offsets_enu_m(load_scenario("converging", None, "paper-quadrotor"))[i, 2]
+        np.testing.assert_allclose(h.setpoint_enu_m[:, 2], z_local + r.offsets[i, 2], atol=2e-3)
         np.testing.assert_allclose(h.setpoint_vel_enu_m_s, np.tile([5.0 * direction, 0.0, 0.0], (51, 1)), atol=1e-5)
         assert h.wind_known
         w_t = np.array([s[0] for s in r.wind[i]])
