@@ -214,27 +214,30 @@ class DeltaMLP(nn.Module):
         wp = w_pos.reshape(w_pos.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
         w_sp_flat = w_sp.reshape(w_sp.shape[0], 3 * K).T.contiguous()  # (3K, 3 + H)
 
+        lags = torch.arange(0, K * s, s)  # 0, s, ..., (K-1)s back from the newest row
+        if len(self.net) == 3:  # one hidden layer: the fused numba loop of models.delta_kernel, on the raw rows
+            from models.delta_kernel import delta_rollout
+
+            w_out = self.net[2].weight
+            w_in = torch.cat([wp, w_sp_flat, w_exo.T, b_all[None]])  # (6K + 6, 3 + H): positions, setpoints, exogenous, bias
+            if not bool(torch.any(w_out != 0)):  # the residual MLP adds nothing (e.g. the ridge refit kept the ARX core alone):
+                keep = 3  # exactly the same rollout without its hidden layer, ~10x less arithmetic
+                w_in, pre_lo, pre_hi, w_out = w_in[:, :keep], self.pre_lo[:0], self.pre_hi[:0], w_out[:, :0]
+            else:
+                pre_lo, pre_hi = self.pre_lo, self.pre_hi
+            weights = (w_in.T, pre_lo, pre_hi, w_out, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
+            arrays = [t.detach().float().contiguous().numpy() for t in weights]
+            xf = x.detach().float().contiguous()
+            psi = xf[..., PSI_D]
+            out = torch.empty(b, n, 3)
+            sin_psi, cos_psi, p0 = torch.sin(psi).numpy(), torch.cos(psi).numpy(), origin[:, 0].float().contiguous().numpy()
+            delta_rollout(xf.numpy(), sin_psi, cos_psi, p0, out.numpy(), n_known, *arrays, lags.numpy(), s)
+            return out.to(x.dtype)
         # row t of the flight is row t + L - 1 of these, the first row repeated in front (models.base)
         sp_all = pad_front(x[..., POS_D] - origin, L - 1)  # (B, R, 3) setpoints relative to p(0)
         pos = pad_front(x[..., POS] - origin, L - 1)  # (B, R, 3) positions, overwritten from n_known on
         psi = pad_front(x[..., PSI_D : PSI_D + 1], L - 1)
         exo = torch.cat([pad_front(x[..., WIND], L - 1), torch.sin(psi), torch.cos(psi)], dim=-1)  # (B, R, 5)
-        lags = torch.arange(0, K * s, s)  # 0, s, ..., (K-1)s back from the newest row
-        if len(self.net) == 3:  # one hidden layer: the fused numba loop of models.delta_kernel
-            from models.delta_kernel import delta_rollout
-
-            w_out = self.net[2].weight
-            if not bool(torch.any(w_out != 0)):  # the residual MLP adds nothing (e.g. the ridge refit kept the ARX core alone):
-                keep = 3  # exactly the same rollout without its hidden layer, ~10x less arithmetic
-                w_sp_flat, wp, w_exo, b_all = w_sp_flat[:, :keep], wp[:, :keep], w_exo[:keep], b_all[:keep]
-                pre_lo, pre_hi, w_out = self.pre_lo[:0], self.pre_hi[:0], w_out[:, :0]
-            else:
-                pre_lo, pre_hi = self.pre_lo, self.pre_hi
-            weights = (w_sp_flat, wp, w_exo.T, b_all, pre_lo, pre_hi, w_out, self.net[2].bias, self.out_norm.std, self.out_norm.mean)
-            arrays = [t.detach().float().contiguous().numpy() for t in weights]
-            pos = pos.float().contiguous()
-            delta_rollout(pos.numpy(), sp_all.float().contiguous().numpy(), exo.float().contiguous().numpy(), n_known - 1 + L - 1, *arrays, lags.numpy(), s)
-            return pos[:, L - 1 :].to(x.dtype) + origin
         block = 256
         for t0 in range(n_known - 1, n - 1, block):
             t1 = min(t0 + block, n - 1)

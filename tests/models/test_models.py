@@ -275,6 +275,9 @@ def test_delta_fast_rollout_matches_the_generic_loop(layers: int, n_known: int, 
     assert torch.equal(fast[:, :n_known], x[:, :n_known, POS])
     assert float((fast - ref).abs().max()) < 1e-3
     assert float((generic32 - ref).abs().max()) < 1e-2  # float32 in absolute coordinates: looser
+    # a few vehicles take the one-by-one kernel, many the blocked one (models.delta_kernel): both
+    few = predict_open_loop(model, x[:2], n_known)
+    assert float((few - ref[:2]).abs().max()) < 1e-3
 
 
 def test_delta_fast_rollout_is_per_vehicle(stable_deltas: dict[int, DeltaMLP], heldout_flights: list[Flight]) -> None:
@@ -282,7 +285,11 @@ def test_delta_fast_rollout_is_per_vehicle(stable_deltas: dict[int, DeltaMLP], h
     x = FlightBatch.from_flights(heldout_flights).x
     batch = predict_open_loop(model, x)
     single = torch.cat([predict_open_loop(model, x[i : i + 1]) for i in (0, 5)])
-    torch.testing.assert_close(single, batch[[0, 5]], rtol=0, atol=1e-5)
+    # BLAS blocks the product differently for 1 and 8 vehicles, so float32 sums round differently and
+    # open loop carries that over 300 steps (measured: < 0.3 mm); a vehicle leaking into another's
+    # rollout would move it by metres
+    torch.testing.assert_close(single, batch[[0, 5]], rtol=0, atol=1e-3)
+    assert not torch.allclose(predict_open_loop(model, x[[1, 5]])[0], batch[0], rtol=0, atol=1e-3)  # it can fail
 
 
 # --- translation invariance ---------------------------------------------------------------------------------
