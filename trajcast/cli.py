@@ -14,7 +14,7 @@ from trajcast.argtypes import float_in, int_in
 from trajcast.cli_flights import add_flight_commands, cmd_flights
 from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_bridge, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
-from trajcast.cli_service import add_service_commands, cmd_bench_conflicts, cmd_serve
+from trajcast.cli_service import add_service_commands, cmd_bench_conflicts, cmd_bench_forecast_http, cmd_serve
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
@@ -122,6 +122,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return cmd_bench_ingest(args)
     if args.what == "conflicts":
         return cmd_bench_conflicts(args)
+    if args.what == "forecast-http":
+        return cmd_bench_forecast_http(args)
     from models.bench import bench_rollout, bench_train, print_rows
 
     rows = bench_train(quick=args.quick) if args.what == "train" else bench_rollout(quick=args.quick)

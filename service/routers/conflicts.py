@@ -15,10 +15,10 @@ from service.conflicts.engine import Conflict, detect
 from service.conflicts.live import ConflictMode, LiveConflict, live_conflicts
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.schemas.requests import ConflictCheckRequest
-from service.schemas.responses import ConflictList, ConflictOut
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
 from trajcast.errors import TrajcastError
 
-router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"])
+router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"], responses=error_responses(*AUTH_ERRORS, 422))
 
 
 def _out(a: str, b: str, c: Conflict, ttl: float, alert: AlertLevel) -> ConflictOut:
@@ -64,7 +64,7 @@ async def get_conflicts(
     return ConflictList(t_now_s=snap.t_s if math.isfinite(snap.t_s) else 0.0, horizon_s=horizon_s, mode=mode.value, conflicts=out)
 
 
-@router.post("/check", response_model=ConflictList, summary="conflicts among submitted trajectories")
+@router.post("/check", response_model=ConflictList, responses=error_responses(*JSON_BODY_ERRORS), summary="conflicts among submitted trajectories")
 async def check(req: ConflictCheckRequest, _: WritePrincipal) -> ConflictList:
     t = np.asarray(req.t_s, dtype=float)
     pos = np.array([tr.positions_m for tr in req.trajectories], dtype=float)

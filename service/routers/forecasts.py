@@ -10,9 +10,9 @@ from fastapi import APIRouter, HTTPException
 from service.deps import ReadPrincipal, ServicesDep
 from service.forecast import Forecast, ForecastError, ForecastInput, OverloadedError, UnknownModelError, validate_input
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
-from service.schemas.responses import BatchForecastOut, ForecastOut
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
 
-router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"])
+router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"], responses=error_responses(*AUTH_ERRORS, *JSON_BODY_ERRORS, 404, 422))
 
 
 def to_input(req: ForecastRequest) -> ForecastInput:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Response
+from fastapi.responses import PlainTextResponse
 
 from service.deps import ServicesDep
-from service.schemas.responses import HealthOut
+from service.schemas.responses import HealthOut, error_responses
 from trajcast import __version__
 
 router = APIRouter(tags=["health"])
@@ -18,14 +19,14 @@ async def healthz(services: ServicesDep) -> HealthOut:
     return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n)
 
 
-@router.get("/readyz", response_model=HealthOut, summary="ready to serve forecasts")
+@router.get("/readyz", response_model=HealthOut, responses=error_responses(503), summary="ready to serve forecasts")
 async def readyz(services: ServicesDep) -> HealthOut:
     if not services.ready:
         raise HTTPException(503, detail="starting: models loading")
     return await healthz(services)
 
 
-@router.get("/metrics", summary="Prometheus metrics")
+@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
 async def metrics(services: ServicesDep) -> Response:
     m = services.metrics
     if services.bridge is not None:

@@ -6,9 +6,9 @@ from fastapi import APIRouter, HTTPException
 
 from service.deps import ReadPrincipal, ServicesDep
 from service.jobs import Job
-from service.schemas.responses import JobOut
+from service.schemas.responses import AUTH_ERRORS, JobOut, error_responses
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=error_responses(*AUTH_ERRORS, 404, 422))
 
 
 def job_out(job: Job) -> JobOut:

@@ -10,10 +10,10 @@ from service.deps import AdminPrincipal, ReadPrincipal, ServicesDep
 from service.forecast import UnknownModelError
 from service.routers.jobs import job_out
 from service.schemas.requests import ActivateRequest
-from service.schemas.responses import JobOut, ModelList, ModelVersionOut
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, JobOut, ModelList, ModelVersionOut, error_responses
 from trajcast.errors import RegistryError, TrajcastError
 
-router = APIRouter(prefix="/v1/models", tags=["models"])
+router = APIRouter(prefix="/v1/models", tags=["models"], responses=error_responses(*AUTH_ERRORS))
 
 
 def version_out(info: ArtifactInfo, active_spec: str | None) -> ModelVersionOut:
@@ -46,7 +46,7 @@ async def list_models(services: ServicesDep, _: ReadPrincipal) -> ModelList:
     return ModelList(models=[version_out(i, actives[i.vehicle_type]) for i in infos])
 
 
-@router.get("/{vehicle_type}", response_model=ModelList, summary="the versions of one vehicle type")
+@router.get("/{vehicle_type}", response_model=ModelList, responses=error_responses(404, 422), summary="the versions of one vehicle type")
 async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) -> ModelList:
     try:
         infos = services.engine.registry.list(vehicle_type)
@@ -58,7 +58,12 @@ async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) 
     return ModelList(models=[version_out(i, active) for i in infos])
 
 
-@router.post("/{vehicle_type}/activate", response_model=ModelVersionOut, summary="serve forecasts of this type with this version")
+@router.post(
+    "/{vehicle_type}/activate",
+    response_model=ModelVersionOut,
+    responses=error_responses(*JSON_BODY_ERRORS, 404, 422),
+    summary="serve forecasts of this type with this version",
+)
 async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDep, _: AdminPrincipal) -> ModelVersionOut:
     try:
         spec = services.engine.resolve_spec(vehicle_type, req.version)
@@ -73,7 +78,13 @@ async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDe
 FORMATS = {"csv": ".csv", "ulg": ".ulg", "tlog": ".tlog"}
 
 
-@router.post("/{vehicle_type}/finetune", response_model=JobOut, status_code=202, summary="fine-tune a new version from a flight file or recorded flights")
+@router.post(
+    "/{vehicle_type}/finetune",
+    response_model=JobOut,
+    status_code=202,
+    responses=error_responses(404, 409, 413, 422),
+    summary="fine-tune a new version from a flight file or recorded flights",
+)
 async def finetune(
     vehicle_type: str,
     request: Request,

@@ -10,10 +10,11 @@ from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
 from service.live import DeclaredPlan, forecast_input
 from service.schemas.requests import PlanRequest
-from service.schemas.responses import ForecastOut, PlanOut, VehicleList, VehicleOut
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, PlanOut, VehicleList, VehicleOut, error_responses
 from trajcast.errors import BridgeError
 
-router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"])
+router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"], responses=error_responses(*AUTH_ERRORS))
+ONE_VEHICLE_ERRORS = error_responses(404, 409, 422)  # find_vehicle
 
 
 def vehicle_out(v: VehicleInfo, has_plan: bool) -> VehicleOut:
@@ -64,13 +65,18 @@ async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
     return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None) for v in services.bridge.vehicles()])
 
 
-@router.get("/{vehicle_id}", response_model=VehicleOut, summary="one live vehicle")
+@router.get("/{vehicle_id}", response_model=VehicleOut, responses=ONE_VEHICLE_ERRORS, summary="one live vehicle")
 async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
     v = find_vehicle(services, vehicle_id)
     return vehicle_out(v, services.plans.get(v.uid) is not None)
 
 
-@router.put("/{vehicle_id}/plan", response_model=PlanOut, summary="declare the vehicle's plan (time-stamped 4-D waypoints, service clock)")
+@router.put(
+    "/{vehicle_id}/plan",
+    response_model=PlanOut,
+    responses={**ONE_VEHICLE_ERRORS, **error_responses(*JSON_BODY_ERRORS)},
+    summary="declare the vehicle's plan (time-stamped 4-D waypoints, service clock)",
+)
 async def put_plan(vehicle_id: str, req: PlanRequest, services: ServicesDep, _: WritePrincipal) -> PlanOut:
     v = find_vehicle(services, vehicle_id)
     t = np.array([w.t_s for w in req.waypoints])
@@ -80,14 +86,14 @@ async def put_plan(vehicle_id: str, req: PlanRequest, services: ServicesDep, _: 
     return PlanOut(id=v.uid, waypoints=len(req.waypoints), t_first_s=float(t[0]), t_last_s=float(t[-1]))
 
 
-@router.delete("/{vehicle_id}/plan", status_code=204, summary="forget the vehicle's plan")
+@router.delete("/{vehicle_id}/plan", status_code=204, responses=ONE_VEHICLE_ERRORS, summary="forget the vehicle's plan")
 async def delete_plan(vehicle_id: str, services: ServicesDep, _: WritePrincipal) -> None:
     v = find_vehicle(services, vehicle_id)
     if not services.plans.delete(v.uid):
         raise HTTPException(404, detail=f"vehicle {v.uid!r} has no plan")
 
 
-@router.get("/{vehicle_id}/forecast", response_model=ForecastOut, summary="live forecast of one vehicle")
+@router.get("/{vehicle_id}/forecast", response_model=ForecastOut, responses=ONE_VEHICLE_ERRORS, summary="live forecast of one vehicle")
 async def vehicle_forecast(
     vehicle_id: str,
     services: ServicesDep,

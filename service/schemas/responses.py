@@ -1,8 +1,10 @@
-"""Response bodies."""
+"""Response bodies, and the error responses each route declares in the OpenAPI spec."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel
+from typing import Any
+
+from pydantic import BaseModel, Field
 
 
 class ForecastOut(BaseModel):
@@ -96,6 +98,39 @@ class HealthOut(BaseModel):
 
 class ErrorOut(BaseModel):
     detail: str
+
+
+class FieldErrorOut(BaseModel):
+    field: str  # dotted location in the request ("history.t_s", "horizon_s"), "body" for the whole body
+    message: str
+
+
+class ValidationErrorOut(BaseModel):
+    """422: ``detail`` names the field(s); ``errors`` lists them one by one when the request failed
+    validation of its schema (absent when a route found the values inconsistent)."""
+
+    detail: str
+    errors: list[FieldErrorOut] = Field(default_factory=list)
+
+
+ERROR_DESCRIPTIONS = {
+    400: "The request body cannot be decoded (not UTF-8)",
+    401: "Credentials missing or invalid (WWW-Authenticate says why)",
+    403: "The credentials lack the scope this operation needs",
+    404: "No such vehicle type, version, vehicle, plan or job",
+    409: "Not possible in the service's state (no bridge or flight recording, ambiguous system id)",
+    413: "Request body larger than the service's limit, or too many vehicles",
+    422: "Invalid request: the message names the field",
+    503: "Overloaded, not ready, or the JWKS cannot be fetched: retry after Retry-After",
+}
+AUTH_ERRORS = (401, 403, 503)  # every route that needs credentials (503: the JWKS URL is unreachable)
+JSON_BODY_ERRORS = (400, 413)  # every route with a JSON body (400: FastAPI's answer to bytes that are not UTF-8)
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The ``responses`` of a route or router for these error statuses, with the bodies the service sends
+    (the service's own 422 shape, not FastAPI's default)."""
+    return {code: {"model": ValidationErrorOut if code == 422 else ErrorOut, "description": ERROR_DESCRIPTIONS[code]} for code in codes}
 
 
 class JobOut(BaseModel):
