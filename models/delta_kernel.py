@@ -159,7 +159,7 @@ def delta_rollout_blocks(
                     out[v0 + v, tn, c] = pos[nxt, c, v] + origin[v0 + v, c]
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
+@numba.njit(cache=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
 def delta_rollout_each(
     x: NDArray[np.float32],
     sin_psi: NDArray[np.float32],
@@ -177,15 +177,17 @@ def delta_rollout_each(
     lags: NDArray[np.int64],
     stride: int,
 ) -> None:
-    """The same rollout as delta_rollout_blocks, one vehicle at a time (for a few vehicles): the
-    first layer as D dot products over contiguous rows of w_t, SiLU vectorised over the units."""
+    """The same rollout as delta_rollout_blocks, one vehicle after the other on the calling thread
+    (for a few vehicles: a parallel region's start-up and its idle spinning cost more CPU than one
+    vehicle's 60 s): the first layer as D dot products over contiguous rows of w_t, SiLU vectorised
+    over the units."""
     n_veh, n, _ = x.shape
     width, n_in = w_t.shape
     n_hidden = width - 3
     n_lags = lags.shape[0]
     mask = RING - 1
     inv_s = np.float32(1.0 / stride)
-    for v in numba.prange(n_veh):
+    for v in range(n_veh):
         pos = np.empty((RING, 3), np.float32)  # row t at t & mask, relative to p(0)
         spd = np.empty((RING, 3), np.float32)
         inp = np.empty(n_in, np.float32)
