@@ -102,10 +102,26 @@ def _pooled(model: TrajectoryModel | None, flights: Sequence[Flight], mode: Mode
     return ErrorStats(math.sqrt(sq / n), ab / n, mx, sq / n, n)
 
 
+def on_model_step(model: TrajectoryModel, flights: Sequence[Flight]) -> list[Flight]:
+    """Flights on the model's time step: those sampled at it pass through, others are resampled (a
+    model trained at 0.1 s fed rows 0.01 s apart would take each for 0.1 s)."""
+    from models.logs import resample
+
+    dt = float(model.dt_s)
+    out: list[Flight] = []
+    for f in flights:
+        steps = np.diff(f.t_s)
+        out.extend([f] if steps.size and np.allclose(steps, dt, rtol=1e-6, atol=1e-9) else resample(f, dt))
+    if not out:
+        raise ModelError(f"no usable flight segment at the model's step of {dt:g} s")
+    return out
+
+
 def evaluate(model: TrajectoryModel, flights: Sequence[Flight], calibration: Calibration | None = None) -> dict[str, Any]:
     """Errors of the model in both modes, and of the baselines, pooled over ``flights``."""
     if not flights:
         raise ModelError("no flights to evaluate on")
+    flights = on_model_step(model, flights)
     out: dict[str, Any] = {"n_flights": len(flights), "duration_s": float(sum(f.duration_s for f in flights))}
     for mode in Mode:
         entry: dict[str, Any] = {"model": _pooled(model, flights, mode).to_json()}

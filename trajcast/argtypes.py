@@ -37,3 +37,19 @@ def float_in(lo: float, hi: float = math.inf, what: str = "a number", *, lo_open
         return value
 
     return parse
+
+
+def hparam(text: str) -> tuple[str, int | float | bool | str]:
+    """KEY=VALUE, the value a JSON number or boolean (else kept as text): a model hyperparameter."""
+    import json
+
+    key, sep, raw = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (e.g. dt_s=0.1), got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if not isinstance(value, int | float | bool | str):
+        raise argparse.ArgumentTypeError(f"{key}: expected a number, true/false or text, got {raw!r}")
+    return key, value

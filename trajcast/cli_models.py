@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from trajcast.argtypes import hparam
+
 MODES = ("open-loop", "one-step")
 TORCH_THREADS_ENV = "TRAJCAST_TORCH_THREADS"
 
@@ -49,6 +51,14 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     src.add_argument("--flight", type=Path, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
     tr.add_argument("--arch", default="delta", help="model architecture: delta (ours, default), mlp, lstm (the paper's)")
     tr.add_argument("--preset", default="fast", help="training preset: fast (default), paper, quick")
+    tr.add_argument(
+        "--hparam",
+        type=hparam,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a hyperparameter of the architecture's config, repeatable; dt_s=0.1 trains at 10 Hz (flights are resampled; default: their own step)",
+    )
     tr.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     registry_arg(tr)
@@ -142,7 +152,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         flights = [read_log(p) for p in args.flight]
         extra = {}
-    tm = pipeline.fit(family, flights, preset, seed=args.seed, progress=_progress(args), extra=extra)
+    tm = pipeline.fit(family, flights, preset, hparams=dict(args.hparam), seed=args.seed, progress=_progress(args), extra=extra)
     pipeline.save(_registry(args), args.vehicle_type, tm)
     print(f"saved {_summary(tm)}")
     return 0

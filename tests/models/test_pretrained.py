@@ -32,9 +32,11 @@ def test_shipped_models_are_listed_readable_and_chained(tmp_path: Path) -> None:
 def test_shipped_model_forecasts_better_than_the_setpoint(tmp_path: Path) -> None:
     reg = Registry(tmp_path / "empty-user-root", builtin=BUILTIN_DIR)
     tm = pipeline.load(reg, "paper-quadrotor")
-    flight = generate(load_profile("paper-quadrotor"), 1, 5.0, seed=123, scenario="paper-fig4").flight(0)
+    sim_flight = generate(load_profile("paper-quadrotor"), 1, 5.0, seed=123, scenario="paper-fig4").flight(0)
+    [flight] = pipeline.at_step([sim_flight], tm.dt_s)  # the simulator's 0.01 s onto the model's step
     pred = predict(tm.model, FlightBatch.from_flights([flight]).x, Mode.OPEN_LOOP)
     assert pred.shape == (1, flight.n_samples, 3)
     assert torch.isfinite(pred).all()
     result = evaluate(tm.model, [flight], tm.calibration)
     assert result["open-loop"]["model"]["rmse_m"] < 0.5 * result["open-loop"]["baselines"]["tracking"]["rmse_m"]
+    assert evaluate(tm.model, [sim_flight], tm.calibration) == result  # evaluate resamples by itself
