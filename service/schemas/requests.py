@@ -14,8 +14,12 @@ Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
 MAX_POINTS = 20_000
 
 
+MIN_STEP_S = 1e-3  # time stamps closer than this (1 kHz) are not telemetry: rejected, not divided by
+
+
 def _increasing(values: list[float]) -> bool:
-    return all(b > a for a, b in pairwise(values))
+    """Strictly increasing by at least MIN_STEP_S a step."""
+    return all(b - a >= MIN_STEP_S for a, b in pairwise(values))
 
 
 class _Strict(BaseModel):
@@ -40,7 +44,7 @@ class History(_Strict):
             if value is not None and len(value) != n:
                 raise ValueError(f"{name} has {len(value)} entries, t_s has {n}")
         if not _increasing(self.t_s):
-            raise ValueError("t_s must increase strictly")
+            raise ValueError(f"t_s must increase by at least {MIN_STEP_S:g} s a step")
         return self
 
 
@@ -94,7 +98,7 @@ class PlanRequest(_Strict):
     def _times_increase(self) -> PlanRequest:
         t = [w.t_s for w in self.waypoints]
         if not _increasing(t):
-            raise ValueError("waypoints: t_s must increase strictly")
+            raise ValueError(f"waypoints: t_s must increase by at least {MIN_STEP_S:g} s a step")
         return self
 
 
@@ -118,7 +122,7 @@ class ConflictCheckRequest(_Strict):
     def _shapes(self) -> ConflictCheckRequest:
         n = len(self.t_s)
         if not _increasing(self.t_s):
-            raise ValueError("t_s must increase strictly")
+            raise ValueError(f"t_s must increase by at least {MIN_STEP_S:g} s a step")
         for tr in self.trajectories:
             if len(tr.positions_m) != n:
                 raise ValueError(f"trajectory {tr.id!r}: {len(tr.positions_m)} positions, t_s has {n}")

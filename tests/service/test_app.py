@@ -135,6 +135,10 @@ def test_conflict_check_head_on(serve: Callable[..., Running]) -> None:
     bad = dict(body, trajectories=[{"id": "a", "positions_m": a[:10]}, {"id": "b", "positions_m": b}])
     r = httpx.post(f"{s.base}/v1/conflicts/check", json=bad, headers=s.headers(WRITE_KEY))
     assert r.status_code == 422 and "trajectory 'a'" in r.json()["detail"]
+    # time stamps a hair apart would make velocities overflow: refused, naming the field
+    tiny = dict(body, t_s=[k * 1e-300 for k in range(61)])
+    r = httpx.post(f"{s.base}/v1/conflicts/check", json=tiny, headers=s.headers(WRITE_KEY))
+    assert r.status_code == 422 and "t_s" in r.json()["detail"] and "0.001 s" in r.json()["detail"]
 
 
 def test_models_list_and_activate(serve: Callable[..., Running]) -> None:
