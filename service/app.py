@@ -187,7 +187,7 @@ async def _live_loop(services: Services) -> None:
         try:
             snap = await asyncio.to_thread(services.live.run_once)
             s = services.settings
-            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.h_sep_m, s.v_sep_m)
+            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.minima())
             services.metrics.live_cycle.observe(snap.duration_s)
             for level in ("none", "advisory", "caution", "warning"):
                 n = sum(1 for p, lv in services.alerts.levels.items() if lv.name.lower() == level and p)

@@ -5,9 +5,21 @@ naming it instead of failing on the first request."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+if TYPE_CHECKING:
+    from service.conflicts.live import Minima
+
+
+class SeparationMinima(BaseModel):
+    """One vehicle type's separation minima, metres."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    h_sep_m: float = Field(gt=0.0, le=100_000, allow_inf_nan=False)
+    v_sep_m: float = Field(gt=0.0, le=100_000, allow_inf_nan=False)
 
 
 class ServiceSettings(BaseSettings):
@@ -41,8 +53,11 @@ class ServiceSettings(BaseSettings):
     live_period_s: float = Field(1.0, gt=0.0, le=60.0)
     live_horizon_s: float = Field(60.0, gt=0.0, le=600.0)
     live_step_s: float = Field(1.0, gt=0.0, le=60.0)
-    h_sep_m: float = Field(50.0, gt=0.0)
-    v_sep_m: float = Field(15.0, gt=0.0)
+    h_sep_m: float = Field(50.0, gt=0.0, description="horizontal separation minimum of vehicle types not in separation_by_type")
+    v_sep_m: float = Field(15.0, gt=0.0, description="vertical separation minimum of vehicle types not in separation_by_type")
+    separation_by_type: dict[str, SeparationMinima] = Field(
+        default_factory=dict, description='vehicle type -> minima, e.g. {"bebop-like": {"h_sep_m": 30, "v_sep_m": 10}}'
+    )
 
     @field_validator("mavlink")
     @classmethod
@@ -75,3 +90,9 @@ class ServiceSettings(BaseSettings):
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
         return self
+
+    def minima(self) -> Minima:
+        """The live conflict minima these settings declare."""
+        from service.conflicts.live import Minima
+
+        return Minima(self.h_sep_m, self.v_sep_m, {t: (m.h_sep_m, m.v_sep_m) for t, m in self.separation_by_type.items()})

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -21,6 +22,25 @@ class ConflictMode(enum.StrEnum):
 
 
 @dataclasses.dataclass(frozen=True)
+class Minima:
+    """Separation minima of live vehicles: per vehicle type, a default for the others. A pair is
+    separated by the larger of its two vehicles' minima (service.conflicts.engine)."""
+
+    h_sep_m: float
+    v_sep_m: float
+    by_type: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)  # type -> (h, v)
+
+    def of(self, vehicle_type: str | None) -> tuple[float, float]:
+        return self.by_type.get(vehicle_type or "", (self.h_sep_m, self.v_sep_m))
+
+    def arrays(self, snap: LiveSnapshot, ids: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) horizontal and vertical minima of the vehicles ``ids`` of a cycle."""
+        types = {v.uid: v.vehicle_type for v in snap.vehicles}
+        hv = np.array([self.of(types.get(i)) for i in ids], dtype=float).reshape(len(ids), 2)
+        return hv[:, 0], hv[:, 1]
+
+
+@dataclasses.dataclass(frozen=True)
 class LiveConflict:
     a: str
     b: str
@@ -29,13 +49,14 @@ class LiveConflict:
     alert: AlertLevel
 
 
-def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, h_sep_m: float, v_sep_m: float) -> list[LiveConflict]:
+def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima) -> list[LiveConflict]:
     """Conflicts among the vehicles of one live cycle, on a common grid from the cycle's time; the
     alert is the raw level by time to loss."""
     ids = sorted(snap.forecasts)
     if len(ids) < 2:
         return []
     now = snap.t_s
+    h_sep_m, v_sep_m = minima.arrays(snap, ids)
     if mode is ConflictMode.STATE:
         by_id = {v.uid: v for v in snap.vehicles}
         pos = np.array([by_id[i].position_enu_m for i in ids], dtype=float)
@@ -69,14 +90,14 @@ def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, h_s
 
 
 class LiveAlerts:
-    """The reported alert level of every pair, updated once per live cycle at the default minima."""
+    """The reported alert level of every pair, updated once per live cycle at the configured minima."""
 
     def __init__(self, tracker: AlertTracker[tuple[str, str]] | None = None) -> None:
         self.tracker: AlertTracker[tuple[str, str]] = tracker or AlertTracker()
         self.levels: dict[tuple[str, str], AlertLevel] = {}
 
-    def update(self, snap: LiveSnapshot, horizon_s: float, h_sep_m: float, v_sep_m: float) -> list[LiveConflict]:
-        found = live_conflicts(snap, ConflictMode.FORECAST, horizon_s, h_sep_m, v_sep_m)
+    def update(self, snap: LiveSnapshot, horizon_s: float, minima: Minima) -> list[LiveConflict]:
+        found = live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima)
         raw = {pair_key(c.a, c.b): c.alert for c in found}
         self.levels = self.tracker.update(raw, snap.t_s)
         return found

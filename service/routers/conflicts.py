@@ -12,7 +12,7 @@ from fastapi import APIRouter, HTTPException, Query
 
 from service.conflicts.alerts import AlertLevel, level_for
 from service.conflicts.engine import Conflict, detect
-from service.conflicts.live import ConflictMode, LiveConflict, live_conflicts
+from service.conflicts.live import ConflictMode, LiveConflict, Minima, live_conflicts
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
@@ -51,12 +51,14 @@ async def get_conflicts(
     if horizon_s > s.live_horizon_s:
         raise HTTPException(422, detail=f"horizon_s: live forecasts reach {s.live_horizon_s:g} s")
     snap = services.live.snapshot
-    h, v = h_sep_m or s.h_sep_m, v_sep_m or s.v_sep_m
+    configured = s.minima()
+    # minima given in the query apply to every vehicle; otherwise the configured ones, per vehicle type
+    minima = configured if h_sep_m is None and v_sep_m is None else Minima(h_sep_m or s.h_sep_m, v_sep_m or s.v_sep_m)
     try:
-        found: list[LiveConflict] = live_conflicts(snap, mode, horizon_s, h, v)
+        found: list[LiveConflict] = live_conflicts(snap, mode, horizon_s, minima)
     except TrajcastError as err:
         raise HTTPException(422, detail=str(err)) from err
-    tracked = mode is ConflictMode.FORECAST and (h, v) == (s.h_sep_m, s.v_sep_m)
+    tracked = mode is ConflictMode.FORECAST and minima is configured  # the live loop's alert levels are for these
     out = []
     for c in found:
         level = (services.alerts.reported(c.a, c.b) if tracked else None) or c.alert
