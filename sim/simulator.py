@@ -113,6 +113,8 @@ class Simulator:
         t0_s: float = 0.0,
     ) -> None:
         self.params = list(params)
+        if wind.n_vehicles != len(self.params):  # the compiled kernel indexes the wind by vehicle, unchecked
+            raise ConfigError(f"wind: drawn for {wind.n_vehicles} vehicles, the simulation has {len(self.params)}")
         self.wind = wind
         self.config = config
         self.state = np.array(state0, dtype=float).reshape(len(self.params), N_STATE)

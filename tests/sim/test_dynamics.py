@@ -13,6 +13,7 @@ from sim.mobility import DesiredTrajectory, SmoothTurnConfig, smooth_turn
 from sim.params import VehicleParams
 from sim.simulator import DT_S, SimConfig, Simulator, fly, initial_states, latency_steps
 from sim.wind import DrydenConfig, DrydenWind, StaticWindMode, WindModel
+from trajcast.errors import ConfigError
 
 
 def _hold(pos: tuple[float, float, float], n: int, yaw: float = 0.5) -> DesiredTrajectory:
@@ -108,6 +109,16 @@ def test_streaming_simulator_matches_whole_flight(quad: VehicleParams, bebop: Ve
     for k in range(traj.t_s.size):
         pos, _ = sim.step(refs[:, k])
         np.testing.assert_allclose(pos, whole.pos_true_m[:, k], atol=1e-9)
+
+
+def test_simulator_refuses_a_wind_drawn_for_other_vehicles(quad: VehicleParams, bebop: VehicleParams) -> None:
+    """The compiled kernel reads the wind by vehicle index without bounds checks: a wind of fewer
+    vehicles gave garbage states (NaN from t = 2 s in a 1,000-vehicle fleet built on a 250's wind)."""
+    rngs = flight_rngs(5, 2)
+    traj = smooth_turn(SmoothTurnConfig(), 2.0, DT_S, rngs)
+    wind = DrydenWind.draw(DrydenConfig(), rngs)
+    with pytest.raises(ConfigError, match="wind: drawn for 1 vehicles, the simulation has 2"):
+        Simulator([quad, bebop], wind.select(slice(0, 1)), initial_states(traj, [quad, bebop]))
 
 
 def test_yaw_error_is_wrapped(quad: VehicleParams) -> None:
