@@ -110,11 +110,12 @@ class LiveCycle:
         vehicles = self.bridge.vehicles()
         groups: dict[str, list[tuple[str, ForecastInput]]] = {}
         errors: dict[str, str] = {}
+        specs: dict[str, str] = {}  # vehicle type -> spec, resolved once a cycle (it reads the registry)
         for v in vehicles:
             if v.link_state is not LinkState.LIVE or v.position_enu_m is None:
                 continue
             try:
-                spec = self.engine.resolve_spec(v.vehicle_type)
+                spec = specs.get(v.vehicle_type) or specs.setdefault(v.vehicle_type, self.engine.resolve_spec(v.vehicle_type))
                 dt = self.engine.model(spec).tm.dt_s
                 inp = forecast_input(self.bridge, v, self.plans.get(v.uid), self.horizon_s, self.step_s, dt)
             except (UnknownModelError, BridgeError) as err:

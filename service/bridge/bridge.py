@@ -211,6 +211,7 @@ class Bridge:
         self._sources: dict[tuple[str, int], int] = {}
         self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, listener)
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
+        self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): _origin_enu
         self._socks: list[socket.socket] = []
         self._listener_of: list[int] = []  # socket index -> listen address index
         self._threads: list[threading.Thread] = []
@@ -517,8 +518,15 @@ class Bridge:
             return None
         lt = self.store.latest[s]
         if not np.isnan(lt[T.L_HOME_T]):
+            # the same home gives the same origin: cached by slot, keyed by the home and the frame
+            key = (id(frame), lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT], lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z])
+            hit = self._origins.get(s)
+            if hit is not None and hit[0] == key:
+                return hit[1].copy()
             home = frame.to_enu_m(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
-            return home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
+            origin = home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
+            self._origins[s] = (key, origin)
+            return origin.copy()
         gp, lp = self.store.ring(s, 1), self.store.ring(s, 0)
         if not (gp.shape[0] and lp.shape[0]):
             return None
