@@ -12,38 +12,47 @@ time-stamped waypoints of its desired path (every 10 s up to 60 s ahead) and ``h
 Rows, one after the other on the same machine:
 
 - ``http``: ``uvicorn`` serving :func:`service.app.create_app` (auth off, one worker, its defaults
-  otherwise: h11, asyncio, micro-batching 2 ms) in its own process on 127.0.0.1, an ephemeral port;
-  the load generator in another process: ``httpx.AsyncClient`` over HTTP/1.1 keep-alive, a fixed
-  number of connections each with one request in flight (closed loop), ``POST /v1/forecasts`` (one
-  vehicle) and ``POST /v1/forecasts/batch`` (``batch_vehicles`` per request). After ``warmup_s``,
-  for ``measure_s``: the requests completed in that window give requests/s, forecasts/s (of 200
+  otherwise, micro-batching 2 ms) in its own process on 127.0.0.1, an ephemeral port; the load
+  generator in another process: ``httpx.AsyncClient`` over HTTP/1.1 keep-alive, a fixed number of
+  connections each with one request in flight (closed loop), ``POST /v1/forecasts`` (one vehicle)
+  and ``POST /v1/forecasts/batch`` (``batch_vehicles`` per request). The same rows again with a
+  lean client (``raw``: asyncio streams, each request written as one prebuilt buffer, the response
+  read by its Content-Length): httpx costs milliseconds of CPU per request, on the same two cores
+  as the server, so with it alone the bench measures httpx as much as the service. After
+  ``warmup_s``, for ``measure_s``: the requests completed in that window give requests/s, forecasts/s (of 200
   responses), latency percentiles (client side: send to full response read) and errors (any other
   status, or a transport error). CPU % (100 = one core) of the server process, of the load
   generator, and of everything else on the machine (``/proc/stat`` minus both) over the window.
   The server's ``max_concurrent_forecasts`` is raised to the most forecasts the load can have in
-  flight (its default 64 sheds a second concurrent 50-vehicle batch with 503).
+  flight (its default 64 sheds a second concurrent 50-vehicle batch with 503). uvicorn's HTTP
+  parser and event loop are its "auto" choice: httptools and uvloop when installed (the project
+  depends on both), else h11 and asyncio; the table says which.
 - ``in-process``: :meth:`ForecastEngine.forecast_many` on the same inputs (parsed from the same
   bodies), ``B`` vehicles a call, back to back: the ceiling without HTTP, JSON and pydantic.
 - ``breakdown``: where a forecast's time goes, in-process, per forecast (wall and CPU ms), for one
   vehicle a request and for a batch: request JSON + pydantic validation, conversion and checks,
   the model's input grid, the rollout itself, resampling the outputs, response models + JSON. What
-  the server spends beyond their sum (its CPU per forecast in the ``http`` rows) is uvicorn (h11),
+  the server spends beyond their sum (its CPU per forecast in the ``http`` rows) is uvicorn,
   starlette, FastAPI's dependencies, asyncio and the micro-batcher.
-- ``live cycle``: ``live_vehicles`` vehicles re-forecast (60 s at 1 s, the live defaults) with one
-  :meth:`ForecastEngine.forecast_many` and checked for conflicts as the service's live loop does
-  (:class:`service.conflicts.live.LiveAlerts`: common grid, :func:`detect`, alert levels), against
-  the 1 s budget of one cycle a second; the bridge's per-vehicle history extraction is not included.
+- ``live cycle``: ``live_vehicles`` simulated vehicles (a smooth-turn fleet, its MAVLink telemetry
+  ingested by a real :class:`Bridge`, :func:`live_bridge`) re-forecast (60 s at 1 s, the live
+  defaults) and checked for conflicts as the service's live loop does it:
+  :meth:`LiveCycle.run_once` (histories from the bridge, forecast inputs, one forecast_many) and
+  :class:`service.conflicts.live.LiveAlerts` (common grid, :func:`detect`, alert levels), against
+  the 1 s budget of one cycle a second.
 - ``accuracy``: the model's 60 s forecasts against the flown truth: RMSE over the 60 points and the
   mean error at 60 s, with the bench's six-waypoint plan and with a dense plan (a waypoint every
   0.5 s), beside the plain-tracking baseline (prediction = the planned setpoint).
 
 Wall-clock figures on the shared 2-core machine vary by tens of percent between runs, and the load
-generator competes with the server for the same two cores (its CPU is reported).
+generator competes with the server for the same two cores (its CPU is reported, and so is
+everyone else's).
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
 import math
@@ -79,6 +88,8 @@ DENSITY_PER_KM2 = 6.25
 SIM_CHUNK = 100  # flights simulated at once (64 s at 0.01 s: ~50 MB a chunk)
 H_SEP_M, V_SEP_M = 50.0, 15.0
 START_TIMEOUT_S = 120.0
+LIVE_FLEET_S = 30.0  # the live rows' fleet: airborne (take-off and climb done) ...
+LIVE_TELEMETRY_S = 4.0  # ... and its last seconds of telemetry ingested (the live history is 2 s)
 
 
 @dataclass(frozen=True)
@@ -86,8 +97,9 @@ class BenchConfig:
     warmup_s: float = 2.0
     measure_s: float = 10.0
     concurrency: tuple[int, ...] = (8, 32, 64)  # connections of the single-vehicle rows
-    batch_vehicles: int = 50
-    batch_concurrency: tuple[int, ...] = (1, 2)  # connections of the batch rows
+    batch_vehicles: int = 20
+    batch_concurrency: tuple[int, ...] = (1, 2, 4)  # connections of the batch rows
+    clients: tuple[str, ...] = ("httpx", "raw")  # load generators: httpx.AsyncClient, and the lean raw-asyncio one
     live_vehicles: int = 1000
     live_repeats: int = 3
     engine_s: float = 3.0  # seconds of back-to-back calls per in-process row
@@ -219,6 +231,15 @@ def _percentiles_ms(seconds: Sequence[float]) -> dict[str, float]:
 # --- the server process -------------------------------------------------------------------------------
 
 
+def _server_stack() -> str:
+    """What uvicorn's "auto" picks here: httptools and uvloop when installed, else h11 and asyncio."""
+    import importlib.util
+
+    http = "httptools" if importlib.util.find_spec("httptools") else "h11"
+    loop = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"
+    return f"uvicorn {http} {loop}"
+
+
 def _server_main(conn: Any, settings: dict[str, Any]) -> None:
     """Child process: the service under uvicorn on a loopback socket bound here (its port sent back)."""
     import uvicorn
@@ -233,7 +254,7 @@ def _server_main(conn: Any, settings: dict[str, Any]) -> None:
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
-    conn.send(int(sock.getsockname()[1]))
+    conn.send({"port": int(sock.getsockname()[1]), "stack": _server_stack()})
     conn.close()
     app = create_app(ServiceSettings(**settings))
     uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on")).run(sockets=[sock])
@@ -253,7 +274,13 @@ class _Server:
         if not parent.poll(START_TIMEOUT_S):
             self.stop()
             raise RuntimeError("the benchmark server did not start")
-        self.base = f"http://127.0.0.1:{parent.recv()}"
+        try:
+            hello = parent.recv()
+        except EOFError as err:
+            self.stop()
+            raise RuntimeError("the benchmark server failed at start-up") from err
+        self.base = f"http://127.0.0.1:{hello['port']}"
+        self.stack = str(hello["stack"])
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             try:
@@ -287,12 +314,49 @@ def _load_main(conn: Any, job: dict[str, Any]) -> None:
     conn.close()
 
 
-async def _drive(base: str, path: str, bodies: list[bytes], concurrency: int, warmup_s: float, measure_s: float, server_pid: int) -> dict[str, Any]:
-    """Closed loop: ``concurrency`` keep-alive connections, one request in flight on each."""
+class _RawConnection:
+    """The lean client: one HTTP/1.1 keep-alive connection, each request written in one piece
+    (prebuilt bytes), the response read by its Content-Length and not parsed further."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def post(self, request: bytes) -> str:
+        try:
+            if self.reader is None or self.writer is None:
+                self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+                self.writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.writer.write(request)
+            head = await self.reader.readuntil(b"\r\n\r\n")
+            status = head[9:12].decode()
+            lower = head.lower()
+            at = lower.find(b"\r\ncontent-length:")
+            if at < 0:
+                raise ValueError("response without Content-Length")
+            await self.reader.readexactly(int(lower[at + 17 : lower.index(b"\r\n", at + 2)]))
+            if b"\r\nconnection: close" in lower:
+                self.close()
+            return status
+        except (OSError, ValueError, asyncio.IncompleteReadError, asyncio.LimitOverrunError) as err:
+            self.close()
+            return type(err).__name__
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+
+async def _drive(
+    base: str, path: str, bodies: list[bytes], concurrency: int, warmup_s: float, measure_s: float, server_pid: int, client: str
+) -> dict[str, Any]:
+    """Closed loop: ``concurrency`` keep-alive connections, one request in flight on each, with
+    ``client`` "httpx" (httpx.AsyncClient) or "raw" (:class:`_RawConnection`)."""
     import httpx
 
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    headers = {"content-type": "application/json"}
+    host, port = base.removeprefix("http://").rsplit(":", 1)
     latencies: list[float] = []
     statuses: Counter[str] = Counter()
     marks: dict[str, tuple[float, float, float, float]] = {}
@@ -300,9 +364,20 @@ async def _drive(base: str, path: str, bodies: list[bytes], concurrency: int, wa
     def mark(name: str) -> None:
         marks[name] = (time.perf_counter(), _own_cpu_s(), _proc_cpu_s(server_pid), _machine_cpu_s())
 
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     nodelay = [(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)]  # as curl and browsers: no Nagle wait between headers and body
     transport = httpx.AsyncHTTPTransport(limits=limits, socket_options=nodelay)
-    async with httpx.AsyncClient(base_url=base, transport=transport, timeout=httpx.Timeout(120.0)) as client:
+    headers = {"content-type": "application/json"}
+    head = f"POST {path} HTTP/1.1\r\nhost: {host}:{port}\r\ncontent-type: application/json\r\ncontent-length: "
+    requests = [head.encode() + str(len(b)).encode() + b"\r\n\r\n" + b for b in bodies] if client == "raw" else []
+    async with httpx.AsyncClient(base_url=base, transport=transport, timeout=httpx.Timeout(120.0)) as pool:
+
+        async def post_httpx(k: int) -> str:
+            try:
+                return str((await pool.post(path, content=bodies[k], headers=headers)).status_code)
+            except httpx.HTTPError as err:
+                return type(err).__name__
+
         loop = asyncio.get_running_loop()
         start = time.perf_counter()
         t0, t1 = start + warmup_s, start + warmup_s + measure_s
@@ -310,21 +385,20 @@ async def _drive(base: str, path: str, bodies: list[bytes], concurrency: int, wa
         loop.call_later(warmup_s + measure_s, mark, "end")
 
         async def worker(k: int) -> None:
+            raw = _RawConnection(host, int(port)) if client == "raw" else None
             i = k
             while time.perf_counter() < t1:
-                body = bodies[i % len(bodies)]
+                j = i % len(bodies)
                 i += concurrency
                 a = time.perf_counter()
-                try:
-                    r = await client.post(path, content=body, headers=headers)
-                    status = str(r.status_code)
-                except httpx.HTTPError as err:
-                    status = type(err).__name__
+                status = await (raw.post(requests[j]) if raw is not None else post_httpx(j))
                 b = time.perf_counter()
                 if t0 <= b <= t1:
                     statuses[status] += 1
                     if status == "200":
                         latencies.append(b - a)
+            if raw is not None:
+                raw.close()
 
         await asyncio.gather(*(worker(k) for k in range(concurrency)))
     (w0, c0, s0, m0), (w1, c1, s1, m1) = marks["start"], marks["end"]
@@ -341,7 +415,9 @@ async def _drive(base: str, path: str, bodies: list[bytes], concurrency: int, wa
     }
 
 
-def _http_row(server: _Server, endpoint: str, bodies: list[bytes], per_request: int, concurrency: int, cfg: BenchConfig, model: str) -> dict[str, Any]:
+def _http_row(
+    server: _Server, endpoint: str, bodies: list[bytes], per_request: int, concurrency: int, client: str, cfg: BenchConfig, model: str
+) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     job = {
@@ -352,6 +428,7 @@ def _http_row(server: _Server, endpoint: str, bodies: list[bytes], per_request: 
         "warmup_s": cfg.warmup_s,
         "measure_s": cfg.measure_s,
         "server_pid": server.pid,
+        "client": client,
     }
     proc = ctx.Process(target=_load_main, args=(child, job), daemon=True)
     proc.start()
@@ -367,14 +444,17 @@ def _http_row(server: _Server, endpoint: str, bodies: list[bytes], per_request: 
             proc.join(timeout=5)
     window = res["window_s"]
     errors = {k: v for k, v in res["statuses"].items() if k != "200"}
+    n_req = sum(res["statuses"].values())
     row = {
         "case": "http",
         "endpoint": f"POST {endpoint}",
         "model": model,
+        "server": server.stack,
+        "client": client,
         "concurrency": concurrency,
         "vehicles_per_request": per_request,
         "seconds": window,
-        "requests_per_s": sum(res["statuses"].values()) / window,
+        "requests_per_s": n_req / window,
         "forecasts_per_s": res["ok"] * per_request / window,
         **_percentiles_ms(res["latencies"]),
         "errors": sum(errors.values()),
@@ -385,7 +465,8 @@ def _http_row(server: _Server, endpoint: str, bodies: list[bytes], per_request: 
     }
     srv_cpu_s = res["server_cpu_pct"] / 100.0 * window
     row["server_cpu_ms_per_forecast"] = 1000.0 * srv_cpu_s / (res["ok"] * per_request) if res["ok"] else math.nan
-    log.info("%s c=%d: %.0f forecasts/s, p99 %.1f ms", endpoint, concurrency, row["forecasts_per_s"], row["p99_ms"])
+    row["client_cpu_ms_per_request"] = 10.0 * res["client_cpu_pct"] * window / n_req if n_req else math.nan
+    log.info("%s c=%d %s: %.0f forecasts/s, p99 %.1f ms", endpoint, concurrency, client, row["forecasts_per_s"], row["p99_ms"])
     return row
 
 
@@ -478,7 +559,6 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
         pred = predict_open_loop(tm.model, x, n_known).double().numpy()
     hw = tm.calibration.half_width_m(Mode.OPEN_LOOP, x.shape[1], n_known) if tm.calibration is not None else None
     fcs = [_output(inp, r, pred[k], hw, spec, tm) for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))]
-
     max_horizon_s = float(ServiceSettings.model_fields["max_horizon_s"].default)
 
     def convert() -> None:
@@ -519,33 +599,76 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     return out
 
 
-def _live_row(engine: Any, spec: str, inputs: Sequence[Any], now_s: float, repeats: int, model: str) -> dict[str, Any]:
-    from service.conflicts.live import LiveAlerts
-    from service.live import LiveSnapshot
+def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: float = LIVE_TELEMETRY_S) -> tuple[Any, Any]:
+    """A bridge holding ``n_vehicles`` simulated vehicles as the live loop finds it: a smooth-turn
+    fleet (sim) flown for ``fleet_s``, its MAVLink datagrams of the last ``telemetry_s`` sent over
+    loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
+    from service.bridge.bench_ingest import _drain
+    from service.bridge.bridge import Bridge, BridgeSettings
+    from sim.fleet import Fleet
+    from sim.fleet_scenario import load_scenario
+    from sim.mavlink_fleet import FleetLink
 
-    engine.forecast_many(spec, inputs[:2])  # warm
-    fc_s, cf_s, pairs = [], [], 0
+    # MAVLink has 255 system ids: groups of up to 250 vehicles, each group's homes 2.2 km further
+    # north; the bridge tells vehicles apart by (address, sysid), as it does real ones
+    groups = -(-n_vehicles // 250)
+    scenario = load_scenario("smooth-turn", -(-n_vehicles // groups), "paper-quadrotor")
+    per_group = len(scenario.vehicles)
+    vehicles = [dataclasses.replace(v, home_lat_deg=v.home_lat_deg + 0.02 * g) for g in range(groups) for v in scenario.vehicles][:n_vehicles]
+    fleet = Fleet(vehicles, scenario.wind.select(np.arange(len(vehicles)) % per_group))  # the same winds, group by group
+    bridge = Bridge(BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0), clock=lambda: fleet.t_s)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    link = FleetLink(fleet, [rx.getsockname()] * n_vehicles, bind_host="127.0.0.1")
+    try:
+        while fleet.t_s < fleet_s - telemetry_s - 1e-9:  # airborne first, nothing sent
+            fleet.step()
+        while fleet.t_s < fleet_s - 1e-9:
+            fleet.step()
+            link.send_due()
+            got = _drain(rx)
+            if got:
+                bridge.ingest([d for d, _ in got], [a for _, a in got], now_s=fleet.t_s)
+    finally:
+        link.close()
+        rx.close()
+    return bridge, fleet
+
+
+def _live_row(engine: Any, n_vehicles: int, repeats: int, model: str) -> dict[str, Any]:
+    """The service's live cycle as its loop runs it: LiveCycle.run_once (every live vehicle's history
+    from the bridge, its forecast input, one forecast_many per model) then LiveAlerts.update."""
+    from service.conflicts.live import LiveAlerts, Minima
+    from service.live import LiveCycle, PlanStore
+
+    bridge, fleet = live_bridge(n_vehicles)
+    cycle = LiveCycle(bridge, engine, PlanStore(), HORIZON_S, STEP_S, clock=lambda: fleet.t_s)
+    alerts = LiveAlerts()
+    fc_s, cf_s, pairs, forecasts = [], [], 0, 0
     for _ in range(repeats):
         a = time.perf_counter()
-        fcs = engine.forecast_many(spec, inputs)
+        snap = cycle.run_once()
         b = time.perf_counter()
-        snap = LiveSnapshot(now_s, {f"v{k:05d}": fc for k, fc in enumerate(fcs)}, [], b - a)
-        pairs = len(LiveAlerts().update(snap, HORIZON_S, H_SEP_M, V_SEP_M))
+        pairs = len(alerts.update(snap, HORIZON_S, Minima(H_SEP_M, V_SEP_M)))
         fc_s.append(b - a)
         cf_s.append(time.perf_counter() - b)
-    cycle = [f + c for f, c in zip(fc_s, cf_s, strict=True)]
-    k = int(np.argsort(cycle)[len(cycle) // 2])  # the median cycle
+        forecasts = len(snap.forecasts)
+    total = [f + c for f, c in zip(fc_s, cf_s, strict=True)]
+    k = int(np.argsort(total)[len(total) // 2])  # the median cycle
     return {
         "case": "live cycle",
         "model": model,
-        "vehicles": len(inputs),
+        "vehicles": n_vehicles,
+        "forecasts": forecasts,
         "repeats": repeats,
         "forecast_s": fc_s[k],
         "conflicts_s": cf_s[k],
-        "cycle_s": cycle[k],
-        "best_cycle_s": min(cycle),
+        "cycle_s": total[k],
+        "best_cycle_s": min(total),
         "budget_s": LIVE_BUDGET_S,
-        "meets_budget": cycle[k] <= LIVE_BUDGET_S,
+        "meets_budget": total[k] <= LIVE_BUDGET_S and forecasts == n_vehicles,
         "pairs": pairs,
     }
 
@@ -603,10 +726,11 @@ def bench_forecast_http(
         server = _Server(settings)
         try:
             diff = _check_http(server, traffic.bodies[0], engine, spec)
-            for c in cfg.concurrency:
-                rows.append(_http_row(server, "/v1/forecasts", single, 1, c, cfg, model))
-            for c in cfg.batch_concurrency:
-                rows.append(_http_row(server, "/v1/forecasts/batch", batches, cfg.batch_vehicles, c, cfg, model))
+            for client in cfg.clients:
+                for c in cfg.concurrency:
+                    rows.append(_http_row(server, "/v1/forecasts", single, 1, c, client, cfg, model))
+                for c in cfg.batch_concurrency:
+                    rows.append(_http_row(server, "/v1/forecasts/batch", batches, cfg.batch_vehicles, c, client, cfg, model))
         finally:
             server.stop()
         for r in rows:
@@ -615,7 +739,7 @@ def bench_forecast_http(
             rows.append(_engine_row(engine, spec, inputs, b, cfg.engine_s, model))
         rows += _breakdown(engine, spec, traffic.bodies[:1], cfg.breakdown_s, model)
         rows += _breakdown(engine, spec, traffic.bodies[: cfg.batch_vehicles], cfg.breakdown_s, model)
-        rows.append(_live_row(engine, spec, inputs[: cfg.live_vehicles], traffic.now_s, cfg.live_repeats, model))
+        rows.append(_live_row(engine, cfg.live_vehicles, cfg.live_repeats, model))
         n_acc = min(cfg.accuracy_vehicles, n)
         sparse = Traffic(traffic.bodies[:n_acc], traffic.truth_m[:n_acc], traffic.now_s)
         rows.append(_accuracy_row(engine, spec, sparse, f"waypoint every {PLAN_EVERY_S:g} s", model))
@@ -640,6 +764,10 @@ def targets(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _transport(row: dict[str, Any]) -> str:
+    return f"http {row['client']}" if row["case"] == "http" else str(row["case"])
+
+
 def print_rows(rows: Sequence[dict[str, Any]]) -> None:
     """The tables of :func:`bench_forecast_http` (CLI output)."""
     if rows:
@@ -655,17 +783,17 @@ def print_rows(rows: Sequence[dict[str, Any]]) -> None:
         cli = f"{r['client_cpu_pct']:>8.0f}" if "client_cpu_pct" in r else f"{'-':>8}"
         oth = f"{r['other_cpu_pct']:>7.0f}" if "other_cpu_pct" in r else f"{'-':>7}"
         print(
-            f"{r['case']:<10} {r['endpoint']:<30} {r['concurrency']:>4} {r['vehicles_per_request']:>7} {r['forecasts_per_s']:>11,.0f} "
+            f"{_transport(r):<10} {r['endpoint']:<30} {r['concurrency']:>4} {r['vehicles_per_request']:>7} {r['forecasts_per_s']:>11,.0f} "
             f"{r['requests_per_s']:>8,.1f} {r['p50_ms']:>8.1f} {r['p90_ms']:>8.1f} {r['p99_ms']:>8.1f} {r['errors']:>6} "
             f"{r['server_cpu_pct']:>8.0f} {cli} {oth}"
         )
     http = [r for r in load if r["case"] == "http"]
     if http:
         print(f"service vs engine on the same input: max difference {http[0]['max_diff_vs_engine_m']:.2e} m")
-        print(
-            "server CPU per forecast (ms): "
-            + ", ".join(f"{r['endpoint'].split('/')[-1]} c={r['concurrency']}: {r['server_cpu_ms_per_forecast']:.2f}" for r in http)
-        )
+        print(f"server: {http[0]['server']}, one worker; CPU ms per forecast (server) and per request (load generator):")
+        for r in http:
+            cpu = f"server {r['server_cpu_ms_per_forecast']:6.2f}  client {r['client_cpu_ms_per_request']:6.2f}"
+            print(f"  {r['endpoint']:<28} c={r['concurrency']:<3} {r['client']:<6} {cpu}")
     bd = [r for r in rows if r["case"] == "breakdown"]
     if bd:
         sizes = sorted({r["vehicles_per_request"] for r in bd})
@@ -684,7 +812,8 @@ def print_rows(rows: Sequence[dict[str, Any]]) -> None:
             print()
             verdict = "met" if r["meets_budget"] else "NOT met"
             print(
-                f"live cycle, {r['vehicles']} vehicles (median of {r['repeats']}): forecasts {r['forecast_s']:.3f} s + conflicts "
+                f"live cycle, {r['vehicles']} vehicles through the bridge, {r['forecasts']} forecast (median of {r['repeats']}): "
+                f"bridge + forecasts {r['forecast_s']:.3f} s + conflicts "
                 f"{r['conflicts_s']:.3f} s = {r['cycle_s']:.3f} s (best {r['best_cycle_s']:.3f} s) vs budget {r['budget_s']:g} s: {verdict}; {r['pairs']} pairs"
             )
     acc = [r for r in rows if r["case"] == "accuracy"]

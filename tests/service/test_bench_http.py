@@ -25,12 +25,14 @@ def test_bench_forecast_http_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     cases = {r["case"] for r in rows}
     assert cases == {"http", "in-process", "breakdown", "live cycle", "accuracy"}
     http = [r for r in rows if r["case"] == "http"]
-    assert [r["endpoint"] for r in http] == ["POST /v1/forecasts", "POST /v1/forecasts/batch"]
+    assert [(r["client"], r["endpoint"]) for r in http] == [
+        (client, endpoint) for client in ("httpx", "raw") for endpoint in ("POST /v1/forecasts", "POST /v1/forecasts/batch")
+    ]
     for r in http:
         assert r["errors"] == 0 and r["forecasts_per_s"] > 0
         assert r["max_diff_vs_engine_m"] < 1e-6  # the service answers what the engine computes
     live = next(r for r in rows if r["case"] == "live cycle")
-    assert live["vehicles"] == 6 and live["cycle_s"] > 0
+    assert live["vehicles"] == live["forecasts"] == 6 and live["cycle_s"] > 0  # every simulated vehicle came through the bridge
     assert set(targets(rows)) == {"http_met", "best_within_p99", "live_met"}
     print_rows(rows)
     assert "where the time goes" in capsys.readouterr().out
