@@ -5,6 +5,8 @@ Why compiled: at B = 1,000 one step of the rollout is about ten small torch ops,
 step, i.e. 3 s for 60 s of flight at 100 Hz; the target is 1 s (``trajcast bench rollout`` prints
 both).
 
+Both kernels release the GIL (the service runs them in a worker thread beside its event loop).
+
 How: vehicles go in blocks of up to ``CHUNK``, the blocks in parallel (prange). A block keeps its last
 ``RING`` rows of positions and setpoints (relative to each vehicle's p(0), so float32 keeps
 millimetres anywhere) in a small ring, laid out (row, channel, vehicle). Each step gathers the rows
@@ -45,7 +47,7 @@ LN2 = np.float32(0.6931471805599453)
 C2, C3, C4, C5, C6 = (np.float32(1.0 / math.factorial(k)) for k in range(2, 7))  # exp(f) = sum f^k / k!
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
+@numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
 def delta_rollout_blocks(
     x: NDArray[np.float32],
     sin_psi: NDArray[np.float32],
@@ -159,7 +161,7 @@ def delta_rollout_blocks(
                     out[v0 + v, tn, c] = pos[nxt, c, v] + origin[v0 + v, c]
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
 def delta_rollout_each(
     x: NDArray[np.float32],
     sin_psi: NDArray[np.float32],

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Response
 
 from service.deps import ReadPrincipal, ServicesDep
 from service.forecast import Forecast, ForecastError, ForecastInput, OverloadedError, UnknownModelError, validate_input
@@ -50,7 +50,9 @@ def to_out(req: ForecastRequest, fc: Forecast, latency_ms: float) -> ForecastOut
     if fc.half_width_m is not None and np.all(np.isfinite(fc.half_width_m)):
         lower = (fc.pos_m - fc.half_width_m).tolist()
         upper = (fc.pos_m + fc.half_width_m).tolist()
-    return ForecastOut(
+    # built from values the service computed itself: no second validation (model_construct), and
+    # the routes serialise it once (FastAPI would validate and serialise a returned model again)
+    return ForecastOut.model_construct(
         vehicle_type=req.vehicle_type,
         model=fc.model,
         t_s=fc.t_s.tolist(),
@@ -67,12 +69,14 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     t0 = time.perf_counter()
     settings = services.settings
     prepared = []
+    specs: dict[tuple[str, int | None], str] = {}  # resolved once per request and type (it lists the registry)
     for k, req in enumerate(reqs):
         where = f"vehicles[{k}]." if kind == "batch" else ""
         try:
             inp = to_input(req)
             validate_input(inp, settings.max_horizon_s)
-            spec = services.engine.resolve_spec(req.vehicle_type, req.version)
+            key = (req.vehicle_type, req.version)
+            spec = specs.get(key) or specs.setdefault(key, services.engine.resolve_spec(req.vehicle_type, req.version))
         except ForecastError as err:
             raise HTTPException(422, detail=f"{where}{err}") from err
         except UnknownModelError as err:
@@ -96,15 +100,19 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     return [to_out(req, fc, latency_ms) for req, fc in zip(reqs, results, strict=True) if fc is not None]
 
 
+def _json(out: ForecastOut | BatchForecastOut) -> Response:
+    return Response(out.model_dump_json(), media_type="application/json")
+
+
 @router.post("", response_model=ForecastOut, summary="forecast one vehicle from its history and plan")
-async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal) -> ForecastOut:
-    return (await run_forecasts(services, [req], "single"))[0]
+async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
+    return _json((await run_forecasts(services, [req], "single"))[0])
 
 
 @router.post("/batch", response_model=BatchForecastOut, summary="forecast many vehicles in one call")
-async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal) -> BatchForecastOut:
+async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
     if len(req.vehicles) > services.settings.max_vehicles_per_request:
         raise HTTPException(413, detail=f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
-    return BatchForecastOut(forecasts=await run_forecasts(services, req.vehicles, "batch"))
+    return _json(BatchForecastOut.model_construct(forecasts=await run_forecasts(services, req.vehicles, "batch")))
 
 
