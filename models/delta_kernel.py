@@ -47,6 +47,21 @@ LN2 = np.float32(0.6931471805599453)
 C2, C3, C4, C5, C6 = (np.float32(1.0 / math.factorial(k)) for k in range(2, 7))  # exp(f) = sum f^k / k!
 
 
+@numba.njit(cache=True, inline="always", nogil=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
+def _silu_in_place(x: NDArray[np.float32], n: int, e: NDArray[np.float32], scale_bits: NDArray[np.int32], scale: NDArray[np.float32]) -> None:
+    """x[:n] <- x / (1 + exp(-x)), vectorised: exp(-x) = 2^y, y = n + f with n integer and |f| <= 1/2;
+    2^f by its Taylor polynomial of degree 6 (relative error < 2e-7, below float32's), 2^n from
+    exponent bits (``scale`` is ``scale_bits`` viewed as float32; e, scale_bits scratch of >= n)."""
+    for i in range(n):
+        y = min(max(-x[i] * LOG2E, np.float32(-126.0)), np.float32(126.0))
+        nf = math.floor(y + np.float32(0.5))
+        f = (y - nf) * LN2
+        e[i] = np.float32(1.0) + f * (np.float32(1.0) + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))))
+        scale_bits[i] = (np.int32(nf) + np.int32(127)) << np.int32(23)
+    for i in range(n):
+        x[i] = x[i] / (np.float32(1.0) + e[i] * scale[i])
+
+
 @numba.njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp", "afn", "reassoc", "nsz"})
 def delta_rollout_blocks(
     x: NDArray[np.float32],
@@ -119,24 +134,14 @@ def delta_rollout_blocks(
                 inp[k + 4, v] = cos_psi[v0 + v, t]
             np.dot(w_t, inp, z)  # (D, F) @ (F, nv): linear part and hidden pre-activations
             if n_hidden > 0:
-                # SiLU x / (1 + exp(-x)) of the clamped pre-activations; exp(-x) = 2^y, y = n + f with
-                # n integer and |f| <= 1/2: 2^f by its Taylor polynomial of degree 6 (relative error
-                # < 2e-7, below float32's), 2^n from exponent bits; vectorised over the block
-                for o in range(n_hidden):
+                for o in range(n_hidden):  # SiLU of the clamped pre-activations, over the block
                     zo = z[3 + o]
                     ho = hid[o]
                     lo = pre_lo[o]
                     hi = pre_hi[o]
                     for v in range(nv):
-                        xv = min(max(zo[v], lo), hi)
-                        ho[v] = xv
-                        y = min(max(-xv * LOG2E, np.float32(-126.0)), np.float32(126.0))
-                        nf = math.floor(y + np.float32(0.5))
-                        f = (y - nf) * LN2
-                        e[v] = np.float32(1.0) + f * (np.float32(1.0) + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))))
-                        scale_bits[v] = (np.int32(nf) + np.int32(127)) << np.int32(23)
-                    for v in range(nv):
-                        ho[v] = ho[v] / (np.float32(1.0) + e[v] * scale[v])
+                        ho[v] = min(max(zo[v], lo), hi)
+                    _silu_in_place(ho, nv, e, scale_bits, scale)
                 np.dot(w_out, hid, res)  # (3, H) @ (H, nv)
             else:
                 res[:] = np.float32(0.0)
@@ -224,16 +229,9 @@ def delta_rollout_each(
                 for i in range(n_in):
                     acc += wo[i] * inp[i]
                 z[o] = acc
-            for o in range(n_hidden):  # SiLU as in delta_rollout_blocks
-                xv = min(max(z[3 + o], pre_lo[o]), pre_hi[o])
-                hid[o] = xv
-                y = min(max(-xv * LOG2E, np.float32(-126.0)), np.float32(126.0))
-                nf = math.floor(y + np.float32(0.5))
-                f = (y - nf) * LN2
-                e[o] = np.float32(1.0) + f * (np.float32(1.0) + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))))
-                scale_bits[o] = (np.int32(nf) + np.int32(127)) << np.int32(23)
-            for o in range(n_hidden):
-                hid[o] = hid[o] / (np.float32(1.0) + e[o] * scale[o])
+            for o in range(n_hidden):  # SiLU of the clamped pre-activations, over the units
+                hid[o] = min(max(z[3 + o], pre_lo[o]), pre_hi[o])
+            _silu_in_place(hid, n_hidden, e, scale_bits, scale)
             nxt = (t + 1) & mask
             cur = t & mask
             old = (t - stride) & mask
