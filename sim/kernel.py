@@ -53,6 +53,38 @@ def pack_params(params: list[VehicleParams], dt_s: float) -> NDArray[np.float64]
     return out
 
 
+# sin and cos together, inline: the three attitude angles need both every period, and two libm
+# calls each cost about as much as the whole wind. The argument is reduced to |r| <= pi/4 by the
+# nearest multiple k of pi/2, with pi/2 split in three (the first two with 33 significant bits, so
+# k times them is exact for |k| < 2^20), then Taylor series to r^17 and r^16, whose truncation error
+# there is below 5e-17. Measured against libm: within 4e-16 over |x| <= 200 rad (tests/sim).
+_PIO2_1 = 1.5707963267341256
+_PIO2_2 = 6.077100506303966e-11
+_PIO2_3 = 2.0222662487959506e-21
+_TWO_OVER_PI = 0.6366197723675814
+_S3, _S5, _S7, _S9 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0
+_S11, _S13, _S15, _S17 = -1.0 / 39916800.0, 1.0 / 6227020800.0, -1.0 / 1307674368000.0, 1.0 / 355687428096000.0
+_C2, _C4, _C6, _C8 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
+_C10, _C12, _C14, _C16 = -1.0 / 3628800.0, 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy", fastmath={"contract", "arcp"})
+def _sincos(x: float) -> tuple[float, float]:
+    k = math.floor(x * _TWO_OVER_PI + 0.5)
+    r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
+    r2 = r * r
+    sn = r + r * r2 * (_S3 + r2 * (_S5 + r2 * (_S7 + r2 * (_S9 + r2 * (_S11 + r2 * (_S13 + r2 * (_S15 + r2 * _S17)))))))
+    cs = 1.0 + r2 * (_C2 + r2 * (_C4 + r2 * (_C6 + r2 * (_C8 + r2 * (_C10 + r2 * (_C12 + r2 * (_C14 + r2 * _C16)))))))
+    q = int(k) & 3
+    if q == 0:
+        return sn, cs
+    if q == 1:
+        return cs, -sn
+    if q == 2:
+        return -sn, -cs
+    return -cs, sn
+
+
 @numba.njit(cache=True, inline="always", error_model="numpy", fastmath={"contract", "arcp"})
 def _wrap(a: float) -> float:
     w = a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))  # [-pi, pi)
@@ -60,22 +92,23 @@ def _wrap(a: float) -> float:
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy", fastmath={"contract", "arcp"})
-def _wind(b, t, z, omega, sqrt_dw, st_start, st_val, w20, v_ref, amp_k, phasor, out):
+def _wind(b, t, z, om2, sdw, st_start, st_val, w20, v_ref, amp_k, ph_sin, amp, out):
     """Dryden wind of vehicle b at time t and altitude z into out[0:3] (see sim.wind).
 
-    phasor[ax, i] holds (sin, cos) of Omega_i t + gamma_i for this t, and sqrt_dw[ax, i] the root
-    of dOmega_i; the caller advances the phasor.
+    The 3 n sinusoids are flat, axis-major (index ax * n + i): om2 holds Omega^2, sdw the root of
+    dOmega, ph_sin the sine of Omega t + gamma for this t (the caller advances it); amp is scratch.
     """
     j = 0
     for s in range(1, st_start.shape[1]):
         if st_start[b, s] <= t:
             j = s
     h_ft = min(max(abs(z) / M_PER_FT, H_MIN_FT), H_MAX_FT)
-    log_f = math.log(0.177 + 0.000823 * h_ft)
+    # f^-0.4 with f = 0.177 + 0.000823 h: sigma_h / sigma_v = f^-0.4, L_h = h f^-1.2 = h (f^-0.4)^3
+    e04 = math.exp(-0.4 * math.log(0.177 + 0.000823 * h_ft))
     lv = h_ft * M_PER_FT
-    lh = h_ft * math.exp(-1.2 * log_f) * M_PER_FT
+    lh = lv * e04 * e04 * e04
     sv = 0.1 * w20[b]
-    sh = sv * math.exp(-0.4 * log_f)
+    sh = sv * e04
     # a_i = sqrt(k dOmega_i Phi(Omega_i)), with the factors that do not depend on i taken out:
     #   horizontal: sigma_h sqrt(2 k L_h / (pi V)) * sqrt(dOmega_i) / sqrt(1 + (L_h Omega_i / V)^2)
     #   vertical:   sigma_v sqrt(k L_v / (pi V)) * sqrt(dOmega_i) sqrt(1 + 3 x) / (1 + x), x = (L_v Omega_i / V)^2
@@ -83,19 +116,18 @@ def _wind(b, t, z, omega, sqrt_dw, st_start, st_val, w20, v_ref, amp_k, phasor, 
     cv = sv * math.sqrt(amp_k * lv / (math.pi * v_ref))
     kh = (lh / v_ref) ** 2
     kv = (lv / v_ref) ** 2
-    n_sin = omega.shape[2]
-    for ax in range(2):
+    n = om2.shape[0] // 3
+    # amplitudes first, in loops without a reduction (they vectorise), then the sums in order
+    for i in range(2 * n):
+        amp[i] = ch * sdw[i] / math.sqrt(1.0 + kh * om2[i])
+    for i in range(2 * n, 3 * n):
+        x = kv * om2[i]
+        amp[i] = cv * sdw[i] * math.sqrt(1.0 + 3.0 * x) / (1.0 + x)
+    for ax in range(3):
         acc = st_val[b, j, ax]
-        for i in range(n_sin):
-            om = omega[b, ax, i]
-            acc += ch * sqrt_dw[ax, i] / math.sqrt(1.0 + kh * om * om) * phasor[ax, i, 0]
+        for i in range(ax * n, (ax + 1) * n):
+            acc += amp[i] * ph_sin[i]
         out[ax] = acc
-    acc = st_val[b, j, 2]
-    for i in range(n_sin):
-        om = omega[b, 2, i]
-        x = kv * om * om
-        acc += cv * sqrt_dw[2, i] * math.sqrt(1.0 + 3.0 * x) / (1.0 + x) * phasor[2, i, 0]
-    out[2] = acc
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy", fastmath={"contract", "arcp"})
@@ -118,24 +150,31 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
         # The sinusoids advance by rotation: (sin, cos) of Omega t + gamma, exact at t0, then
         # multiplied by the rotation of Omega dt each period (error ~ K * 1e-16).
         n_sin = omega.shape[2]
-        phasor = np.empty((3, n_sin, 2))
-        rot = np.empty((3, n_sin, 2))
-        sqrt_dw = np.empty((3, n_sin))
+        n_all = 3 * n_sin
+        ph_sin = np.empty(n_all)
+        ph_cos = np.empty(n_all)
+        rot_sin = np.empty(n_all)
+        rot_cos = np.empty(n_all)
+        om2 = np.empty(n_all)
+        sdw = np.empty(n_all)
+        amp = np.empty(n_all)
         for ax in range(3):
             for i in range(n_sin):
-                sqrt_dw[ax, i] = math.sqrt(d_omega[b, ax, i])
-                arg = omega[b, ax, i] * t0_s + gamma[b, ax, i]
-                phasor[ax, i, 0], phasor[ax, i, 1] = math.sin(arg), math.cos(arg)
-                rot[ax, i, 0], rot[ax, i, 1] = math.sin(omega[b, ax, i] * dt_s), math.cos(omega[b, ax, i] * dt_s)
+                q = ax * n_sin + i
+                om = omega[b, ax, i]
+                om2[q] = om * om
+                sdw[q] = math.sqrt(d_omega[b, ax, i])
+                arg = om * t0_s + gamma[b, ax, i]
+                ph_sin[q], ph_cos[q] = math.sin(arg), math.cos(arg)
+                rot_sin[q], rot_cos[q] = math.sin(om * dt_s), math.cos(om * dt_s)
         for k in range(n_steps):
             t = t0_s + k * dt_s
             r = refs[b, k]
-            _wind(b, t, s[2], omega, sqrt_dw, st_start, st_val, w20, v_ref, amp_k, phasor, w)
-            for ax in range(3):
-                for i in range(n_sin):
-                    sn, cs = phasor[ax, i, 0], phasor[ax, i, 1]
-                    phasor[ax, i, 0] = sn * rot[ax, i, 1] + cs * rot[ax, i, 0]
-                    phasor[ax, i, 1] = cs * rot[ax, i, 1] - sn * rot[ax, i, 0]
+            _wind(b, t, s[2], om2, sdw, st_start, st_val, w20, v_ref, amp_k, ph_sin, amp, w)
+            for q in range(n_all):
+                sn, cs = ph_sin[q], ph_cos[q]
+                ph_sin[q] = sn * rot_cos[q] + cs * rot_sin[q]
+                ph_cos[q] = cs * rot_cos[q] - sn * rot_sin[q]
             for i in range(3):
                 out_pos[b, k, i] = s[i]
                 out_wind[b, k, i] = w[i]
@@ -147,9 +186,9 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
                 acc[i] = p[P_KP + i] * (r[i] - pos_meas) + p[P_KD + i] * (r[3 + i] - vel_fb) + p[P_FF] * r[6 + i]
             phi, theta, psi = s[6], s[7], s[8]
             # One set of trigonometric values serves the controller and the plant's first substep.
-            sphi, cphi = math.sin(phi), math.cos(phi)
-            sth, cth = math.sin(theta), math.cos(theta)
-            sp, cp = math.sin(psi), math.cos(psi)
+            sphi, cphi = _sincos(phi)
+            sth, cth = _sincos(theta)
+            sp, cp = _sincos(psi)
             cos_tilt = max(cphi * cth, MIN_COS_TILT)
             thrust = min(max(acc[2] + g, MIN_THRUST_FRACTION_G * g) / cos_tilt, p[P_TMAX] * g)
             tilt = p[P_TILT]
@@ -166,9 +205,9 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
             s[15] += p[P_LAG_Q] * (u4 - s[15])
             for sub in range(substeps):
                 if sub > 0:
-                    sphi, cphi = math.sin(s[6]), math.cos(s[6])
-                    sth, cth = math.sin(s[7]), math.cos(s[7])
-                    sp, cp = math.sin(s[8]), math.cos(s[8])
+                    sphi, cphi = _sincos(s[6])
+                    sth, cth = _sincos(s[7])
+                    sp, cp = _sincos(s[8])
                 spsi, cpsi = sp, cp
                 f = s[12]
                 ax = -(cphi * sth * cpsi + sphi * spsi) * f - p[P_DRAG] / m * s[3]

@@ -3,6 +3,7 @@
 import copy
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -131,6 +132,17 @@ def test_yaw_error_is_wrapped(quad: VehicleParams) -> None:
     assert wrap_angle_rad(3 * math.pi) == pytest.approx(math.pi)
     np.testing.assert_allclose(wrap_angle_array_rad([-math.pi, 0.5, 7.0]), [math.pi, 0.5, 7.0 - 2 * math.pi])
     assert kernel._wrap.py_func(-math.pi) == math.pi
+
+
+def test_kernel_sincos_matches_libm() -> None:
+    """The kernel's inline sin/cos (reduction by pi/2, Taylor series) agree with libm to a few ulp
+    over the angles a flight can reach, including quadrant edges and large yaw."""
+    sincos = numba.njit(kernel._sincos.py_func)
+    edges = np.array([k * math.pi / 4 + d for k in range(-16, 17) for d in (-1e-12, 0.0, 1e-12)])
+    xs = np.concatenate([np.linspace(-200.0, 200.0, 200_001), edges, [0.0, -0.0, 1e-300, -1e-300]])
+    got = np.array([sincos(x) for x in xs])
+    assert np.abs(got[:, 0] - np.sin(xs)).max() < 4e-16
+    assert np.abs(got[:, 1] - np.cos(xs)).max() < 4e-16
 
 
 def test_protocols_are_honoured() -> None:
