@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -23,9 +24,10 @@ from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
-from service.routers import conflicts, forecasts, health, jobs, models, vehicles
+from service.routers import conflicts, forecasts, health, jobs, models, stream, vehicles, web
 from service.settings import ServiceSettings
 from service.state import Services
+from service.stream import StreamHub
 from trajcast import __version__
 from trajcast.errors import TrajcastError
 
@@ -126,6 +128,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             jobs=JobManager(registry),
         )
         app.state.services = services
+        services.stream = StreamHub(settings.stream_max_clients, clock=clock or time.monotonic, on_clients=services.metrics.stream_clients.set)
         if not settings.auth:
             log.warning(AUTH_OFF_NOTICE)
         tasks: list[asyncio.Task[None]] = []
@@ -135,6 +138,8 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             await asyncio.to_thread(services.bridge.start)
             services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s)
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
+        else:  # no live cycle: the stream ticks on its own, with empty lists
+            tasks.append(asyncio.create_task(services.stream.run_idle(settings.live_period_s, settings.reference), name="stream-idle"))
         # load the default type's model now, so that the first request does not pay for it
         with contextlib.suppress(TrajcastError):
             await asyncio.to_thread(engine.model, engine.resolve_spec(settings.default_vehicle_type))
@@ -147,6 +152,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             yield
         finally:
             services.ready = False
+            services.stream.close()
             for t in tasks:
                 t.cancel()
             for t in tasks:
@@ -176,7 +182,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     async def _domain(_: Request, exc: TrajcastError) -> JSONResponse:
         return JSONResponse(status_code=400, content={"detail": str(exc)})
 
-    for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router):
+    for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
         app.include_router(r)
     app.add_middleware(BodySizeLimit, limit=settings.max_request_bytes)
     return app
@@ -198,6 +204,8 @@ async def _live_loop(services: Services) -> None:
                 n = sum(1 for p, lv in services.alerts.levels.items() if lv.name.lower() == level and p)
                 services.metrics.conflicts.labels(level).set(n)
             log.debug("live cycle: %d forecasts, %d conflicts in %.3f s", len(snap.forecasts), len(found), snap.duration_s)
+            if services.stream is not None and services.bridge is not None:
+                await services.stream.publish_cycle(snap, found, services.alerts, services.plans, services.bridge.frame)
         except asyncio.CancelledError:
             raise
         except Exception:  # a cycle that fails must not end the loop; the traceback is for the log

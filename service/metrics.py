@@ -19,6 +19,7 @@ class Metrics:
         self.vehicles = Gauge("trajcast_vehicles", "tracked vehicles", ["link_state"], registry=r)
         self.ingest = Gauge("trajcast_ingest_total", "bridge ingest counters (monotonic)", ["counter"], registry=r)
         self.jobs = Gauge("trajcast_jobs", "fine-tune jobs", ["state"], registry=r)
+        self.stream_clients = Gauge("trajcast_stream_clients", "WebSocket stream clients connected", registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -53,6 +53,7 @@ class ServiceSettings(BaseSettings):
     live_period_s: float = Field(1.0, gt=0.0, le=60.0)
     live_horizon_s: float = Field(60.0, gt=0.0, le=600.0)
     live_step_s: float = Field(1.0, gt=0.0, le=60.0)
+    stream_max_clients: int = Field(100, ge=1, le=10_000, description="WebSocket stream clients at once (GET /v1/stream); more are closed with 1013")
     h_sep_m: float = Field(50.0, gt=0.0, description="horizontal separation minimum of vehicle types not in separation_by_type")
     v_sep_m: float = Field(15.0, gt=0.0, description="vertical separation minimum of vehicle types not in separation_by_type")
     separation_by_type: dict[str, SeparationMinima] = Field(

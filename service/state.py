@@ -11,6 +11,7 @@ from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
 from service.settings import ServiceSettings
+from service.stream import StreamHub
 
 
 @dataclass
@@ -24,5 +25,6 @@ class Services:
     bridge: Bridge | None = None
     live: LiveCycle | None = None
     alerts: LiveAlerts = field(default_factory=LiveAlerts)
+    stream: StreamHub | None = None  # the WebSocket stream's clients (GET /v1/stream)
     ready: bool = False
     notes: list[str] = field(default_factory=list)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -36,6 +38,13 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def start_converging_fleet(port: int, skip_s: float, *extra: str) -> subprocess.Popen[bytes]:
+    """``trajcast fleet --scenario converging`` sending to 127.0.0.1:port, its first skip_s fast-forwarded
+    (the pair loses separation at fleet time 60.1 s); the caller terminates it."""
+    argv = [sys.executable, "-m", "trajcast.cli", "fleet", "--scenario", "converging", "--target", f"udp:127.0.0.1:{port}", "--skip", str(skip_s), *extra]
+    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 @pytest.fixture

@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, free_udp_port
+from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, free_udp_port, start_converging_fleet
 
 TIMEOUT = httpx.Timeout(30.0)
 
@@ -160,11 +160,7 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
     port = free_udp_port()
     s = serve(mavlink=[f"udpin:127.0.0.1:{port}"], live_period_s=0.5)
     skip_s, loss_s = 40.0, 60.1
-    fleet = subprocess.Popen(
-        [sys.executable, "-m", "trajcast.cli", "fleet", "--scenario", "converging", "--target", f"udp:127.0.0.1:{port}", "--skip", str(skip_s)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    fleet = start_converging_fleet(port, skip_s)
     try:
         deadline = time.monotonic() + 60.0
         vehicles: list[dict[str, object]] = []
