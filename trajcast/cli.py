@@ -11,6 +11,7 @@ from pathlib import Path
 
 from trajcast import __version__
 from trajcast.argtypes import float_in, int_in
+from trajcast.cli_demo import add_demo_command, cmd_demo
 from trajcast.cli_flights import add_flight_commands, cmd_flights
 from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_bridge, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
@@ -71,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_flight_commands(sub, _Parser)
     add_live_commands(sub, _Parser, bench_sub)
     add_service_commands(sub, bench_sub)
+    add_demo_command(sub)
     return parser
 
 
@@ -175,6 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "fleet": cmd_fleet,
         "bridge": cmd_bridge,
         "serve": cmd_serve,
+        "demo": cmd_demo,
     }
     try:
         if args.command in MODEL_COMMANDS or args.command == "serve" or (args.command == "bench" and args.what in ("train", "rollout")):

@@ -7,6 +7,7 @@ import json
 import logging
 import math
 import signal
+import socket
 import sys
 import threading
 from typing import Any
@@ -28,6 +29,15 @@ def _target(text: str) -> tuple[str, int]:
         return parse_udp_target(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from err
+
+
+def resolve_target(host: str, port: int) -> str:
+    """The IPv4 address of ``--target``'s host, looked up once (a name such as a compose service's):
+    the vehicles then send to an address, and replies from it are recognised as the target's."""
+    try:
+        return str(socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0])
+    except (socket.gaierror, UnicodeError) as err:
+        raise FleetError(f"--target: cannot resolve host {host!r}: {getattr(err, 'strerror', None) or err}") from err
 
 
 def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], bench_sub: Any) -> None:
@@ -173,7 +183,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         raise FleetError(f"--duration must be a positive number of seconds, got {args.duration}")
     scenario = load_scenario(args.scenario, args.vehicles, args.profile)
     host, port = args.target
-    targets = [(host, port + k if args.port_per_vehicle else port) for k in range(len(scenario.vehicles))]
+    address = resolve_target(host, port)
+    targets = [(address, port + k if args.port_per_vehicle else port) for k in range(len(scenario.vehicles))]
     if any(p > 65535 for _, p in targets):
         raise FleetError(f"--port-per-vehicle: port {targets[-1][1]} out of range")
     fleet = Fleet(scenario.vehicles, scenario.wind, seed=args.seed)
@@ -192,7 +203,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
     sysids = [v.sysid for v in scenario.vehicles]
-    where = f"udp:{host}:{port}" + (f"..{port + len(sysids) - 1}" if args.port_per_vehicle else "")
+    where = f"udp:{host}:{port}" + (f"..{port + len(sysids) - 1}" if args.port_per_vehicle else "") + (f" ({address})" if address != host else "")
     ids = f"sysids {sysids[0]}..{sysids[-1]}"
     print(f"fleet: {len(sysids)} vehicle(s), scenario {scenario.name}, {ids}, sending to {where}, speed-up {args.speedup:g}", flush=True)
     if scenario.expect_loss is not None:
