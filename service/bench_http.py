@@ -622,6 +622,11 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     rx.bind(("127.0.0.1", 0))
     rx.setblocking(False)
     link = FleetLink(fleet, [rx.getsockname()] * n_vehicles, bind_host="127.0.0.1")
+    # each group reuses system ids 1..250 from other addresses, by design: the bridge's warning for
+    # that (one per vehicle) is not news here
+    bridge_log = logging.getLogger("service.bridge.bridge")
+    level = bridge_log.level
+    bridge_log.setLevel(logging.ERROR)
     try:
         while fleet.t_s < fleet_s - telemetry_s - 1e-9:  # airborne first, nothing sent
             fleet.step()
@@ -632,6 +637,7 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
             if got:
                 bridge.ingest([d for d, _ in got], [a for _, a in got], now_s=fleet.t_s)
     finally:
+        bridge_log.setLevel(level)
         link.close()
         rx.close()
     return bridge, fleet

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,6 +22,12 @@ from trajcast.errors import TrajcastError
 log = logging.getLogger("trajcast")
 
 EXIT_USAGE = 2
+# Commands that serve requests beside other work: numba's parallel kernels run on OpenMP (libgomp),
+# whose idle threads spin after each parallel call. Measured in the forecast engine (batches of 20):
+# 0.51 ms of CPU per forecast spinning, 0.29 ms passive, the same wall time; the spin took the core
+# that uvicorn and the clients need. Long batch jobs (bench sim, training) keep the default: there
+# waking sleeping threads on every call cost up to 30 % (bench sim, B = 100).
+PASSIVE_OMP_COMMANDS = frozenset({"serve", "demo", "bridge"})
 MODEL_COMMANDS = frozenset({"train", "finetune", "predict", "evaluate", "models", "reproduce"})
 
 
@@ -179,6 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "serve": cmd_serve,
         "demo": cmd_demo,
     }
+    if args.command in PASSIVE_OMP_COMMANDS or (args.command == "bench" and args.what == "forecast-http"):
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when libgomp loads, at the first parallel call
     try:
         if args.command in MODEL_COMMANDS or args.command == "serve" or (args.command == "bench" and args.what in ("train", "rollout")):
             configure_torch()

@@ -153,7 +153,7 @@ def test_models_list_and_activate(serve: Callable[..., Running]) -> None:
     assert httpx.get(f"{s.base}/v1/models/no-such-type", headers=s.headers(READ_KEY)).status_code == 404
 
 
-def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[..., Running]) -> None:
+def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[..., Running], record_property: Callable[[str, object], None]) -> None:
     """The converging pair, fast-forwarded to 40 s of its 60.1 s loss of separation: the service
     sees both vehicles and reports the pair before the loss happens, with a time to loss near the
     truth; a live forecast 10 s ahead matches where the vehicle then is."""
@@ -187,6 +187,7 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
         assert conflict is not None, "no conflict reported"
         true_remaining = loss_s - skip_s - (seen_at - fleet_t0)
         assert true_remaining > 0, "reported only after the loss of separation"
+        timings = {"predicted_time_to_loss_s": conflict["time_to_loss_s"], "true_time_to_loss_s": true_remaining}
         assert abs(conflict["time_to_loss_s"] - true_remaining) < 3.0, (conflict, true_remaining)
         # where vehicle 1 is once the forecast's last time has come (the service clock is this
         # process's time.monotonic: the server runs in a thread of the test)
@@ -195,6 +196,10 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
         v1 = httpx.get(f"{s.base}/v1/vehicles/1", headers=s.headers(READ_KEY)).json()
         actual = np.array(v1["position_enu_m"])
         assert v1["data_age_s"] < 0.5
+        timings["forecast_10s_error_m"] = float(np.linalg.norm(predicted_10s - actual))
+        for name, value in timings.items():  # in the junit XML, and printed (pytest -s or -rP)
+            record_property(name, round(value, 3))
+        print("e2e timings:", {k: round(v, 3) for k, v in timings.items()})
         assert np.linalg.norm(predicted_10s - actual) < 2.0, (predicted_10s, actual)
         for mode in ("state", "uncertainty"):  # straight lines see the head-on pair too; wider minima, earlier loss
             other = httpx.get(f"{s.base}/v1/conflicts?mode={mode}", headers=s.headers(READ_KEY)).json()["conflicts"]
