@@ -1,4 +1,5 @@
-# make demo  — set up .venv and run the main job (the paper's dataset and its Figure 4)
+# make demo  — set up .venv and run the demo: the service and simulated vehicles, web view at http://127.0.0.1:8000/
+# make figure4 — the paper's dataset and its Figure 4 in out/
 # make test  — set up .venv and run the tests and the linter
 # make bench — simulator benchmark table
 # make pretrained — rebuild the models shipped in models/pretrained (about 2 minutes)
@@ -10,7 +11,7 @@ OUT ?= out
 # wheel in /opt/wheels). Elsewhere: TORCH_INDEX=https://download.pytorch.org/whl/cpu
 TORCH_INDEX ?=
 
-.PHONY: setup demo test lint bench pretrained clean
+.PHONY: setup demo figure4 test lint bench pretrained clean
 
 setup: $(VENV)/.installed
 
@@ -22,6 +23,9 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
+	$(BIN)/trajcast demo
+
+figure4: setup
 	$(BIN)/trajcast simulate --profile paper-quadrotor --flights 100 --duration 10 --seed 0 --out $(OUT)/paper-dataset
 	$(BIN)/trajcast simulate --profile paper-quadrotor --scenario paper-fig4 --flights 1 --seed 4 --format csv --out $(OUT)/paper-fig4
 	$(BIN)/trajcast plot flight $(OUT)/paper-fig4/flight_0000.csv --out $(OUT)/figure4.png
