@@ -20,7 +20,7 @@ Messages (JSON text; numbers finite, else null; positions to the mm, half-widths
   (the last two: the filter from the query);
 - ``{"type": "snapshot", "seq", "t_s", "skipped", "reference": {"lat_deg", "lon_deg", "alt_m"} | null,
   "vehicles": [...], "alerts": [...]}``; a vehicle: ``id, sysid, vehicle_type, link_state, mode, armed,
-  landed_state, position_enu_m, velocity_enu_m_s, setpoint_enu_m, data_age_s, track_enu_m`` (about one
+  landed_state, position_enu_m, velocity_enu_m_s, setpoint_enu_m, data_age_s, track_enu_m`` and its times ``track_t_s`` (service clock; about one
   point a second over the last TRACK_S, oldest first), ``plan`` (``{"t_s", "positions_m"}`` or null),
   ``forecast`` (``{"model", "t_s", "positions_m", "half_width_m", "level"}`` or null); an alert: ``a, b,
   level`` (advisory, caution, warning) ``, t_first_loss_s, t_last_loss_s, time_to_loss_s, t_cpa_s,
@@ -286,12 +286,12 @@ def vehicle_state_dict(v: VehicleInfo) -> dict[str, Any]:
     }
 
 
-def vehicle_json(v: VehicleInfo, fc: Forecast | None, track_json: str, plan_json: str) -> str:
-    """A vehicle of a snapshot message, as JSON; its track and plan are given serialised (they change
-    little from one cycle to the next, and are serialised once)."""
+def vehicle_json(v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str) -> str:
+    """A vehicle of a snapshot message, as JSON; its track (positions, times) and plan are given
+    serialised (they change little from one cycle to the next, and are serialised once)."""
     state = _dumps(vehicle_state_dict(v))
     fc_json = _dumps(forecast_dict(fc)) if fc is not None else "null"
-    return f'{state[:-1]},"track_enu_m":{track_json},"plan":{plan_json},"forecast":{fc_json}}}'
+    return f'{state[:-1]},"track_enu_m":{track[0]},"track_t_s":{track[1]},"plan":{plan_json},"forecast":{fc_json}}}'
 
 
 def alert_dict(c: LiveConflict, level: AlertLevel) -> dict[str, Any]:
@@ -340,7 +340,7 @@ class StreamFrame:
     alert_pairs: tuple[tuple[int, int], ...]  # indices into ids (-1: not among the cycle's vehicles)
     points_xy: NDArray[np.float64]  # (N, 2) what the area filter looks at: positions and forecast points
     owner: NDArray[np.intp]  # (N,) index of the vehicle of each point
-    parts: list[tuple[VehicleInfo, Forecast | None, str, str]]  # per vehicle: state, forecast, track and plan JSON
+    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str]]  # per vehicle: state, forecast, track (positions, times) and plan JSON
     _vehicle_json: list[str | None] = field(default_factory=list, repr=False)
     _bodies: dict[StreamFilter, str] = field(default_factory=dict, repr=False)
     _messages: dict[tuple[StreamFilter, int], str] = field(default_factory=dict, repr=False)
@@ -535,11 +535,11 @@ class StreamHub:
 
     # frames
 
-    def _update_tracks(self, snap: LiveSnapshot) -> dict[str, str]:
-        """Add this cycle's positions to the tracks; every vehicle's track as JSON."""
+    def _update_tracks(self, snap: LiveSnapshot) -> dict[str, tuple[str, str]]:
+        """Add this cycle's positions to the tracks; every vehicle's track as JSON: positions, times."""
         now = snap.t_s if math.isfinite(snap.t_s) else self.clock()
         present = set()
-        out: dict[str, str] = {}
+        out: dict[str, tuple[str, str]] = {}
         for v in snap.vehicles:
             present.add(v.uid)
             track = self._tracks.get(v.uid)
@@ -552,7 +552,7 @@ class StreamHub:
                 track.append((t, x, y, z, _dumps([x, y, z])))
             while track and now - track[0][0] > TRACK_S:
                 track.popleft()
-            out[v.uid] = f"[{','.join(q[4] for q in track)}]"
+            out[v.uid] = (f"[{','.join(q[4] for q in track)}]", f"[{','.join(f'{q[0]:.3f}' for q in track)}]")
         for uid in [u for u in self._tracks if u not in present]:
             del self._tracks[uid]
         for uid in [u for u in self._plan_json if u not in present]:
@@ -587,12 +587,12 @@ class StreamHub:
                 return None
             ids: list[str] = []
             sysids: list[str] = []
-            parts: list[tuple[VehicleInfo, Forecast | None, str, str]] = []
+            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str]] = []
             points: list[NDArray[np.float64]] = []
             owners: list[NDArray[np.intp]] = []
             for k, v in enumerate(snap.vehicles):
                 fc = snap.forecasts.get(v.uid)
-                parts.append((v, fc, tracks.get(v.uid, "[]"), self._plan(v.uid, plans)))
+                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans)))
                 ids.append(v.uid)
                 sysids.append(str(v.sysid))
                 xy = [np.asarray(v.position_enu_m, dtype=float)[None, :2]] if v.position_enu_m is not None else []

@@ -19,7 +19,7 @@
   const HISTORY_KEEP_S = 180; // altitude history kept per vehicle, seconds of service clock
   const TUBE_SUBSTEPS = 4; // ellipses drawn between two forecast points, so that the band is continuous
   const PICK_RADIUS_PX = 16;
-  const TRACK_STEP_S = 1.0; // the stream's nominal spacing of track points (they carry no times)
+  const TRACK_STEP_S = 1.0; // the stream's nominal spacing of track points
 
   const $ = (id) => document.getElementById(id);
   const el = {
@@ -611,14 +611,16 @@
     }
     const now = state.tS;
     const past = (state.history.get(id) || []).map(([t, z]) => [t - now, z]);
-    // before what this page saw itself: the stream's track, untimed, about one point a second
+    // before what this page saw itself: the stream's track, about one point a second, at the
+    // times it gives (track_t_s); a stream without them gets times spaced by the nominal step
     const older = [];
     const track = v.track_enu_m || [];
+    const trackT = Array.isArray(v.track_t_s) && v.track_t_s.length === track.length ? v.track_t_s : null;
     const newest = now - (Number(v.data_age_s) || 0);
     const seenFrom = past.length ? past[0][0] + now : Infinity;
     const step = Math.max(TRACK_STEP_S, state.periodS);
     for (let i = track.length - 1, k = 0; i >= 0; i--, k++) {
-      const t = newest - k * step;
+      const t = trackT ? trackT[i] : newest - k * step;
       if (t < seenFrom - 0.5 * step) older.unshift([t - now, track[i][2]]);
     }
     const fc = v.forecast;

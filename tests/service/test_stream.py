@@ -223,13 +223,14 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
     va, vb, vc = msg["vehicles"]
     expected_keys = {"id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
-    assert expected_keys | {"data_age_s", "track_enu_m", "plan", "forecast"} == set(va)
+    assert expected_keys | {"data_age_s", "track_enu_m", "track_t_s", "plan", "forecast"} == set(va)
     assert (va["id"], va["sysid"], va["link_state"], va["mode"], va["armed"], va["landed_state"]) == (a, 1, "live", "MISSION", True, "in_air")
     assert va["position_enu_m"] == [0.0, 0.0, 10.0]  # mm
     assert va["setpoint_enu_m"] is None  # not finite
     assert vb["setpoint_enu_m"] == [990.0, 0.0, 10.0]
     assert va["data_age_s"] == 0.012
     assert va["track_enu_m"] == [[0.0, 0.0, 10.0]]
+    assert len(va["track_t_s"]) == 1 and va["track_t_s"][0] <= 100.0  # when the position was measured
     assert va["plan"] is None
     assert vb["plan"] == {"t_s": [110.0, 120.0], "positions_m": [[900.0, 0.0, 10.0], [800.0, 0.0, 20.0]]}
     fa = va["forecast"]
@@ -311,6 +312,11 @@ def test_tracks_keep_about_the_last_minute_at_one_hertz() -> None:
     assert times[-1] - times[0] <= TRACK_S
     assert all(0.9 <= d <= 1.1 for d in np.diff(times))
     assert track[-1][1] == 299.0 or track[-1][1] == 298.0
+    frame = hub.build(LiveSnapshot(t_s=t, vehicles=[vehicle(uid, 1, (299.0, 0.0, 10.0), position_t_s=t - 0.05)]), force=True)
+    assert frame is not None
+    [v] = strict_json(frame.render(StreamFilter(), skipped=0))["vehicles"]
+    assert len(v["track_t_s"]) == len(v["track_enu_m"]) == len(hub.track(uid))
+    assert v["track_t_s"] == [round(p[0], 3) for p in hub.track(uid)]  # the times of the positions
     hub.build(LiveSnapshot(t_s=2000.0, vehicles=[]))  # the vehicle is gone: so is its track
     assert hub.track(uid) == []
 
