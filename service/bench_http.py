@@ -31,7 +31,7 @@ Rows, one after the other on the same machine:
   bodies), ``B`` vehicles a call, back to back: the ceiling without HTTP, JSON and pydantic.
 - ``breakdown``: where a forecast's time goes, in-process, per forecast (wall and CPU ms), for one
   vehicle a request and for a batch: request JSON + pydantic validation, conversion and checks,
-  the model's input grid, the rollout itself, resampling the outputs, response models + JSON. What
+  the model's input grid, the rollout itself, resampling the outputs, the response JSON. What
   the server spends beyond their sum (its CPU per forecast in the ``http`` rows) is uvicorn,
   starlette, FastAPI's dependencies, asyncio and the micro-batcher.
 - ``live cycle``: ``live_vehicles`` simulated vehicles (a smooth-turn fleet, its MAVLink telemetry
@@ -537,15 +537,13 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
 
     from models.base import Mode, predict_open_loop
     from service.forecast import _grid_rows, _output, validate_input
-    from service.routers.forecasts import to_input, to_out
+    from service.routers.forecasts import forecast_body, json_response, to_input
     from service.schemas.requests import BatchForecastRequest, ForecastRequest
-    from service.schemas.responses import BatchForecastOut, ForecastOut
     from service.settings import ServiceSettings
 
     single = len(bodies) == 1
     raw = _encode(bodies[0] if single else {"vehicles": list(bodies)})
     req_type: TypeAdapter[Any] = TypeAdapter(ForecastRequest if single else BatchForecastRequest)
-    out_type: TypeAdapter[Any] = TypeAdapter(ForecastOut if single else BatchForecastOut)
     parsed = req_type.validate_python(json.loads(raw))
     reqs = [parsed] if single else list(parsed.vehicles)
     loaded = engine.model(spec)
@@ -570,9 +568,8 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
             predict_open_loop(tm.model, x, n_known)
 
     def respond() -> None:
-        outs = [to_out(r, fc, 1.0) for r, fc in zip(reqs, fcs, strict=True)]
-        value = out_type.validate_python(outs[0] if single else BatchForecastOut(forecasts=outs))
-        out_type.dump_json(value)
+        bodies = [forecast_body(r.vehicle_type, fc, 1.0) for r, fc in zip(reqs, fcs, strict=True)]
+        json_response(bodies[0] if single else {"forecasts": bodies})
 
     stages: list[tuple[str, Callable[[], Any]]] = [
         ("request JSON + pydantic", lambda: req_type.validate_python(json.loads(raw))),
@@ -580,7 +577,7 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
         ("model input grid", lambda: [_grid_rows(inp, tm.dt_s, history_rows) for inp in inputs]),
         ("model rollout", rollout),
         ("outputs resampled", lambda: [_output(inp, r, pred[k], hw, spec, tm) for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))]),
-        ("response models + JSON", respond),
+        ("response JSON", respond),
         ("forecast_many (grid + rollout + outputs)", lambda: engine.forecast_many(spec, inputs)),
     ]
     out = []

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
 
 from service.bridge.bridge import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
@@ -100,9 +100,8 @@ async def vehicle_forecast(
     _: ReadPrincipal,
     horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
     step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
-) -> ForecastOut:
-    from service.routers.forecasts import to_out
-    from service.schemas.requests import ForecastRequest, History
+) -> Response:
+    from service.routers.forecasts import forecast_body, json_response
 
     v = find_vehicle(services, vehicle_id)
     if services.bridge is None:
@@ -122,5 +121,4 @@ async def vehicle_forecast(
         [fc] = await services.batcher.submit(spec, [inp])
     except OverloadedError as err:
         raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
-    stub = ForecastRequest(vehicle_type=v.vehicle_type, history=History(t_s=[0.0], positions_m=[[0.0, 0.0, 0.0]], setpoints_m=[[0.0, 0.0, 0.0]]))
-    return to_out(stub, fc, 0.0)
+    return json_response(forecast_body(v.vehicle_type, fc, 0.0))
