@@ -19,7 +19,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from models.registry import open_registry
 from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
-from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen
+from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
@@ -100,12 +100,13 @@ async def _send_413(send: Send, limit: int) -> None:
 
 
 def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
-    rules = tuple(TypeRule(t, sysid=s) for s, t in settings.vehicle_types.items())
+    rules = (*(TypeRule(t, sysid=s) for s, t in settings.vehicle_types.items()), *(parse_type_rule(r) for r in settings.vehicle_type_rules))
     return BridgeSettings(
         listen=[parse_listen(x) for x in settings.mavlink],
         reference=settings.reference,
         type_map=VehicleTypeMap(rules, settings.default_vehicle_type),
         request_streams=settings.request_streams,
+        drop_after_s=settings.vehicle_drop_after_s,
         record_db=str(settings.flights_db) if settings.flights_db else None,
     )
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 if TYPE_CHECKING:
@@ -35,6 +35,11 @@ class ServiceSettings(BaseSettings):
     flights_db: Path | None = Field(None, description="SQLite file of recorded flights (None: no recording)")
     default_vehicle_type: str = "paper-quadrotor"
     vehicle_types: dict[int, str] = Field(default_factory=dict, description="MAVLink sysid -> vehicle type")
+    vehicle_type_rules: list[str] = Field(
+        default_factory=list,
+        description='after vehicle_types, first match wins: "FIELD:VALUE[,FIELD:VALUE]=TYPE", FIELD one of sysid, mav_type, autopilot, vendor_id, product_id',
+    )
+    vehicle_drop_after_s: float = Field(60.0, gt=3.0, le=86_400.0, description="a vehicle silent this long is forgotten (stale after 3 s)")
     request_streams: bool = False
 
     auth: bool = True  # False only explicitly (the local demo): every request is then allowed
@@ -60,16 +65,33 @@ class ServiceSettings(BaseSettings):
         default_factory=dict, description='vehicle type -> minima, e.g. {"bebop-like": {"h_sep_m": 30, "v_sep_m": 10}}'
     )
 
-    @field_validator("mavlink")
+    @field_validator("mavlink", "vehicle_type_rules")
     @classmethod
-    def _listen(cls, value: list[str]) -> list[str]:
-        from service.bridge.bridge import parse_listen
+    def _bridge_strings(cls, value: list[str], info: ValidationInfo) -> list[str]:
+        """Listen addresses and vehicle type rules, parsed as the bridge will parse them."""
+        from service.bridge.bridge import parse_listen, parse_type_rule
         from trajcast.errors import BridgeError
 
+        parse = parse_listen if info.field_name == "mavlink" else parse_type_rule
         for item in value:
             try:
-                parse_listen(item)
+                parse(item)
             except BridgeError as err:
+                raise ValueError(str(err)) from err
+        return value
+
+    @field_validator("vehicle_types")
+    @classmethod
+    def _vehicle_types(cls, value: dict[int, str]) -> dict[int, str]:
+        from models.registry import validate_vehicle_type
+        from trajcast.errors import RegistryError
+
+        for sysid, vehicle_type in value.items():
+            if not 1 <= sysid <= 255:
+                raise ValueError(f"system id must be in 1..255, got {sysid}")
+            try:
+                validate_vehicle_type(vehicle_type)
+            except RegistryError as err:
                 raise ValueError(str(err)) from err
         return value
 

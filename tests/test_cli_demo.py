@@ -23,18 +23,14 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.conftest import free_udp_port
+
 REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "trajcast.cli"]
 START_TIMEOUT_S = 120.0  # two interpreters' imports (torch, numba), the model, on a busy 2-core machine
 VEHICLES_TIMEOUT_S = 60.0  # from the banner until every vehicle is tracked with a position
 STOP_TIMEOUT_S = 30.0  # fleet SIGTERM (10 s at most before SIGKILL) + uvicorn's graceful shutdown (5 s)
 HTTP_TIMEOUT = httpx.Timeout(30.0)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def free_tcp_port() -> int:

@@ -45,7 +45,7 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     fl.add_argument("--vehicles", type=_vehicles, default=None, help="number of vehicles (default: the scenario's, or 1)")
     fl.add_argument("--profile", default="paper-quadrotor", help="vehicle profile for vehicles that do not name one (default: paper-quadrotor)")
     fl.add_argument("--target", type=_target, default=("127.0.0.1", 14550), help="where the vehicles send: udp:HOST:PORT (default: udp:127.0.0.1:14550)")
-    fl.add_argument("--port-per-vehicle", action="store_true", help="vehicle i sends to PORT + i (PX4 SITL's API ports 14540 + i)")
+    fl.add_argument("--port-per-vehicle", action="store_true", help="the i-th vehicle (system i by default) sends to PORT + i - 1 (PX4 SITL: 14540, 14541 ...)")
     fl.add_argument("--scenario", default=None, help="a shipped scenario name (converging, smooth-turn) or a .toml file; default: idle vehicles")
     fl.add_argument("--speedup", type=_speedup, default=1.0, help="fleet time per wall-clock time (default: 1, real time)")
     fl.add_argument("--duration", type=float, default=None, help="stop after this many seconds of fleet time (default: run until stopped)")
@@ -58,8 +58,23 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     br.add_argument("--db", default=None, help="flight database (default: $TRAJCAST_FLIGHTS_DB, else ./trajcast-flights.sqlite)")
     br.add_argument("--no-record", action="store_true", help="do not record flights")
     br.add_argument("--reference", default=None, help="LAT,LON,ALT of the shared ENU frame's origin (default: the first vehicle's home)")
-    br.add_argument("--vehicle-type", action="append", default=[], metavar="SYSID=TYPE", help="registry vehicle type of a system id, repeatable")
+    br.add_argument(
+        "--vehicle-type",
+        action="append",
+        default=[],
+        metavar="RULE",
+        help=(
+            "registry vehicle type by rule, repeatable, first match wins: SYSID=TYPE, or FIELD:VALUE[,FIELD:VALUE]=TYPE with FIELD one of "
+            "sysid, mav_type, autopilot (HEARTBEAT; numbers or names such as quadrotor, px4, ardupilotmega), vendor_id, product_id (AUTOPILOT_VERSION)"
+        ),
+    )
     br.add_argument("--default-vehicle-type", default="paper-quadrotor", help="vehicle type of the others (default: paper-quadrotor)")
+    br.add_argument(
+        "--drop-after",
+        type=float_in(3.0, 86_400.0, what="seconds", lo_open=True),
+        default=60.0,
+        help="forget a vehicle silent this long, seconds (default: 60; stale after 3)",
+    )
     br.add_argument("--request-streams", action="store_true", help="ask each new vehicle for the streams the forecasts need (SET_MESSAGE_INTERVAL)")
     br.add_argument("--status-every", type=float_in(0.1, 3600.0), default=5.0, help="seconds between status tables (default: 5)")
     br.add_argument("--duration", type=float_in(0.0, what="seconds", lo_open=True), default=None, help="stop after this many seconds")
@@ -104,11 +119,14 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
 
 def bridge_settings_from_args(args: argparse.Namespace) -> Any:
     """BridgeSettings from the ``trajcast bridge`` options (shared with ``trajcast serve`` later)."""
-    from service.bridge.bridge import BridgeSettings, TypeRule, VehicleTypeMap, parse_listen
+    from service.bridge.bridge import BridgeSettings, VehicleTypeMap, parse_listen, parse_type_rule
     from service.bridge.recorder import default_db_path
     from trajcast.errors import BridgeError
 
-    listen = [parse_listen(x) for x in (args.listen or ["udpin:0.0.0.0:14550"])]
+    try:
+        listen = [parse_listen(x) for x in (args.listen or ["udpin:0.0.0.0:14550"])]
+    except BridgeError as err:
+        raise BridgeError(f"--listen: {err}") from err
     reference = None
     if args.reference is not None:
         try:
@@ -118,18 +136,17 @@ def bridge_settings_from_args(args: argparse.Namespace) -> Any:
         if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
             raise BridgeError(f"--reference out of range: {args.reference}")
         reference = (lat, lon, alt)
-    rules = []
-    for item in args.vehicle_type:
-        sysid, sep, vtype = item.partition("=")
-        if not sep or not sysid.isdigit() or not (1 <= int(sysid) <= 255) or not vtype:
-            raise BridgeError(f"--vehicle-type must be SYSID=TYPE with SYSID in 1..255, got {item!r}")
-        rules.append(TypeRule(vtype, sysid=int(sysid)))
+    try:
+        rules = [parse_type_rule(item) for item in args.vehicle_type]
+    except BridgeError as err:
+        raise BridgeError(f"--vehicle-type: {err}") from err
     db = None if args.no_record else str(args.db or default_db_path())
     return BridgeSettings(
         listen=listen,
         reference=reference,
         type_map=VehicleTypeMap(tuple(rules), args.default_vehicle_type),
         request_streams=args.request_streams,
+        drop_after_s=args.drop_after,
         record_db=db,
     )
 
@@ -152,10 +169,15 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     record = bridge.settings.record_db or "off"
     print(f"bridge: listening on {where}; recording flights: {record}; Ctrl-C to stop", flush=True)
     t0 = time.monotonic()
+    end = math.inf if args.duration is None else t0 + args.duration
+    next_status = t0 + args.status_every
     try:
-        while not stop.wait(args.status_every):
-            _print_vehicles(bridge)
-            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+        while not stop.wait(max(0.0, min(next_status, end) - time.monotonic())):
+            now = time.monotonic()
+            if now >= next_status or now >= end:
+                _print_vehicles(bridge)
+                next_status = now + args.status_every
+            if now >= end:
                 break
     finally:
         bridge.stop()

@@ -55,6 +55,9 @@ REQUESTED_RATES_HZ = {
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
 }
+REQUEST_ROUNDS = 3  # SET_MESSAGE_INTERVAL rounds per vehicle
+VERSION_REQUESTS = 5  # REQUEST_MESSAGE(AUTOPILOT_VERSION) at most, until one arrives
+REQUEST_RETRY_S = 1.0
 
 
 class LinkState(enum.Enum):
@@ -72,22 +75,90 @@ def parse_listen(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+RULE_FIELDS = ("sysid", "mav_type", "autopilot", "vendor_id", "product_id")
+_RULE_RANGES = {"sysid": (1, 255), "mav_type": (0, 255), "autopilot": (0, 255), "vendor_id": (0, 65535), "product_id": (0, 65535)}
+_RULE_ENUMS = {"mav_type": "MAV_TYPE", "autopilot": "MAV_AUTOPILOT"}  # names from pymavlink's enums
+
+
 @dataclass(frozen=True)
 class TypeRule:
-    """Map vehicles to a registry vehicle type: every given field must match."""
+    """Map vehicles to a registry vehicle type: every given field must match (None: any)."""
 
     vehicle_type: str
     sysid: int | None = None
     mav_type: int | None = None  # HEARTBEAT.type
     autopilot: int | None = None  # HEARTBEAT.autopilot
-    vendor_id: int | None = None  # AUTOPILOT_VERSION
-    product_id: int | None = None
+    vendor_id: int | None = None  # AUTOPILOT_VERSION.vendor_id
+    product_id: int | None = None  # AUTOPILOT_VERSION.product_id
+
+    @property
+    def needs_autopilot_version(self) -> bool:
+        return self.vendor_id is not None or self.product_id is not None
+
+
+def _rule_value(name: str, text: str) -> int:
+    """One field's value: an integer (``7``, ``0x26ac``) or, for mav_type and autopilot, a
+    pymavlink enum name with or without its prefix (``quadrotor``, ``MAV_AUTOPILOT_PX4``)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        enum_name = _RULE_ENUMS.get(name)
+        if enum_name is None:
+            raise BridgeError(f"{name} must be an integer, got {text!r}") from None
+        entries = {e.name: v for v, e in mavlink.enums[enum_name].items() if not e.name.endswith("_ENUM_END")}
+        key = text.upper()
+        value_or_none = entries.get(key, entries.get(f"{enum_name}_{key}"))
+        if value_or_none is None:
+            raise BridgeError(f"unknown {name} {text!r} (an integer or a {enum_name}_* name, e.g. {next(iter(entries))})") from None
+        value = value_or_none
+    lo, hi = _RULE_RANGES[name]
+    if not lo <= value <= hi:
+        raise BridgeError(f"{name} must be in {lo}..{hi}, got {text!r}")
+    return value
+
+
+def parse_type_rule(text: str) -> TypeRule:
+    """``SYSID=TYPE`` or ``FIELD:VALUE[,FIELD:VALUE ...]=TYPE`` -> TypeRule (BridgeError naming
+    what is wrong). FIELD is one of :data:`RULE_FIELDS`, e.g. ``7=bebop-like``,
+    ``autopilot:ardupilotmega,mav_type:quadrotor=arducopter-quad``, ``vendor_id:0x26ac=px4-x500``."""
+    from models.registry import validate_vehicle_type
+    from trajcast.errors import RegistryError
+
+    match, sep, vehicle_type = text.rpartition("=")
+    if not sep or not match.strip():
+        raise BridgeError(f"vehicle type rule must be SYSID=TYPE or FIELD:VALUE[,FIELD:VALUE]=TYPE, got {text!r}")
+    try:
+        validate_vehicle_type(vehicle_type.strip())
+    except RegistryError as err:
+        raise BridgeError(f"vehicle type rule {text!r}: {err}") from err
+    fields: dict[str, int] = {}
+    try:
+        if ":" not in match:
+            fields["sysid"] = _rule_value("sysid", match.strip())
+        for part in match.split(",") if ":" in match else ():
+            name, colon, value = part.partition(":")
+            name = name.strip()
+            if not colon or name not in RULE_FIELDS:
+                raise BridgeError(f"{part.strip()!r} must be FIELD:VALUE with FIELD one of {', '.join(RULE_FIELDS)}")
+            if name in fields:
+                raise BridgeError(f"{name} given twice")
+            fields[name] = _rule_value(name, value.strip())
+    except BridgeError as err:
+        raise BridgeError(f"vehicle type rule {text!r}: {err}") from err
+    return TypeRule(vehicle_type.strip(), **fields)
 
 
 @dataclass(frozen=True)
 class VehicleTypeMap:
+    """The first rule that matches names a vehicle's type; with none, ``default``. A rule on
+    AUTOPILOT_VERSION fields matches once the vehicle has sent one (the bridge asks for it)."""
+
     rules: tuple[TypeRule, ...] = ()
     default: str = "paper-quadrotor"
+
+    @property
+    def needs_autopilot_version(self) -> bool:
+        return any(r.needs_autopilot_version for r in self.rules)
 
     def resolve(self, sysid: int, mav_type: float, autopilot: float, vendor: float, product: float) -> str:
         have = {"sysid": sysid, "mav_type": mav_type, "autopilot": autopilot, "vendor_id": vendor, "product_id": product}
@@ -172,9 +243,11 @@ class _Track:
     sysid: int
     compid: int
     address: tuple[str, int]
-    listener: int
+    sock_index: int  # the socket it was first heard on (requests go out from it); -1: from ingest()
     recorded_t_s: float = -math.inf
-    streams_requested: bool = False
+    stream_requests: int = 0  # SET_MESSAGE_INTERVAL rounds sent
+    version_requests: int = 0  # REQUEST_MESSAGE(AUTOPILOT_VERSION) sent
+    next_request_s: float = -math.inf
 
     @property
     def uid(self) -> str:
@@ -209,7 +282,7 @@ class Bridge:
         self._free_slots: list[int] = []
         self._next_slot = 0
         self._sources: dict[tuple[str, int], int] = {}
-        self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, listener)
+        self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, socket index; -1: ingest())
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): _origin_enu
         self._socks: list[socket.socket] = []
@@ -295,7 +368,7 @@ class Bridge:
 
     # --- ingest ----------------------------------------------------------------------------------------
 
-    def _receive_loop(self, listener: int, sock: socket.socket, decoder: FrameDecoder) -> None:
+    def _receive_loop(self, sock_index: int, sock: socket.socket, decoder: FrameDecoder) -> None:
         buf = bytearray(BATCH_BYTES)
         mv = memoryview(buf)
         arr = np.frombuffer(buf, dtype=np.uint8)
@@ -318,23 +391,23 @@ class Bridge:
                     break
                 except OSError as err:
                     self.counters.receive_errors += 1
-                    log.debug("receive error on listener %d: %s", listener, err)
+                    log.debug("receive error on socket %d: %s", sock_index, err)
                     break
                 src = self._sources.get(addr)
                 if src is None:
-                    src = self._new_source(addr, listener)
+                    src = self._new_source(addr, sock_index)
                 offsets[n], sizes[n], sources[n] = off, nbytes, src
                 off += nbytes
                 n += 1
             if n:
                 self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock(), decoder)
 
-    def _new_source(self, addr: tuple[str, int], listener: int) -> int:
+    def _new_source(self, addr: tuple[str, int], sock_index: int) -> int:
         with self._lock:
             src = self._sources.get(addr)
             if src is None:
                 src = len(self._source_addr)
-                self._source_addr.append((addr, listener))
+                self._source_addr.append((addr, sock_index))
                 self._sources[addr] = src
             return src
 
@@ -373,7 +446,7 @@ class Bridge:
 
     def _new_track(self, key: int, now_s: float) -> _Track:
         source, sysid, compid = key >> 16, (key >> 8) & 0xFF, key & 0xFF
-        addr, listener = self._source_addr[source]
+        addr, sock_index = self._source_addr[source]
         if any(t.sysid == sysid and t.compid == compid for t in self._tracks.values()):
             self.counters.sysid_conflicts += 1
             log.warning("system %d:%d heard from a second address %s:%d; tracked as another vehicle", sysid, compid, *addr)
@@ -381,7 +454,7 @@ class Bridge:
         if slot == self._next_slot:
             self._next_slot += 1
         self.store.reset_slot(slot, now_s)
-        track = _Track(slot, source, sysid, compid, addr, listener)
+        track = _Track(slot, source, sysid, compid, addr, sock_index)
         self._tracks[key] = track
         self._by_uid[track.uid] = track
         self.counters.vehicles_seen += 1
@@ -414,25 +487,47 @@ class Bridge:
                     self._free_slots.append(track.slot)
                     self.counters.vehicles_dropped += 1
                     log.info("vehicle %s dropped: silent for %.0f s", track.uid, now - latest[track.slot, T.L_LAST_MSG])
-            pending = [t for t in self._tracks.values() if self.settings.request_streams and not t.streams_requested and t.listener >= 0]
-        for track in pending:
-            self._request_streams(track)
+            pending = []
+            for t in self._tracks.values():
+                if t.sock_index >= 0 and now >= t.next_request_s:
+                    streams = self.settings.request_streams and t.stream_requests < REQUEST_ROUNDS
+                    version = self._wants_version(t)
+                    if streams or version:
+                        pending.append((t, streams, version))
+        for track, streams, version in pending:
+            self._send_requests(track, now, streams, version)
         if self.recorder is not None:
             self.record_now()
 
-    def _request_streams(self, track: _Track) -> None:
-        if track.listener >= len(self._socks):
+    def _wants_version(self, track: _Track) -> bool:
+        """AUTOPILOT_VERSION is asked for when a type rule needs it (or with request_streams), until it arrives."""
+        if not (self.settings.type_map.needs_autopilot_version or self.settings.request_streams):
+            return False
+        return track.version_requests < VERSION_REQUESTS and math.isnan(self.store.latest[track.slot, T.L_VENDOR])
+
+    def _send_requests(self, track: _Track, now: float, streams: bool, version: bool) -> None:
+        """One round of requests to a vehicle, from the socket it is heard on. SET_MESSAGE_INTERVAL
+        is idempotent, so a round is repeated (REQUEST_ROUNDS) rather than acknowledged: one lost
+        datagram must not leave a vehicle at its default rates."""
+        if track.sock_index >= len(self._socks):
             return
-        sock = self._socks[track.listener]
         out = bytearray()
-        for msg_id, hz in REQUESTED_RATES_HZ.items():
-            cmd = self._gcs.command_long_encode(track.sysid, track.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+        if streams:
+            for msg_id, hz in REQUESTED_RATES_HZ.items():
+                cmd = self._gcs.command_long_encode(track.sysid, track.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+                out += cmd.pack(self._gcs)
+        if version:
+            cmd = self._gcs.command_long_encode(
+                track.sysid, track.compid, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0
+            )
             out += cmd.pack(self._gcs)
+        track.next_request_s = now + REQUEST_RETRY_S
+        track.stream_requests += streams
+        track.version_requests += version
         try:
-            sock.sendto(out, track.address)
-            track.streams_requested = True
+            self._socks[track.sock_index].sendto(out, track.address)
         except OSError as err:
-            log.info("cannot ask %s for streams: %s", track.uid, err)
+            log.info("cannot send requests to %s: %s", track.uid, err)
 
     def record_now(self) -> int:
         """Hand every vehicle's position samples since the last call to the recorder; rows written."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
@@ -32,12 +31,6 @@ class Running:
 
     def headers(self, key: str = ADMIN_KEY) -> dict[str, str]:
         return {"X-API-Key": key}
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_converging_fleet(port: int, skip_s: float, *extra: str) -> subprocess.Popen[bytes]:

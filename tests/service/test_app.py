@@ -14,7 +14,8 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, free_udp_port, start_converging_fleet
+from tests.conftest import free_udp_port
+from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, start_converging_fleet
 
 TIMEOUT = httpx.Timeout(30.0)
 
@@ -317,3 +318,43 @@ def test_overload_sheds_with_503_instead_of_queueing(serve: Callable[..., Runnin
     shed = next(r for r in responses if r.status_code == 503)
     assert shed.headers.get("retry-after") == "1" and "in flight" in shed.json()["detail"]
     assert httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(), headers=s.headers(), timeout=TIMEOUT).status_code == 200  # and recovers
+
+
+# --- bridge settings from the service's settings ---------------------------------------------------------------
+def test_vehicle_type_settings_become_bridge_rules_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
+    """TRAJCAST_VEHICLE_TYPES (by sysid) first, then TRAJCAST_VEHICLE_TYPE_RULES, as the bridge resolves them."""
+    from service.app import bridge_settings
+    from service.bridge.bridge import TypeRule
+    from service.settings import ServiceSettings
+
+    monkeypatch.setenv("TRAJCAST_VEHICLE_TYPES", '{"7": "bebop-like"}')
+    monkeypatch.setenv("TRAJCAST_VEHICLE_TYPE_RULES", '["autopilot:ardupilotmega=arducopter", "vendor_id:0x26ac=px4-x500"]')
+    monkeypatch.setenv("TRAJCAST_VEHICLE_DROP_AFTER_S", "120")
+    monkeypatch.setenv("TRAJCAST_MAVLINK", '["udpin:127.0.0.1:14550"]')
+    bs = bridge_settings(ServiceSettings(auth=False))
+    assert bs.type_map.rules == (TypeRule("bebop-like", sysid=7), TypeRule("arducopter", autopilot=3), TypeRule("px4-x500", vendor_id=0x26AC))
+    assert bs.type_map.needs_autopilot_version
+    assert bs.drop_after_s == 120.0
+    assert bs.type_map.resolve(7, 2, 3, float("nan"), float("nan")) == "bebop-like"
+    assert bs.type_map.resolve(8, 2, 3, float("nan"), float("nan")) == "arducopter"
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [
+        ("vehicle_type_rules", ["autopilot:nonsense=x"], "unknown autopilot"),
+        ("vehicle_type_rules", ["mav_type:quadrotor=Not A Name"], "invalid vehicle type name"),
+        ("vehicle_types", {0: "bebop-like"}, "system id must be in 1..255"),
+        ("vehicle_types", {7: "Bad Name"}, "invalid vehicle type name"),
+        ("vehicle_drop_after_s", 2.0, "greater than 3"),
+    ],
+)
+def test_bad_vehicle_settings_name_the_field(field: str, value: object, says: str) -> None:
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+
+    with pytest.raises(ValidationError) as info:
+        ServiceSettings(auth=False, **{field: value})  # type: ignore[arg-type]
+    text = str(info.value)
+    assert field in text and says in text

@@ -45,7 +45,8 @@ from service.stream import (
 )
 from sim.frames import LocalFrame
 from sim.px4 import LandedState
-from tests.service.conftest import READ_KEY, WRITE_KEY, Running, free_udp_port, start_converging_fleet
+from tests.conftest import free_udp_port
+from tests.service.conftest import READ_KEY, WRITE_KEY, Running, start_converging_fleet
 
 RECV_S = 10.0  # every receive waits at most this long
 AUDIENCE = "trajcast-api"

@@ -15,7 +15,8 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.service.conftest import READ_KEY, Running, free_udp_port, start_converging_fleet
+from tests.conftest import free_udp_port
+from tests.service.conftest import READ_KEY, Running, start_converging_fleet
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,16 +22,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import free_udp_port
+
 REPO = Path(__file__).resolve().parents[2]
 STOP_TIMEOUT_S = 10.0
 DEFAULT_PROFILE = "paper-quadrotor"
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nothing is bound to right now (bound, read, released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 @dataclass

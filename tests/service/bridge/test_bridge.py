@@ -9,6 +9,7 @@ sends real UDP datagrams to a started bridge on loopback.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import time
 from collections.abc import Callable, Iterator
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.bridge import Bridge, BridgeSettings, LinkState, VehicleInfo, parse_listen
+from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, parse_listen, parse_type_rule
 from service.bridge.recorder import list_flights, load_flight
 from sim.fleet import Fleet
 from sim.fleet_scenario import home_offsets_enu_m, load_scenario
@@ -576,6 +577,33 @@ def test_junk_between_valid_datagrams_is_skipped_and_counted(bridge: Bridge, rng
     np.testing.assert_allclose(h.pos_enu_m[:, 0], 2.0, atol=1e-6)  # east = LP y, never the 7 of the corrupted frames
 
 
+def test_fuzz_random_bytes_and_bit_flips_between_valid_frames_keep_every_valid_one(bridge: Bridge, rng: np.random.Generator) -> None:
+    """The decoder's own fuzz test, at the bridge: random bytes (rich in start markers) and damaged
+    copies of frames around 300 valid positions; every valid one is applied, in order, none else."""
+    v = homed(bridge, sysid=5)
+    n = 300
+    valid = [v.local(10_000 + 10 * k, (0.1 * k, 2.0, -3.0)) for k in range(n)]
+    datagrams = [v.heartbeat()]
+    for k, frame in enumerate(valid):
+        junk = rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8)
+        junk[rng.random(junk.size) < 0.15] = 0xFD
+        damaged = bytearray(valid[(k * 7) % n])
+        for at in rng.choice(np.arange(1, len(damaged)), size=int(rng.integers(1, 4)), replace=False):
+            damaged[int(at)] ^= 1 << int(rng.integers(0, 8))  # 1-3 bits in distinct bytes: X.25's CRC catches every such error
+        parts = [junk.tobytes(), frame, bytes(damaged)]
+        if rng.random() < 0.3:
+            parts.append(bytes(damaged[: int(rng.integers(1, len(damaged)))]))  # truncated at the end
+        datagrams.append(b"".join(parts))
+    bridge.ingest(datagrams, [ADDR] * len(datagrams), now_s=1000.0)
+    info = only(bridge)
+    assert info.messages == n + 2  # heartbeat, home and every valid position
+    assert bridge.stats()["apply"]["applied"] == n + 2
+    assert bridge.stats()["apply"]["out_of_order"] == 0
+    np.testing.assert_allclose(info.position_enu_m, ned_to_enu([0.1 * (n - 1), 2.0, -3.0]), atol=1e-5)
+    c = bridge.decoder_counters()
+    assert c["crc_errors"] > 0 and c["garbage_bytes"] > 0
+
+
 def test_started_bridge_survives_junk_over_udp(rng: np.random.Generator) -> None:
     with Bridge(BridgeSettings(listen=[("127.0.0.1", 0)])) as bridge:
         target = bridge.listen_addresses[0]
@@ -761,5 +789,102 @@ def test_dropping_a_vehicle_ends_its_recorded_flight(tmp_path: Path, clock: Fake
         bridge.recorder.flush()
         [info] = list_flights(db)
         assert (info.n_samples, info.end_reason) == (10, "ended")
+    finally:
+        bridge.stop()
+
+
+# --- vehicle types and requests to the vehicles --------------------------------------------------------------
+def autopilot_version(v: Vehicle, vendor_id: int, product_id: int) -> bytes:
+    return v.pack(v.mav.autopilot_version_encode(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, vendor_id, product_id, 0, [0] * 18))
+
+
+def test_vehicle_type_rules_match_sysid_heartbeat_and_autopilot_version(clock: FakeClock) -> None:
+    texts = ("2=bebop-like", "autopilot:ardupilotmega,mav_type:quadrotor=arducopter", "vendor_id:0x26ac,product_id:17=px4-x500")
+    rules = tuple(parse_type_rule(r) for r in texts)
+    bridge = Bridge(BridgeSettings(reference=REF, type_map=VehicleTypeMap(rules, "generic-quad")), clock=clock)
+    px4, by_sysid, apm, apm_hex = Vehicle(1), Vehicle(2), Vehicle(3), Vehicle(4)
+    ardupilot, standby = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_STATE_STANDBY
+    apm_hb = apm.pack(apm.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, ardupilot, DISARMED, 0, standby, 3))
+    hex_hb = apm_hex.pack(apm_hex.mav.heartbeat_encode(mavlink.MAV_TYPE_HEXAROTOR, ardupilot, DISARMED, 0, standby, 3))
+    bridge.ingest([px4.heartbeat(), by_sysid.heartbeat(), apm_hb, hex_hb], [ADDR] * 4, now_s=1000.0)
+    types = {i.sysid: i.vehicle_type for i in bridge.vehicles()}
+    assert types == {1: "generic-quad", 2: "bebop-like", 3: "arducopter", 4: "generic-quad"}
+    # AUTOPILOT_VERSION arrives: the PX4 vehicle's product now matches; another product does not
+    bridge.ingest([autopilot_version(px4, 0x26AC, 0x11), autopilot_version(apm_hex, 0x26AC, 0x12)], [ADDR] * 2, now_s=1000.1)
+    types = {i.sysid: i.vehicle_type for i in bridge.vehicles()}
+    assert types == {1: "px4-x500", 2: "bebop-like", 3: "arducopter", 4: "generic-quad"}
+    assert bridge.settings.type_map.needs_autopilot_version
+
+
+@pytest.mark.parametrize(
+    ("text", "want"),
+    [
+        ("7=bebop-like", TypeRule("bebop-like", sysid=7)),
+        ("sysid:7=bebop-like", TypeRule("bebop-like", sysid=7)),
+        ("autopilot:px4,mav_type:MAV_TYPE_QUADROTOR=x", TypeRule("x", autopilot=mavlink.MAV_AUTOPILOT_PX4, mav_type=mavlink.MAV_TYPE_QUADROTOR)),
+        ("vendor_id:0x26ac, product_id:17=px4-x500", TypeRule("px4-x500", vendor_id=0x26AC, product_id=17)),
+        ("mav_type:13=hexa", TypeRule("hexa", mav_type=13)),
+    ],
+)
+def test_parse_type_rule_accepts(text: str, want: TypeRule) -> None:
+    assert parse_type_rule(text) == want
+
+
+@pytest.mark.parametrize(
+    ("text", "names"),
+    [
+        ("bebop-like", "SYSID=TYPE"),
+        ("0=bebop-like", "sysid must be in 1..255"),
+        ("x=bebop-like", "sysid must be an integer"),
+        ("7=Bebop Like", "invalid vehicle type name"),
+        ("7=", "invalid vehicle type name"),
+        ("autopilot:nonsense=x", "unknown autopilot 'nonsense'"),
+        ("vendor_id:px4=x", "vendor_id must be an integer"),
+        ("product_id:65536=x", "product_id must be in 0..65535"),
+        ("colour:red=x", "FIELD one of sysid, mav_type, autopilot, vendor_id, product_id"),
+        ("sysid:1,sysid:2=x", "sysid given twice"),
+    ],
+)
+def test_parse_type_rule_rejects_naming_the_problem(text: str, names: str) -> None:
+    with pytest.raises(BridgeError, match=re.escape(names)):
+        parse_type_rule(text)
+
+
+def test_bridge_asks_each_vehicle_on_its_own_listener_for_streams_and_autopilot_version() -> None:
+    """Two listen addresses, one vehicle sending to each. With request_streams and a rule on
+    AUTOPILOT_VERSION, the bridge asks every vehicle, from the socket the vehicle is heard on, for
+    its streams (the vehicles' own intervals change) and for AUTOPILOT_VERSION, which a fleet
+    vehicle sends only when asked: its type resolves by that rule only if the request arrived."""
+    scenario = load_scenario("converging", None, "paper-quadrotor")
+    fleet = Fleet(scenario.vehicles, scenario.wind)
+    rules = (TypeRule("bebop-like", sysid=2), parse_type_rule("vendor_id:0x26ac,product_id:0x11=px4-x500"))
+    settings = BridgeSettings(listen=[("127.0.0.1", 0), ("127.0.0.1", 0)], type_map=VehicleTypeMap(rules, "generic-quad"), request_streams=True)
+    bridge = Bridge(settings)
+    bridge.start()
+    try:
+        addrs = bridge.listen_addresses
+        assert len(addrs) == 2 and addrs[0] != addrs[1]
+        link = FleetLink(fleet, addrs, bind_host="127.0.0.1")  # vehicle 1 -> the first, vehicle 2 -> the second
+        k_gp = STREAMS.index(Stream.GLOBAL_POSITION_INT)
+        k_wind = STREAMS.index(Stream.WIND_COV)
+        numba_threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        try:
+
+            def settled() -> bool:
+                fleet.step()
+                link.send_due()
+                link.poll(0.005)
+                types = {i.sysid: i.vehicle_type for i in bridge.vehicles()}
+                rates_set = bool(np.all(link.interval_s[:, k_gp] == pytest.approx(0.1)) and np.all(link.interval_s[:, k_wind] == pytest.approx(0.2)))
+                return types == {1: "px4-x500", 2: "bebop-like"} and rates_set
+
+            wait_until(settled, 15.0, "both vehicles typed by their rules and their stream rates set by the bridge")
+        finally:
+            numba.set_num_threads(numba_threads)
+            link.close()
+        infos = bridge.vehicles()
+        assert sorted(i.sysid for i in infos) == [1, 2]
+        assert bridge.counters.sysid_conflicts == 0
     finally:
         bridge.stop()
