@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -38,14 +39,20 @@ def one_line_error(proc: Run, *needles: str) -> str:
 class Listener:
     """A ground station's socket on 127.0.0.1: what the vehicles send, parsed."""
 
-    def __init__(self) -> None:
+    def __init__(self, port: int = 0) -> None:
+        """Bound to ``port`` (0: any free one); OSError if that port is taken."""
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            self.sock.bind(("127.0.0.1", port))
+        except OSError:
+            self.sock.close()
+            raise
         self.sock.settimeout(0.05)
         self.port = int(self.sock.getsockname()[1])
         self.parser = mavlink.MAVLink(None)
         self.heartbeats: dict[int, object] = {}
+        self.sources: Counter[int] = Counter()  # messages per source system id
         self.messages = 0
 
     def drain(self, budget_s: float = 0.2) -> None:
@@ -58,6 +65,7 @@ class Listener:
                 return
             for msg in self.parser.parse_buffer(data) or []:
                 self.messages += 1
+                self.sources[msg.get_srcSystem()] += 1
                 if msg.get_type() == "HEARTBEAT":
                     self.heartbeats.setdefault(msg.get_srcSystem(), msg)
 
@@ -70,6 +78,35 @@ def listener() -> Iterator[Listener]:
     lst = Listener()
     yield lst
     lst.close()
+
+
+def consecutive_listeners(n: int, tries: int = 50) -> list[Listener]:
+    """``n`` listeners bound to consecutive ports P, P+1, ... (P from the kernel; retried when one of
+    the next ports is taken)."""
+    for _ in range(tries):
+        first = Listener()
+        group = [first]
+        try:
+            if first.port + n - 1 > 65535:
+                continue
+            for k in range(1, n):
+                group.append(Listener(first.port + k))
+            return group
+        except OSError:
+            continue
+        finally:
+            if len(group) < n:
+                for lst in group:
+                    lst.close()
+    raise RuntimeError(f"no {n} consecutive free UDP ports on 127.0.0.1 in {tries} tries")
+
+
+@pytest.fixture
+def three_listeners() -> Iterator[list[Listener]]:
+    group = consecutive_listeners(3)
+    yield group
+    for lst in group:
+        lst.close()
 
 
 def start(tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
@@ -145,6 +182,29 @@ def test_fleet_runs_for_its_duration_and_every_vehicle_sends_heartbeats(listener
     stdout = (tmp_path / "stdout").read_text()
     assert "fleet: 2 vehicle(s)" in stdout and "sysids 1..2" in stdout
     assert "stopped after 1.0 s fleet time" in stdout
+
+
+def test_port_per_vehicle_sends_system_i_to_port_plus_i_minus_1(three_listeners: list[Listener], tmp_path: Path) -> None:
+    """--port-per-vehicle, as three PX4 SITL instances' API ports: system i streams to PORT + i - 1
+    only, so each of three ground-station sockets hears exactly one vehicle."""
+    port = three_listeners[0].port
+    args = ("fleet", "--vehicles", "3", "--port-per-vehicle", "--target", f"udp:127.0.0.1:{port}", "--duration", "2", "--speedup", "5")
+    proc = start(tmp_path, *args)
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while proc.poll() is None and time.monotonic() < deadline:
+            for lst in three_listeners:
+                lst.drain(budget_s=0.05)
+        assert proc.poll() is not None, f"still running after {START_TIMEOUT_S} s\n{output(tmp_path)}"
+    finally:
+        stop(proc)
+    for lst in three_listeners:
+        lst.drain(budget_s=1.0)
+    assert proc.returncode == 0, output(tmp_path)
+    for sysid, lst in enumerate(three_listeners, start=1):
+        assert set(lst.heartbeats) == {sysid}, f"port {lst.port} (PORT + {sysid - 1}): heartbeats from {sorted(lst.heartbeats)}, expected only system {sysid}"
+        assert set(lst.sources) == {sysid}, f"port {lst.port}: messages per system {dict(lst.sources)}, expected only system {sysid}"
+    assert f"sending to udp:127.0.0.1:{port}..{port + 2}" in (tmp_path / "stdout").read_text(), output(tmp_path)
 
 
 def test_sigterm_stops_a_running_fleet_with_exit_0(listener: Listener, tmp_path: Path) -> None:

@@ -33,7 +33,7 @@ from service.bridge.decode import META_DATAGRAM, FrameDecoder
 
 log = logging.getLogger(__name__)
 
-CAPTURE_VEHICLES = 250  # distinct vehicles in the capture (sysids 1..250); copies are re-sent from other sockets
+CAPTURE_VEHICLES = 250  # distinct vehicles in the capture at most (sysids 1..250); copies are re-sent from other sockets
 PERIODS = 100  # one second at 0.01 s
 SENDERS = 2
 DRAIN_S = 1.0
@@ -45,7 +45,8 @@ class Capture:
     """One second of fleet traffic: per period, (vehicle index, datagram, frames in it)."""
 
     periods: list[list[tuple[int, bytes, int]]]
-    frames_per_s: float  # of CAPTURE_VEHICLES vehicles
+    frames_per_s: float  # of all n_vehicles
+    n_vehicles: int
 
 
 def capture_traffic(n_vehicles: int = CAPTURE_VEHICLES) -> Capture:
@@ -80,7 +81,7 @@ def capture_traffic(n_vehicles: int = CAPTURE_VEHICLES) -> Capture:
         link.close()
         rx.close()
     total = sum(f for p in periods for _, _, f in p)
-    return Capture(periods, float(total))
+    return Capture(periods, float(total), n_vehicles)
 
 
 def _undecoded_frames(got: list[tuple[bytes, Any]], decoded_datagram: np.ndarray) -> np.ndarray:
@@ -115,7 +116,7 @@ def _sender(capture: Capture, n_vehicles: int, first: int, target: tuple[str, in
     for period in capture.periods:
         rows = []
         for k in range(n_vehicles):
-            v = (first + k) % CAPTURE_VEHICLES
+            v = (first + k) % capture.n_vehicles
             rows.extend((socks[k], d, f) for (vi, d, f) in period if vi == v)
         plan.append(rows)
     while time.time() < start_at:
@@ -214,8 +215,8 @@ class _PlainReceiver:
 
 def bench_ingest(sizes: list[int], seconds: float, receivers: int = 4) -> list[dict[str, Any]]:
     logging.getLogger("service.bridge").setLevel(logging.ERROR)  # copies of a sysid from many sockets are "conflicts"
-    capture = capture_traffic()
-    per_vehicle = capture.frames_per_s / CAPTURE_VEHICLES
+    capture = capture_traffic(min(CAPTURE_VEHICLES, max(sizes)))  # small runs need no 250-vehicle capture
+    per_vehicle = capture.frames_per_s / capture.n_vehicles
     rows = []
     for n in sizes:
         for impl in ("bridge", "pymavlink"):

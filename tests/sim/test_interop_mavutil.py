@@ -21,6 +21,8 @@ from typing import Any
 import pytest
 from pymavlink import mavutil
 
+from sim.fleet_scenario import load_scenario
+
 M = mavutil.mavlink
 OUR_SYSID, OUR_COMPID = 245, 190  # MAVSDK's defaults as a ground station
 VEHICLE = (1, 1)  # the first vehicle: system 1, component 1 (autopilot)
@@ -188,6 +190,32 @@ def test_home_position_and_global_position_agree(link: Link) -> None:
     assert abs(gpi.alt - home.altitude) < 1000, f"alt {gpi.alt} mm vs home altitude {home.altitude} mm"
     assert math.hypot(lpn.x, lpn.y) < 1.0 and abs(lpn.z) < 0.5, f"LOCAL_POSITION_NED {lpn.x:.2f}/{lpn.y:.2f}/{lpn.z:.2f} on the ground"
     assert all(math.isfinite(q) for q in home.q) and abs(math.hypot(*home.q) - 1.0) < 1e-3, f"HOME_POSITION.q {list(home.q)} is not a unit quaternion"
+
+
+def test_request_message_sends_home_position_once_with_its_stream_stopped(link: Link) -> None:
+    """MAV_CMD_REQUEST_MESSAGE(HOME_POSITION) answered on its own: with the 0.5 Hz stream stopped
+    (SET_MESSAGE_INTERVAL -1), nothing arrives unasked, and one request brings exactly one. The
+    stream is restored (interval 0 = default) for the tests that share this fleet."""
+    home_id = M.MAVLINK_MSG_ID_HOME_POSITION
+    expected = load_scenario(None, 1, "paper-quadrotor").vehicles[0]  # the module's fleet: one idle vehicle, no scenario
+    link.drain()
+    ack = link.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, (home_id, -1.0, NAN, NAN, NAN, NAN, 0.0))
+    try:
+        assert ack.result == M.MAV_RESULT_ACCEPTED, f"SET_MESSAGE_INTERVAL(HOME_POSITION, -1 = stop) answered {ack.result}"
+        unasked = link.recv("HOME_POSITION", 2.5)  # the stream's interval is 2 s: it would show in 2.5 s
+        assert unasked is None, f"HOME_POSITION still streamed after SET_MESSAGE_INTERVAL -1: {unasked}"
+        ack = link.command(M.MAV_CMD_REQUEST_MESSAGE, (home_id, NAN, NAN, NAN, NAN, NAN, NAN))
+        assert ack.result == M.MAV_RESULT_ACCEPTED, f"REQUEST_MESSAGE(HOME_POSITION) answered {ack.result}"
+        home = link.expect("HOME_POSITION", 2.0, "HOME_POSITION after REQUEST_MESSAGE with its stream stopped")
+        again = link.recv("HOME_POSITION", 2.5)
+        assert again is None, f"a second HOME_POSITION after one REQUEST_MESSAGE with the stream stopped: {again}"
+    finally:
+        ack = link.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, (home_id, 0.0, NAN, NAN, NAN, NAN, 0.0))
+    assert ack.result == M.MAV_RESULT_ACCEPTED, f"SET_MESSAGE_INTERVAL(HOME_POSITION, 0 = default) answered {ack.result}"
+    want = (round(expected.home_lat_deg * 1e7), round(expected.home_lon_deg * 1e7), round(expected.home_alt_m * 1000))
+    got = (home.latitude, home.longitude, home.altitude)
+    assert all(abs(g - w) <= 1 for g, w in zip(got, want, strict=True)), f"HOME_POSITION lat/lon (degE7)/alt (mm) {got}, the vehicle's home is {want}"
+    link.expect("HOME_POSITION", 3.0, "streamed HOME_POSITION again after SET_MESSAGE_INTERVAL 0 (default 0.5 Hz)")
 
 
 def test_sys_status_reports_healthy_sensors_and_prearm(link: Link) -> None:
