@@ -246,3 +246,17 @@ def test_bench_fleet_json(cli: Callable[..., Run], tmp_path: Path) -> None:
 def test_bench_fleet_bad_sizes_are_one_line(cli: Callable[..., Run], tmp_path: Path) -> None:
     one_line_error(cli("bench", "fleet", "--vehicles", "0", "--seconds", "1", cwd=tmp_path), "--vehicles")
     one_line_error(cli("bench", "fleet", "--vehicles", "2", "--seconds", "-1", cwd=tmp_path), "--seconds")
+
+
+def test_defaults_are_px4_sitls_ground_station_link_and_the_bridges_port() -> None:
+    """Without options the vehicles send to 127.0.0.1:14550 (a ground station, or the bridge) and the
+    bridge listens on 0.0.0.0:14550 with a 3 s stale / 60 s drop."""
+    from trajcast.cli import build_parser
+    from trajcast.cli_live import bridge_settings_from_args
+
+    parser = build_parser()
+    fleet = parser.parse_args(["fleet"])
+    assert fleet.target == ("127.0.0.1", 14550) and not fleet.port_per_vehicle
+    bridge = bridge_settings_from_args(parser.parse_args(["bridge", "--no-record"]))
+    assert bridge.listen == [("0.0.0.0", 14550)]
+    assert (bridge.stale_after_s, bridge.drop_after_s) == (3.0, 60.0)

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import time
+import warnings
 from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
@@ -199,8 +201,24 @@ async def fly(port: int, start_fleet: Callable[..., Any]) -> list[str]:
         return f.problems
 
 
-def test_mavsdk_flies_a_fleet_vehicle(start_fleet: Callable[..., Any], udp_port: int) -> None:
-    problems = asyncio.run(asyncio.wait_for(fly(udp_port, start_fleet), FLIGHT_TIMEOUT_S))
+MAVSDK_DEFAULT_PORT = 14540  # MAVSDK's default connection, udpin://0.0.0.0:14540
+
+
+@pytest.fixture
+def mavsdk_port(udp_port: int) -> int:
+    """The issue's contract is ``--target udp:127.0.0.1:14540`` against MAVSDK's default connection:
+    fly on 14540 itself when nothing holds it (a clean CI machine), else on a free port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        try:
+            sock.bind(("0.0.0.0", MAVSDK_DEFAULT_PORT))
+        except OSError:
+            warnings.warn(f"port {MAVSDK_DEFAULT_PORT} is in use (a SITL?): MAVSDK flies on {udp_port} instead", stacklevel=1)
+            return udp_port
+    return MAVSDK_DEFAULT_PORT
+
+
+def test_mavsdk_flies_a_fleet_vehicle(start_fleet: Callable[..., Any], mavsdk_port: int) -> None:
+    problems = asyncio.run(asyncio.wait_for(fly(mavsdk_port, start_fleet), FLIGHT_TIMEOUT_S))
     assert not problems, "the flight worked, but:\n" + "\n".join(problems)
 
 
