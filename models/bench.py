@@ -36,8 +36,6 @@ class Row:
         return asdict(self)
 
 
-
-
 def bench_train(quick: bool = False) -> list[Row]:
     """Training time per family and preset on the paper dataset; fine-tuning on a 100 s flight."""
     quad, bebop = load_profile("paper-quadrotor"), load_profile("bebop-like")

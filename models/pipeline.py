@@ -166,22 +166,24 @@ def _metadata(
     extra: dict[str, Any] | None,
 ) -> dict[str, Any]:
     scalers = {name: m.to_json() for name, m in model.named_modules() if hasattr(m, "to_json") and name}
-    return _finite_or_none({
-        "family": model.family,
-        "hparams": model.hparams(),
-        "dt_s": float(model.dt_s),
-        "history": int(model.history),
-        "scaler": scalers,
-        "frame": "ENU, metres, z up; seconds",
-        "preset": preset.name,
-        "training": report.to_json(),
-        "training_data": describe_data(data),
-        "parent": parent,
-        "metrics": {"val_one_step_mse_m2": report.val_one_step_mse_m2, "val_open_loop_mse_m2": report.val_open_loop_mse_m2},
-        "calibration": cal.to_json(),
-        "calibrated_on": cal_on,
-        **(extra or {}),
-    })
+    return _finite_or_none(
+        {
+            "family": model.family,
+            "hparams": model.hparams(),
+            "dt_s": float(model.dt_s),
+            "history": int(model.history),
+            "scaler": scalers,
+            "frame": "ENU, metres, z up; seconds",
+            "preset": preset.name,
+            "training": report.to_json(),
+            "training_data": describe_data(data),
+            "parent": parent,
+            "metrics": {"val_one_step_mse_m2": report.val_one_step_mse_m2, "val_open_loop_mse_m2": report.val_open_loop_mse_m2},
+            "calibration": cal.to_json(),
+            "calibrated_on": cal_on,
+            **(extra or {}),
+        }
+    )
 
 
 def _finite_or_none(value: Any) -> Any:

@@ -331,5 +331,3 @@ def validate_input(inp: ForecastInput, max_horizon_s: float) -> None:
 
 def elapsed_ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1000.0
-
-

@@ -285,6 +285,7 @@ def test_bridge_listens_on_two_ports_and_tracks_a_vehicle_from_each(tmp_path: Pa
 
 # --- trajcast bridge: bad input ----------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize(
     ("args", "needles"),
     [

@@ -84,7 +84,6 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     bf.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds per size (default: 10)")
     bf.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
-
     bi = bench_sub.add_parser("ingest", help="sustained MAVLink ingest on loopback: the bridge vs plain pymavlink, loss and CPU")
     bi.add_argument("--vehicles", type=int, nargs="+", default=[250, 500, 1000], help="simulated vehicles per run (default: 250 500 1000)")
     bi.add_argument("--seconds", type=float, default=5.0, help="seconds of traffic per run (default: 5)")

@@ -80,8 +80,6 @@ def realistic_capture(n_messages: int, seed: int = 0) -> tuple[list[bytes], list
     return [d for _, _, d in timed], [v for _, v, _ in timed]
 
 
-
-
 def bench_decode(n_messages: int = 200_000) -> list[dict[str, object]]:
     """Messages/s of FrameDecoder (whole capture, and batches of 256 datagrams) and of pymavlink."""
     datagrams, sources = realistic_capture(n_messages)

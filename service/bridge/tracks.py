@@ -287,9 +287,7 @@ class TrackStore:
         h, c = self.heads, self.counts
         lp_h, gp_h, sp_h, wd_h = (np.ascontiguousarray(h[:, k]) for k in range(4))
         lp_c, gp_c, sp_c, wd_c = (np.ascontiguousarray(c[:, k]) for k in range(4))
-        _apply(
-            meta, values, slots, t_recv, self.latest, self.lp, lp_h, lp_c, self.gp, gp_h, gp_c, self.sp, sp_h, sp_c, self.wd, wd_h, wd_c, self.counters
-        )
+        _apply(meta, values, slots, t_recv, self.latest, self.lp, lp_h, lp_c, self.gp, gp_h, gp_c, self.sp, sp_h, sp_c, self.wd, wd_h, wd_c, self.counters)
         h[:, 0], h[:, 1], h[:, 2], h[:, 3] = lp_h, gp_h, sp_h, wd_h
         c[:, 0], c[:, 1], c[:, 2], c[:, 3] = lp_c, gp_c, sp_c, wd_c
 

@@ -117,5 +117,3 @@ async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: Re
     if len(req.vehicles) > services.settings.max_vehicles_per_request:
         raise HTTPException(413, detail=f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
     return json_response({"forecasts": await run_forecasts(services, req.vehicles, "batch")})
-
-

@@ -228,7 +228,6 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
         fleet.wait(timeout=10)
 
 
-
 def _flight_csv(tmp_path: Path) -> bytes:
     from sim.dataset import generate
     from sim.params import load_profile

@@ -162,9 +162,7 @@ def test_page_connects_and_says_how(serve: Callable[..., Running], browser: Any,
     ],
     ids=["bad-key", "no-credentials", "bad-area"],
 )
-def test_a_refusal_is_shown_and_not_retried(
-    serve: Callable[..., Running], browser: Any, settings: dict[str, Any], suffix: str, phase: str, text: str
-) -> None:
+def test_a_refusal_is_shown_and_not_retried(serve: Callable[..., Running], browser: Any, settings: dict[str, Any], suffix: str, phase: str, text: str) -> None:
     s = serve(**settings)
     browser.get(f"{s.base}/{suffix}")
     wait_for(browser, lambda d: attr(d, "#status", "data-state") == phase, f"the page to show {phase}")
@@ -173,9 +171,7 @@ def test_a_refusal_is_shown_and_not_retried(
     assert attr(browser, "#status", "data-state") == phase
 
 
-def test_live_view_of_the_converging_pair(
-    serve: Callable[..., Running], browser: Any, tmp_path: Path, record_property: Callable[[str, object], None]
-) -> None:
+def test_live_view_of_the_converging_pair(serve: Callable[..., Running], browser: Any, tmp_path: Path, record_property: Callable[[str, object], None]) -> None:
     """The page, opened with an API key in its URL before the fleet starts, lists both vehicles as
     they come, shows the converging pair's alert before the loss of separation, selects a vehicle
     from the map and from the list, draws its altitude chart, and logs no console errors."""
