@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
@@ -168,6 +169,27 @@ class VehicleTypeMap:
         return self.default
 
 
+def mode_name(autopilot: float, mav_type: float, custom_mode: float) -> str:
+    """A HEARTBEAT's flight mode by name (NaN fields: not heard yet). PX4: the simulated fleet's names
+    (HOLD, MISSION, OFFBOARD, TAKEOFF, LAND), other PX4 modes by pymavlink's names (POSCTL, RTL, ...);
+    ArduPilot: pymavlink's table for the vehicle type (GUIDED, LOITER, ...); else ``custom:<n>``."""
+    if math.isnan(custom_mode):
+        return "unknown"
+    custom = int(custom_mode)
+    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
+        main, sub = split_custom_mode(custom)
+        fm = FlightMode.from_px4(main, sub)
+        if fm is not None and fm.custom_mode == custom:
+            return fm.px4_name
+        name = mavutil.interpret_px4_mode(0, custom)
+        return name if name != "UNKNOWN" else f"custom:{custom}"
+    if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and not math.isnan(mav_type):
+        name = (mavutil.mode_mapping_bynumber(int(mav_type)) or {}).get(custom)
+        if name is not None:
+            return name
+    return f"custom:{custom}"
+
+
 @dataclass
 class BridgeSettings:
     listen: list[tuple[str, int]] = field(default_factory=lambda: [("0.0.0.0", 14550)])
@@ -203,7 +225,7 @@ class VehicleInfo:
     vehicle_type: str
     link_state: LinkState
     armed: bool
-    mode: str  # PX4 mode name, or "custom:<n>"
+    mode: str  # see mode_name: PX4 or ArduPilot mode name, "custom:<n>", or "unknown"
     landed_state: LandedState
     mav_type: int | None
     autopilot: int | None
@@ -685,12 +707,7 @@ class Bridge:
         pos = self._positions(track)
         sp_t, sp_pos, sp_vel, sp_yaw = self._setpoints(track)
         w_t, wind = self._winds(track)
-        custom = lt[T.L_CUSTOM_MODE]
-        mode = "unknown"
-        if not np.isnan(custom):
-            main, sub = split_custom_mode(int(custom))
-            fm = FlightMode.from_px4(main, sub) if lt[T.L_AUTOPILOT] == mavlink.MAV_AUTOPILOT_PX4 else None
-            mode = fm.px4_name if fm is not None and fm.custom_mode == int(custom) else f"custom:{int(custom)}"
+        mode = mode_name(lt[T.L_AUTOPILOT], lt[T.L_TYPE], lt[T.L_CUSTOM_MODE])
         landed_code = -1 if np.isnan(lt[T.L_LANDED]) else int(lt[T.L_LANDED])
         landed = LandedState(landed_code) if landed_code in LandedState._value2member_map_ else LandedState.UNDEFINED
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -29,10 +29,10 @@ class VehicleOut(BaseModel):
     compid: int
     address: str
     vehicle_type: str
-    link_state: str
+    link_state: Literal["live", "stale", "no_heartbeat"] = Field(description="from HEARTBEATs: stale after 3 s without one")
     armed: bool
-    mode: str
-    landed_state: str
+    mode: str = Field(description='PX4 or ArduPilot flight mode name (HOLD, MISSION, OFFBOARD, POSCTL, GUIDED, ...), "custom:<n>" or "unknown"')
+    landed_state: Literal["undefined", "on_ground", "in_air", "takeoff", "landing"] = Field(description="EXTENDED_SYS_STATE's; undefined until one arrives")
     position_enu_m: list[float] | None
     velocity_enu_m_s: list[float] | None
     setpoint_enu_m: list[float] | None

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, parse_listen, parse_type_rule
+from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.recorder import list_flights, load_flight
 from sim.fleet import Fleet
 from sim.fleet_scenario import home_offsets_enu_m, load_scenario
@@ -888,3 +888,27 @@ def test_bridge_asks_each_vehicle_on_its_own_listener_for_streams_and_autopilot_
         assert bridge.counters.sysid_conflicts == 0
     finally:
         bridge.stop()
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "mav_type", "custom_mode", "want"),
+    [
+        (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR, 50593792, "HOLD"),  # the fleet's own names
+        (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR, 393216, "OFFBOARD"),
+        (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR, 3 << 16, "POSCTL"),  # a real PX4's other modes
+        (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR, (4 << 16) | (5 << 24), "RTL"),
+        (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_TYPE_QUADROTOR, 99 << 16, f"custom:{99 << 16}"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_QUADROTOR, 4, "GUIDED"),  # ArduCopter
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_QUADROTOR, 5, "LOITER"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_FIXED_WING, 10, "AUTO"),  # ArduPlane's table
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_TYPE_QUADROTOR, 250, "custom:250"),
+        (mavlink.MAV_AUTOPILOT_GENERIC, mavlink.MAV_TYPE_QUADROTOR, 4, "custom:4"),
+    ],
+)
+def test_mode_is_named_by_autopilot(clock: FakeClock, autopilot: int, mav_type: int, custom_mode: int, want: str) -> None:
+    bridge = Bridge(BridgeSettings(reference=REF), clock=clock)
+    v = Vehicle(3)
+    hb = v.pack(v.mav.heartbeat_encode(mav_type, autopilot, ARMED, custom_mode, mavlink.MAV_STATE_ACTIVE, 3))
+    bridge.ingest([hb], [ADDR], now_s=1000.0)
+    assert only(bridge).mode == want
+    assert mode_name(float("nan"), float("nan"), float("nan")) == "unknown"
