@@ -324,6 +324,7 @@ BENCH_FIELDS = {
     "offered_msg_per_s": float,
     "sent_msg_per_s": float,
     "received_msg_per_s": float,
+    "applied_msg_per_s": float,
     "loss_pct": float,
     "kernel_drops": int,
     "vehicles_tracked": int,
@@ -343,6 +344,7 @@ def test_bench_ingest_json_has_a_row_per_implementation(cli: Callable[..., Run],
             assert isinstance(r[name], kind) or (kind is float and isinstance(r[name], int)), (name, r)
         assert r["offered_msg_per_s"] > 0 and r["sent_msg_per_s"] > 0 and r["datagrams_per_s"] > 0, r
         assert 0 < r["received_msg_per_s"] <= r["sent_msg_per_s"] * 1.001, r
+        assert 0 < r["applied_msg_per_s"] <= r["received_msg_per_s"], r  # the bridge applies what it decodes
         assert 0.0 <= r["loss_pct"] <= 100.0, r
         assert r["receiver_cpu_pct"] >= 0 and r["sender_cpu_pct"] >= 0, r
         assert r["kernel_drops"] >= -1, r  # -1: /proc/net/snmp unreadable

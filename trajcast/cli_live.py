@@ -102,7 +102,7 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
         print(json.dumps({"rows": rows}, indent=2))
         return 0
     header = (
-        f"{'implementation':<10} {'vehicles':>8} {'offered msg/s':>13} {'sent msg/s':>11} {'received msg/s':>14} {'loss %':>7} "
+        f"{'implementation':<10} {'vehicles':>8} {'offered msg/s':>13} {'sent msg/s':>11} {'received msg/s':>14} {'applied msg/s':>13} {'loss %':>7} "
         f"{'kernel drops':>12} {'tracked':>7} {'rx CPU %':>8} {'tx CPU %':>8} {'datagrams/s':>11}"
     )
     print(header)
@@ -110,7 +110,8 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
     for r in rows:
         print(
             f"{r['implementation']:<10} {r['vehicles']:>8} {r['offered_msg_per_s']:>13,.0f} {r['sent_msg_per_s']:>11,.0f} {r['received_msg_per_s']:>14,.0f} "
-            f"{r['loss_pct']:>7.2f} {r['kernel_drops']:>12} {r['vehicles_tracked']:>7} {r['receiver_cpu_pct']:>8.0f} {r['sender_cpu_pct']:>8.0f} "
+            f"{r['applied_msg_per_s']:>13,.0f} {r['loss_pct']:>7.2f} {r['kernel_drops']:>12} {r['vehicles_tracked']:>7} "
+            f"{r['receiver_cpu_pct']:>8.0f} {r['sender_cpu_pct']:>8.0f} "
             f"{r['datagrams_per_s']:>11,.0f}"
         )
     return 0

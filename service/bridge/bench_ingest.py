@@ -255,7 +255,8 @@ def bench_ingest(sizes: list[int], seconds: float, receivers: int = 4) -> list[d
                     "offered_msg_per_s": n * per_vehicle,
                     "sent_msg_per_s": sent / send_wall,
                     "received_msg_per_s": received / send_wall,
-                    "applied": applied,
+                    "applied": applied,  # applied to the tracks (the bridge decodes the messages it uses; GPS_RAW_INT etc. are only checked)
+                    "applied_msg_per_s": applied / send_wall,
                     "loss_pct": 100.0 * (1.0 - received / sent) if sent else 0.0,
                     "kernel_drops": _rcvbuf_errors() - kernel0 if kernel0 >= 0 else -1,
                     "vehicles_tracked": vehicles,
