@@ -8,7 +8,7 @@ two arrays. ``service.bridge.bench_decode`` measures both on the same traffic.
 The layouts are not written by hand: payload lengths, per-field wire offsets and types come from
 pymavlink's own generated classes (``unpacker.format``, ``ordered_fieldnames``, ``fieldtypes``;
 extension fields are the trailing constructor parameters that have a default) when this module is
-imported. CRC_EXTRA comes from every message of the common dialect, so valid frames that are not
+imported. CRC_EXTRA comes from every message of the ardupilotmega dialect (common plus ArduPilot's), so valid frames that are not
 decoded are still recognised and skipped whole. The definition of correct is "what pymavlink's
 parser returns for the same frame":
 
@@ -25,7 +25,7 @@ keep hunting, so valid frames after garbage or inside a corrupted frame's declar
 found (pymavlink skips the whole declared length). A frame whose message id is not in the CRC table
 cannot be checked, so its declared length is not trusted either: a garbage start marker with a
 random id would otherwise hide up to 280 bytes of valid frames. The price: the bytes of a genuine
-frame of a message unknown to the common dialect show up as ``garbage_bytes``.
+frame of a message unknown to that dialect show up as ``garbage_bytes``.
 
 There is no byte-stream variant: frames never span datagrams (UDP).
 """
@@ -42,7 +42,7 @@ from dataclasses import dataclass, fields
 import numba
 import numpy as np
 from numpy.typing import NDArray
-from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # common and ArduPilot's messages (same CRC extras)
 
 logger = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ SIGNATURE_LEN = 13  # link id (1), timestamp (6), signature (6)
 IFLAG_SIGNED = 0x01  # the only incompat flag defined
 MIN_FRAME_LEN = HEADER_LEN_V1 + CRC_LEN  # a MAVLink 1 frame with an empty payload
 
-# The messages decoded into values; add more by name (any common-dialect message).
+# The messages decoded into values; add more by name (any message of the ardupilotmega dialect, which includes common).
 DECODED_MESSAGES: tuple[str, ...] = (
     "HEARTBEAT",
     "SYS_STATUS",
@@ -69,6 +69,7 @@ DECODED_MESSAGES: tuple[str, ...] = (
     "WIND_COV",
     "HOME_POSITION",
     "EXTENDED_SYS_STATE",
+    "WIND",  # ArduPilot's wind estimate (ardupilotmega dialect; PX4 sends WIND_COV)
 )
 
 # --- layouts from pymavlink's metadata -----------------------------------------------------------
@@ -164,7 +165,7 @@ logger.debug("decoding %s", ", ".join(f"{lay.name} ({len(lay.decoded)} fields)" 
 def _tables() -> dict[str, NDArray]:
     """The layouts as dense arrays for the kernel, indexed by msgid (CRC, slot) or slot (fields)."""
     max_id = max(mavlink2.mavlink_map)
-    crc_extra = np.full(max_id + 1, -1, np.int16)  # -1: not in the common dialect
+    crc_extra = np.full(max_id + 1, -1, np.int16)  # -1: not in the dialect
     for mid, cls in mavlink2.mavlink_map.items():
         crc_extra[mid] = cls.crc_extra
     slot_of_id = np.full(max_id + 1, -1, np.int16)  # -1: known but not decoded
@@ -206,7 +207,7 @@ class DecoderCounters:
     bytes: int  # bytes in them
     frames_ok: int  # frames with a valid CRC (decoded or not)
     decoded: int  # of those, messages of DECODED_IDS written to a batch
-    not_decoded: int  # of those, valid frames of other common-dialect messages, skipped whole
+    not_decoded: int  # of those, valid frames of other messages of the dialect, skipped whole
     mavlink1: int  # frames_ok that are MAVLink 1
     mavlink2: int  # frames_ok that are MAVLink 2
     signed: int  # frames_ok with a signature (skipped, not verified)

@@ -28,6 +28,7 @@ OFFSET_RELAX = 0.01  # how fast the boot offset follows a clock that runs slow (
 # message ids
 HEARTBEAT, SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT = 0, 1, 30, 32, 33
 COMMAND_ACK, POSITION_TARGET_LOCAL_NED, AUTOPILOT_VERSION, WIND_COV, HOME_POSITION, EXTENDED_SYS_STATE = 77, 85, 148, 231, 242, 245
+WIND = 168  # ArduPilot's (ardupilotmega dialect): direction the wind comes from, speed, vertical speed; no time stamp
 
 # --- ring layouts (columns); t_s is the service clock --------------------------------------------
 # The last column of every ring is the vehicle's own boot time of the sample (s): order is judged on it.
@@ -37,7 +38,7 @@ GP_T, GP_LAT, GP_LON, GP_ALT, GP_RELALT, GP_VX, GP_VY, GP_VZ, GP_HDG, GP_TB = ra
 N_GP = 10
 SP_T, SP_X, SP_Y, SP_Z, SP_VX, SP_VY, SP_VZ, SP_AX, SP_AY, SP_AZ, SP_YAW, SP_YAWRATE, SP_MASK, SP_FRAME, SP_TB = range(15)
 N_SP = 15
-W_T, W_X, W_Y, W_Z, W_ALT, W_TB = range(6)  # WIND_COV: m/s NED, m AMSL
+W_T, W_X, W_Y, W_Z, W_ALT, W_TB = range(6)  # WIND_COV or WIND: m/s NED, m AMSL (NaN from WIND); boot time (NaN from WIND)
 N_W = 6
 RING_POS = 512  # about 17 s of LOCAL_POSITION_NED at 30 Hz, 10 s of GLOBAL_POSITION_INT at 50 Hz
 RING_SP = 256
@@ -97,6 +98,7 @@ C_W = _cols(WIND_COV, ("time_usec", "wind_x", "wind_y", "wind_z", "wind_alt"))
 C_HOME = _cols(HOME_POSITION, ("latitude", "longitude", "altitude", "x", "y", "z"))
 C_AV = _cols(AUTOPILOT_VERSION, ("vendor_id", "product_id"))
 C_ESS = _cols(EXTENDED_SYS_STATE, ("landed_state",))
+C_WIND = _cols(WIND, ("direction", "speed", "speed_z"))
 
 # counters of _apply
 A_APPLIED, A_OUT_OF_ORDER, A_REBOOTS, A_IGNORED = range(4)
@@ -159,6 +161,33 @@ def _ring_put(
     return k
 
 
+@numba.njit(cache=True, inline="always")
+def _ring_put_received(
+    ring: NDArray[np.float64],
+    head: NDArray[np.int64],
+    count: NDArray[np.int64],
+    latest: NDArray[np.float64],
+    s: int,
+    t_recv: float,
+    counters: NDArray[np.int64],
+) -> int:
+    """Append a sample without a time stamp of its own (WIND) at its receive time; its boot time is
+    NaN. Returns the row, or -1 (counted) if it is not newer than the ring's last sample."""
+    n = ring.shape[1]
+    c = ring.shape[2]
+    if count[s] > 0 and t_recv <= ring[s, (head[s] - 1) % n, 0]:
+        latest[s, L_OUT_OF_ORDER] += 1.0
+        counters[A_OUT_OF_ORDER] += 1
+        return -1
+    k = head[s]
+    head[s] = (k + 1) % n
+    if count[s] < n:
+        count[s] += 1
+    ring[s, k, 0] = t_recv
+    ring[s, k, c - 1] = np.nan
+    return k
+
+
 @numba.njit(cache=True, nogil=True)  # other receivers read their sockets meanwhile
 def _apply(
     meta, values, slots, t_recv, latest, lp, lp_head, lp_count, gp, gp_head, gp_count, sp, sp_head, sp_count, wd, wd_head, wd_count, counters
@@ -209,6 +238,19 @@ def _apply(
                 continue
             for c in range(1, 5):
                 wd[s, k, c] = v[C_W[c]]
+        elif msgid == WIND:
+            k = _ring_put_received(wd, wd_head, wd_count, latest, s, tr, counters)
+            if k < 0:
+                continue
+            # ArduPilot sends atan2(-wind_e, -wind_n) in degrees (where the wind comes from), the 3-D
+            # speed and the down component: back to the NED velocity of the air
+            down = v[C_WIND[2]]
+            horiz = np.sqrt(max(v[C_WIND[1]] * v[C_WIND[1]] - down * down, 0.0))
+            d = np.deg2rad(v[C_WIND[0]])
+            wd[s, k, W_X] = -horiz * np.cos(d)
+            wd[s, k, W_Y] = -horiz * np.sin(d)
+            wd[s, k, W_Z] = down
+            wd[s, k, W_ALT] = np.nan
         elif msgid == ATTITUDE:
             latest[s, L_ATT_T] = _service_time(latest, s, v[C_ATT[0]] * 1e-3, tr, counters)
             latest[s, L_ROLL] = v[C_ATT[1]]

@@ -912,3 +912,34 @@ def test_mode_is_named_by_autopilot(clock: FakeClock, autopilot: int, mav_type: 
     bridge.ingest([hb], [ADDR], now_s=1000.0)
     assert only(bridge).mode == want
     assert mode_name(float("nan"), float("nan"), float("nan")) == "unknown"
+
+
+def test_ardupilot_wind_message_is_the_air_velocity_in_the_shared_frame(bridge: Bridge) -> None:
+    """ArduPilot publishes WIND (ardupilotmega dialect): the direction the wind comes from,
+    atan2(-wind_e, -wind_n) in degrees, the 3-D speed and the down component. Air moving north-east
+    at 3 m/s and 0.5 m/s down must read east = north = 3 / sqrt(2), up = -0.5 m/s."""
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    apm = ardupilotmega.MAVLink(None, srcSystem=6, srcComponent=1)
+    wind_ned = np.array([3.0 / math.sqrt(2.0), 3.0 / math.sqrt(2.0), 0.5])
+    direction_deg = math.degrees(math.atan2(-wind_ned[1], -wind_ned[0]))
+    frames = [
+        bytes(apm.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, ARMED, 5, mavlink.MAV_STATE_ACTIVE, 3).pack(apm)),
+        bytes(apm.wind_encode(direction_deg, float(np.linalg.norm(wind_ned)), wind_ned[2]).pack(apm)),
+    ]
+
+    def fix(t_ms: int) -> bytes:  # ArduPilot without LOCAL_POSITION_NED: the global position at the reference
+        return bytes(apm.global_position_int_encode(t_ms, e7(REF[0]), e7(REF[1]), round(REF[2] * 1000), 10_000, 0, 0, 0, 0).pack(apm))
+
+    bridge.ingest([*frames, fix(5000)], [ADDR] * 3, now_s=1000.0)
+    bridge.ingest([bytes(apm.wind_encode(direction_deg, float(np.linalg.norm(wind_ned)), wind_ned[2]).pack(apm)), fix(5500)], [ADDR] * 2, now_s=1000.5)
+    info = only(bridge)
+    assert info.mode == "LOITER" and info.messages == 5
+    np.testing.assert_allclose(info.wind_enu_m_s, ned_to_enu(wind_ned), atol=1e-5)
+    h = bridge.history(info.uid, 1.0, 0.5)
+    assert h.wind_enu_m_s is not None
+    np.testing.assert_allclose(h.wind_enu_m_s[-1], ned_to_enu(wind_ned), atol=1e-5)
+    # a repeat received at the same service time is out of order, not a second sample
+    bridge.ingest([bytes(apm.wind_encode(0.0, 9.0, 0.0).pack(apm))], [ADDR], now_s=1000.5)
+    np.testing.assert_allclose(only(bridge).wind_enu_m_s, ned_to_enu(wind_ned), atol=1e-5)
+    assert only(bridge).out_of_order == 1

@@ -14,8 +14,8 @@ import struct
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v10 import common as mavlink1
-from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.dialects.v10 import ardupilotmega as mavlink1  # the decoder's dialect: common plus ArduPilot's
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from pymavlink.generator import mavparse
 
 from service.bridge import decode as d
@@ -134,12 +134,22 @@ def decoder() -> d.FrameDecoder:
 # --- metadata ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def xml_messages() -> dict[int, object]:
+    """Every message of ardupilotmega.xml and the files it includes, as pymavlink generated them."""
     folder = os.path.dirname(mavlink2.__file__)
-    files = ("common.xml", "standard.xml", "minimal.xml")  # what the common dialect is generated from
-    return {m.id: m for f in files for m in mavparse.MAVXML(os.path.join(folder, f), mavparse.PROTOCOL_2_0).message}
+    todo, seen, messages = ["ardupilotmega.xml"], set(), {}
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        xml = mavparse.MAVXML(os.path.join(folder, name), mavparse.PROTOCOL_2_0)
+        messages.update({m.id: m for m in xml.message})
+        todo.extend(xml.include)
+    assert {"common.xml", "standard.xml", "minimal.xml"} <= seen
+    return messages
 
 
-def test_layouts_of_every_common_message_match_the_xml(xml_messages: dict[int, object]) -> None:
+def test_layouts_of_every_message_of_the_dialect_match_the_xml(xml_messages: dict[int, object]) -> None:
     assert set(xml_messages) == set(mavlink2.mavlink_map)
     for mid, cls in mavlink2.mavlink_map.items():
         lay, xml = d.message_layout(cls), xml_messages[mid]
@@ -157,6 +167,14 @@ def test_fields_are_the_numeric_scalars_in_pymavlink_order() -> None:
     assert "q" not in d.FIELDS[mavlink2.MAVLINK_MSG_ID_HOME_POSITION]
     assert "uid2" not in d.FIELDS[mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION]
     assert d.FIELDS[mavlink2.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED][:3] == ("time_boot_ms", "coordinate_frame", "type_mask")
+    assert d.FIELDS[mavlink2.MAVLINK_MSG_ID_WIND] == ("direction", "speed", "speed_z")  # ArduPilot's
+
+
+def test_the_dialect_keeps_commons_crc_extras() -> None:
+    """ArduPilot's dialect includes common unchanged: a PX4 frame checks the same in it."""
+    from pymavlink.dialects.v20 import common
+
+    assert all(mavlink2.mavlink_map[mid].crc_extra == cls.crc_extra for mid, cls in common.mavlink_map.items())
 
 
 # --- every message, each wire form -----------------------------------------------------------------
