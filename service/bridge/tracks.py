@@ -152,13 +152,7 @@ def _ring_put(
             return -1
         if t <= ring[s, last, 0]:
             t = ring[s, last, 0] + 1e-6
-    k = head[s]
-    head[s] = (k + 1) % n
-    if count[s] < n:
-        count[s] += 1
-    ring[s, k, 0] = t
-    ring[s, k, c - 1] = t_boot
-    return k
+    return _ring_append(ring, head, count, s, t, t_boot)
 
 
 @numba.njit(cache=True, inline="always")
@@ -173,18 +167,24 @@ def _ring_put_received(
 ) -> int:
     """Append a sample without a time stamp of its own (WIND) at its receive time; its boot time is
     NaN. Returns the row, or -1 (counted) if it is not newer than the ring's last sample."""
-    n = ring.shape[1]
-    c = ring.shape[2]
-    if count[s] > 0 and t_recv <= ring[s, (head[s] - 1) % n, 0]:
+    if count[s] > 0 and t_recv <= ring[s, (head[s] - 1) % ring.shape[1], 0]:
         latest[s, L_OUT_OF_ORDER] += 1.0
         counters[A_OUT_OF_ORDER] += 1
         return -1
+    return _ring_append(ring, head, count, s, t_recv, np.nan)
+
+
+@numba.njit(cache=True, inline="always")
+def _ring_append(ring: NDArray[np.float64], head: NDArray[np.int64], count: NDArray[np.int64], s: int, t: float, t_boot: float) -> int:
+    """Write a new row to vehicle s's ring (the oldest goes once it is full): service time t in
+    column 0, boot time in the last column. Returns the row."""
+    n = ring.shape[1]
     k = head[s]
     head[s] = (k + 1) % n
     if count[s] < n:
         count[s] += 1
-    ring[s, k, 0] = t_recv
-    ring[s, k, c - 1] = np.nan
+    ring[s, k, 0] = t
+    ring[s, k, ring.shape[2] - 1] = t_boot
     return k
 
 
