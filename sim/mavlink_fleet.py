@@ -46,6 +46,7 @@ PEER_TIMEOUT_S = 10.0  # a client that sent nothing for this long gets no more s
 MAX_PEERS = 8
 MAX_CATCH_UP_PERIODS = 10  # behind by more than this many periods, the schedule slips instead of bursting
 HEARTBEAT_MAX_WALL_S = 1.0  # whatever the speed-up, a HEARTBEAT at least this often in wall-clock time
+KEPT_UP_FRACTION = 0.95  # a run whose pace (real-time factor / speed-up) is below this did not keep up
 
 
 class Stream(enum.IntEnum):
@@ -572,16 +573,23 @@ class RunStats:
     """How well a run kept real time."""
 
     periods: int = 0
-    wall_s: float = 0.0
+    wall_s: float = 0.0  # wall-clock time of the whole run, slipped time included
     sim_s: float = 0.0
+    paced_sim_s: float = 0.0  # the part of sim_s flown on the wall clock (sim_s less the untimed warm-up period)
     late_periods: int = 0  # periods that started more than one period behind schedule
     max_lag_s: float = 0.0
     busy_s: float = 0.0  # time spent working (not waiting)
-    slipped_s: float = 0.0  # wall time given up when the fleet fell more than a few periods behind
+    slipped_s: float = 0.0  # wall time given up when the fleet fell more than a few periods behind (part of wall_s)
 
     @property
     def realtime_factor(self) -> float:
-        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+        """Fleet time advanced per wall-clock second (``speedup`` when the fleet kept up): the slipped
+        time counts, so a fleet that cannot keep up reports its real, lower pace."""
+        return self.paced_sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+    def pace(self, speedup: float = 1.0) -> float:
+        """The real-time factor relative to the requested speed-up: 1.0 when the fleet kept up."""
+        return self.realtime_factor / speedup
 
     @property
     def load(self) -> float:
@@ -614,7 +622,8 @@ def run(
     sim0 = fleet.t_s
     fleet.step()  # the first period loads the compiled kernels (up to a second): not on the clock
     link.send_due()
-    t0 = clock()
+    paced0 = fleet.t_s
+    t_start = t0 = clock()  # t0: the schedule's origin, moved on when the schedule slips; t_start stays
     k = 0
     while not should_stop() and (duration_s is None or fleet.t_s - sim0 < duration_s - 1e-9):
         start = clock()
@@ -639,6 +648,7 @@ def run(
                 break
             link.poll(remaining)
     stats.periods = k
-    stats.wall_s = clock() - t0
+    stats.wall_s = clock() - t_start
     stats.sim_s = fleet.t_s - sim0
+    stats.paced_sim_s = fleet.t_s - paced0
     return stats

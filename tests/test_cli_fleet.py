@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -18,7 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.fleet_scenario import list_scenarios
-from sim.mavlink_fleet import DEFAULT_RATES_HZ
+from sim.mavlink_fleet import DEFAULT_RATES_HZ, KEPT_UP_FRACTION
 
 REPO = Path(__file__).resolve().parents[1]
 Run = subprocess.CompletedProcess[str]
@@ -225,6 +226,24 @@ def test_sigterm_stops_a_running_fleet_with_exit_0(listener: Listener, tmp_path:
     assert code == 0, f"exit code {code} after SIGTERM\n{output(tmp_path)}"
     assert "fleet: stopped after" in (tmp_path / "stdout").read_text()
     assert "Traceback" not in (tmp_path / "stderr").read_text()
+
+
+def test_a_fleet_that_cannot_keep_up_reports_its_real_pace_and_warns(listener: Listener, cli: Callable[..., Run], tmp_path: Path) -> None:
+    """100 vehicles at 100 times real time (about 2 million messages a second: no Python process sends
+    that many): the schedule slips, and the real-time factor printed counts the slipped time instead
+    of claiming 1.000; a warning on stderr says the fleet did not keep up."""
+    args = ("fleet", "--vehicles", "100", "--speedup", "100", "--duration", "3", "--target", f"udp:127.0.0.1:{listener.port}")
+    proc = cli(*args, cwd=tmp_path, timeout_s=120.0)
+    assert proc.returncode == 0, proc.stderr
+    found = re.search(r"stopped after ([0-9.]+) s fleet time in ([0-9.]+) s; real-time factor ([0-9.]+),.*, ([0-9.]+) s slipped", proc.stdout)
+    assert found, proc.stdout
+    sim_s, wall_s, factor, slipped_s = map(float, found.groups())
+    assert sim_s == pytest.approx(3.0)
+    assert factor < KEPT_UP_FRACTION, proc.stdout
+    assert slipped_s > 0 and wall_s >= slipped_s
+    warnings = [line for line in proc.stderr.splitlines() if "did not keep up" in line]
+    assert len(warnings) == 1 and f"real-time factor {factor:.3f}" in warnings[0], proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 # --- the benchmark -------------------------------------------------------------------------------------------------

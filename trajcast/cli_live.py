@@ -199,7 +199,7 @@ def _print_vehicles(bridge: Any) -> None:
 def cmd_fleet(args: argparse.Namespace) -> int:
     from sim.fleet import Fleet
     from sim.fleet_scenario import load_scenario
-    from sim.mavlink_fleet import FleetLink, run
+    from sim.mavlink_fleet import KEPT_UP_FRACTION, FleetLink, run
 
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise FleetError(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -235,11 +235,20 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         stats = run(fleet, link, speedup=args.speedup, duration_s=args.duration, should_stop=stop.is_set)
     finally:
         link.close()
+    pace = stats.pace(args.speedup)  # slipped time counts: a fleet that cannot keep up says so
     print(
-        f"fleet: stopped after {stats.sim_s:.1f} s fleet time in {stats.wall_s:.1f} s; real-time factor {stats.realtime_factor / args.speedup:.3f}, "
-        f"{link.stats.messages_sent} messages sent, {link.stats.commands} commands, {stats.late_periods} late periods",
+        f"fleet: stopped after {stats.sim_s:.1f} s fleet time in {stats.wall_s:.1f} s; real-time factor {pace:.3f}, "
+        f"{link.stats.messages_sent} messages sent, {link.stats.commands} commands, {stats.late_periods} late periods, {stats.slipped_s:.1f} s slipped",
         flush=True,
     )
+    if pace < KEPT_UP_FRACTION:
+        log.warning(
+            "fleet: did not keep up: real-time factor %.3f (below %.2f) at speed-up %g with %d vehicle(s); use fewer vehicles or a lower --speedup",
+            pace,
+            KEPT_UP_FRACTION,
+            args.speedup,
+            len(sysids),
+        )
     return 0
 
 

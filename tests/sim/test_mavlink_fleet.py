@@ -518,3 +518,57 @@ def test_a_period_too_big_for_one_datagram_is_split_without_loss(rig: Rig, monke
     assert rig.link.stats.datagrams_sent - sent > 100  # more than one datagram per vehicle and period
     types = Counter(m.get_type() for m, _ in samples if m.get_srcSystem() == 1)
     assert all(types[s.name] == 50 for s in DEFAULT_RATES_HZ), types
+
+
+# --- pacing: the real-time factor --------------------------------------------------------------------------------
+
+
+class FakeClock:
+    """The run's clock: a fleet period costs ``step_cost_s``, a wait for commands as long as it asks."""
+
+    def __init__(self) -> None:
+        self.now_s = 1000.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def _paced_run(rig: Rig, step_periods: float, duration_s: float) -> tuple[mavlink_fleet.RunStats, float]:
+    """run() on a fake clock where each fleet step costs ``step_periods`` periods of wall time; (stats, wall time it spent)."""
+    clock = FakeClock()
+    step, poll = rig.fleet.step, rig.link.poll
+    started: list[float] = []
+
+    def slow_step() -> None:
+        step()
+        if started:  # run()'s warm-up step is not on its clock
+            clock.now_s += step_periods * rig.fleet.dt_s
+
+    def waiting_poll(timeout_s: float) -> None:
+        if not started:
+            started.append(clock.now_s)
+        poll(0.0)
+        clock.now_s += max(0.0, timeout_s)
+
+    rig.fleet.step, rig.link.poll = slow_step, waiting_poll  # type: ignore[method-assign]
+    t0 = clock.now_s
+    stats = mavlink_fleet.run(rig.fleet, rig.link, duration_s=duration_s, clock=clock)
+    return stats, clock.now_s - t0
+
+
+def test_a_fleet_that_cannot_keep_up_reports_its_real_pace(rig: Rig) -> None:
+    """Each period takes three periods of wall time: the schedule slips (no burst to catch up), and the
+    real-time factor counts the slipped time: a third, not the 1.0 that skipping it would claim."""
+    stats, wall_s = _paced_run(rig, step_periods=3.0, duration_s=2.0)
+    assert stats.sim_s == pytest.approx(2.0, abs=1e-6)
+    assert stats.slipped_s > 0 and stats.late_periods > 0
+    assert stats.wall_s == pytest.approx(wall_s)
+    assert stats.realtime_factor == pytest.approx(1.0 / 3.0, rel=1e-6)
+    assert stats.pace(1.0) < mavlink_fleet.KEPT_UP_FRACTION
+
+
+def test_a_fleet_that_keeps_up_reports_real_time(rig: Rig) -> None:
+    stats, wall_s = _paced_run(rig, step_periods=0.4, duration_s=2.0)
+    assert stats.slipped_s == 0 and stats.late_periods == 0
+    assert stats.wall_s == pytest.approx(wall_s)
+    assert stats.realtime_factor == pytest.approx(1.0, rel=1e-6)
