@@ -43,7 +43,10 @@ Atomic writes. Both files are written into a fresh ``<root>/<vehicle_type>/.tmp-
 fsynced; the directory is then renamed to ``<version>`` in one ``os.rename``. A reader sees either
 the whole artifact or none of it. If the rename fails because another writer has just taken that
 version, the save moves on to the next free version (a bounded number of times). On any failure
-the temporary directory is removed; one left behind by a killed process is ignored by readers.
+the temporary directory is removed; one left behind by a killed process is ignored by readers and
+removed by :meth:`Registry.clean_stale_tmp` once it is a minute old (the service calls it at start).
+Small files beside the artifacts (the service's ``active.json``) are replaced with
+:func:`write_atomic`: a temporary file in the same directory, fsynced, renamed, the directory fsynced.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -87,6 +91,8 @@ REGISTRY_KEYS = ("vehicle_type", "version", "created_utc", "trajcast_version", "
 REQUIRED_KEYS = ("family", "hparams", "dt_s")
 #: How many versions a save tries when concurrent writers keep taking the one it picked.
 MAX_SAVE_ATTEMPTS = 64
+#: A ``.tmp-*`` entry untouched this long is a killed writer's leftover (see :meth:`Registry.clean_stale_tmp`).
+STALE_TMP_AGE_S = 60.0
 
 _NAME_RE = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
 _VERSION_DIR_RE = re.compile(r"[1-9][0-9]*")
@@ -225,6 +231,25 @@ def _fsync_dir(path: Path) -> None:
         log.debug("cannot fsync directory %s: %s", path, e)
     finally:
         os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Replace ``path`` with ``data`` durably: a temporary file in the same directory, fsynced, renamed
+    over ``path``, then the directory fsynced. A reader (or a crash) sees the old file or the new one,
+    never a part of either. OSError on failure (the temporary file is removed)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f"{TMP_PREFIX}{path.name}-", dir=path.parent)
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
 
 
 def _version_dirs(type_dir: Path) -> dict[int, Path]:
@@ -459,7 +484,9 @@ class Registry:
         }
         type_dir = self.root / vehicle_type
         try:
-            type_dir.mkdir(parents=True, exist_ok=True)
+            if not type_dir.is_dir():
+                type_dir.mkdir(parents=True, exist_ok=True)
+                _fsync_dir(self.root)  # the new type directory's entry, before versions go into it
             tmp = Path(tempfile.mkdtemp(prefix=TMP_PREFIX, dir=type_dir))
         except OSError as e:
             raise RegistryError(f"cannot save {vehicle_type}: cannot create a directory in {type_dir}: {e.strerror or e}") from e
@@ -497,6 +524,44 @@ class Registry:
             log.info("saved model %s@%s to %s", vehicle_type, version, target)
             return ArtifactInfo(vehicle_type, version, target, USER, meta)
         raise RegistryError(f"cannot save {vehicle_type}: other writers took {MAX_SAVE_ATTEMPTS} versions in a row while this one was saving")
+
+    def clean_stale_tmp(self, min_age_s: float = STALE_TMP_AGE_S) -> builtins.list[Path]:
+        """Remove the ``.tmp-*`` entries of the user root's type directories (and of the root itself,
+        where :func:`write_atomic` puts its temporary files) not modified for ``min_age_s`` seconds:
+        writes that a killed process left behind. A write in progress takes well under a second, so
+        the age keeps a concurrent writer's directory safe. Returns what was removed; logged."""
+        now = time.time()
+        removed: builtins.list[Path] = []
+        try:
+            dirs = [self.root, *(e for e in self.root.iterdir() if _NAME_RE.fullmatch(e.name) and e.is_dir())]
+        except (FileNotFoundError, NotADirectoryError):
+            return removed
+        except OSError as e:
+            log.warning("cannot look for stale temporary files in %s: %s", self.root, e.strerror or e)
+            return removed
+        for base in dirs:
+            try:
+                entries = [e for e in base.iterdir() if e.name.startswith(TMP_PREFIX)]
+            except OSError as e:
+                log.warning("cannot look for stale temporary files in %s: %s", base, e.strerror or e)
+                continue
+            for entry in entries:
+                try:
+                    if now - entry.lstat().st_mtime < min_age_s:
+                        continue
+                    if entry.is_dir() and not entry.is_symlink():
+                        shutil.rmtree(entry)
+                    else:
+                        entry.unlink()
+                except FileNotFoundError:
+                    continue
+                except OSError as e:
+                    log.warning("cannot remove stale temporary %s: %s", entry, e.strerror or e)
+                    continue
+                removed.append(entry)
+        if removed:
+            log.warning("removed %d stale temporary write(s) left by an interrupted save: %s", len(removed), ", ".join(str(p) for p in removed))
+        return removed
 
     # ---- listing (last: the method name shadows the builtin within the class body)
 

@@ -21,7 +21,7 @@ from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
-from service.jobs import JobManager
+from service.jobs import JOBS_DB_NAME, JobManager, open_job_store
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
 from service.routers import conflicts, forecasts, health, jobs, models, stream, vehicles, web
@@ -118,15 +118,17 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         registry = open_registry(settings.registry)
-        active = ActiveVersions(registry.root / "active.json")
+        registry.clean_stale_tmp()  # what a killed save left behind (logged)
+        active = ActiveVersions(registry.root / "active.json")  # unusable: logged, last good copy, never a failed start
         engine = ForecastEngine(registry, active)
+        job_store = open_job_store(settings.jobs_db or registry.root / JOBS_DB_NAME)  # marks jobs a dead process left running failed
         services = Services(
             settings=settings,
             engine=engine,
             batcher=MicroBatcher(engine, settings.batch_wait_s, max_pending=settings.max_concurrent_forecasts),
             plans=PlanStore(),
             metrics=Metrics(),
-            jobs=JobManager(registry),
+            jobs=JobManager(engine, job_store, preset=settings.finetune_preset),
         )
         app.state.services = services
         services.stream = StreamHub(settings.stream_max_clients, clock=clock or time.monotonic, on_clients=services.metrics.stream_clients.set)

@@ -4,8 +4,10 @@ A forecast is one open-loop rollout of a registry model (:mod:`models`) on a uni
 model's own step: the known past (positions, setpoints, wind) up to ``t_now``, then the setpoints
 ahead (planned, or the last one held / moved on with its velocity feed-forward) and the wind held at
 its last value. Outputs are resampled to the requested step. Models are loaded once per
-(vehicle type, version) and cached; "the active version" of a type is the registry's latest unless
-one was activated (:class:`ActiveVersions`).
+(vehicle type, version) and cached; "the active version" of a type is its entry in ``active.json``
+(:class:`ActiveVersions`), and the registry's latest for a type without an entry. A fine-tune job
+writes the entry for the version served so far before it saves a new version (:mod:`service.jobs`),
+so a new version serves only once it is activated.
 
 Batching: requests of one model with equal grid shapes are stacked and rolled out in one call
 (:meth:`ForecastEngine.forecast_many`); :class:`MicroBatcher` gathers concurrent requests of the
@@ -30,7 +32,7 @@ from numpy.typing import NDArray
 
 from models.base import Mode, predict_open_loop
 from models.pipeline import TrainedModel, load
-from models.registry import Registry, parse_spec
+from models.registry import Registry, parse_spec, validate_vehicle_type, write_atomic
 from trajcast.errors import RegistryError, TrajcastError
 
 log = logging.getLogger(__name__)
@@ -82,32 +84,134 @@ class _Loaded:
 
 
 class ActiveVersions:
-    """Which version of each vehicle type serves forecasts: a small JSON file beside the registry
-    (written atomically); without an entry, the latest version."""
+    """Which version of each vehicle type serves forecasts: ``active.json`` beside the registry, a
+    JSON object of vehicle type -> version; a type without an entry serves its latest version.
+
+    Every write replaces the file atomically and durably (:func:`models.registry.write_atomic`) and
+    then writes the same content to ``active.json.bak``, the last good copy. A file that cannot be
+    used (empty, truncated, not JSON, not an object of type -> positive version) never stops the
+    service: the problem is logged and kept in :attr:`warnings` (``GET /v1/models`` shows them), and
+    the last good copy serves instead (none: no entries). The next successful write replaces both
+    files and clears the warnings. Thread-safe."""
 
     def __init__(self, path: Path | None) -> None:
         self.path = path
         self._active: dict[str, int] = {}
-        if path is not None and path.exists():
+        self._lock = threading.Lock()
+        self.warnings: list[str] = []
+        if path is not None:
+            self._load(path)
+
+    @property
+    def backup_path(self) -> Path | None:
+        return None if self.path is None else self.path.with_name(self.path.name + ".bak")
+
+    def _load(self, path: Path) -> None:
+        backup = self.backup_path
+        assert backup is not None
+        try:
+            text = path.read_bytes()
+        except FileNotFoundError:
+            return  # never written: no entries
+        except OSError as err:
+            problem = f"cannot read it: {err.strerror or err}"
+        else:
             try:
-                data = json.loads(path.read_text(encoding="utf-8"))
-                self._active = {str(k): int(v) for k, v in data.items()}
-            except (OSError, ValueError, TypeError, AttributeError) as err:
-                raise RegistryError(f"cannot read active versions {path}: {err}") from err
+                self._active = _parse_active(text)
+            except ValueError as err:
+                problem = str(err)
+            else:
+                self._refresh_backup(backup, text)
+                return
+        try:
+            self._active = _parse_active(backup.read_bytes())
+            fallback = f"serving the last good copy {backup.name} ({_describe(self._active)})"
+        except (OSError, ValueError) as err:
+            why = "there is none" if isinstance(err, FileNotFoundError) else f"it is unusable too: {err}"
+            fallback = f"no last good copy ({backup.name}: {why}), so every type serves its latest version"
+        message = f"active versions {path} are unusable ({problem}); {fallback}; activate a version to rewrite the file"
+        log.error("%s", message)
+        self.warnings.append(message)
+
+    @staticmethod
+    def _refresh_backup(backup: Path, text: bytes) -> None:
+        """Keep the last good copy equal to a file just read successfully (best effort: the registry may be read-only)."""
+        try:
+            if backup.read_bytes() == text:
+                return
+        except OSError:
+            pass
+        try:
+            write_atomic(backup, text)
+        except OSError as err:
+            log.warning("cannot write the last good copy %s of the active versions: %s", backup, err.strerror or err)
 
     def get(self, vehicle_type: str) -> int | None:
-        return self._active.get(vehicle_type)
+        with self._lock:
+            return self._active.get(vehicle_type)
 
     def set(self, vehicle_type: str, version: int) -> None:
-        self._active[vehicle_type] = int(version)
+        """Serve ``version`` of the type from now on; RegistryError if the file cannot be written (nothing changes then)."""
+        with self._lock:
+            self._write({**self._active, vehicle_type: int(version)})
+
+    def pin(self, vehicle_type: str, version: int) -> bool:
+        """Record ``version`` as the type's active one unless the type already has an entry; True if written."""
+        with self._lock:
+            if vehicle_type in self._active:
+                return False
+            self._write({**self._active, vehicle_type: int(version)})
+            return True
+
+    def _write(self, active: dict[str, int]) -> None:
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self._active, sort_keys=True), encoding="utf-8")
-            tmp.replace(self.path)
+            text = (json.dumps(active, sort_keys=True, indent=2) + "\n").encode("utf-8")
+            try:
+                write_atomic(self.path, text)
+            except OSError as err:
+                raise RegistryError(f"cannot write active versions {self.path}: {err.strerror or err}") from err
+            backup = self.backup_path
+            assert backup is not None
+            try:
+                write_atomic(backup, text)
+            except OSError as err:  # the primary is written: the change stands, with an older last good copy
+                log.warning("cannot write the last good copy %s of the active versions: %s", backup, err.strerror or err)
+            if self.warnings:
+                log.info("active versions %s rewritten; the earlier problem is gone", self.path)
+        self._active = active
+        self.warnings = []
 
     def as_dict(self) -> dict[str, int]:
-        return dict(self._active)
+        with self._lock:
+            return dict(self._active)
+
+
+def _parse_active(data: bytes) -> dict[str, int]:
+    """The content of an active versions file; ValueError saying what is wrong."""
+    if not data.strip():
+        raise ValueError("the file is empty")
+    try:
+        obj = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise ValueError(f"not UTF-8 text: {err}") from err
+    except json.JSONDecodeError as err:
+        raise ValueError(f"not valid JSON (truncated?): {err}") from err
+    if not isinstance(obj, dict):
+        raise ValueError(f"a JSON {type(obj).__name__}, not an object of vehicle type -> version")
+    out: dict[str, int] = {}
+    for name, version in obj.items():
+        try:
+            validate_vehicle_type(name)
+        except RegistryError as err:
+            raise ValueError(f"entry {name!r}: {err}") from err
+        if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+            raise ValueError(f"entry {name!r}: version must be a positive integer, got {version!r}")
+        out[name] = version
+    return out
+
+
+def _describe(active: dict[str, int]) -> str:
+    return ", ".join(f"{k}@{v}" for k, v in sorted(active.items())) or "no entries"
 
 
 class ForecastEngine:

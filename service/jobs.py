@@ -1,32 +1,64 @@
 """Fine-tune jobs: run off the event loop in one worker thread, one at a time, with their state.
 
 A job fine-tunes a base model on flights (an uploaded file, or flights the bridge recorded) and
-saves the result as the next version of the vehicle type. It never activates it: a failed job, or a
-finished one, leaves the active model untouched until someone activates the new version.
+saves the result as the next version of the vehicle type. It does not change which version serves
+unless it was submitted with ``activate=True``: then, and only once it has succeeded (saved, and the
+new version loads), the new version is activated. Without it, before saving a new version of a type
+that has no ``active.json`` entry yet, the job writes the entry for the version served so far
+(:meth:`service.forecast.ActiveVersions.pin`), since a type without an entry serves its latest
+version; a failed job, or a finished one, thus leaves the served model untouched.
+
+Job records are kept in SQLite (:class:`JobStore`: by default ``jobs.sqlite`` in the registry's
+root, WAL, one table), so ``GET /v1/jobs`` and ``/v1/jobs/{id}`` outlive a restart. Jobs that were
+queued or running when the process died are marked failed ("interrupted by restart") when the next
+process opens the store.
+
+Schema (``PRAGMA application_id`` = :data:`APPLICATION_ID`, ``PRAGMA user_version`` = :data:`SCHEMA_VERSION`)::
+
+    jobs(job_id TEXT PRIMARY KEY, vehicle_type TEXT, base TEXT, activate INTEGER, state TEXT,
+         stage TEXT, progress REAL, message TEXT NULL, result TEXT NULL, created_s REAL,
+         started_s REAL NULL, finished_s REAL NULL)     -- index jobs_by_created (created_s)
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import logging
+import os
+import sqlite3
 import tempfile
 import threading
 import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from models import pipeline
-from models.registry import Registry
+from models.registry import Registry, parse_spec
 from models.train import get_preset
+from service.forecast import ForecastEngine, UnknownModelError
 from sim.flight import Flight
 from trajcast.errors import TrajcastError
 
+try:  # POSIX; without it (Windows) the single-owner lock is skipped
+    import fcntl
+except ImportError:  # pragma: no cover
+    fcntl = None  # type: ignore[assignment]
+
 log = logging.getLogger(__name__)
 
-MAX_JOBS_KEPT = 200
+MAX_JOBS_KEPT = 1000  # finished jobs kept in the store; older ones are forgotten
+APPLICATION_ID = 0x544A434A  # "TJCJ": marks a trajcast job database
+SCHEMA_VERSION = 1
+JOBS_DB_NAME = "jobs.sqlite"
+INTERRUPTED = "interrupted by restart"
+
+
+class JobStoreError(TrajcastError):
+    """The job database cannot be opened, read or written."""
 
 
 class JobState(enum.StrEnum):
@@ -36,11 +68,15 @@ class JobState(enum.StrEnum):
     FAILED = "failed"
 
 
+FINISHED = (JobState.SUCCEEDED, JobState.FAILED)
+
+
 @dataclass
 class Job:
     id: str
     vehicle_type: str
     base: str
+    activate: bool = False  # activate the result once the job has succeeded
     state: JobState = JobState.QUEUED
     progress: float = 0.0  # 0..1, coarse: loading, training, saving
     stage: str = "queued"
@@ -51,16 +87,202 @@ class Job:
     finished_s: float | None = None
 
 
-class JobManager:
-    def __init__(self, registry: Registry, preset: str = "fast", on_change: Callable[[], None] | None = None) -> None:
-        self.registry = registry
-        self.preset = preset
-        self._jobs: dict[str, Job] = {}
+_COLUMNS = ("job_id", "vehicle_type", "base", "activate", "state", "stage", "progress", "message", "result", "created_s", "started_s", "finished_s")
+assert len(_COLUMNS) == len(fields(Job))
+_SCHEMA = (
+    """CREATE TABLE IF NOT EXISTS jobs (
+        job_id TEXT PRIMARY KEY,
+        vehicle_type TEXT NOT NULL,
+        base TEXT NOT NULL,
+        activate INTEGER NOT NULL,
+        state TEXT NOT NULL,
+        stage TEXT NOT NULL,
+        progress REAL NOT NULL,
+        message TEXT,
+        result TEXT,
+        created_s REAL NOT NULL,
+        started_s REAL,
+        finished_s REAL)""",
+    "CREATE INDEX IF NOT EXISTS jobs_by_created ON jobs (created_s)",
+    f"PRAGMA application_id = {APPLICATION_ID}",
+    f"PRAGMA user_version = {SCHEMA_VERSION}",
+)
+_SELECT = f"SELECT {', '.join(_COLUMNS)} FROM jobs"
+_UPSERT = f"INSERT OR REPLACE INTO jobs ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+_PRUNE = "DELETE FROM jobs WHERE job_id IN (SELECT job_id FROM jobs WHERE state IN ('succeeded', 'failed') ORDER BY created_s DESC LIMIT -1 OFFSET ?)"
+
+
+def _row(job: Job) -> tuple[object, ...]:
+    activate, state = int(job.activate), job.state.value
+    return (job.id, job.vehicle_type, job.base, activate, state, job.stage, job.progress, job.message, job.result, job.created_s, job.started_s, job.finished_s)
+
+
+def _job(row: tuple[object, ...]) -> Job:
+    jid, vt, base, activate, state, stage, progress, message, result, created, started, finished = row
+    return Job(
+        str(jid), str(vt), str(base), bool(activate), JobState(str(state)), float(progress), str(stage), message, result, float(created), started, finished
+    )  # type: ignore[arg-type]
+
+
+class JobStore:
+    """Job records in an SQLite file (WAL), or in memory when ``path`` is None. Thread-safe.
+
+    Opening a file marks the jobs it holds as queued or running failed (:data:`INTERRUPTED`): the
+    process that ran them is gone. It holds an exclusive ``flock`` on ``<db>.lock`` to know that; a
+    second process on the same file (the lock is taken) leaves them alone. :class:`JobStoreError`
+    naming the file when it cannot be opened or is not a trajcast job database."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.warnings: list[str] = []
         self._lock = threading.Lock()
+        self._lock_fd: int | None = None
+        if path is None:
+            self._conn = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
+        else:
+            self._conn = self._open(path)
+        try:
+            self._init()
+        except sqlite3.Error as err:
+            self.close()
+            raise JobStoreError(f"cannot initialise job database {path}: {err}") from err
+        except JobStoreError:
+            self.close()
+            raise
+
+    @staticmethod
+    def _open(path: Path) -> sqlite3.Connection:
+        if path.is_dir():
+            raise JobStoreError(f"job database {path} is a directory")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            return sqlite3.connect(f"{path.resolve().as_uri()}?mode=rwc", uri=True, timeout=10.0, isolation_level=None, check_same_thread=False)
+        except (OSError, sqlite3.Error) as err:
+            raise JobStoreError(f"cannot open job database {path}: {err}") from err
+
+    def _init(self) -> None:
+        conn, path = self._conn, self.path
+        app_id = conn.execute("PRAGMA application_id").fetchone()[0]  # reads the header: garbage fails here
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if app_id == 0 and version == 0:
+            if conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
+                raise JobStoreError(f"{path} is not a trajcast job database (another application's SQLite database)")
+        elif app_id != APPLICATION_ID:
+            raise JobStoreError(f"{path} is not a trajcast job database (application_id {app_id:#x})")
+        elif version != SCHEMA_VERSION:
+            raise JobStoreError(f"{path} has job database schema {version}; this trajcast reads {SCHEMA_VERSION}")
+        if path is not None:
+            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise JobStoreError(f"cannot put job database {path} in WAL mode (journal_mode stays {mode!r})")
+            # as the flight recorder: a commit survives a kill of this process; only an OS crash may roll back the last ones
+            conn.execute("PRAGMA synchronous = NORMAL")
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for statement in _SCHEMA:
+                conn.execute(statement)
+            n = 0
+            if self._own(path):
+                n = conn.execute(
+                    "UPDATE jobs SET state = 'failed', stage = 'failed', message = ?, finished_s = ? WHERE state IN ('queued', 'running')",
+                    (INTERRUPTED, time.time()),
+                ).rowcount
+            conn.execute("COMMIT")
+        except BaseException:
+            with contextlib.suppress(sqlite3.Error):
+                conn.execute("ROLLBACK")
+            raise
+        if n:
+            log.warning("%s: %d fine-tune job(s) left queued or running by an earlier process marked failed (%s)", path, n, INTERRUPTED)
+
+    def _own(self, path: Path | None) -> bool:
+        """Take the store's lock; False if another live process holds it (its jobs are not interrupted)."""
+        if path is None or fcntl is None:
+            return True
+        lock_path = path.with_name(path.name + ".lock")
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise JobStoreError(f"cannot create lock file {lock_path}: {err.strerror or err}") from err
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            log.warning("job database %s is in use by another process (lock %s): its queued or running jobs are left as they are", path, lock_path)
+            return False
+        self._lock_fd = fd
+        return True
+
+    def _run(self, sql: str, params: tuple[object, ...] = ()) -> list[tuple[object, ...]]:
+        try:
+            with self._lock:
+                return self._conn.execute(sql, params).fetchall()
+        except sqlite3.Error as err:
+            raise JobStoreError(f"job database {self.path or ':memory:'}: {err}") from err
+
+    def put(self, job: Job) -> None:
+        self._run(_UPSERT, _row(job))
+
+    def add(self, job: Job) -> None:
+        """A new job; the oldest finished ones beyond :data:`MAX_JOBS_KEPT` are forgotten."""
+        self.put(job)
+        self._run(_PRUNE, (MAX_JOBS_KEPT,))
+
+    def get(self, job_id: str) -> Job | None:
+        rows = self._run(f"{_SELECT} WHERE job_id = ?", (job_id,))
+        return _job(rows[0]) if rows else None
+
+    def list(self, limit: int = 100) -> list[Job]:
+        """The newest ``limit`` jobs, newest first."""
+        return [_job(r) for r in self._run(f"{_SELECT} ORDER BY created_s DESC, rowid DESC LIMIT ?", (int(limit),))]
+
+    def counts(self) -> dict[str, int]:
+        out = {s.value: 0 for s in JobState}
+        for state, n in self._run("SELECT state, count(*) FROM jobs GROUP BY state"):
+            if state in out:
+                out[str(state)] = int(n)  # type: ignore[call-overload]
+        return out
+
+    def close(self) -> None:
+        with self._lock, contextlib.suppress(sqlite3.Error):
+            self._conn.close()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # releases the flock
+            self._lock_fd = None
+
+
+def open_job_store(path: Path) -> JobStore:
+    """The job store at ``path``; when it cannot be opened, an in-memory one with a warning saying so
+    (jobs then run, but their records do not outlive the process): never a failed start."""
+    try:
+        return JobStore(path)
+    except JobStoreError as err:
+        message = f"job records are kept in memory only (not across a restart): {err}"
+        log.error("%s", message)
+        store = JobStore(None)
+        store.warnings.append(message)
+        return store
+
+
+class JobManager:
+    """Runs fine-tune jobs on ``engine``'s registry, one at a time, their records in ``store``."""
+
+    def __init__(self, engine: ForecastEngine, store: JobStore | None = None, preset: str = "fast", on_change: Callable[[], None] | None = None) -> None:
+        self.engine = engine
+        self.registry: Registry = engine.registry
+        self.store = store if store is not None else JobStore(None)
+        self.preset = preset
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="finetune")
         self._on_change = on_change
+        self._life = threading.Lock()
+        self._busy = False  # a job is running
+        self._closed = False  # shut down: the store closes when no job runs any more
 
-    def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str) -> Job:
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.store.warnings)
+
+    def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False) -> Job:
         """A job on an uploaded flight file (.csv, .ulg or .tlog), kept in a temporary file."""
         tmp = tempfile.NamedTemporaryFile(prefix="trajcast-upload-", suffix=suffix, delete=False)  # noqa: SIM115 - removed after the job
         with tmp:
@@ -73,31 +295,58 @@ class JobManager:
             finally:
                 path.unlink(missing_ok=True)
 
-        return self._submit(vehicle_type, base, flights)
+        return self._submit(vehicle_type, base, flights, activate)
 
-    def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]]) -> Job:
+    def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False) -> Job:
         """A job on flights given by a loader (recorded flights), resampled to the base's step."""
-        return self._submit(vehicle_type, base, lambda dt_s: pipeline.at_step(load(), dt_s))
+        return self._submit(vehicle_type, base, lambda dt_s: pipeline.at_step(load(), dt_s), activate)
 
-    def _submit(self, vehicle_type: str, base: str, flights: Callable[[float], list[Flight]]) -> Job:
-        job = Job(uuid.uuid4().hex[:12], vehicle_type, base)
-        with self._lock:
-            self._jobs[job.id] = job
-            if len(self._jobs) > MAX_JOBS_KEPT:  # forget the oldest finished ones
-                for old in sorted(self._jobs.values(), key=lambda j: j.created_s):
-                    if old.state in (JobState.SUCCEEDED, JobState.FAILED) and len(self._jobs) > MAX_JOBS_KEPT:
-                        del self._jobs[old.id]
+    def _submit(self, vehicle_type: str, base: str, flights: Callable[[float], list[Flight]], activate: bool) -> Job:
+        job = Job(uuid.uuid4().hex[:12], vehicle_type, base, activate=activate)
+        self.store.add(job)  # JobStoreError before anything runs: the route answers with it
         self._pool.submit(self._run, job, flights)
-        return job
+        return replace(job)
 
     def _set(self, job: Job, **changes: object) -> None:
-        with self._lock:
-            for k, v in changes.items():
-                setattr(job, k, v)
+        for k, v in changes.items():
+            setattr(job, k, v)
+        try:
+            self.store.put(job)
+        except JobStoreError as err:  # the job goes on; only its record lags
+            log.error("fine-tune job %s: cannot record its state %s: %s", job.id, job.state.value, err)
         if self._on_change is not None:
             self._on_change()
 
+    def _pin_served(self, vehicle_type: str) -> None:
+        """Before a new version of the type is saved: make the version served so far explicit, so that
+        "no entry: the latest version" does not switch to the new one."""
+        active = self.engine.active
+        if active.get(vehicle_type) is not None:
+            return
+        try:
+            spec = self.engine.resolve_spec(vehicle_type)
+        except UnknownModelError:
+            return  # a new type: nothing serves yet, its first version will
+        name, version = parse_spec(spec)
+        assert version is not None
+        if active.pin(name, version):  # RegistryError if active.json cannot be written: the job fails, nothing saved
+            log.info("pinned %s, served so far, as the active version of %s before saving a new version", spec, name)
+
     def _run(self, job: Job, flights: Callable[[float], list[Flight]]) -> None:
+        with self._life:
+            if self._closed:
+                return
+            self._busy = True
+        try:
+            self._run_job(job, flights)
+        finally:
+            with self._life:
+                self._busy = False
+                close = self._closed
+            if close:
+                self.store.close()
+
+    def _run_job(self, job: Job, flights: Callable[[float], list[Flight]]) -> None:
         self._set(job, state=JobState.RUNNING, started_s=time.time(), stage="loading", progress=0.05)
         try:
             base = pipeline.load(self.registry, job.base)
@@ -107,7 +356,16 @@ class JobManager:
             self._set(job, stage="training", progress=0.2)
             tm = pipeline.finetune(base, data, get_preset(self.preset))
             self._set(job, stage="saving", progress=0.95)
+            self._pin_served(job.vehicle_type)
             info = pipeline.save(self.registry, job.vehicle_type, tm)
+            if job.activate:
+                self._set(job, stage="activating", result=info.spec, progress=0.98)
+                try:
+                    self.engine.model(info.spec)  # it must load before it serves
+                    self.engine.active.set(info.vehicle_type, info.version)
+                except TrajcastError as err:
+                    raise TrajcastError(f"saved {info.spec} but did not activate it: {err}") from err
+                log.info("fine-tune job %s: activated %s", job.id, info.spec)
             self._set(job, state=JobState.SUCCEEDED, result=info.spec, stage="done", progress=1.0, finished_s=time.time())
             log.info("fine-tune job %s: saved %s", job.id, info.spec)
         except TrajcastError as err:
@@ -118,16 +376,20 @@ class JobManager:
             self._set(job, state=JobState.FAILED, message=f"internal error: {type(err).__name__}", stage="failed", finished_s=time.time())
 
     def get(self, job_id: str) -> Job | None:
-        with self._lock:
-            job = self._jobs.get(job_id)
-            return None if job is None else Job(**job.__dict__)
+        return self.store.get(job_id)
+
+    def list(self, limit: int = 100) -> list[Job]:
+        return self.store.list(limit)
 
     def counts(self) -> dict[str, int]:
-        with self._lock:
-            out = {s.value: 0 for s in JobState}
-            for j in self._jobs.values():
-                out[j.state.value] += 1
-            return out
+        return self.store.counts()
 
     def shutdown(self) -> None:
+        """Cancel the queued jobs (their records stay 'queued': the next process marks them interrupted)
+        and close the store, at once or, while a job runs (training cannot be interrupted), when it ends."""
         self._pool.shutdown(wait=False, cancel_futures=True)
+        with self._life:
+            self._closed = True
+            busy = self._busy
+        if not busy:
+            self.store.close()

@@ -5,7 +5,7 @@ naming it instead of failing on the first request."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -33,6 +33,8 @@ class ServiceSettings(BaseSettings):
     reference: tuple[float, float, float] | None = Field(None, description="lat_deg, lon_deg, alt_m of the shared ENU frame")
     registry: Path | None = Field(None, description="model registry (default: $TRAJCAST_REGISTRY or the user data dir)")
     flights_db: Path | None = Field(None, description="SQLite file of recorded flights (None: no recording)")
+    jobs_db: Path | None = Field(None, description="SQLite file of fine-tune job records (default: jobs.sqlite in the registry's root)")
+    finetune_preset: Literal["fast", "paper", "quick"] = Field("fast", description="training preset of fine-tune jobs (quick: seconds, for tests)")
     default_vehicle_type: str = "paper-quadrotor"
     vehicle_types: dict[int, str] = Field(default_factory=dict, description="MAVLink sysid -> vehicle type")
     vehicle_type_rules: list[str] = Field(

@@ -1,14 +1,15 @@
-"""GET /v1/jobs/{id}: a fine-tune job's state and progress."""
+"""GET /v1/jobs and /v1/jobs/{id}: fine-tune jobs' state and progress (kept across restarts)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 
 from service.deps import ReadPrincipal, ServicesDep
 from service.jobs import Job
-from service.schemas.responses import AUTH_ERRORS, JobOut, error_responses
+from service.schemas.responses import AUTH_ERRORS, JobList, JobOut, error_responses
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=error_responses(*AUTH_ERRORS, 404, 422))
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=error_responses(*AUTH_ERRORS, 422))
+MAX_LIST = 1000
 
 
 def job_out(job: Job) -> JobOut:
@@ -16,6 +17,7 @@ def job_out(job: Job) -> JobOut:
         id=job.id,
         vehicle_type=job.vehicle_type,
         base=job.base,
+        activate=job.activate,
         state=job.state.value,
         stage=job.stage,
         progress=job.progress,
@@ -27,7 +29,12 @@ def job_out(job: Job) -> JobOut:
     )
 
 
-@router.get("/{job_id}", response_model=JobOut, summary="a fine-tune job")
+@router.get("", response_model=JobList, summary="fine-tune jobs, newest first")
+async def list_jobs(services: ServicesDep, _: ReadPrincipal, limit: int = Query(100, ge=1, le=MAX_LIST, description="at most this many")) -> JobList:
+    return JobList(jobs=[job_out(j) for j in services.jobs.list(limit)])
+
+
+@router.get("/{job_id}", response_model=JobOut, responses=error_responses(404), summary="a fine-tune job")
 async def get_job(job_id: str, services: ServicesDep, _: ReadPrincipal) -> JobOut:
     job = services.jobs.get(job_id)
     if job is None:

@@ -43,7 +43,11 @@ def _active(services: ServicesDep, vehicle_type: str) -> str | None:
 async def list_models(services: ServicesDep, _: ReadPrincipal) -> ModelList:
     infos = services.engine.registry.list()
     actives = {t: _active(services, t) for t in {i.vehicle_type for i in infos}}
-    return ModelList(models=[version_out(i, actives[i.vehicle_type]) for i in infos])
+    return ModelList(models=[version_out(i, actives[i.vehicle_type]) for i in infos], warnings=_warnings(services))
+
+
+def _warnings(services: ServicesDep) -> list[str]:
+    return [*services.engine.active.warnings, *services.jobs.warnings]
 
 
 @router.get("/{vehicle_type}", response_model=ModelList, responses=error_responses(404, 422), summary="the versions of one vehicle type")
@@ -55,7 +59,7 @@ async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) 
     if not infos:
         raise HTTPException(404, detail=f"no model for vehicle type {vehicle_type!r}")
     active = _active(services, vehicle_type)
-    return ModelList(models=[version_out(i, active) for i in infos])
+    return ModelList(models=[version_out(i, active) for i in infos], warnings=_warnings(services))
 
 
 @router.post(
@@ -71,7 +75,10 @@ async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDe
         info = services.engine.registry.resolve(spec)
     except (UnknownModelError, RegistryError) as err:
         raise HTTPException(404, detail=str(err)) from err
-    services.engine.active.set(info.vehicle_type, info.version)
+    try:
+        services.engine.active.set(info.vehicle_type, info.version)
+    except RegistryError as err:  # the disk, not the request: nothing changed
+        raise HTTPException(500, detail=str(err)) from err
     return version_out(info, info.spec)
 
 
@@ -93,6 +100,7 @@ async def finetune(
     base: str | None = Query(None, description="base model TYPE[@VERSION] (default: the active version of this type, else paper-quadrotor)"),
     format: str | None = Query(None, description="the uploaded body's format: csv, ulg or tlog"),
     flight_id: list[int] | None = Query(None, description="recorded flights to use instead of an upload (repeatable)"),
+    activate: bool = Query(False, description="activate the new version once the job has succeeded (default: the served version stays)"),
 ) -> JobOut:
     try:
         validate_vehicle_type(vehicle_type)
@@ -114,14 +122,14 @@ async def finetune(
         if missing:
             raise HTTPException(404, detail=f"flight_id: unknown recorded flight {missing[0]}")
         ids = list(flight_id)
-        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids])
+        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate)
         return job_out(job)
     if format not in FORMATS:
         raise HTTPException(422, detail="format: give csv, ulg or tlog for the uploaded body (or flight_id for recorded flights)")
     body = await request.body()
     if not body:
         raise HTTPException(422, detail="body: the flight file is empty")
-    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format])
+    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format], activate=activate)
     return job_out(job)
 
 

@@ -87,6 +87,9 @@ class ModelVersionOut(BaseModel):
 
 class ModelList(BaseModel):
     models: list[ModelVersionOut]
+    warnings: list[str] = Field(
+        default_factory=list, description="problems with the registry's state files (an unusable active.json, job records kept in memory only)"
+    )
 
 
 class HealthOut(BaseModel):
@@ -137,7 +140,8 @@ class JobOut(BaseModel):
     id: str
     vehicle_type: str
     base: str
-    state: str
+    activate: bool = Field(description="the result is activated once the job has succeeded; otherwise the served version stays")
+    state: Literal["queued", "running", "succeeded", "failed"]
     stage: str
     progress: float
     message: str | None
@@ -145,3 +149,7 @@ class JobOut(BaseModel):
     created_s: float
     started_s: float | None
     finished_s: float | None
+
+
+class JobList(BaseModel):
+    jobs: list[JobOut]
