@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -319,6 +320,58 @@ def test_two_processes_saving_at_once_get_distinct_complete_versions(tmp_path: P
         assert torch.equal(w["w"], torch.full((16,), float(info.metadata["i"])))
         assert "".join(map(chr, w["tag"].tolist())) == info.metadata["writer"]
     assert [p.name for p in (root / "quad").iterdir() if p.name.startswith(".tmp-")] == []
+
+
+_KILLED_WORKER = textwrap.dedent(
+    """
+    import os, sys, time, torch
+    from pathlib import Path
+    from models import registry as reg_mod
+
+    def stuck_rename(src, dst):  # killed here: both files written into .tmp-*, not yet renamed
+        Path(sys.argv[2]).write_text("writing")
+        time.sleep(600)
+
+    reg_mod.os.rename = stuck_rename
+    reg_mod.Registry(sys.argv[1], builtin=None).save("quad", {"w": torch.zeros(4)}, {"family": "gru", "hparams": {}, "dt_s": 0.1})
+    """
+)
+
+
+def test_a_save_killed_before_its_rename_leaves_a_temporary_directory_that_start_up_removes(tmp_path: Path) -> None:
+    root, marker = tmp_path / "reg", tmp_path / "marker"
+    reg = Registry(root, builtin=None)
+    reg.save("quad", _weights(1), _meta())
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WORKER, str(root), str(marker)], env=env, cwd=REPO, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not marker.exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        proc.communicate(timeout=10)
+    (left,) = [p for p in (root / "quad").iterdir() if p.name.startswith(reg_mod.TMP_PREFIX)]
+    assert sorted(p.name for p in left.iterdir()) == [METADATA_FILE, WEIGHTS_FILE]
+    assert reg.versions("quad") == [1]  # readers ignore it
+    assert reg.clean_stale_tmp() == []  # too young: it could be a concurrent writer's
+    old = time.time() - 2 * reg_mod.STALE_TMP_AGE_S
+    os.utime(left, (old, old))
+    (root / f"{reg_mod.TMP_PREFIX}active.json-x").write_text("{")  # write_atomic's leftover beside the types
+    os.utime(root / f"{reg_mod.TMP_PREFIX}active.json-x", (old, old))
+    assert sorted(reg.clean_stale_tmp()) == sorted([left, root / f"{reg_mod.TMP_PREFIX}active.json-x"])
+    assert not left.exists() and reg.versions("quad") == [1]
+    assert reg.save("quad", _weights(2), _meta()).version == 2
+    assert Registry(tmp_path / "none", builtin=None).clean_stale_tmp() == []  # no root yet: nothing to do
+
+
+def test_write_atomic_replaces_the_whole_file_and_leaves_no_temporary(tmp_path: Path) -> None:
+    path = tmp_path / "d" / "active.json"
+    reg_mod.write_atomic(path, b"one")
+    reg_mod.write_atomic(path, b"two")
+    assert path.read_bytes() == b"two"
+    assert [p.name for p in path.parent.iterdir()] == ["active.json"]
 
 
 # ---- names, specs, metadata validation
