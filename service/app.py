@@ -12,18 +12,22 @@ from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.registry import open_registry
 from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
+from service.errors_text import client_text
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
+from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
 from service.routers import conflicts, forecasts, health, jobs, models, stream, vehicles, web
 from service.settings import ServiceSettings
 from service.state import Services
@@ -56,7 +60,11 @@ def _field(loc: tuple[Any, ...]) -> str:
 
 
 class BodySizeLimit:
-    """413 for request bodies over ``limit`` bytes, by Content-Length or while streaming."""
+    """413 for request bodies over ``limit`` bytes, by Content-Length or while streaming (chunked).
+
+    A body found too long while streaming is answered here, at once, and the route is told that the
+    client left: raising instead would not do, since FastAPI turns any error while it reads a JSON
+    body into its own 400. Whatever the route then answers or raises is dropped (the 413 went out)."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app = app
@@ -69,34 +77,38 @@ class BodySizeLimit:
         headers = dict(scope.get("headers") or [])
         length = headers.get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.limit:
-            await _send_413(send, self.limit)
+            await send_json(send, 413, f"request body larger than {self.limit} bytes")
             return
         seen = 0
+        started = refused = False
 
         async def limited() -> dict[str, Any]:
-            nonlocal seen
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
-                    raise _BodyTooLargeError
+                    refused = True
+                    if not started:
+                        await send_json(send, 413, f"request body larger than {self.limit} bytes")
+                    return {"type": "http.disconnect"}
             return message
 
+        async def guarded(message: dict[str, Any]) -> None:
+            nonlocal started
+            if refused:
+                return
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
         try:
-            await self.app(scope, limited, send)
-        except _BodyTooLargeError:
-            await _send_413(send, self.limit)
-
-
-class _BodyTooLargeError(Exception):
-    pass
-
-
-async def _send_413(send: Send, limit: int) -> None:
-    body = f'{{"detail": "request body larger than {limit} bytes"}}'.encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": 413, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
+            await self.app(scope, limited, guarded)
+        except Exception:
+            if not refused:
+                raise
+            log.debug("%s %s: body over %d bytes, answered 413", scope.get("method"), scope.get("path"), self.limit, exc_info=True)
 
 
 def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
@@ -180,12 +192,26 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
         return JSONResponse(status_code=422, content={"detail": text, "errors": fields})
 
     @app.exception_handler(TrajcastError)
-    async def _domain(_: Request, exc: TrajcastError) -> JSONResponse:
-        return JSONResponse(status_code=400, content={"detail": str(exc)})
+    async def _domain(request: Request, exc: TrajcastError) -> JSONResponse:
+        log.info("%s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse(status_code=400, content={"detail": client_text(str(exc))})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if isinstance(exc.detail, str) and client_text(exc.detail) != exc.detail:  # a message naming a server path: logged, not sent
+            log.info("%s %s: %d %s", request.method, request.url.path, exc.status_code, exc.detail)
+            exc = StarletteHTTPException(exc.status_code, client_text(exc.detail), exc.headers)
+        return await http_exception_handler(request, exc)
 
     for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
         app.include_router(r)
+    # outermost last: the Host, then the body size, then Origin, content type and JSON shape
+    origins = OriginPolicy(settings.allowed_origins)
+    app.state.origin_policy = origins
+    guard = {"spec": app.openapi, "max_json_keys": settings.max_json_keys, "max_json_depth": settings.max_json_depth}
+    app.add_middleware(BodyGuard, origins=origins, **guard)
     app.add_middleware(BodySizeLimit, limit=settings.max_request_bytes)
+    app.add_middleware(TrustedHosts, policy=HostPolicy(service_hosts(settings.host, settings.allowed_hosts)))
     return app
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from models import pipeline
 from models.registry import Registry
 from models.train import get_preset
+from service.errors_text import client_text
 from sim.flight import Flight
 from trajcast.errors import TrajcastError
 
@@ -111,7 +112,7 @@ class JobManager:
             self._set(job, state=JobState.SUCCEEDED, result=info.spec, stage="done", progress=1.0, finished_s=time.time())
             log.info("fine-tune job %s: saved %s", job.id, info.spec)
         except TrajcastError as err:
-            self._set(job, state=JobState.FAILED, message=str(err), stage="failed", finished_s=time.time())
+            self._set(job, state=JobState.FAILED, message=client_text(str(err)), stage="failed", finished_s=time.time())
             log.info("fine-tune job %s failed: %s", job.id, err)
         except Exception as err:  # a bug must fail the job, not the worker; the traceback is logged
             log.exception("fine-tune job %s crashed", job.id)

@@ -53,6 +53,16 @@ class ServiceSettings(BaseSettings):
     max_history_points: int = Field(20_000, ge=2)
     max_vehicles_per_request: int = Field(1000, ge=1)
     max_request_bytes: int = Field(8 << 20, ge=1024)
+    max_json_keys: int = Field(100_000, ge=100, description="keys in one JSON request body, all objects together (413 past it)")
+    max_json_depth: int = Field(32, ge=8, le=1000, description="nesting of arrays and objects in one JSON request body (413 past it)")
+    allowed_hosts: list[str] = Field(
+        default_factory=list,
+        description='Host header names accepted besides localhost, 127.0.0.1, ::1 and host: "api.example.com", "*.example.com", or "*" for any',
+    )
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description='browser origins, "https://ops.example.com", that may open the stream and POST/PUT/DELETE besides the service\'s own; "*" for any',
+    )
     max_concurrent_forecasts: int = Field(64, ge=1, description="forecasts in flight before 503")
     batch_wait_s: float = Field(0.002, ge=0.0, le=0.1, description="micro-batching: how long a forecast waits for company")
     live_period_s: float = Field(1.0, gt=0.0, le=60.0)
@@ -78,6 +88,22 @@ class ServiceSettings(BaseSettings):
                 parse(item)
             except BridgeError as err:
                 raise ValueError(str(err)) from err
+        return value
+
+    @field_validator("allowed_hosts", "allowed_origins")
+    @classmethod
+    def _web_names(cls, value: list[str], info: ValidationInfo) -> list[str]:
+        """Host names without scheme or path; origins as scheme://host[:port]."""
+        from service.request_guards import normalize_origin
+
+        for item in value:
+            text = item.strip()
+            if not text:
+                raise ValueError("an empty entry")
+            if info.field_name == "allowed_hosts" and text != "*" and ("/" in text or (text.startswith("*") and not text.startswith("*."))):
+                raise ValueError(f"{item!r}: give a host name (api.example.com, *.example.com) or *, without scheme or path")
+            if info.field_name == "allowed_origins" and text != "*" and normalize_origin(text) is None:
+                raise ValueError(f"{item!r}: give an origin, scheme://host[:port] (http or https), or *")
         return value
 
     @field_validator("vehicle_types")

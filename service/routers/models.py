@@ -8,6 +8,7 @@ from models.registry import ArtifactInfo, parse_spec, validate_vehicle_type
 from service.bridge.recorder import list_flights, load_flight
 from service.deps import AdminPrincipal, ReadPrincipal, ServicesDep
 from service.forecast import UnknownModelError
+from service.request_guards import UPLOAD_MEDIA_TYPES_KEY
 from service.routers.jobs import job_out
 from service.schemas.requests import ActivateRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, JobOut, ModelList, ModelVersionOut, error_responses
@@ -76,14 +77,16 @@ async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDe
 
 
 FORMATS = {"csv": ".csv", "ulg": ".ulg", "tlog": ".tlog"}
+UPLOAD_MEDIA_TYPES = ("application/octet-stream", "text/csv")  # not text/plain: a browser sends that cross-origin unasked
 
 
 @router.post(
     "/{vehicle_type}/finetune",
     response_model=JobOut,
     status_code=202,
-    responses=error_responses(404, 409, 413, 422),
+    responses=error_responses(404, 409, 413, 415, 422),
     summary="fine-tune a new version from a flight file or recorded flights",
+    openapi_extra={UPLOAD_MEDIA_TYPES_KEY: list(UPLOAD_MEDIA_TYPES)},  # the body's Content-Type (service.request_guards)
 )
 async def finetune(
     vehicle_type: str,

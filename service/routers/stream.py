@@ -3,6 +3,8 @@
 Connection: ``ws://HOST/v1/stream?vehicles=1,2&area=x_min,y_min,x_max,y_max``. The socket is accepted
 first, then checked, so that every refusal is a close frame with a code and a reason:
 
+- a browser page of another origin (``Origin`` not this service's own nor in ``allowed_origins``):
+  close 1008, also with auth off, before anything is sent (clients that send no ``Origin`` pass);
 - credentials, as for the REST API: ``Authorization: Bearer``, ``X-API-Key``, ``?access_token=<jwt>`` or
   ``?api_key=<key>`` (browsers cannot set headers); with none of them the server waits
   ``AUTH_WAIT_S`` for a first message ``{"type": "auth", "token": "<jwt or API key>"}``. Missing or bad
@@ -40,6 +42,7 @@ from service.auth import (
     authenticate_websocket,
     authenticator_from_state,
 )
+from service.request_guards import OriginPolicy
 from service.state import Services
 from service.stream import TRACK_S, AuthMessage, HubFullError, StreamClient, StreamHub, StreamInputError, filter_from_query, parse_client_message
 from trajcast import __version__
@@ -49,6 +52,7 @@ log = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/v1", tags=["stream"])
 
+SAME_ORIGIN = OriginPolicy(())  # an app without a policy of its own: the service's own pages only
 API_KEY_QUERY = "api_key"
 AUTH_WAIT_S = 5.0  # how long a connection without credentials may take to send its auth message
 CLOSE_TIMEOUT_S = 1.0
@@ -223,6 +227,12 @@ async def stream(websocket: WebSocket) -> None:
     services: Services = websocket.app.state.services
     hub: StreamHub | None = services.stream
     await websocket.accept()
+    origin = websocket.headers.get("origin")
+    policy: OriginPolicy = getattr(websocket.app.state, "origin_policy", SAME_ORIGIN)
+    if origin is not None and not policy.allows(origin, websocket.url.scheme, websocket.headers.get("host")):
+        log.info("stream: refused a page of origin %r", origin)
+        await _close(websocket, POLICY_VIOLATION, f"{policy.refusal(origin)} open the stream")
+        return
     if hub is None or hub.closed:
         await _close(websocket, TRY_AGAIN_LATER, "the stream is not running")
         return

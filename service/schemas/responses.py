@@ -116,15 +116,16 @@ class ValidationErrorOut(BaseModel):
 ERROR_DESCRIPTIONS = {
     400: "The request body cannot be decoded (not UTF-8)",
     401: "Credentials missing or invalid (WWW-Authenticate says why)",
-    403: "The credentials lack the scope this operation needs",
+    403: "The credentials lack the scope this operation needs, or a browser page of another origin sent it (allowed_origins)",
     404: "No such vehicle type, version, vehicle, plan or job",
     409: "Not possible in the service's state (no bridge or flight recording, ambiguous system id)",
-    413: "Request body larger than the service's limit, or too many vehicles",
+    413: "Request body larger than the service's limit, too many JSON keys or too deep (max_json_keys, max_json_depth), or too many vehicles",
+    415: "The body's Content-Type is not the route's: application/json (the fine-tune upload: application/octet-stream or text/csv)",
     422: "Invalid request: the message names the field",
     503: "Overloaded, not ready, or the JWKS cannot be fetched: retry after Retry-After",
 }
 AUTH_ERRORS = (401, 403, 503)  # every route that needs credentials (503: the JWKS URL is unreachable)
-JSON_BODY_ERRORS = (400, 413)  # every route with a JSON body (400: FastAPI's answer to bytes that are not UTF-8)
+JSON_BODY_ERRORS = (400, 413, 415)  # every route with a JSON body (400: FastAPI's answer to bytes that are not UTF-8; 415: not application/json)
 
 
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
