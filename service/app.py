@@ -29,6 +29,7 @@ from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
 from service.routers import conflicts, forecasts, health, jobs, models, stream, vehicles, web
+from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
 from service.stream import StreamHub
@@ -205,6 +206,13 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
 
     for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
         app.include_router(r)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = schema_with_settings(FastAPI.openapi(app), settings.max_horizon_s, settings.max_vehicles_per_request)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     # outermost last: the Host, then the body size, then Origin, content type and JSON shape
     origins = OriginPolicy(settings.allowed_origins)
     app.state.origin_policy = origins

@@ -251,13 +251,14 @@ def _wait_job(s: Running, job_id: str, timeout_s: float = 180.0) -> dict[str, ob
 def test_finetune_job_then_activate(serve: Callable[..., Running], tmp_path: Path) -> None:
     s = serve()
     url = f"{s.base}/v1/models/my-quad/finetune?base=paper-quadrotor@1&format=csv"
-    bad = httpx.post(url, content=b"t,x\n1,2\n", headers=s.headers(ADMIN_KEY))
+    csv = {"content-type": "text/csv"}
+    bad = httpx.post(url, content=b"t,x\n1,2\n", headers={**s.headers(ADMIN_KEY), **csv})
     assert bad.status_code == 202
     failed = _wait_job(s, bad.json()["id"])
     assert failed["state"] == "failed" and "missing column" in str(failed["message"])
     assert httpx.get(f"{s.base}/v1/models/my-quad", headers=s.headers(READ_KEY)).status_code == 404  # nothing saved
-    assert httpx.post(url, content=b"x", headers=s.headers(WRITE_KEY)).status_code == 403
-    r = httpx.post(url, content=_flight_csv(tmp_path), headers=s.headers(ADMIN_KEY))
+    assert httpx.post(url, content=b"x", headers={**s.headers(WRITE_KEY), **csv}).status_code == 403
+    r = httpx.post(url, content=_flight_csv(tmp_path), headers={**s.headers(ADMIN_KEY), "content-type": "application/octet-stream"})
     assert r.status_code == 202, r.text
     job = _wait_job(s, r.json()["id"])
     assert job["state"] == "succeeded", job
