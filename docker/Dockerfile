@@ -2,12 +2,14 @@
 # trajcast: the REST service (and, with another command, the simulated fleet) in one small image.
 #
 #   docker build -f docker/Dockerfile -t trajcast .        (the build context is the repository root)
-#   docker run -p 8000:8000 -p 14550:14550/udp -v trajcast-data:/data \
-#       -e TRAJCAST_API_KEYS='{"a-long-random-key-0123456789": "trajcast.read"}' trajcast
+#   docker run -p 127.0.0.1:8000:8000 -p 14550:14550/udp -v trajcast-data:/data \
+#       -e TRAJCAST_API_KEYS='{"<a random key of 16+ characters>": "trajcast.read"}' trajcast
 #
 # Authentication is on: the service refuses to start until TRAJCAST_API_KEYS (development) or
 # TRAJCAST_JWKS_URL / TRAJCAST_JWKS_FILE with TRAJCAST_JWT_AUDIENCE is set. docker/compose.yaml
-# shows both services with a development key.
+# runs both services with a key it takes from TRAJCAST_API_KEY. Inside the container the service
+# listens on all interfaces (HTTP and MAVLink); what reaches it is what `-p` publishes: above, HTTP
+# for this machine only, MAVLink for vehicles anywhere ("Listen addresses" in docs/service.md).
 
 # --- build: a virtual environment with CPU torch and trajcast -------------------------------------
 FROM python:3.11-slim AS build

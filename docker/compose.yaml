@@ -1,10 +1,17 @@
 # The service and a simulated fleet on one compose network; the fleet's vehicles send MAVLink over
 # UDP to the service by its compose name. From the repository root:
 #
+#   export TRAJCAST_API_KEY=$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')
 #   docker compose -f docker/compose.yaml up --build
-#   curl -H 'X-API-Key: dev-only-key-change-me-0123456789' http://127.0.0.1:8000/v1/vehicles
+#   curl -H "X-API-Key: $TRAJCAST_API_KEY" http://127.0.0.1:8000/v1/vehicles
 #
 # The web view and the API docs are at http://127.0.0.1:8000/ and /docs.
+#
+# This file ships no key: compose refuses to start until TRAJCAST_API_KEY is set (16+ characters; it
+# gets every scope). The HTTP port is published on 127.0.0.1, this machine only: Docker's published
+# ports bypass the host's firewall, and a development key should not face the network. To serve
+# other machines set TRAJCAST_PUBLISH_HOST=0.0.0.0 and TRAJCAST_ALLOWED_HOSTS='["the.name.they.use"]'
+# (see "Listen addresses" in docs/service.md).
 
 x-image: &image
   image: trajcast:latest
@@ -15,18 +22,22 @@ x-image: &image
 services:
   trajcast:
     <<: *image
-    # the image's command: trajcast serve --host 0.0.0.0 --mavlink udpin:0.0.0.0:14550
+    # the image's command: trajcast serve --host 0.0.0.0 --mavlink udpin:0.0.0.0:14550 (all of the
+    # container's interfaces: what reaches them is what is published below, and the compose network)
     ports:
-      - "8000:8000"                # REST API, /docs, the web view
-      # - "14550:14550/udp"        # uncomment for vehicles outside compose (PX4 SITL, a real link)
+      - "${TRAJCAST_PUBLISH_HOST:-127.0.0.1}:8000:8000"   # REST API, /docs, the web view
+      # vehicles outside compose: PX4 SITL on this machine as it is; a real link needs TRAJCAST_PUBLISH_HOST=0.0.0.0
+      # - "${TRAJCAST_PUBLISH_HOST:-127.0.0.1}:14550:14550/udp"
     volumes:
       - trajcast-data:/data        # the model registry and the flight database
     environment:
       TRAJCAST_REGISTRY: /data/registry
       TRAJCAST_FLIGHTS_DB: /data/flights.sqlite
-      # Development only: one API key with every scope (keys are at least 16 characters). In
-      # production remove it and set TRAJCAST_JWKS_URL and TRAJCAST_JWT_AUDIENCE (OAuth2 / JWT).
-      TRAJCAST_API_KEYS: '{"dev-only-key-change-me-0123456789": "trajcast.read trajcast.write trajcast.admin"}'
+      # Development: one API key with every scope, from the environment. In production set
+      # TRAJCAST_JWKS_URL and TRAJCAST_JWT_AUDIENCE instead (OAuth2 / JWT).
+      TRAJCAST_API_KEYS: '{"${TRAJCAST_API_KEY:?set TRAJCAST_API_KEY to a random key of 16 or more characters, see the top of docker/compose.yaml}": "trajcast.read trajcast.write trajcast.admin"}'
+      # Host names besides localhost and 127.0.0.1 that clients use to reach the service (JSON list)
+      TRAJCAST_ALLOWED_HOSTS: '${TRAJCAST_ALLOWED_HOSTS:-[]}'
       # the shared ENU frame's origin (lat_deg, lon_deg, alt_m): the converging scenario's reference
       TRAJCAST_REFERENCE: "[47.397742, 8.545594, 488.0]"
       TRAJCAST_DEFAULT_VEHICLE_TYPE: paper-quadrotor

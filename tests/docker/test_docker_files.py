@@ -183,9 +183,54 @@ def final(dockerfile: list[list[Instruction]]) -> list[Instruction]:
     return dockerfile[-1]
 
 
+# --- compose's variable interpolation (the Compose specification's ${VAR} forms) ---------------------
+
+TEST_API_KEY = "compose-test-key-0123456789"  # what a user exports as TRAJCAST_API_KEY
+_VARIABLE = re.compile(r"\$(?:(?P<escaped>\$)|\{(?P<braced>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:?[-?])(?P<arg>[^}]*))?\}|(?P<plain>[A-Za-z_][A-Za-z0-9_]*))")
+
+
+class ComposeVariableError(ValueError):
+    """A required variable (``${VAR:?message}``) is unset: ``docker compose`` stops with the message."""
+
+
+def interpolate(text: str, env: dict[str, str]) -> str:
+    """``$$``, ``$VAR``, ``${VAR}``, ``${VAR:-default}``, ``${VAR-default}``, ``${VAR:?error}`` and ``${VAR?error}``."""
+
+    def one(m: re.Match[str]) -> str:
+        if m.group("escaped"):
+            return "$"
+        name = m.group("braced") or m.group("plain")
+        op, arg = m.group("op"), m.group("arg") or ""
+        value = env.get(name)
+        missing = value is None or (op is not None and op.startswith(":") and value == "")
+        if op is not None and op.endswith("-") and missing:
+            return arg
+        if op is not None and op.endswith("?") and missing:
+            raise ComposeVariableError(f"required variable {name} is missing a value: {arg}")
+        return value or ""
+
+    return _VARIABLE.sub(one, text)
+
+
+def interpolated(value: Any, env: dict[str, str]) -> Any:
+    if isinstance(value, str):
+        return interpolate(value, env)
+    if isinstance(value, list):
+        return [interpolated(v, env) for v in value]
+    if isinstance(value, dict):
+        return {k: interpolated(v, env) for k, v in value.items()}
+    return value
+
+
 @pytest.fixture(scope="module")
-def compose() -> dict[str, Any]:
+def compose_raw() -> dict[str, Any]:
     return yaml.safe_load(COMPOSE.read_text(encoding="utf-8"))
+
+
+@pytest.fixture(scope="module")
+def compose(compose_raw: dict[str, Any]) -> dict[str, Any]:
+    """The compose file as ``docker compose`` runs it with TRAJCAST_API_KEY exported and nothing else."""
+    return interpolated(compose_raw, {"TRAJCAST_API_KEY": TEST_API_KEY})
 
 
 @pytest.fixture(scope="module")
@@ -367,10 +412,40 @@ def test_every_setting_is_a_real_one_and_validates(final: list[Instruction], com
     named = set(env) | {k for k in compose["services"]["fleet"].get("environment", {}) if k.startswith("TRAJCAST_")}
     assert named - fields == set(), f"not ServiceSettings fields: {sorted(named - fields)}"
     s = settings_from(env, image_cmd(final), clean_env)
-    assert s.auth and s.api_keys and s.registry == Path("/data/registry") and s.flights_db == Path("/data/flights.sqlite")
-    assert s.port == 8000 and s.host == "0.0.0.0"
+    assert s.auth and s.registry == Path("/data/registry") and s.flights_db == Path("/data/flights.sqlite")
+    assert s.api_keys == {TEST_API_KEY: "trajcast.read trajcast.write trajcast.admin"}  # the exported key, and only it
+    assert s.port == 8000 and s.host == "0.0.0.0" and s.allowed_hosts == []
     assert s.reference == (47.397742, 8.545594, 488.0)
-    create_app(s)  # builds the authenticator: the development key is long enough and its scopes are real
+    create_app(s)  # builds the authenticator: the key's scopes are real
+
+
+def test_compose_ships_no_key_and_stops_without_one(compose_raw: dict[str, Any]) -> None:
+    """No fixed key in the file: the only key is ${TRAJCAST_API_KEY}, which compose requires."""
+    raw = compose_raw["services"]["trajcast"]["environment"]["TRAJCAST_API_KEYS"]
+    with pytest.raises(ComposeVariableError, match="TRAJCAST_API_KEY"):
+        interpolated(compose_raw, {})
+    with pytest.raises(ComposeVariableError, match="TRAJCAST_API_KEY"):
+        interpolated(compose_raw, {"TRAJCAST_API_KEY": ""})
+    keys = json.loads(interpolate(raw, {"TRAJCAST_API_KEY": "k" * 20}))
+    assert list(keys) == ["k" * 20]
+    text = COMPOSE.read_text(encoding="utf-8")
+    assert "dev-only-key" not in text and not re.search(r"X-API-Key: [A-Za-z0-9-]{16,}", text)
+
+
+def test_compose_publishes_on_loopback_unless_told(compose_raw: dict[str, Any]) -> None:
+    ports = compose_raw["services"]["trajcast"]["ports"]
+    published = interpolated(ports, {"TRAJCAST_API_KEY": TEST_API_KEY})
+    assert published == ["127.0.0.1:8000:8000"]
+    assert interpolated(ports, {"TRAJCAST_PUBLISH_HOST": "0.0.0.0"}) == ["0.0.0.0:8000:8000"]
+    assert "fleet" not in compose_raw["services"] or "ports" not in compose_raw["services"]["fleet"]
+
+
+def test_compose_variable_interpolation() -> None:
+    env = {"A": "1", "E": ""}
+    assert interpolate("$A ${A} ${B:-d} ${E:-d} ${E-d} ${B-d} $$A", env) == "1 1 d d  d $A"
+    with pytest.raises(ComposeVariableError, match="B is missing a value: say so"):
+        interpolate("${B:?say so}", env)
+    assert interpolate("${E?x}", env) == ""
 
 
 # --- the health check ------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from schemathesis.core.failures import FailureGroup
 from schemathesis.specs.openapi.checks import content_type_conformance, response_schema_conformance, status_code_conformance
 
 from service.auth import ACCESS_TOKEN_QUERY, API_KEY_HEADER
+from service.schemas.requests import MIN_STEP_S
 from tests.service.conftest import ADMIN_KEY, READ_KEY, Running
 
 # examples per operation and pass; the negative cases cost the most to generate and only reach the validation
@@ -97,12 +98,21 @@ MAX_HORIZON_S = 300.0  # ServiceSettings.max_horizon_s, a setting: not in the sp
 MAX_OUTPUT_POINTS = 500  # the service allows 10,000; fewer keep the run short
 
 
+def spaced(values: list[float]) -> list[float]:
+    """The values sorted, each at least MIN_STEP_S after the one kept before it (the service's rule for times)."""
+    out: list[float] = []
+    for v in sorted(set(values)):
+        if not out or v - out[-1] >= MIN_STEP_S:
+            out.append(v)
+    return out
+
+
 def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
     """A generated ForecastRequest made consistent where JSON Schema cannot say it (equal lengths,
     increasing times, one kind of plan, the horizon the service allows) and for a known vehicle type:
     extreme but valid values that reach the forecast engine."""
     h = body["history"]
-    t = sorted(set(h["t_s"]))
+    t = spaced(h["t_s"])
     n = min(len(t), len(h["positions_m"]), len(h["setpoints_m"]))
     h.update(t_s=t[:n], positions_m=h["positions_m"][:n], setpoints_m=h["setpoints_m"][:n])
     for name in ("wind_m_s", "yaw_setpoints_rad"):
@@ -115,7 +125,7 @@ def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
     plan = body.get("plan")
     if plan is not None:
         if plan.get("waypoints") is not None:
-            times = sorted({w["t_s"] for w in plan["waypoints"] if w["t_s"] > t[n - 1]})
+            times = spaced([w["t_s"] for w in plan["waypoints"] if w["t_s"] > t[n - 1]])
             plan.update(waypoints=[dict(w, t_s=tw) for w, tw in zip(plan["waypoints"], times, strict=False)], speed_waypoints=None)
         elif plan.get("speed_waypoints") is None:
             body["plan"] = None
@@ -124,7 +134,7 @@ def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
 
 def consistent_conflict_check(body: dict[str, Any]) -> dict[str, Any]:
     """A generated ConflictCheckRequest with increasing times, equal lengths and unique ids."""
-    t = sorted(set(body["t_s"]))
+    t = spaced(body["t_s"])
     if len(t) < 2:
         t.append(t[0] + 1.0)
     n = len(t)
