@@ -11,6 +11,7 @@ import socket
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -333,3 +334,15 @@ def test_error_messages_name_no_server_path(serve: Callable[..., Running]) -> No
 )
 def test_client_text_replaces_server_paths(text: str, expected: str) -> None:
     assert client_text(text) == expected
+
+
+def test_route_errors_name_no_server_path(serve: Callable[..., Running], tmp_path: Path) -> None:
+    """A registry error carries the artifact's directory; the client gets the message without it."""
+    s = serve()
+    artifact = tmp_path / "registry" / "my-quad" / "1"  # the fixture's registry: a version without weights
+    artifact.mkdir(parents=True)
+    (artifact / "metadata.json").write_text("{", encoding="utf-8")
+    r = httpx.post(f"{s.base}/v1/models/my-quad/activate", json={"version": 1}, headers=s.headers(ADMIN_KEY), timeout=TIMEOUT)
+    assert r.status_code == 404, r.text
+    detail = r.json()["detail"]
+    assert "my-quad@1" in detail and "<server path>" in detail and str(tmp_path) not in r.text, detail
