@@ -346,3 +346,32 @@ def test_route_errors_name_no_server_path(serve: Callable[..., Running], tmp_pat
     assert r.status_code == 404, r.text
     detail = r.json()["detail"]
     assert "my-quad@1" in detail and "<server path>" in detail and str(tmp_path) not in r.text, detail
+
+
+# --- the request rules in the OpenAPI schema ---------------------------------------------------------------
+
+
+def test_the_schema_says_the_rules_json_schema_can_say(serve: Callable[..., Running]) -> None:
+    s = serve(max_horizon_s=120.0, max_vehicles_per_request=50)
+    schemas = httpx.get(f"{s.base}/openapi.json").json()["components"]["schemas"]
+    forecast = schemas["ForecastRequest"]
+    assert forecast["properties"]["horizon_s"]["maximum"] == 120.0 and forecast["properties"]["horizon_s"]["exclusiveMinimum"] == 0
+    assert forecast["properties"]["step_s"]["maximum"] == 120.0
+    assert "step_s`` at most ``horizon_s" in forecast["description"] and "10,000" in forecast["description"]
+    assert schemas["BatchForecastRequest"]["properties"]["vehicles"]["maxItems"] == 50
+    for name in ("History", "ConflictCheckRequest"):
+        t_s = schemas[name]["properties"]["t_s"]
+        assert t_s["uniqueItems"] is True and "increasing" in t_s["description"], name
+    assert "one entry per time" in schemas["History"]["description"]
+    assert [b["required"] for b in schemas["Plan"]["oneOf"]] == [["waypoints"], ["speed_waypoints"]]
+    half = schemas["TrajectoryIn"]["properties"]["half_width_m"]["anyOf"][0]["items"]["items"]
+    assert half["minimum"] == 0
+    # and the service refuses what the schema refuses, naming the field
+    both = forecast_body(plan={"waypoints": [{"t_s": 5.0, "position_m": [0, 0, 0]}], "speed_waypoints": [{"position_m": [0, 0, 0], "speed_m_s": 1.0}]})
+    r = httpx.post(f"{s.base}/v1/forecasts", json=both, headers=s.headers(READ_KEY), timeout=TIMEOUT)
+    assert r.status_code == 422 and "exactly one" in r.json()["detail"]
+    r = httpx.post(f"{s.base}/v1/forecasts", json=forecast_body(horizon_s=121.0), headers=s.headers(READ_KEY), timeout=TIMEOUT)
+    assert r.status_code == 422 and "horizon_s" in r.json()["detail"]
+    negative = {"t_s": [0.0, 1.0], "trajectories": [{"id": i, "positions_m": [[0, 0, 0], [1, 0, 0]], "half_width_m": [[1, 1, -1], [1, 1, 1]]} for i in "ab"]}
+    r = httpx.post(f"{s.base}/v1/conflicts/check", json=negative, headers=s.headers(ADMIN_KEY), timeout=TIMEOUT)
+    assert r.status_code == 422 and "half_width_m" in r.json()["detail"]
