@@ -74,6 +74,7 @@ def wait_job(base: str, job_id: str, headers: dict[str, str], timeout_s: float =
 
 def submit(base: str, headers: dict[str, str], body: bytes, vehicle_type: str = "paper-quadrotor", **query: str) -> str:
     params = {"base": "paper-quadrotor@1", "format": "csv", **query}
+    headers = {**headers, "content-type": "text/csv"}
     r = httpx.post(f"{base}/v1/models/{vehicle_type}/finetune", params=params, content=body, headers=headers, timeout=TIMEOUT)
     assert r.status_code == 202, r.text
     return str(r.json()["id"])
