@@ -58,7 +58,9 @@ independent implementation of the classic closed form (t_cpa, d_cpa, then the in
 
 from __future__ import annotations
 
+import itertools
 import logging
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -269,8 +271,9 @@ def _closest(dx: FloatArray, dy: FloatArray, dvx: FloatArray, dvy: FloatArray, d
 # the engine
 
 
-def _grid_pairs(xy: FloatArray, cell: float) -> tuple[IntArray, IntArray] | None:
-    """Pairs (in no order) of points (M, 2) in the same or adjacent cells of a uniform grid; None if the grid is too large."""
+def _grid_pairs(xy: FloatArray, cell: float, block: int) -> Iterator[tuple[IntArray, IntArray]] | None:
+    """Pairs (in no order) of points (M, 2) in the same or adjacent cells of a uniform grid, in blocks
+    of about ``block`` pairs (never the whole O(M^2) list at once); None if the grid is too large."""
     m = len(xy)
     lo = xy.min(axis=0)
     extent = xy.max(axis=0) - lo
@@ -283,31 +286,42 @@ def _grid_pairs(xy: FloatArray, cell: float) -> tuple[IntArray, IntArray] | None
     order = np.argsort(key, kind="stable")
     counts = np.bincount(key, minlength=nx * ny)
     starts = np.cumsum(counts) - counts  # first sorted position of each cell
-    key_sorted = key[order]
+    return _grid_blocks(order, key[order], counts, starts, ny, max(1, block))
+
+
+def _grid_blocks(order: IntArray, key_sorted: IntArray, counts: IntArray, starts: IntArray, ny: int, block: int) -> Iterator[tuple[IntArray, IntArray]]:
+    m = len(order)
     rank = np.arange(m)
-    out_i, out_j = [], []
     for off in (0, 1, ny - 1, ny, ny + 1):  # the cell itself (later points only) and 4 of its 8 neighbours
         q = key_sorted + off
         a = rank + 1 if off == 0 else starts[q]
         cnt = starts[q] + counts[q] - a
-        src = np.repeat(rank, cnt)
-        dst = np.arange(len(src)) + np.repeat(a - (np.cumsum(cnt) - cnt), cnt)
-        out_i.append(order[src])
-        out_j.append(order[dst])
-    return np.concatenate(out_i), np.concatenate(out_j)
+        cum = np.cumsum(cnt)
+        r0 = 0
+        while r0 < m:  # ranks r0..r1-1 hold about ``block`` pairs (at least one rank)
+            done = int(cum[r0 - 1]) if r0 else 0
+            r1 = max(r0 + 1, int(np.searchsorted(cum, done + block, side="right")))
+            c = cnt[r0:r1]
+            total = int(c.sum())
+            if total:
+                src = np.repeat(rank[r0:r1], c)
+                dst = np.arange(total) + np.repeat(a[r0:r1] - (np.cumsum(c) - c), c)
+                yield order[src], order[dst]
+            r0 = r1
 
 
-def _overlapping_pairs(centre: FloatArray, half: FloatArray) -> tuple[IntArray, IntArray]:
-    """Pairs (i < j) whose closed axis-aligned boxes overlap: centre (3, N), half-extent (3, N).
+def _overlapping_pairs(centre: FloatArray, half: FloatArray, block: int = 1 << 62) -> Iterator[tuple[IntArray, IntArray]]:
+    """Pairs (i < j) whose closed axis-aligned boxes overlap: centre (3, N), half-extent (3, N); each
+    pair once, in blocks (of about ``block`` candidates on the grid path: bounded memory however many
+    boxes overlap; the cKDTree paths give theirs in one block).
 
     Boxes up to a cut (twice the median half-extent, per axis) go through a uniform grid of cells of
     twice the cut (overlapping boxes have centres in the same or adjacent cells), or a ``cKDTree`` when
     the grid would be too sparse (vehicles spread over a large area); larger boxes are queried one by
     one against a ``cKDTree`` of every centre with their own radius. The exact box test filters all.
     """
-    empty = np.zeros(0, dtype=np.intp)
     if centre.shape[1] < 2:
-        return empty, empty
+        return
     typical = np.median(half, axis=1)
     hmax = half.max(axis=1)
     cut_h = min(2.0 * max(typical[0], typical[1]), max(hmax[0], hmax[1]))
@@ -315,15 +329,16 @@ def _overlapping_pairs(centre: FloatArray, half: FloatArray) -> tuple[IntArray, 
     large = (half[0] > cut_h) | (half[1] > cut_h) | (half[2] > cut_v)
     small = np.flatnonzero(~large)
     cell = 2.0 * cut_h * (1.0 + 1e-9)
-    grid = _grid_pairs(np.column_stack([centre[0, small], centre[1, small]]), cell)
+    grid = _grid_pairs(np.column_stack([centre[0, small], centre[1, small]]), cell, block)
     scale_z = cut_h / cut_v  # |dz| <= 2 cut_v  <=>  |dz| scale_z <= 2 cut_h
     big = np.flatnonzero(large)
     pts = np.column_stack([centre[0], centre[1], centre[2] * scale_z]) if grid is None or len(big) else centre.T
+    blocks: Iterable[tuple[IntArray, IntArray]]
     if grid is not None:
-        i, j = small[grid[0]], small[grid[1]]
+        blocks = ((small[gi], small[gj]) for gi, gj in grid)
     else:  # every axis within 2 cut_h (z scaled): within 2 sqrt(3) cut_h (query_pairs is several times faster with p = 2 than p = inf)
         ij = cKDTree(pts[small], balanced_tree=False, compact_nodes=False).query_pairs(np.sqrt(3.0) * cell, output_type="ndarray")
-        i, j = small[ij[:, 0]], small[ij[:, 1]]
+        blocks = [(small[ij[:, 0]], small[ij[:, 1]])]
     if len(big):
         # boxes above the cut: each one queried with its own radius against every vehicle
         reach = np.stack([half[0, big] + hmax[0], half[1, big] + hmax[1], (half[2, big] + hmax[2]) * scale_z], axis=1)
@@ -332,12 +347,14 @@ def _overlapping_pairs(centre: FloatArray, half: FloatArray) -> tuple[IntArray, 
         other = np.concatenate([np.asarray(h, dtype=np.intp) for h in hits])
         me = np.repeat(big, counts)
         keep = (other != me) & (~large[other] | (other > me))  # large-large pairs once
-        i = np.concatenate([i, me[keep]])
-        j = np.concatenate([j, other[keep]])
-    for a in range(3):  # the exact test, one axis at a time on the survivors
-        ok = np.abs(centre[a].take(i) - centre[a].take(j)) <= half[a].take(i) + half[a].take(j)
-        i, j = i[ok], j[ok]
-    return np.minimum(i, j), np.maximum(i, j)
+        blocks = itertools.chain(blocks, [(me[keep], other[keep])])
+    for bi, bj in blocks:
+        i, j = bi, bj
+        for a in range(3):  # the exact test, one axis at a time on the survivors
+            ok = np.abs(centre[a].take(i) - centre[a].take(j)) <= half[a].take(i) + half[a].take(j)
+            i, j = i[ok], j[ok]
+        if len(i):
+            yield np.minimum(i, j), np.maximum(i, j)
 
 
 def _chunk_boxes(seg: _Segments, s0: int, s1: int, w_h: FloatArray | None, w_v: FloatArray | None) -> tuple[FloatArray, FloatArray]:
@@ -416,7 +433,9 @@ def _engine(seg: _Segments, chunk_segments: int) -> _Found:
     for c, s0 in enumerate(starts.tolist()):
         s1 = min(s0 + chunk_segments, s)
         boxes = _chunk_boxes(seg, s0, s1, None if chunk_wh is None else chunk_wh[:, c], None if chunk_wv is None else chunk_wv[:, c])
-        i, j = _overlapping_pairs(*boxes)
+        found = list(_overlapping_pairs(*boxes))
+        i = np.concatenate([b[0] for b in found]) if found else np.zeros(0, dtype=np.intp)
+        j = np.concatenate([b[1] for b in found]) if found else np.zeros(0, dtype=np.intp)
         n_pairs += len(i)
         ks = np.arange(s0, s1)
         k = np.tile(ks, len(i))
@@ -489,6 +508,203 @@ def detect(
         raise ConflictError(f"chunk_segments: must be an integer >= 1 (got {chunk_segments!r})")
     seg = _forecast_segments(t_s, pos_m, h_sep_m, v_sep_m, widen_h_m, widen_v_m)
     return _conflicts(seg, _engine(seg, chunk_segments))
+
+
+# ----------------------------------------------------------------------------------------------
+# the bounded engine: the worst K pairs, in memory bounded by the block size
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The worst conflicts of a detection (worst first, see :func:`worst_first_order`) and how many there were.
+
+    ``truncated``: more pairs lose separation than ``conflicts`` holds; ``total_at_least`` is then a lower
+    bound on their number (pairs beyond the limit are not all kept, so not all told apart), otherwise
+    the exact number (= ``len(conflicts)``)."""
+
+    conflicts: list[Conflict]
+    total_at_least: int
+    truncated: bool
+
+
+def worst_first_order(t_first: FloatArray, h_cpa: FloatArray, i: IntArray, j: IntArray) -> IntArray:
+    """The order of the bounded engine: earliest first loss, then smallest horizontal distance at the
+    closest approach, then by (i, j) (a total order: the same input gives the same K pairs)."""
+    return np.lexsort((j, i, h_cpa, t_first))
+
+
+@dataclass(frozen=True)
+class _Kept:
+    """The pairs the bounded engine keeps, arrays (R,); ``key`` = i * N + j."""
+
+    key: NDArray[np.int64]
+    i: IntArray
+    j: IntArray
+    t_first: FloatArray
+    t_last: FloatArray
+    w_h: FloatArray
+    w_v: FloatArray
+    t_cpa: FloatArray
+    h_cpa: FloatArray
+    v_cpa: FloatArray
+
+    def __len__(self) -> int:
+        return len(self.key)
+
+    def take(self, sel: IntArray | BoolArray) -> _Kept:
+        return _Kept(*(getattr(self, f)[sel] for f in _KEPT_FIELDS))
+
+    def join(self, other: _Kept) -> _Kept:
+        return _Kept(*(np.concatenate([getattr(self, f), getattr(other, f)]) for f in _KEPT_FIELDS))
+
+
+_KEPT_FIELDS = ("key", "i", "j", "t_first", "t_last", "w_h", "w_v", "t_cpa", "h_cpa", "v_cpa")
+
+
+def _empty_kept() -> _Kept:
+    zi, zf = np.zeros(0, dtype=np.intp), np.zeros(0)
+    return _Kept(np.zeros(0, dtype=np.int64), zi, zi, zf, zf, zf, zf, zf, zf, zf)
+
+
+def _cpa_blocked(seg: _Segments, i: IntArray, j: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_cpa` in blocks of about BLOCK_ELEMENTS (pair, segment) elements."""
+    per = max(1, BLOCK_ELEMENTS // max(1, seg.s))
+    parts = [_cpa(seg, i[b : b + per], j[b : b + per]) for b in range(0, len(i), per)]
+    if not parts:
+        z = np.zeros(0)
+        return z, z, z
+    return tuple(np.concatenate(col) for col in zip(*parts, strict=True))  # type: ignore[return-value]
+
+
+def _engine_worst(seg: _Segments, chunk_segments: int, limit: int | None, cpa_seg: _Segments) -> tuple[_Kept, int, bool]:
+    """The worst ``limit`` conflicting pairs (all with None), their count (a lower bound when truncated), truncated.
+
+    Time chunks are processed in order, and a pair's first loss lies in the first chunk where it loses
+    separation: once ``limit`` pairs are kept at the end of a chunk, every pair first found later has a
+    later first loss than all of them, so it cannot enter; later chunks only extend the kept pairs'
+    last loss. Within a chunk, candidate pairs come in blocks (each pair once per chunk); a block's new
+    conflicting pairs get their closest approach and join the kept ones, which are cut back to the worst
+    ``limit`` (:func:`worst_first_order`). Memory: the kept pairs plus one block, whatever the pair count
+    (the cKDTree fallbacks of the broad phase excepted: they list a chunk's candidates at once).
+    """
+    n = seg.n
+    kept = _empty_kept()
+    if n < 2:
+        return kept, 0, False
+    count = 0  # distinct conflicting pairs met while new ones were accepted
+    best_chunk = 0  # the most conflicting pairs of one chunk (each pair once per chunk)
+    accepting, truncated = True, False
+    starts = np.arange(0, seg.s, chunk_segments)
+    chunk_wh = np.maximum.reduceat(seg.wh, starts, axis=1) if seg.wh is not None else None
+    chunk_wv = np.maximum.reduceat(seg.wv, starts, axis=1) if seg.wv is not None else None
+    for c, s0 in enumerate(starts.tolist()):
+        s1 = min(s0 + chunk_segments, seg.s)
+        ks = np.arange(s0, s1)
+        per = max(1, BLOCK_ELEMENTS // len(ks))  # pairs per narrow-phase block
+        boxes = _chunk_boxes(seg, s0, s1, None if chunk_wh is None else chunk_wh[:, c], None if chunk_wv is None else chunk_wv[:, c])
+        order = np.argsort(kept.key)
+        sorted_keys = kept.key[order]
+        in_chunk = 0
+        for bi, bj in _overlapping_pairs(*boxes, block=per):
+            for b0 in range(0, len(bi), per):
+                i, j = bi[b0 : b0 + per], bj[b0 : b0 + per]
+                key = i.astype(np.int64) * n + j
+                if truncated and not accepting:  # only the kept pairs can still matter: their last loss
+                    pos = np.minimum(np.searchsorted(sorted_keys, key), max(len(sorted_keys) - 1, 0))
+                    member = (sorted_keys[pos] == key) if len(sorted_keys) else np.zeros(len(key), dtype=bool)
+                    i, j, key = i[member], j[member], key[member]
+                    if not len(i):
+                        continue
+                k = np.tile(ks, len(i))
+                ie, je, keye = np.repeat(i, len(ks)), np.repeat(j, len(ks)), np.repeat(key, len(ks))
+                mask, t_in, t_out, w_h, w_v = _narrow(seg, k, ie, je)
+                if not mask.any():
+                    continue
+                ie, je, keye, t_in, t_out, w_h, w_v = (x[mask] for x in (ie, je, keye, t_in, t_out, w_h, w_v))
+                # a pair's elements are adjacent and in time order: its first element has the first loss, its last the last
+                first = np.flatnonzero(np.r_[True, keye[1:] != keye[:-1]])
+                last = np.r_[first[1:] - 1, len(keye) - 1]
+                pk, pi, pj = keye[first], ie[first], je[first]
+                tf, tl, wh, wv = t_in[first], t_out[last], w_h[first], w_v[first]
+                in_chunk += len(pk)
+                pos = np.minimum(np.searchsorted(sorted_keys, pk), max(len(sorted_keys) - 1, 0))
+                member = (sorted_keys[pos] == pk) if len(sorted_keys) else np.zeros(len(pk), dtype=bool)
+                if member.any():
+                    rows = order[pos[member]]
+                    kept.t_last[rows] = np.maximum(kept.t_last[rows], tl[member])
+                new = ~member
+                if not new.any():
+                    continue
+                if not accepting:
+                    truncated = True
+                    continue
+                count += int(new.sum())
+                pi, pj = pi[new], pj[new]
+                t_cpa, h_cpa, v_cpa = _cpa_blocked(cpa_seg, pi, pj)
+                kept = kept.join(_Kept(pk[new], pi, pj, tf[new], tl[new], wh[new], wv[new], t_cpa, h_cpa, v_cpa))
+                if limit is not None and len(kept) > limit:
+                    kept = kept.take(worst_first_order(kept.t_first, kept.h_cpa, kept.i, kept.j)[:limit])
+                    truncated = True
+                order = np.argsort(kept.key)
+                sorted_keys = kept.key[order]
+        best_chunk = max(best_chunk, in_chunk)
+        if limit is not None and len(kept) >= limit:
+            accepting = False
+    log.debug("bounded engine: %d pairs kept of at least %d", len(kept), max(count, best_chunk))
+    return kept, (max(count, best_chunk) if truncated else len(kept)), truncated
+
+
+def _detection(kept: _Kept, total: int, truncated: bool, seg: _Segments) -> Detection:
+    """The kept pairs as conflicts, worst first, with the pair minima of ``seg``."""
+    kept = kept.take(worst_first_order(kept.t_first, kept.h_cpa, kept.i, kept.j))
+    h_pair = np.maximum(seg.h[kept.i], seg.h[kept.j])
+    v_pair = np.maximum(seg.v[kept.i], seg.v[kept.j])
+    cols = (kept.t_first, kept.t_last, kept.t_cpa, kept.h_cpa, kept.v_cpa, h_pair, v_pair, kept.w_h, kept.w_v)
+    found = [Conflict(a, b, *rest) for a, b, *rest in zip(kept.i.tolist(), kept.j.tolist(), *(x.tolist() for x in cols), strict=True)]
+    return Detection(found, total, truncated)
+
+
+def _limit(limit: int | None) -> int | None:
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int | np.integer) or limit < 1):
+        raise ConflictError(f"limit: must be an integer >= 1 or None (got {limit!r})")
+    return None if limit is None else int(limit)
+
+
+def detect_worst(
+    t_s: ArrayLike,
+    pos_m: ArrayLike,
+    h_sep_m: float | ArrayLike = DEFAULT_H_SEP_M,
+    v_sep_m: float | ArrayLike = DEFAULT_V_SEP_M,
+    widen_h_m: ArrayLike | None = None,
+    widen_v_m: ArrayLike | None = None,
+    *,
+    limit: int | None,
+    chunk_segments: int = CHUNK_SEGMENTS,
+) -> Detection:
+    """:func:`detect`'s conflicts, the worst ``limit`` of them, worst first (:func:`worst_first_order`),
+    in memory bounded by the block size and ``limit``, not by the number of conflicting pairs (N
+    vehicles at one spot are N (N - 1) / 2 pairs). The same values as :func:`detect` for the pairs kept."""
+    limit = _limit(limit)
+    if not isinstance(chunk_segments, int) or chunk_segments < 1:
+        raise ConflictError(f"chunk_segments: must be an integer >= 1 (got {chunk_segments!r})")
+    seg = _forecast_segments(t_s, pos_m, h_sep_m, v_sep_m, widen_h_m, widen_v_m)
+    return _detection(*_engine_worst(seg, chunk_segments, limit, seg), seg)
+
+
+def detect_state_based_worst(
+    pos_m: ArrayLike,
+    vel_m_s: ArrayLike,
+    horizon_s: float,
+    h_sep_m: float | ArrayLike = DEFAULT_H_SEP_M,
+    v_sep_m: float | ArrayLike = DEFAULT_V_SEP_M,
+    *,
+    limit: int | None,
+) -> Detection:
+    """:func:`detect_state_based`'s conflicts, the worst ``limit`` of them, worst first, in bounded memory."""
+    limit = _limit(limit)
+    whole = _state_segments(pos_m, vel_m_s, horizon_s, h_sep_m, v_sep_m)
+    pieces = _state_segments(whole.pos_vm[:, 0], whole.vel, float(whole.dt_s[0]), whole.h, whole.v, STATE_PIECES)
+    return _detection(*_engine_worst(pieces, 1, limit, whole), whole)
 
 
 def detect_state_based(
