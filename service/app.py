@@ -21,6 +21,7 @@ from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
+from service.heavy import HeavyWork
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
@@ -127,6 +128,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             plans=PlanStore(),
             metrics=Metrics(),
             jobs=JobManager(registry),
+            heavy=HeavyWork(settings.heavy_max_concurrent, settings.heavy_timeout_s),
         )
         app.state.services = services
         services.stream = StreamHub(settings.stream_max_clients, clock=clock or time.monotonic, on_clients=services.metrics.stream_clients.set)
@@ -137,7 +139,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             kwargs = {"clock": clock} if clock is not None else {}
             services.bridge = Bridge(bridge_settings(settings), **kwargs)
             await asyncio.to_thread(services.bridge.start)
-            services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s)
+            services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s, limits=settings.live_limits())
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
         else:  # no live cycle: the stream ticks on its own, with empty lists
             tasks.append(asyncio.create_task(services.stream.run_idle(settings.live_period_s, settings.reference), name="stream-idle"))
@@ -160,6 +162,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
                 with contextlib.suppress(asyncio.CancelledError):
                     await t
             services.jobs.shutdown()
+            services.heavy.shutdown()
             if services.bridge is not None:
                 await asyncio.to_thread(services.bridge.stop)
 
@@ -199,7 +202,7 @@ async def _live_loop(services: Services) -> None:
         try:
             snap = await asyncio.to_thread(services.live.run_once)
             s = services.settings
-            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.minima())
+            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.minima(), s.max_conflicts)
             services.metrics.live_cycle.observe(snap.duration_s)
             for level in ("none", "advisory", "caution", "warning"):
                 n = sum(1 for p, lv in services.alerts.levels.items() if lv.name.lower() == level and p)

@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 if TYPE_CHECKING:
     from service.conflicts.live import Minima
+    from service.live import LiveLimits
 
 
 class SeparationMinima(BaseModel):
@@ -64,6 +65,20 @@ class ServiceSettings(BaseSettings):
     separation_by_type: dict[str, SeparationMinima] = Field(
         default_factory=dict, description='vehicle type -> minima, e.g. {"bebop-like": {"h_sep_m": 30, "v_sep_m": 10}}'
     )
+    # bounds on what one vehicle or one request may cost (issue 13)
+    max_conflicts: int = Field(1000, ge=1, le=1_000_000, description="conflicts per answer, the worst first; the live alerts track these")
+    max_check_trajectories: int = Field(1000, ge=2, le=10_000, description="trajectories per POST /v1/conflicts/check")
+    max_check_points_per_trajectory: int = Field(20_000, ge=2, le=20_000, description="points per trajectory of POST /v1/conflicts/check")
+    max_check_points: int = Field(200_000, ge=4, description="points (trajectories x times) per POST /v1/conflicts/check")
+    max_batch_output_points: int = Field(200_000, ge=1, description="forecast points (vehicles x horizon_s / step_s) per POST /v1/forecasts/batch")
+    max_batch_history_points: int = Field(200_000, ge=1, description="history points, all vehicles together, per POST /v1/forecasts/batch")
+    max_response_bytes: int = Field(64 << 20, ge=1 << 16, description="estimated from the points an answer would hold, before it is built: 413 beyond")
+    heavy_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="conflict checks in a worker thread: 503 (Retry-After) after this long")
+    heavy_max_concurrent: int = Field(2, ge=1, le=64, description="conflict checks running at once (threads included whose request timed out); 503 beyond")
+    live_max_range_m: float = Field(1_000_000.0, gt=0.0, description="a live vehicle farther from the reference (horizontally) is invalid")
+    live_min_z_m: float = Field(-1_000.0, description="a live vehicle lower than this (ENU up, from the reference altitude) is invalid")
+    live_max_z_m: float = Field(20_000.0, gt=0.0, description="a live vehicle higher than this is invalid")
+    live_max_speed_m_s: float = Field(150.0, gt=0.0, description="a live vehicle, setpoint velocity, wind or forecast faster than this is invalid")
 
     @field_validator("mavlink", "vehicle_type_rules")
     @classmethod
@@ -110,6 +125,8 @@ class ServiceSettings(BaseSettings):
                 raise ValueError("auth is on but no JWKS (jwks_file / jwks_url) and no api_keys are set; set one, or turn auth off explicitly")
             if jwt_source and not self.jwt_audience:
                 raise ValueError("jwt_audience is required with a JWKS")
+        if self.live_min_z_m >= self.live_max_z_m:
+            raise ValueError("live_min_z_m must be below live_max_z_m")
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
         return self
@@ -119,3 +136,9 @@ class ServiceSettings(BaseSettings):
         from service.conflicts.live import Minima
 
         return Minima(self.h_sep_m, self.v_sep_m, {t: (m.h_sep_m, m.v_sep_m) for t, m in self.separation_by_type.items()})
+
+    def live_limits(self) -> LiveLimits:
+        """The plausible values of live vehicles these settings declare."""
+        from service.live import LiveLimits
+
+        return LiveLimits(self.live_max_range_m, self.live_min_z_m, self.live_max_z_m, self.live_max_speed_m_s)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from service.bridge.bridge import Bridge
 from service.conflicts.live import LiveAlerts
 from service.forecast import ForecastEngine, MicroBatcher
+from service.heavy import HeavyWork
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
 from service.metrics import Metrics
@@ -28,3 +29,4 @@ class Services:
     stream: StreamHub | None = None  # the WebSocket stream's clients (GET /v1/stream)
     ready: bool = False
     notes: list[str] = field(default_factory=list)
+    heavy: HeavyWork = field(default_factory=HeavyWork)  # conflict detection of requests: bounded threads, timeout

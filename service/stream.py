@@ -20,7 +20,8 @@ Messages (JSON text; numbers finite, else null; positions to the mm, half-widths
   (the last two: the filter from the query);
 - ``{"type": "snapshot", "seq", "t_s", "skipped", "reference": {"lat_deg", "lon_deg", "alt_m"} | null,
   "vehicles": [...], "alerts": [...]}``; a vehicle: ``id, sysid, vehicle_type, link_state, mode, armed,
-  landed_state, position_enu_m, velocity_enu_m_s, setpoint_enu_m, data_age_s, track_enu_m`` and its times ``track_t_s`` (service clock; about one
+  landed_state, position_enu_m, velocity_enu_m_s, setpoint_enu_m, data_age_s, state`` (ok, invalid: its data cannot be
+  forecast; then no forecast) ``, invalid_reason, track_enu_m`` and its times ``track_t_s`` (service clock; about one
   point a second over the last TRACK_S, oldest first), ``plan`` (``{"t_s", "positions_m"}`` or null),
   ``forecast`` (``{"model", "t_s", "positions_m", "half_width_m", "level"}`` or null); an alert: ``a, b,
   level`` (advisory, caution, warning) ``, t_first_loss_s, t_last_loss_s, time_to_loss_s, t_cpa_s,
@@ -49,7 +50,7 @@ from service.bridge.bridge import VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.conflicts.live import LiveAlerts, LiveConflict
 from service.forecast import Forecast
-from service.live import DeclaredPlan, LiveSnapshot, PlanStore
+from service.live import DeclaredPlan, LiveSnapshot, PlanStore, VehicleState
 from sim.frames import LocalFrame
 from trajcast.errors import TrajcastError
 
@@ -269,8 +270,10 @@ def reference_dict(frame: LocalFrame | tuple[float, float, float] | None) -> dic
     return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt)}
 
 
-def vehicle_state_dict(v: VehicleInfo) -> dict[str, Any]:
-    """A vehicle's state in the stream (names as in GET /v1/vehicles), without track, plan and forecast."""
+def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dict[str, Any]:
+    """A vehicle's state in the stream (names as in GET /v1/vehicles), without track, plan and forecast;
+    ``invalid_reason``: why the live cycle could not forecast it (the bridge's own reason otherwise)."""
+    reason = invalid_reason if invalid_reason is not None else v.invalid_reason
     return {
         "id": v.uid,
         "sysid": v.sysid,
@@ -283,13 +286,15 @@ def vehicle_state_dict(v: VehicleInfo) -> dict[str, Any]:
         "velocity_enu_m_s": _vec(v.velocity_enu_m_s),
         "setpoint_enu_m": _vec(v.setpoint_enu_m),
         "data_age_s": _num(v.data_age_s, TIME_DECIMALS),
+        "state": (VehicleState.INVALID if reason is not None else VehicleState.OK).value,
+        "invalid_reason": reason,
     }
 
 
-def vehicle_json(v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str) -> str:
+def vehicle_json(v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str, invalid_reason: str | None = None) -> str:
     """A vehicle of a snapshot message, as JSON; its track (positions, times) and plan are given
     serialised (they change little from one cycle to the next, and are serialised once)."""
-    state = _dumps(vehicle_state_dict(v))
+    state = _dumps(vehicle_state_dict(v, invalid_reason))
     fc_json = _dumps(forecast_dict(fc)) if fc is not None else "null"
     return f'{state[:-1]},"track_enu_m":{track[0]},"track_t_s":{track[1]},"plan":{plan_json},"forecast":{fc_json}}}'
 
@@ -340,7 +345,7 @@ class StreamFrame:
     alert_pairs: tuple[tuple[int, int], ...]  # indices into ids (-1: not among the cycle's vehicles)
     points_xy: NDArray[np.float64]  # (N, 2) what the area filter looks at: positions and forecast points
     owner: NDArray[np.intp]  # (N,) index of the vehicle of each point
-    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str]]  # per vehicle: state, forecast, track (positions, times) and plan JSON
+    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]]  # per vehicle: state, forecast, track, plan JSON, invalid reason
     _vehicle_json: list[str | None] = field(default_factory=list, repr=False)
     _bodies: dict[StreamFilter, str] = field(default_factory=dict, repr=False)
     _messages: dict[tuple[StreamFilter, int], str] = field(default_factory=dict, repr=False)
@@ -587,12 +592,13 @@ class StreamHub:
                 return None
             ids: list[str] = []
             sysids: list[str] = []
-            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str]] = []
+            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]] = []
             points: list[NDArray[np.float64]] = []
             owners: list[NDArray[np.intp]] = []
             for k, v in enumerate(snap.vehicles):
-                fc = snap.forecasts.get(v.uid)
-                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans)))
+                reason = snap.errors.get(v.uid)
+                fc = snap.forecasts.get(v.uid) if reason is None else None  # an invalid vehicle has no forecast
+                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans), reason))
                 ids.append(v.uid)
                 sysids.append(str(v.sysid))
                 xy = [np.asarray(v.position_enu_m, dtype=float)[None, :2]] if v.position_enu_m is not None else []

@@ -242,6 +242,7 @@ class VehicleInfo:
     reboots: int
     out_of_order: int
     position_source: str  # "local", "global" or "none"
+    invalid_reason: str | None = None
 
 
 @dataclass(frozen=True)

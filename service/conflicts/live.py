@@ -1,18 +1,22 @@
-"""Conflicts among the live vehicles: detection on one live cycle's forecasts, and the alert levels
-with M-of-N and hysteresis (:mod:`service.conflicts.alerts`), updated once per cycle."""
+"""Conflicts among the live vehicles: detection on one live cycle's forecasts (the worst ``limit``
+pairs, in bounded memory), and the alert levels with M-of-N and hysteresis
+(:mod:`service.conflicts.alerts`), updated once per cycle."""
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import logging
 import math
 from collections.abc import Mapping
 
 import numpy as np
 
 from service.conflicts.alerts import AlertLevel, AlertTracker, level_for, pair_key
-from service.conflicts.engine import Conflict, detect, detect_state_based
+from service.conflicts.engine import Conflict, detect_state_based_worst, detect_worst
 from service.live import LiveSnapshot
+
+log = logging.getLogger(__name__)
 
 
 class ConflictMode(enum.StrEnum):
@@ -49,21 +53,46 @@ class LiveConflict:
     alert: AlertLevel
 
 
-def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima) -> list[LiveConflict]:
-    """Conflicts among the vehicles of one live cycle, on a common grid from the cycle's time; the
-    alert is the raw level by time to loss."""
+@dataclasses.dataclass(frozen=True)
+class LiveConflictSet:
+    """The worst conflicts of a cycle (worst first: earliest first loss, then smallest horizontal
+    distance at the closest approach), and how many there were (see
+    :class:`service.conflicts.engine.Detection`)."""
+
+    conflicts: list[LiveConflict]
+    total_at_least: int
+    truncated: bool
+
+
+def _finite_rows(ids: list[str], *arrays: np.ndarray) -> np.ndarray:
+    """Which vehicles have only finite values in every array (N, ...): the others are left out."""
+    ok = np.ones(len(ids), dtype=bool)
+    for arr in arrays:
+        ok &= np.isfinite(arr.reshape(len(ids), -1)).all(axis=1)
+    if not ok.all():
+        log.warning("conflicts: %d vehicles left out for non-finite values: %s", int((~ok).sum()), [i for i, good in zip(ids, ok, strict=True) if not good][:5])
+    return ok
+
+
+def find_live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima, limit: int | None) -> LiveConflictSet:
+    """The worst ``limit`` conflicts among the vehicles of one live cycle (all with None), on a common
+    grid from the cycle's time; the alert is the raw level by time to loss. Memory is bounded by
+    ``limit`` and the engine's block size, not by the number of conflicting pairs. A vehicle with a
+    non-finite value (the live cycle does not forecast those) is left out, never fails the others."""
     ids = sorted(snap.forecasts)
     if len(ids) < 2:
-        return []
+        return LiveConflictSet([], 0, False)
     now = snap.t_s
-    h_sep_m, v_sep_m = minima.arrays(snap, ids)
     if mode is ConflictMode.STATE:
         by_id = {v.uid: v for v in snap.vehicles}
-        pos = np.array([by_id[i].position_enu_m for i in ids], dtype=float)
+        pos = np.array([by_id[i].position_enu_m if by_id[i].position_enu_m is not None else (np.nan,) * 3 for i in ids], dtype=float)
         vel = np.array([by_id[i].velocity_enu_m_s or (0.0, 0.0, 0.0) for i in ids], dtype=float)
+        ok = _finite_rows(ids, pos, vel)
+        ids, pos, vel = [i for i, good in zip(ids, ok, strict=True) if good], pos[ok], vel[ok]
+        h_sep_m, v_sep_m = minima.arrays(snap, ids)
+        det = detect_state_based_worst(pos, vel, horizon_s, h_sep_m, v_sep_m, limit=limit)
         found = [
-            dataclasses.replace(c, t_first_loss_s=c.t_first_loss_s + now, t_last_loss_s=c.t_last_loss_s + now, t_cpa_s=c.t_cpa_s + now)
-            for c in detect_state_based(pos, vel, horizon_s, h_sep_m, v_sep_m)
+            dataclasses.replace(c, t_first_loss_s=c.t_first_loss_s + now, t_last_loss_s=c.t_last_loss_s + now, t_cpa_s=c.t_cpa_s + now) for c in det.conflicts
         ]
     else:
         steps = [fc.t_s[1] - fc.t_s[0] for fc in snap.forecasts.values() if fc.t_s.size > 1]
@@ -81,23 +110,39 @@ def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, min
             if widen_h is not None and widen_v is not None and fc.half_width_m is not None and np.all(np.isfinite(fc.half_width_m)):
                 widen_h[k] = np.interp(grid, fc.t_s, np.hypot(fc.half_width_m[:, 0], fc.half_width_m[:, 1]))
                 widen_v[k] = np.interp(grid, fc.t_s, fc.half_width_m[:, 2])
-        found = detect(grid, pos, h_sep_m, v_sep_m, widen_h, widen_v)
+        ok = _finite_rows(ids, pos)
+        if not ok.all():
+            ids, pos = [i for i, good in zip(ids, ok, strict=True) if good], pos[ok]
+            widen_h, widen_v = (None if w is None else w[ok] for w in (widen_h, widen_v))
+        h_sep_m, v_sep_m = minima.arrays(snap, ids)
+        det = detect_worst(grid, pos, h_sep_m, v_sep_m, widen_h, widen_v, limit=limit)
+        found = det.conflicts
     out = []
     for c in found:
         ttl = max(0.0, c.t_first_loss_s - now)
         out.append(LiveConflict(ids[c.i], ids[c.j], c, ttl, level_for(c.t_first_loss_s - now)))
-    return out
+    return LiveConflictSet(out, det.total_at_least, det.truncated)
+
+
+def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima, limit: int | None = None) -> list[LiveConflict]:
+    """:func:`find_live_conflicts`'s conflicts, worst first."""
+    return find_live_conflicts(snap, mode, horizon_s, minima, limit).conflicts
 
 
 class LiveAlerts:
-    """The reported alert level of every pair, updated once per live cycle at the configured minima."""
+    """The reported alert level of every pair, updated once per live cycle at the configured minima.
+
+    Only the worst ``limit`` pairs of a cycle are tracked (max_conflicts: those GET /v1/conflicts
+    answers with); a pair beyond them counts as having no conflict in that cycle."""
 
     def __init__(self, tracker: AlertTracker[tuple[str, str]] | None = None) -> None:
         self.tracker: AlertTracker[tuple[str, str]] = tracker or AlertTracker()
         self.levels: dict[tuple[str, str], AlertLevel] = {}
+        self.last = LiveConflictSet([], 0, False)
 
-    def update(self, snap: LiveSnapshot, horizon_s: float, minima: Minima) -> list[LiveConflict]:
-        found = live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima)
+    def update(self, snap: LiveSnapshot, horizon_s: float, minima: Minima, limit: int | None = None) -> list[LiveConflict]:
+        self.last = find_live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima, limit)
+        found = self.last.conflicts
         raw = {pair_key(c.a, c.b): c.alert for c in found}
         self.levels = self.tracker.update(raw, snap.t_s)
         return found

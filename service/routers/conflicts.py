@@ -1,21 +1,30 @@
 """Conflicts: GET /v1/conflicts from the live forecasts, POST /v1/conflicts/check for submitted
 trajectories. Forecast-based, uncertainty-aware (minima widened by the 90 % intervals) or
 state-based (straight lines from the current state, as BlueSky does), chosen by ``mode``. Live
-alerts at the service's default minima carry the tracked level (M of N, hysteresis)."""
+alerts at the service's default minima carry the tracked level (M of N, hysteresis).
+
+Both answer the worst ``limit`` conflicts (capped at max_conflicts and by max_response_bytes), worst
+first: the earliest first loss, then the smallest horizontal distance at the closest approach, then
+by (a, b) in input order; ``truncated`` and ``total_at_least`` tell what was left out. The detection runs
+in a bounded pool of worker threads with a timeout (:mod:`service.heavy`): 503 with Retry-After when
+it times out or the pool is busy. A check beyond max_check_trajectories or the point limits is 413."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 
 from service.conflicts.alerts import AlertLevel, level_for
-from service.conflicts.engine import Conflict, detect
-from service.conflicts.live import ConflictMode, LiveConflict, Minima, live_conflicts
+from service.conflicts.engine import Conflict, detect_worst
+from service.conflicts.live import ConflictMode, Minima, find_live_conflicts
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.heavy import BusyError, WorkTimeoutError
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
+from service.settings import ServiceSettings
 from trajcast.errors import TrajcastError
 
 router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"], responses=error_responses(*AUTH_ERRORS, 422))
@@ -36,7 +45,28 @@ def _out(a: str, b: str, c: Conflict, ttl: float, alert: AlertLevel) -> Conflict
     )
 
 
-@router.get("", response_model=ConflictList, summary="pairs of live vehicles whose forecasts lose separation")
+CONFLICT_OUT_BYTES = 400  # a ConflictOut in JSON, generously (ids of 128 characters, every number long)
+HEAVY_ERRORS = error_responses(413, 503)  # limits of the request; the conflict check timed out or every slot is busy
+LIMIT_QUERY = Query(None, ge=1, description="at most this many conflicts, the worst first; capped at the service's max_conflicts")
+
+
+def _cap(services: ServicesDep, limit: int | None) -> int:
+    """The number of conflicts an answer may hold: limit, max_conflicts, and what fits max_response_bytes."""
+    s = services.settings
+    return max(1, min(limit or s.max_conflicts, s.max_conflicts, s.max_response_bytes // CONFLICT_OUT_BYTES))
+
+
+async def _heavy(services: ServicesDep, fn: Callable[[], ConflictList], what: str) -> ConflictList:
+    try:
+        return await services.heavy.run(fn, what)
+    except (BusyError, WorkTimeoutError) as err:
+        services.metrics.rejected.labels("overload").inc()
+        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+    except TrajcastError as err:
+        raise HTTPException(422, detail=str(err)) from err
+
+
+@router.get("", response_model=ConflictList, responses=error_responses(503), summary="pairs of live vehicles whose forecasts lose separation")
 async def get_conflicts(
     services: ServicesDep,
     _: ReadPrincipal,
@@ -44,6 +74,7 @@ async def get_conflicts(
     h_sep_m: float | None = Query(None, gt=0, le=100_000, allow_inf_nan=False),
     v_sep_m: float | None = Query(None, gt=0, le=100_000, allow_inf_nan=False),
     mode: ConflictMode = ConflictMode.FORECAST,
+    limit: int | None = LIMIT_QUERY,
 ) -> ConflictList:
     s = services.settings
     if services.live is None:
@@ -54,32 +85,62 @@ async def get_conflicts(
     configured = s.minima()
     # minima given in the query apply to every vehicle; otherwise the configured ones, per vehicle type
     minima = configured if h_sep_m is None and v_sep_m is None else Minima(h_sep_m or s.h_sep_m, v_sep_m or s.v_sep_m)
-    try:
-        found: list[LiveConflict] = live_conflicts(snap, mode, horizon_s, minima)
-    except TrajcastError as err:
-        raise HTTPException(422, detail=str(err)) from err
     tracked = mode is ConflictMode.FORECAST and minima is configured  # the live loop's alert levels are for these
-    out = []
-    for c in found:
-        level = (services.alerts.reported(c.a, c.b) if tracked else None) or c.alert
-        out.append(_out(c.a, c.b, c.conflict, c.time_to_loss_s, level))
-    return ConflictList(t_now_s=snap.t_s if math.isfinite(snap.t_s) else 0.0, horizon_s=horizon_s, mode=mode.value, conflicts=out)
+    k = _cap(services, limit)
+    alerts = services.alerts
+
+    def work() -> ConflictList:
+        found = find_live_conflicts(snap, mode, horizon_s, minima, k)
+        out = []
+        for c in found.conflicts:
+            level = (alerts.reported(c.a, c.b) if tracked else None) or c.alert
+            out.append(_out(c.a, c.b, c.conflict, c.time_to_loss_s, level))
+        t_now = snap.t_s if math.isfinite(snap.t_s) else 0.0
+        return ConflictList(t_now_s=t_now, horizon_s=horizon_s, mode=mode.value, conflicts=out, truncated=found.truncated, total_at_least=found.total_at_least)
+
+    return await _heavy(services, work, "the live conflicts")
 
 
-@router.post("/check", response_model=ConflictList, responses=error_responses(*JSON_BODY_ERRORS), summary="conflicts among submitted trajectories")
-async def check(req: ConflictCheckRequest, _: WritePrincipal) -> ConflictList:
-    t = np.asarray(req.t_s, dtype=float)
-    pos = np.array([tr.positions_m for tr in req.trajectories], dtype=float)
-    widen_h = widen_v = None
-    if req.uncertainty:
-        hw = np.array([tr.half_width_m if tr.half_width_m is not None else np.zeros((t.size, 3)) for tr in req.trajectories], dtype=float)
-        widen_h, widen_v = np.hypot(hw[..., 0], hw[..., 1]), hw[..., 2]
-    try:
-        found = detect(t, pos, req.h_sep_m, req.v_sep_m, widen_h, widen_v)
-    except TrajcastError as err:
-        raise HTTPException(422, detail=str(err)) from err
-    ids = [tr.id for tr in req.trajectories]
-    mode = ConflictMode.UNCERTAINTY if req.uncertainty else ConflictMode.FORECAST
-    now = float(t[0])
-    conflicts = [_out(ids[c.i], ids[c.j], c, max(0.0, c.t_first_loss_s - now), level_for(c.t_first_loss_s - now)) for c in found]
-    return ConflictList(t_now_s=now, horizon_s=float(t[-1] - t[0]), mode=mode.value, conflicts=conflicts)
+def check_limits(req: ConflictCheckRequest, settings: ServiceSettings) -> None:
+    """413 naming the field when a check asks for more than the settings allow."""
+    n, t = len(req.trajectories), len(req.t_s)
+    if n > settings.max_check_trajectories:
+        raise HTTPException(413, detail=f"trajectories: at most {settings.max_check_trajectories} per request (got {n})")
+    if t > settings.max_check_points_per_trajectory:
+        raise HTTPException(413, detail=f"t_s: at most {settings.max_check_points_per_trajectory} points per trajectory (got {t})")
+    if n * t > settings.max_check_points:
+        raise HTTPException(413, detail=f"trajectories: {n} x {t} = {n * t} points, at most {settings.max_check_points} per request")
+
+
+@router.post(
+    "/check",
+    response_model=ConflictList,
+    responses=error_responses(*JSON_BODY_ERRORS, *HEAVY_ERRORS),
+    summary="conflicts among submitted trajectories (the worst first, at most limit)",
+)
+async def check(req: ConflictCheckRequest, services: ServicesDep, _: WritePrincipal, limit: int | None = LIMIT_QUERY) -> ConflictList:
+    check_limits(req, services.settings)
+    k = _cap(services, limit)
+
+    def work() -> ConflictList:
+        t = np.asarray(req.t_s, dtype=float)
+        pos = np.array([tr.positions_m for tr in req.trajectories], dtype=float)
+        widen_h = widen_v = None
+        if req.uncertainty:
+            hw = np.array([tr.half_width_m if tr.half_width_m is not None else np.zeros((t.size, 3)) for tr in req.trajectories], dtype=float)
+            widen_h, widen_v = np.hypot(hw[..., 0], hw[..., 1]), hw[..., 2]
+        found = detect_worst(t, pos, req.h_sep_m, req.v_sep_m, widen_h, widen_v, limit=k)
+        ids = [tr.id for tr in req.trajectories]
+        mode = ConflictMode.UNCERTAINTY if req.uncertainty else ConflictMode.FORECAST
+        now = float(t[0])
+        conflicts = [_out(ids[c.i], ids[c.j], c, max(0.0, c.t_first_loss_s - now), level_for(c.t_first_loss_s - now)) for c in found.conflicts]
+        return ConflictList(
+            t_now_s=now,
+            horizon_s=float(t[-1] - t[0]),
+            mode=mode.value,
+            conflicts=conflicts,
+            truncated=found.truncated,
+            total_at_least=found.total_at_least,
+        )
+
+    return await _heavy(services, work, "the conflict check")

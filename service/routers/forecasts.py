@@ -1,7 +1,13 @@
-"""POST /v1/forecasts (one vehicle) and /v1/forecasts/batch (many), stateless."""
+"""POST /v1/forecasts (one vehicle) and /v1/forecasts/batch (many), stateless.
+
+A batch is bounded (413 naming the field): max_vehicles_per_request vehicles, max_batch_history_points
+history points and max_batch_output_points forecast points in all; every answer's size is estimated
+from its points (FORECAST_POINT_BYTES each) and refused beyond max_response_bytes before it is built.
+The rollouts run in worker threads (:class:`service.forecast.MicroBatcher`), off the event loop."""
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -13,6 +19,7 @@ from service.deps import ReadPrincipal, ServicesDep
 from service.forecast import Forecast, ForecastError, ForecastInput, OverloadedError, UnknownModelError, validate_input
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
+from service.settings import ServiceSettings
 
 router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"], responses=error_responses(*AUTH_ERRORS, *JSON_BODY_ERRORS, 404, 422))
 
@@ -72,9 +79,33 @@ def json_response(content: dict[str, Any]) -> Response:
     return Response(orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
 
 
+FORECAST_POINT_BYTES = 280  # one output point of a forecast in JSON: its time, position, interval bounds and baseline (~22 characters a number)
+
+
+def forecast_limits(reqs: list[ForecastRequest], settings: ServiceSettings, kind: str) -> None:
+    """413 naming the field when forecasts ask for more points (in or out) than the settings allow;
+    the answer's size is estimated from its points before anything is computed."""
+    if kind == "batch":
+        history = sum(len(r.history.t_s) for r in reqs)
+        if history > settings.max_batch_history_points:
+            raise HTTPException(413, detail=f"vehicles: {history} history points in all, at most {settings.max_batch_history_points} per request")
+    points = sum(min(math.floor(r.horizon_s / r.step_s + 1e-9), 10**9) for r in reqs)
+    if kind == "batch" and points > settings.max_batch_output_points:
+        raise HTTPException(
+            413, detail=f"vehicles: {points} forecast points (horizon_s / step_s) in all, at most {settings.max_batch_output_points} per request"
+        )
+    if points * FORECAST_POINT_BYTES > settings.max_response_bytes:
+        where = "vehicles" if kind == "batch" else "horizon_s"
+        raise HTTPException(
+            413,
+            detail=f"{where}: the answer would be about {points * FORECAST_POINT_BYTES:,} bytes, over max_response_bytes ({settings.max_response_bytes:,})",
+        )
+
+
 async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind: str) -> list[dict[str, Any]]:
     t0 = time.perf_counter()
     settings = services.settings
+    forecast_limits(reqs, settings, kind)
     prepared = []
     specs: dict[tuple[str, int | None], str] = {}  # resolved once per request and type (it lists the registry)
     for k, req in enumerate(reqs):

@@ -1,6 +1,12 @@
-"""Live vehicles from the MAVLink bridge: list, one, declared plan, live forecast."""
+"""Live vehicles from the MAVLink bridge: list, one, declared plan, live forecast.
+
+Every vehicle has a ``state``: ``invalid`` (with ``invalid_reason``) when its data cannot be
+forecast (:func:`service.live.check_vehicle`, or the last live cycle said so); its live forecast is
+then 409 with the reason, as is a forecast whose input or output is not plausible."""
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -8,18 +14,28 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from service.bridge.bridge import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
-from service.live import DeclaredPlan, forecast_input
+from service.live import DeclaredPlan, VehicleState, check_forecast, check_input, check_vehicle, forecast_input
 from service.schemas.requests import PlanRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, PlanOut, VehicleList, VehicleOut, error_responses
 from trajcast.errors import BridgeError
+
+log = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"], responses=error_responses(*AUTH_ERRORS))
 ONE_VEHICLE_ERRORS = error_responses(404, 409, 422)  # find_vehicle
 
 
-def vehicle_out(v: VehicleInfo, has_plan: bool) -> VehicleOut:
+def invalid_reason(services: ServicesDep, v: VehicleInfo) -> str | None:
+    """Why a vehicle cannot be forecast (its current state, or the last live cycle's verdict), or None."""
+    why = check_vehicle(v, services.settings.live_limits())
+    if why is None and services.live is not None:
+        why = services.live.snapshot.errors.get(v.uid)
+    return why
+
+
+def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> VehicleOut:
     def vec(x: tuple[float, float, float] | None) -> list[float] | None:
-        return None if x is None else [float(c) for c in x]
+        return None if x is None or not all(np.isfinite(x)) else [float(c) for c in x]
 
     return VehicleOut(
         id=v.uid,
@@ -38,6 +54,8 @@ def vehicle_out(v: VehicleInfo, has_plan: bool) -> VehicleOut:
         data_age_s=v.data_age_s,
         last_heartbeat_age_s=v.last_heartbeat_age_s,
         has_plan=has_plan,
+        state=(VehicleState.INVALID if reason is not None else VehicleState.OK).value,
+        invalid_reason=reason,
     )
 
 
@@ -62,13 +80,13 @@ def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
 async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
     if services.bridge is None:
         return VehicleList(vehicles=[])
-    return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None) for v in services.bridge.vehicles()])
+    return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in services.bridge.vehicles()])
 
 
 @router.get("/{vehicle_id}", response_model=VehicleOut, responses=ONE_VEHICLE_ERRORS, summary="one live vehicle")
 async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
     v = find_vehicle(services, vehicle_id)
-    return vehicle_out(v, services.plans.get(v.uid) is not None)
+    return vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v))
 
 
 @router.put(
@@ -106,6 +124,10 @@ async def vehicle_forecast(
     v = find_vehicle(services, vehicle_id)
     if services.bridge is None:
         raise HTTPException(404, detail="no MAVLink bridge is running")
+    limits = services.settings.live_limits()
+    why = invalid_reason(services, v)
+    if why is not None:
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
     try:
         spec = services.engine.resolve_spec(v.vehicle_type)
         dt = services.engine.model(spec).tm.dt_s
@@ -117,8 +139,17 @@ async def vehicle_forecast(
         raise HTTPException(422, detail=str(err)) from err
     except BridgeError as err:
         raise HTTPException(409, detail=str(err)) from err
+    why = check_input(inp, limits)
+    if why is not None:
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
     try:
         [fc] = await services.batcher.submit(spec, [inp])
     except OverloadedError as err:
         raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+    except Exception as err:  # one vehicle's data that breaks the model is that vehicle's problem: 409, never 500
+        log.warning("vehicle %s: forecast failed: %r", v.uid, err)
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {type(err).__name__}: {err}") from err
+    why = check_forecast(fc, inp, limits)
+    if why is not None:
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
     return json_response(forecast_body(v.vehicle_type, fc, 0.0))

@@ -40,6 +40,8 @@ class VehicleOut(BaseModel):
     data_age_s: float
     last_heartbeat_age_s: float | None
     has_plan: bool
+    state: Literal["ok", "invalid"] = Field("ok", description="invalid: its data cannot be forecast (see invalid_reason); left out of forecasts and conflicts")
+    invalid_reason: str | None = Field(None, description="why the vehicle is invalid (a non-finite or out-of-range value, a failed forecast)")
 
 
 class VehicleList(BaseModel):
@@ -70,7 +72,11 @@ class ConflictList(BaseModel):
     t_now_s: float
     horizon_s: float
     mode: str
-    conflicts: list[ConflictOut]
+    conflicts: list[ConflictOut] = Field(
+        description="the worst first: earliest t_first_loss_s, then smallest h_dist_cpa_m; at most limit (capped at the service's max_conflicts)"
+    )
+    truncated: bool = Field(False, description="more pairs lose separation than conflicts lists")
+    total_at_least: int = Field(0, description="pairs that lose separation: exact when truncated is false, otherwise a lower bound")
 
 
 class ModelVersionOut(BaseModel):
@@ -118,8 +124,8 @@ ERROR_DESCRIPTIONS = {
     401: "Credentials missing or invalid (WWW-Authenticate says why)",
     403: "The credentials lack the scope this operation needs",
     404: "No such vehicle type, version, vehicle, plan or job",
-    409: "Not possible in the service's state (no bridge or flight recording, ambiguous system id)",
-    413: "Request body larger than the service's limit, or too many vehicles",
+    409: "Not possible in the service's state (no bridge or flight recording, ambiguous system id, a vehicle whose data cannot be forecast)",
+    413: "Request body larger than the service's limit, or too many vehicles, trajectories or points (the message names the field)",
     422: "Invalid request: the message names the field",
     503: "Overloaded, not ready, or the JWKS cannot be fetched: retry after Retry-After",
 }
