@@ -25,11 +25,24 @@ seconds: one call, traced, gives both figures. Wall-clock figures on the shared 
 vary by tens of percent between runs. Measured (best of 3, 2 cores shared): forecast N = 10,000
 about 50-75 ms, 19 MiB; state-based N = 5,000 about 17-26 ms against 4.6 s and 3.6 GiB for the
 all-pairs reference (~180-270x).
+
+Dense rows (:func:`bench_dense`, ``python -m service.conflicts.bench --dense``): N vehicles hovering
+within a few metres of one spot, every pair in conflict (issue 13: spoofed vehicles, a hostile
+POST /v1/conflicts/check). ``unbounded`` is the service before the fix: every pair through
+:func:`detect` and into the answer; ``bounded`` is :func:`detect_worst` with the service's default
+limit (1,000). Each row runs in a fresh interpreter: seconds (engine and JSON), peak RSS above
+what the interpreter held before the call, pairs in the answer, total pairs, the answer's bytes.
+``live cycle grid``: the grid the live cycle's forecasts are put on (61 samples), what
+GET /v1/conflicts and the alerts ran through :func:`detect` before.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import resource
+import subprocess
+import sys
 import time
 import tracemalloc
 from collections.abc import Callable, Sequence
@@ -38,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from service.conflicts.engine import Conflict, all_pairs_state_based, detect, detect_brute_force, detect_state_based
+from service.conflicts.engine import Conflict, Detection, all_pairs_state_based, detect, detect_brute_force, detect_state_based, detect_worst
 from trajcast.benchutil import best_of
 
 log = logging.getLogger(__name__)
@@ -175,3 +188,101 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
             check.append(f"state-based engine {r['speedup']:,.0f}x faster")
         print(f"{r['mode']:<34} {r['n']:>6} {r['seconds']:>9.4f} {r['pairs']:>7} {r['peak_mib']:>9.1f}  {', '.join(check)}")
     print(f"traffic: {TrafficConfig().density_per_km2:g} vehicles/km^2 (10,000 in 40 km x 40 km), 30-120 m, 5-15 m/s, 60 s at 1 s; minima 50 m / 15 m")
+
+
+# ---------------------------------------------------------------------------------------------- dense
+
+DENSE_LIMIT = 1000  # the service's default max_conflicts
+DENSE_CASES = (("conflicts/check", 2000, 2), ("conflicts/check", 3000, 2), ("live cycle grid", 300, 61))
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _spot(n: int, t_points: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(float(t_points))
+    pos = np.zeros((n, t_points, 3))
+    pos[:, :, 0] = 0.001 * np.arange(n)[:, None]
+    pos[:, :, 2] = 30.0
+    return t, pos
+
+
+def _answer_bytes(conflicts: list[Conflict], now: float) -> int:
+    """The JSON answer's size: one ConflictOut object per conflict (ids as the check's "t0000")."""
+    out = [
+        {
+            "a": f"t{c.i:04d}",
+            "b": f"t{c.j:04d}",
+            "t_first_loss_s": c.t_first_loss_s,
+            "time_to_loss_s": max(0.0, c.t_first_loss_s - now),
+            "t_cpa_s": c.t_cpa_s,
+            "h_dist_cpa_m": c.h_dist_cpa_m,
+            "v_dist_cpa_m": c.v_dist_cpa_m,
+            "h_sep_m": c.h_sep_m,
+            "v_sep_m": c.v_sep_m,
+            "alert": "warning",
+        }
+        for c in conflicts
+    ]
+    return len(json.dumps({"conflicts": out}, separators=(",", ":")))
+
+
+def dense_row(case: str, n: int, t_points: int, kind: str) -> dict[str, Any]:
+    """One dense row in this process: seconds, the peak RSS above the start (MiB), pairs answered, total, answer bytes."""
+    t, pos = _spot(n, t_points)
+    base = peak_rss_mib()
+    t0 = time.perf_counter()
+    det = _as_detection(detect(t, pos)) if kind == "unbounded" else detect_worst(t, pos, limit=DENSE_LIMIT)
+    size = _answer_bytes(det.conflicts, float(t[0]))
+    seconds = time.perf_counter() - t0
+    return {
+        "case": case,
+        "n": n,
+        "kind": kind,
+        "seconds": seconds,
+        "peak_mib": peak_rss_mib() - base,
+        "pairs": len(det.conflicts),
+        "total": det.total_at_least,
+        "answer_bytes": size,
+    }
+
+
+def bench_dense(cases: Sequence[tuple[str, int, int]] = DENSE_CASES, unbounded: bool = True, timeout_s: float = 900.0) -> list[dict[str, Any]]:
+    """Rows: case, n, kind (unbounded, bounded), seconds, peak_mib (RSS above the start), pairs (answered), total, answer_bytes.
+
+    Each row in a fresh interpreter (``--dense-row``), so that its peak RSS is its own."""
+    rows: list[dict[str, Any]] = []
+    for case, n, t_points in cases:
+        for kind in ("unbounded", "bounded") if unbounded else ("bounded",):
+            argv = [sys.executable, "-m", "service.conflicts.bench", "--dense-row", case, str(n), str(t_points), kind]
+            done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, check=True)
+            row = json.loads(done.stdout.strip().splitlines()[-1])
+            log.info("dense %s", row)
+            rows.append(row)
+    return rows
+
+
+def _as_detection(found: list[Conflict]) -> Detection:
+    return Detection(found, len(found), False)
+
+
+def print_dense(rows: list[dict[str, Any]]) -> None:
+    header = f"{'case':<16} {'N':>5} {'kind':<10} {'seconds':>8} {'peak MiB':>9} {'answered':>9} {'total':>9} {'answer MB':>10}"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        mb = r["answer_bytes"] / 1e6
+        print(f"{r['case']:<16} {r['n']:>5} {r['kind']:<10} {r['seconds']:>8.2f} {r['peak_mib']:>9.1f} {r['pairs']:>9} {r['total']:>9} {mb:>10.2f}")
+    print(f"N vehicles {0.001:g} m apart on a line at one spot, every pair in conflict; bounded: the worst {DENSE_LIMIT}; peak RSS above the start")
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    if sys.argv[1:2] == ["--dense-row"]:
+        case, n, t_points, kind = sys.argv[2:6]
+        print(json.dumps(dense_row(case, int(n), int(t_points), kind)))
+    elif "--dense" in sys.argv[1:]:
+        print_dense(bench_dense(unbounded="--bounded-only" not in sys.argv[1:]))
+    else:
+        print_rows(bench_conflicts(quick="--quick" in sys.argv[1:]))

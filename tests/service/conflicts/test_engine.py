@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from service.conflicts.bench import TrafficConfig, random_traffic
-from service.conflicts.engine import Conflict, all_pairs_state_based, detect, detect_brute_force, detect_state_based
+from service.conflicts.engine import (
+    Conflict,
+    all_pairs_state_based,
+    detect,
+    detect_brute_force,
+    detect_state_based,
+    detect_state_based_worst,
+    detect_worst,
+)
 from trajcast.errors import ConflictError
 
 T60 = np.arange(0.0, 61.0, 1.0)  # 60 s at 1 s
@@ -373,6 +381,61 @@ def test_bad_chunking_and_state_input() -> None:
         with pytest.raises(ConflictError, match="vel_m_s"):
             fn(p, np.full((3, 3), np.nan), 60.0)
         assert len(fn(p, v, 60.0)) == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# the bounded engine: the worst K of detect's conflicts, the same values
+
+
+def _worst_first(conflicts: list[Conflict]) -> list[Conflict]:
+    return sorted(conflicts, key=lambda c: (c.t_first_loss_s, c.h_dist_cpa_m, c.i, c.j))
+
+
+@pytest.mark.parametrize(("seed", "outlier"), [(4, False), (6, True)])
+def test_detect_worst_is_the_worst_k_of_detect(seed: int, outlier: bool) -> None:
+    t, pos = _dense_traffic(250, seed)
+    if outlier:  # the k-d tree path of the broad phase
+        pos[-1] += [500e3, 0, 0]
+    rng = np.random.default_rng(seed)
+    h = rng.choice([30.0, 50.0, 80.0], len(pos))
+    h[7] = 400.0  # the large-box path
+    wh = rng.uniform(0, 3, (len(pos), len(t)))
+    for args in ((t, pos), (t, pos, h, 15.0, wh, wh * 0.2)):
+        ref = _worst_first(detect(*args))
+        assert len(ref) > 20
+        for limit in (None, 1, 7, len(ref) // 2, len(ref), len(ref) + 5):
+            for chunk in (1, 15):
+                got = detect_worst(*args, limit=limit, chunk_segments=chunk)
+                expected = ref if limit is None else ref[:limit]
+                assert got.conflicts == expected, (limit, chunk)  # bit-identical values, worst first
+                assert got.truncated == (limit is not None and len(ref) > limit)
+                if got.truncated:
+                    assert limit is not None and limit < got.total_at_least <= len(ref)
+                else:
+                    assert got.total_at_least == len(ref)
+
+
+def test_detect_state_based_worst_is_the_worst_k() -> None:
+    p, v = _random_states(2000, 3)
+    ref = _worst_first(detect_state_based(p, v, 60.0))
+    assert len(ref) > 10
+    for limit in (None, 1, 5, len(ref)):
+        got = detect_state_based_worst(p, v, 60.0, limit=limit)
+        assert got.conflicts == (ref if limit is None else ref[:limit])
+
+
+def test_detect_worst_at_one_spot_and_bad_limits() -> None:
+    n = 400  # 79,800 pairs, every one in loss from the first sample
+    pos = np.zeros((n, 3, 3))
+    pos[:, :, 0] = 2.0**-6 * np.arange(n)[:, None]  # exact in binary: every neighbour pair exactly as far apart
+    t = np.array([0.0, 1.0, 2.0])
+    got = detect_worst(t, pos, limit=50)
+    assert got.truncated and got.total_at_least == n * (n - 1) // 2 and len(got.conflicts) == 50
+    assert [c.h_dist_cpa_m for c in got.conflicts] == [2.0**-6] * 50  # the nearest neighbours first
+    assert [(c.i, c.j) for c in got.conflicts[:3]] == [(0, 1), (1, 2), (2, 3)]  # ties by (i, j)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ConflictError, match="limit"):
+            detect_worst(t, pos, limit=bad)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------------------------
