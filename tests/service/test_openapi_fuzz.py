@@ -123,10 +123,12 @@ def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
 
 
 def consistent_conflict_check(body: dict[str, Any]) -> dict[str, Any]:
-    """A generated ConflictCheckRequest with increasing times, equal lengths and unique ids."""
+    """A generated ConflictCheckRequest with increasing times (by the schema's 1 ms at least), equal lengths and unique ids."""
     t = sorted(set(body["t_s"]))
     if len(t) < 2:
         t.append(t[0] + 1.0)
+    for k in range(1, len(t)):
+        t[k] = max(t[k], t[k - 1] + 0.0011)
     n = len(t)
     body["t_s"] = t
     for k, tr in enumerate(body["trajectories"]):
@@ -205,7 +207,7 @@ def test_every_operation_answers_as_documented_with_and_without_credentials(serv
     assert len(operations) == 17 and runs == 34, (len(operations), runs)
     assert not failures, "\n\n".join(failures)
     for label in CONSISTENT:  # the repaired requests do reach the engines
-        assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted(statuses.items())
+        assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted((k, v) for k, v in statuses.items() if k[1] == "consistent")
 
 
 # --------------------------------------------------------------------------------------------------
