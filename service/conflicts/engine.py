@@ -50,6 +50,16 @@ The engine (:func:`detect`, :func:`detect_state_based`):
   over the elements (no Python loop per pair); then the closest approach of each conflicting pair is
   found over all segments (for the state-based mode, on the whole line).
 
+The bounded engine (:func:`detect_worst`, :func:`detect_state_based_worst`; what the service runs):
+the same broad and narrow phases, the candidate pairs in blocks (the uniform grid yields about one
+narrow-phase block of pairs at a time), keeping only the worst ``limit`` pairs: earliest first loss,
+then smallest horizontal distance at the closest approach, then (i, j). Time chunks are processed in
+order, so once ``limit`` pairs are kept no later pair can enter; memory is bounded by ``limit`` and
+BLOCK_ELEMENTS, not by the number of conflicting pairs (N vehicles at one spot: N (N - 1) / 2), except
+on the cKDTree fallbacks of the broad phase, which list a chunk's candidate pairs at once (vehicles
+spread too thinly for the grid, or boxes far larger than the median). The values of the pairs kept
+are bit-identical to :func:`detect`'s.
+
 The references (:func:`detect_brute_force`, :func:`all_pairs_state_based`) are plain all-pairs numpy,
 N x N matrices as BlueSky's state-based detection does: the first shares the per-segment solver with
 the engine (so its results are bit-identical when the broad phase misses nothing); the second is an

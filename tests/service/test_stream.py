@@ -259,6 +259,26 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     assert StreamHub().build(snap) is None
 
 
+def test_an_invalid_vehicle_is_shown_with_its_reason_and_no_forecast() -> None:
+    """A vehicle the live cycle could not forecast (or the bridge judged) is in the message, state invalid, reason given."""
+    snap = hand_made_snapshot()
+    a, b, c = (v.uid for v in snap.vehicles)
+    hostile = vehicle("4:1@127.0.0.1:5004", 4, (float("nan"), 1e38, 10.0))
+    judged = vehicle("5:1@127.0.0.1:5005", 5, (0.0, 0.0, 10.0), invalid_reason="LOCAL_POSITION_NED.x: not finite")
+    snap.vehicles += [hostile, judged]
+    snap.errors[hostile.uid] = "position_enu_m: non-finite value"
+    snap.errors[b] = "forecast: moves faster than 150 m/s"  # its forecast is left out although the snapshot has one
+    frame = StreamHub().build(snap, (), None, None, force=True)
+    assert frame is not None
+    got = {v["id"]: v for v in strict_json(frame.render(StreamFilter(), skipped=0))["vehicles"]}
+    assert (got[a]["state"], got[a]["invalid_reason"]) == ("ok", None) and got[a]["forecast"] is not None
+    assert (got[b]["state"], got[b]["invalid_reason"], got[b]["forecast"]) == ("invalid", "forecast: moves faster than 150 m/s", None)
+    assert (got[hostile.uid]["state"], got[hostile.uid]["position_enu_m"]) == ("invalid", None)
+    assert got[hostile.uid]["invalid_reason"] == "position_enu_m: non-finite value"
+    assert (got[judged.uid]["state"], got[judged.uid]["invalid_reason"]) == ("invalid", "LOCAL_POSITION_NED.x: not finite")
+    assert got[c]["state"] == "ok"
+
+
 def test_tracked_level_wins_over_the_raw_one() -> None:
     class Levels:
         def reported(self, a: str, b: str) -> AlertLevel | None:
