@@ -176,7 +176,7 @@ def test_check_input_and_forecast() -> None:
 
 SPOT_N = 300  # 44,850 pairs in conflict
 LIMIT = 1000
-PEAK_BOUND_MIB = 64.0  # the unbounded engine traced 346 MiB on this input (service.conflicts.bench dense rows)
+PEAK_BOUND_MIB = 64.0  # the old live_conflicts traced 346 MiB here (forecast, uncertainty); in state mode 26 MiB, where the limit and truncated fail instead
 
 
 def _spot_snapshot(n: int) -> LiveSnapshot:
