@@ -137,6 +137,8 @@ def consistent_conflict_check(body: dict[str, Any]) -> dict[str, Any]:
     t = spaced(body["t_s"])
     if len(t) < 2:
         t.append(t[0] + 1.0)
+    for k in range(1, len(t)):
+        t[k] = max(t[k], t[k - 1] + 0.0011)
     n = len(t)
     body["t_s"] = t
     for k, tr in enumerate(body["trajectories"]):
@@ -215,7 +217,7 @@ def test_every_operation_answers_as_documented_with_and_without_credentials(serv
     assert len(operations) == 18 and runs == 36, (len(operations), runs)
     assert not failures, "\n\n".join(failures)
     for label in CONSISTENT:  # the repaired requests do reach the engines
-        assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted(statuses.items())
+        assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted((k, v) for k, v in statuses.items() if k[1] == "consistent")
 
 
 # --------------------------------------------------------------------------------------------------
