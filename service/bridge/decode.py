@@ -17,7 +17,9 @@ parser returns for the same frame":
   without the extension fields) is zero-padded; bytes beyond the known length (extensions newer
   than our dialect) are ignored, but the CRC covers everything received.
 - Signed frames (incompat flag 0x01) carry 13 signature bytes after the CRC: skipped and counted,
-  not verified. A frame with any other incompat flag is dropped (MAVLink 2 spec).
+  not verified here. Each message's row says whether its frame was signed and where the whole frame
+  lies in the buffer, so the bridge can check the few signed ones (:mod:`service.bridge.signing`).
+  A frame with any other incompat flag is dropped (MAVLink 2 spec).
 
 Where we depart from pymavlink, on purpose: when a candidate frame fails (bad CRC, does not fit in
 its datagram, unknown incompat flags, unknown message id) we step ONE byte past its start marker and
@@ -189,9 +191,11 @@ _T = _tables()
 
 # --- output layout -------------------------------------------------------------------------------
 # Columns of DecodedBatch.meta.
-# source: sources[j] of its datagram; version: 1 or 2; signed: 0 or 1; datagram: its index j.
+# source: sources[j] of its datagram; version: 1 or 2; signed: 0 or 1; datagram: its index j;
+# frame_offset, frame_len: the whole frame (marker to signature) is buf[frame_offset : frame_offset + frame_len].
 META_SOURCE, META_SYSID, META_COMPID, META_MSGID, META_SEQ, META_VERSION, META_SIGNED, META_DATAGRAM = range(8)
-N_META = 8
+META_FRAME_OFFSET, META_FRAME_LEN = 8, 9
+N_META = 10
 
 
 @dataclass(frozen=True)
@@ -210,7 +214,7 @@ class DecoderCounters:
     not_decoded: int  # of those, valid frames of other messages of the dialect, skipped whole
     mavlink1: int  # frames_ok that are MAVLink 1
     mavlink2: int  # frames_ok that are MAVLink 2
-    signed: int  # frames_ok with a signature (skipped, not verified)
+    signed: int  # frames_ok with a signature (not verified here; see service.bridge.signing)
     crc_errors: int  # candidates of a known message whose CRC fails
     truncated: int  # candidates whose header or declared length runs past the datagram's end
     unknown_msgid: int  # candidates that fit but whose id is not in the CRC table (not trusted)
@@ -391,6 +395,7 @@ def _decode_datagrams(buf, offsets, sizes, sources, crc_extra, slot_of_id, lengt
             row[META_SOURCE], row[META_SYSID], row[META_COMPID] = sources[j], sysid, compid
             row[META_MSGID], row[META_SEQ], row[META_VERSION] = msgid, seq, 2 if v2 else 1
             row[META_SIGNED], row[META_DATAGRAM] = 1 if signed else 0, j
+            row[META_FRAME_OFFSET], row[META_FRAME_LEN] = pos, frame_len
             k_used = n_fields[slot]
             for k in range(k_used):
                 values[n, k] = _field_value(src, base + field_offset[slot, k], field_type[slot, k])

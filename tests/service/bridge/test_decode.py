@@ -90,6 +90,7 @@ def expected_row(frame: bytes, source: int, datagram: int) -> tuple[np.ndarray, 
     meta[d.META_SOURCE], meta[d.META_SYSID], meta[d.META_COMPID] = source, msg.get_srcSystem(), msg.get_srcComponent()
     meta[d.META_MSGID], meta[d.META_SEQ], meta[d.META_VERSION] = mid, msg.get_seq(), 2 if v2 else 1
     meta[d.META_SIGNED], meta[d.META_DATAGRAM] = int(v2 and bool(frame[2] & d.IFLAG_SIGNED)), datagram
+    meta[d.META_FRAME_OFFSET], meta[d.META_FRAME_LEN] = -1, len(frame)  # the offset is checked against the bytes (assert_rows)
     values = np.full(d.MAX_FIELDS, np.nan)
     values[: len(d.FIELDS[mid])] = [float(getattr(msg, name)) for name in d.FIELDS[mid]]
     return meta, values
@@ -102,12 +103,23 @@ def same_float(a: float, b: float) -> bool:
     return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
-def assert_rows(batch: d.DecodedBatch, frames: list[tuple[bytes, int, int]]) -> None:
-    """The batch holds exactly these (frame, source, datagram) in order, field by field."""
+def same_meta(got: np.ndarray, want: np.ndarray) -> bool:
+    """Meta rows equal but for the frame offset (expected_row cannot know where the frame lies)."""
+    cols = np.arange(d.N_META) != d.META_FRAME_OFFSET
+    return bool(np.array_equal(got[cols], want[cols]))
+
+
+def assert_rows(batch: d.DecodedBatch, frames: list[tuple[bytes, int, int]], datagrams: list[bytes] | None = None) -> None:
+    """The batch holds exactly these (frame, source, datagram) in order, field by field; given the
+    datagrams decoded, each row's frame offset and length must cut exactly its frame out of them."""
     assert batch.n == len(frames)
+    buf = d.pack_datagrams(datagrams)[0] if datagrams is not None else None
     for i, (frame, source, datagram) in enumerate(frames):
         meta, values = expected_row(frame, source, datagram)
-        np.testing.assert_array_equal(batch.meta[i], meta)
+        assert same_meta(batch.meta[i], meta), (batch.meta[i], meta)
+        if buf is not None:
+            at = int(batch.meta[i, d.META_FRAME_OFFSET])
+            assert buf[at : at + int(batch.meta[i, d.META_FRAME_LEN])].tobytes() == frame
         mid = int(meta[d.META_MSGID])
         for k, name in enumerate(d.FIELDS[mid]):
             assert same_float(batch.values[i, k], values[k]), (d.LAYOUTS[mid].name, name, batch.values[i, k], values[k])
@@ -188,7 +200,7 @@ def test_every_decoded_message_matches_pymavlink(name: str, form: str, decoder: 
     frames = [encode(name, version, rng, signed=form == "v2-signed") for _ in range(40)]
     sources = rng.integers(0, 5, len(frames))
     batch = decoder.decode_datagrams(frames, sources)
-    assert_rows(batch, [(f, int(s), j) for j, (f, s) in enumerate(zip(frames, sources, strict=True))])
+    assert_rows(batch, [(f, int(s), j) for j, (f, s) in enumerate(zip(frames, sources, strict=True))], frames)
     c = batch.counters
     assert (c.frames_ok, c.decoded, c.crc_errors, c.garbage_bytes) == (40, 40, 0, 0)
     assert (c.mavlink1, c.mavlink2, c.signed) == ((40, 0, 0) if form == "v1" else (0, 40, 40 if form == "v2-signed" else 0))
@@ -209,7 +221,7 @@ def test_several_frames_per_datagram_mixed_versions_and_sources(decoder: d.Frame
         datagrams.append(b"".join(parts))
         sources.append(source)
     batch = decoder.decode_datagrams(datagrams, sources)
-    assert_rows(batch, expected)
+    assert_rows(batch, expected, datagrams)
     c = batch.counters
     assert c.datagrams == 150 and c.bytes == sum(map(len, datagrams)) and c.garbage_bytes == 0
     assert c.mavlink1 > 0 and c.mavlink2 > 0 and c.signed > 0 and c.mavlink1 + c.mavlink2 == c.frames_ok == len(expected)
@@ -276,7 +288,7 @@ def test_unknown_incompat_flags_drop_the_frame(decoder: d.FrameDecoder) -> None:
     bad = with_crc(v2_header(attitude.id, len(payload), incompat=0x02) + payload, attitude.crc_extra)
     good = encode("ATTITUDE", 2, rng)
     batch = decoder.decode_datagrams([bad + good])
-    assert_rows(batch, [(good, 0, 0)])
+    assert_rows(batch, [(good, 0, 0)], [bad + good])
     assert batch.counters.bad_incompat == 1 and batch.counters.garbage_bytes == len(bad)
 
 
@@ -290,7 +302,7 @@ def test_valid_but_undecoded_and_unknown_messages(decoder: d.FrameDecoder) -> No
     unknown = v2_header(60_000, len(good) + 5)
     datagram = servo + unknown + good + bytes(5 + d.CRC_LEN)  # the unknown frame's declared extent fits
     batch = decoder.decode_datagrams([datagram])
-    assert_rows(batch, [(good, 0, 0)])
+    assert_rows(batch, [(good, 0, 0)], [datagram])
     c = batch.counters
     assert (c.frames_ok, c.not_decoded, c.decoded, c.unknown_msgid) == (2, 1, 1, 1)
     assert c.bytes == c.garbage_bytes + len(servo) + len(good)
@@ -306,7 +318,7 @@ def test_truncated_datagram_at_the_end(decoder: d.FrameDecoder) -> None:
         expected += [(frames[0], 0, j), (frames[1], 0, j)]
     datagrams.append(frames[0][:3])  # the header itself cut
     batch = decoder.decode_datagrams(datagrams)
-    assert_rows(batch, expected)
+    assert_rows(batch, expected, datagrams)
     c = batch.counters
     assert c.truncated >= 6 and c.crc_errors == 0
     assert c.bytes == c.garbage_bytes + 5 * (len(frames[0]) + len(frames[1]))
@@ -318,7 +330,7 @@ def test_empty_input_and_empty_datagrams(decoder: d.FrameDecoder) -> None:
     assert none.n == 0 and none.meta.shape == (0, d.N_META) and none.values.shape == (0, d.MAX_FIELDS)
     frame = encode("EXTENDED_SYS_STATE", 2, rng)
     batch = decoder.decode_datagrams([b"", frame, b"", b""], [4, 5, 6, 7])
-    assert_rows(batch, [(frame, 5, 1)])
+    assert_rows(batch, [(frame, 5, 1)], [b"", frame, b"", b""])
     assert batch.counters.datagrams == 4 and batch.counters.garbage_bytes == 0
 
 
@@ -341,7 +353,7 @@ def test_every_byte_value_as_garbage(decoder: d.FrameDecoder) -> None:
     good1 = encode("LOCAL_POSITION_NED", 1, rng)
     datagrams = [everything, everything + good, good1 + everything + good, everything * 3]
     batch = decoder.decode_datagrams(datagrams)
-    assert_rows(batch, [(good, 0, 1), (good1, 0, 2), (good, 0, 2)])
+    assert_rows(batch, [(good, 0, 1), (good1, 0, 2), (good, 0, 2)], datagrams)
     c = batch.counters
     assert c.garbage_bytes == 6 * len(everything) and c.bytes == c.garbage_bytes + 2 * len(good) + len(good1)
     # each marker byte (0xFD, 0xFE) in the garbage was a candidate that failed somehow
@@ -407,7 +419,7 @@ def test_fuzz_garbage_and_bit_flips(decoder: d.FrameDecoder) -> None:
     expected = [expected_row(*e) for e in intact]
     i = extras = 0
     for r in range(batch.n):
-        if i < len(expected) and np.array_equal(batch.meta[r], expected[i][0]) and np.array_equal(batch.values[r], expected[i][1], equal_nan=True):
+        if i < len(expected) and same_meta(batch.meta[r], expected[i][0]) and np.array_equal(batch.values[r], expected[i][1], equal_nan=True):
             i += 1
         else:
             extras += 1
