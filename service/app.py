@@ -108,6 +108,7 @@ def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
         request_streams=settings.request_streams,
         drop_after_s=settings.vehicle_drop_after_s,
         record_db=str(settings.flights_db) if settings.flights_db else None,
+        signing=settings.signing(),
     )
 
 

@@ -10,7 +10,10 @@ from typing import TYPE_CHECKING
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.bridge.signing import SigningMode
+
 if TYPE_CHECKING:
+    from service.bridge.signing import SigningSettings
     from service.conflicts.live import Minima
 
 
@@ -25,7 +28,7 @@ class SeparationMinima(BaseModel):
 class ServiceSettings(BaseSettings):
     """Every setting of ``trajcast serve``; the environment variable is ``TRAJCAST_`` + the name."""
 
-    model_config = SettingsConfigDict(env_prefix="TRAJCAST_", env_file=None, extra="forbid", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="TRAJCAST_", env_file=None, extra="forbid", frozen=True, hide_input_in_errors=True)  # no secret in an error
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
@@ -41,6 +44,14 @@ class ServiceSettings(BaseSettings):
     )
     vehicle_drop_after_s: float = Field(60.0, gt=3.0, le=86_400.0, description="a vehicle silent this long is forgotten (stale after 3 s)")
     request_streams: bool = False
+    mavlink_signing_mode: SigningMode = Field(
+        SigningMode.OFF, description="MAVLink 2 signing: off, verify (check signed frames that have a key), require (also drop unsigned ones from them)"
+    )
+    mavlink_signing_keys: dict[str, str] = Field(
+        default_factory=dict,
+        description='signing keys: "SYSID", "*" (any system) or "udpin:HOST:PORT" -> "hex:<64 hex digits>", "base64:<...>" or "passphrase:<text>"',
+        repr=False,
+    )
 
     auth: bool = True  # False only explicitly (the local demo): every request is then allowed
     jwks_file: Path | None = None
@@ -80,6 +91,19 @@ class ServiceSettings(BaseSettings):
                 raise ValueError(str(err)) from err
         return value
 
+    @field_validator("mavlink_signing_keys")
+    @classmethod
+    def _signing_keys(cls, value: dict[str, str]) -> dict[str, str]:
+        """Every scope and key parsed as the bridge will parse them (the key itself is never echoed)."""
+        from service.bridge.signing import SigningSettings
+        from trajcast.errors import BridgeError
+
+        try:
+            SigningSettings.from_text(value)
+        except BridgeError as err:
+            raise ValueError(str(err)) from err
+        return value
+
     @field_validator("vehicle_types")
     @classmethod
     def _vehicle_types(cls, value: dict[int, str]) -> dict[int, str]:
@@ -112,7 +136,23 @@ class ServiceSettings(BaseSettings):
                 raise ValueError("jwt_audience is required with a JWKS")
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
+        if self.mavlink_signing_mode is not SigningMode.OFF and not self.mavlink_signing_keys:
+            raise ValueError(f"mavlink_signing_mode {self.mavlink_signing_mode.value} needs at least one key in mavlink_signing_keys")
+        if self.mavlink_signing_keys:
+            from service.bridge.bridge import parse_listen
+            from trajcast.errors import BridgeError
+
+            try:
+                self.signing().check_listen([parse_listen(x) for x in self.mavlink])
+            except BridgeError as err:
+                raise ValueError(f"mavlink_signing_keys: {err}") from err
         return self
+
+    def signing(self) -> SigningSettings:
+        """The bridge's signing settings these settings declare."""
+        from service.bridge.signing import SigningSettings
+
+        return SigningSettings.from_text(self.mavlink_signing_keys, self.mavlink_signing_mode)
 
     def minima(self) -> Minima:
         """The live conflict minima these settings declare."""

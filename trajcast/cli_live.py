@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import signal
 import socket
 import sys
@@ -16,6 +17,7 @@ from trajcast.argtypes import float_in, int_in
 from trajcast.errors import FleetError
 
 log = logging.getLogger(__name__)
+SIGNING_KEYS_ENV = "TRAJCAST_MAVLINK_SIGNING_KEYS"  # as trajcast serve reads it
 
 
 _speedup = float_in(0.01, 1000.0)
@@ -76,6 +78,23 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
         help="forget a vehicle silent this long, seconds (default: 60; stale after 3)",
     )
     br.add_argument("--request-streams", action="store_true", help="ask each new vehicle for the streams the forecasts need (SET_MESSAGE_INTERVAL)")
+    br.add_argument(
+        "--signing",
+        choices=["off", "verify", "require"],
+        default="off",
+        help="MAVLink 2 signing: verify signed frames that have a key, or require signatures from the systems with keys (default: off)",
+    )
+    br.add_argument(
+        "--signing-key",
+        action="append",
+        default=[],
+        metavar="SCOPE=KEY",
+        help=(
+            "signing key, repeatable: SCOPE is a system id, * (any system) or udpin:HOST:PORT (a listen address); "
+            "KEY is hex:<64 hex digits>, base64:<...> or passphrase:<text> (as MAVProxy's signing setup). Keys are read first from "
+            "$TRAJCAST_MAVLINK_SIGNING_KEYS (a JSON object SCOPE -> KEY), which other users cannot see as they can a command line"
+        ),
+    )
     br.add_argument("--status-every", type=float_in(0.1, 3600.0), default=5.0, help="seconds between status tables (default: 5)")
     br.add_argument("--duration", type=float_in(0.0, what="seconds", lo_open=True), default=None, help="stop after this many seconds")
 
@@ -141,6 +160,7 @@ def bridge_settings_from_args(args: argparse.Namespace) -> Any:
     except BridgeError as err:
         raise BridgeError(f"--vehicle-type: {err}") from err
     db = None if args.no_record else str(args.db or default_db_path())
+    signing = _signing_from_args(args)
     return BridgeSettings(
         listen=listen,
         reference=reference,
@@ -148,7 +168,34 @@ def bridge_settings_from_args(args: argparse.Namespace) -> Any:
         request_streams=args.request_streams,
         drop_after_s=args.drop_after,
         record_db=db,
+        signing=signing,
     )
+
+
+def _signing_from_args(args: argparse.Namespace) -> Any:
+    """SigningSettings from --signing and --signing-key SCOPE=KEY (BridgeError naming the option)."""
+    from service.bridge.signing import SigningSettings
+    from trajcast.errors import BridgeError
+
+    keys: dict[str, str] = {}
+    env = os.environ.get(SIGNING_KEYS_ENV)
+    if env:
+        try:
+            loaded = json.loads(env)
+        except json.JSONDecodeError as err:
+            raise BridgeError(f"${SIGNING_KEYS_ENV}: not valid JSON ({err.msg})") from None
+        if not isinstance(loaded, dict) or not all(isinstance(v, str) for v in loaded.values()):
+            raise BridgeError(f"${SIGNING_KEYS_ENV} must be a JSON object of SCOPE -> KEY strings")
+        keys.update(loaded)
+    for item in args.signing_key:
+        scope, sep, key = item.partition("=")
+        if not sep or not scope.strip():
+            raise BridgeError("--signing-key must be SCOPE=KEY, e.g. 7=passphrase:... or *=hex:...")
+        keys[scope.strip()] = key
+    try:
+        return SigningSettings.from_text(keys, args.signing)
+    except BridgeError as err:
+        raise BridgeError(f"--signing-key / ${SIGNING_KEYS_ENV}: {err}" if keys else f"--signing: {err}") from err
 
 
 def cmd_bridge(args: argparse.Namespace) -> int:

@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
 from service.bridge.decode import FrameDecoder
 from service.bridge.recorder import FlightRecorder
+from service.bridge.signing import SignatureScreen, SigningCounters, SigningSettings
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
 from sim.px4 import FlightMode, LandedState, split_custom_mode
 from trajcast.errors import BridgeError
@@ -204,6 +205,7 @@ class BridgeSettings:
     receivers: int = 4
     record_db: str | None = None  # SQLite file for flight recording; None: no recording
     record_gap_s: float = 10.0
+    signing: SigningSettings = field(default_factory=SigningSettings)  # MAVLink 2 signing keys and mode (service.bridge.signing)
 
     def __post_init__(self) -> None:
         if not (0 < self.stale_after_s < self.drop_after_s):
@@ -212,6 +214,7 @@ class BridgeSettings:
             raise BridgeError("at least one listen address is needed")
         if not 1 <= self.receivers <= 16:
             raise BridgeError(f"receivers must be in 1..16, got {self.receivers}")
+        self.signing.check_listen(self.listen)
 
 
 @dataclass(frozen=True)
@@ -313,6 +316,7 @@ class Bridge:
         self._stop = threading.Event()
         self.recorder: FlightRecorder | None = None
         self._gcs = mavlink.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
+        self._signing = SignatureScreen(self.settings.signing, self.settings.listen) if self.settings.signing.active else None
 
     # --- life cycle ------------------------------------------------------------------------------------
 
@@ -422,7 +426,7 @@ class Bridge:
                 off += nbytes
                 n += 1
             if n:
-                self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock(), decoder)
+                self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock(), decoder, self._listener_of[sock_index])
 
     def _new_source(self, addr: tuple[str, int], sock_index: int) -> int:
         with self._lock:
@@ -447,9 +451,18 @@ class Bridge:
             self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s, self.decoder)
 
     def _ingest_arrays(
-        self, buf: NDArray[np.uint8], offsets: NDArray[np.int64], sizes: NDArray[np.int64], sources: NDArray[np.int32], now_s: float, decoder: FrameDecoder
+        self,
+        buf: NDArray[np.uint8],
+        offsets: NDArray[np.int64],
+        sizes: NDArray[np.int64],
+        sources: NDArray[np.int32],
+        now_s: float,
+        decoder: FrameDecoder,
+        listener: int = -1,  # the listen address index the datagrams came in on; -1: ingest()
     ) -> None:
         batch = decoder.decode(buf, offsets, sizes, sources)  # outside the lock: receivers decode in parallel
+        if self._signing is not None:
+            batch = self._signing.screen(buf, batch, listener)  # drops what fails the signing policy before it is applied
         with self._lock:
             self.counters.datagrams += len(offsets)
             self.counters.batches += 1
@@ -801,7 +814,12 @@ class Bridge:
                 "bridge": self.counters.__dict__.copy(),
                 "vehicles": len(self._tracks),
                 "recorder": self.recorder.stats if self.recorder is not None else None,
+                "signing": self.signing_counters(),
             }
+
+    def signing_counters(self) -> dict[str, int]:
+        """MAVLink 2 signing outcomes (service.bridge.signing.SigningCounters); all 0 with signing off."""
+        return self._signing.counts() if self._signing is not None else SigningCounters().as_dict()
 
 
 def _interp_rows(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:
