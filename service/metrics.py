@@ -18,6 +18,7 @@ class Metrics:
         self.live_cycle = Histogram("trajcast_live_cycle_seconds", "duration of a live forecast + conflict cycle", buckets=LATENCY_BUCKETS_S, registry=r)
         self.vehicles = Gauge("trajcast_vehicles", "tracked vehicles", ["link_state"], registry=r)
         self.ingest = Gauge("trajcast_ingest_total", "bridge ingest counters (monotonic)", ["counter"], registry=r)
+        self.signing = Gauge("trajcast_mavlink_signing_total", "MAVLink 2 signing outcomes (monotonic; dropped_* not applied)", ["outcome"], registry=r)
         self.jobs = Gauge("trajcast_jobs", "fine-tune jobs", ["state"], registry=r)
         self.stream_clients = Gauge("trajcast_stream_clients", "WebSocket stream clients connected", registry=r)
 

@@ -32,6 +32,8 @@ async def metrics(services: ServicesDep) -> Response:
     if services.bridge is not None:
         for k, v in services.bridge.decoder_counters().items():
             m.ingest.labels(k).set(v)
+        for k, v in services.bridge.signing_counters().items():
+            m.signing.labels(k).set(v)
         counts: dict[str, int] = {}
         for veh in services.bridge.vehicles():
             counts[veh.link_state.value] = counts.get(veh.link_state.value, 0) + 1

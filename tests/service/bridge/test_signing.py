@@ -12,14 +12,17 @@ import struct
 import time
 from collections.abc import Callable, Iterator
 
+import httpx
 import pytest
 from pydantic import ValidationError
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from service.bridge.bridge import Bridge, BridgeSettings, VehicleInfo
-from service.bridge.decode import HEADER_LEN_V2, SIGNATURE_LEN
+from service.bridge.decode import HEADER_LEN_V2
 from service.bridge.signing import SigningMode, SigningSettings, parse_key, passphrase_key, wall_timestamp
 from service.settings import ServiceSettings
+from tests.conftest import free_udp_port
+from tests.service.conftest import READ_KEY, Running
 from trajcast.errors import BridgeError
 
 WAIT_S = 10.0
@@ -327,3 +330,26 @@ def test_service_settings_validate_signing_at_start_up(monkeypatch: pytest.Monke
     s = ServiceSettings(auth=False)
     assert s.mavlink_signing_mode is SigningMode.REQUIRE and s.signing().any_system == passphrase_key("fleet")
     assert "fleet" not in repr(s)
+
+
+# --- the service -----------------------------------------------------------------------------------
+def test_service_wires_signing_into_its_bridge_and_metrics(serve: Callable[..., Running]) -> None:
+    """TRAJCAST_MAVLINK_SIGNING_* through ServiceSettings and bridge_settings to the bridge; the
+    outcomes on /metrics."""
+    port = free_udp_port()
+    s = serve(mavlink=[f"udpin:127.0.0.1:{port}"], mavlink_signing_mode="require", mavlink_signing_keys={"7": "passphrase:seven's secret"})
+    signed, forger, plain = Sender(7, KEY_7), Sender(7, KEY_OTHER), Sender(7)
+    for sender in (forger, plain, signed):
+        sender.sock.sendto(sender.position(100.0), ("127.0.0.1", port))
+
+    def metric(outcome: str) -> float:
+        text = httpx.get(f"{s.base}/metrics").text
+        line = next((x for x in text.splitlines() if x.startswith(f'trajcast_mavlink_signing_total{{outcome="{outcome}"}}')), None)
+        return float(line.split()[-1]) if line else -1.0
+
+    wait_until(lambda: metric("verified") == 1.0, "the signed frame on /metrics")
+    assert (metric("dropped_bad_signature"), metric("dropped_unsigned"), metric("dropped_replay")) == (1.0, 1.0, 0.0)
+    vehicles = httpx.get(f"{s.base}/v1/vehicles", headers=s.headers(READ_KEY)).json()["vehicles"]
+    assert [v["sysid"] for v in vehicles] == [7]  # the signed sender only (each sender is its own address)
+    for sender in (signed, forger, plain):
+        sender.close()
