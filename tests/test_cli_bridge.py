@@ -298,6 +298,10 @@ def test_bridge_listens_on_two_ports_and_tracks_a_vehicle_from_each(tmp_path: Pa
         pytest.param(("--reference", "91,0,0"), ("--reference", "91,0,0"), id="reference-range"),
         pytest.param(("--reference", "abc"), ("--reference", "'abc'"), id="reference-syntax"),
         pytest.param(("--duration", "0"), ("--duration",), id="duration-zero"),
+        pytest.param(("--signing-key", "7=hex:abcd"), ("--signing-key", "keys[7]: hex: the key must be 32 bytes, got 2"), id="signing-key-short"),
+        pytest.param(("--signing-key", "7"), ("--signing-key must be SCOPE=KEY",), id="signing-key-syntax"),
+        pytest.param(("--signing", "require"), ("--signing: signing mode require needs at least one key",), id="signing-no-key"),
+        pytest.param(("--signing", "sometimes"), ("--signing", "invalid choice"), id="signing-mode"),
     ],
 )
 def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needles: tuple[str, ...]) -> None:
