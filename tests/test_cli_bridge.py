@@ -320,6 +320,24 @@ def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_pa
         assert needle in lines[0], lines[0]
 
 
+@pytest.mark.parametrize(
+    ("env", "needle"),
+    [
+        pytest.param("{not json", "$TRAJCAST_MAVLINK_SIGNING_KEYS: not valid JSON", id="json"),
+        pytest.param('["7"]', "$TRAJCAST_MAVLINK_SIGNING_KEYS must be a JSON object", id="not-object"),
+        pytest.param('{"7": "passphrase:"}', "keys[7]: passphrase: must not be empty", id="empty-passphrase"),
+    ],
+)
+def test_bridge_bad_signing_keys_from_the_environment_are_one_line(
+    cli: Callable[..., Run], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, env: str, needle: str
+) -> None:
+    monkeypatch.setenv("TRAJCAST_MAVLINK_SIGNING_KEYS", env)
+    proc = cli("bridge", "--no-record", "--signing", "verify", "--listen", "udpin:127.0.0.1:0", "--duration", "1", cwd=tmp_path, timeout_s=120.0)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, (proc.returncode, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
 # --- trajcast bench ingest ---------------------------------------------------------------------------------------
 
 BENCH_FIELDS = {
