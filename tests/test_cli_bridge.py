@@ -298,6 +298,10 @@ def test_bridge_listens_on_two_ports_and_tracks_a_vehicle_from_each(tmp_path: Pa
         pytest.param(("--reference", "91,0,0"), ("--reference", "91,0,0"), id="reference-range"),
         pytest.param(("--reference", "abc"), ("--reference", "'abc'"), id="reference-syntax"),
         pytest.param(("--duration", "0"), ("--duration",), id="duration-zero"),
+        pytest.param(("--signing-key", "7=hex:abcd"), ("--signing-key", "keys[7]: hex: the key must be 32 bytes, got 2"), id="signing-key-short"),
+        pytest.param(("--signing-key", "7"), ("--signing-key must be SCOPE=KEY",), id="signing-key-syntax"),
+        pytest.param(("--signing", "require"), ("--signing: signing mode require needs at least one key",), id="signing-no-key"),
+        pytest.param(("--signing", "sometimes"), ("--signing", "invalid choice"), id="signing-mode"),
     ],
 )
 def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needles: tuple[str, ...]) -> None:
@@ -314,6 +318,24 @@ def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_pa
     assert lines[0].startswith("trajcast: error: "), lines[0]
     for needle in needles:
         assert needle in lines[0], lines[0]
+
+
+@pytest.mark.parametrize(
+    ("env", "needle"),
+    [
+        pytest.param("{not json", "$TRAJCAST_MAVLINK_SIGNING_KEYS: not valid JSON", id="json"),
+        pytest.param('["7"]', "$TRAJCAST_MAVLINK_SIGNING_KEYS must be a JSON object", id="not-object"),
+        pytest.param('{"7": "passphrase:"}', "keys[7]: passphrase: must not be empty", id="empty-passphrase"),
+    ],
+)
+def test_bridge_bad_signing_keys_from_the_environment_are_one_line(
+    cli: Callable[..., Run], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, env: str, needle: str
+) -> None:
+    monkeypatch.setenv("TRAJCAST_MAVLINK_SIGNING_KEYS", env)
+    proc = cli("bridge", "--no-record", "--signing", "verify", "--listen", "udpin:127.0.0.1:0", "--duration", "1", cwd=tmp_path, timeout_s=120.0)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, (proc.returncode, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
 
 
 # --- trajcast bench ingest ---------------------------------------------------------------------------------------
