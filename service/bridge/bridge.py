@@ -12,6 +12,15 @@ setpoints are placed in that frame through its local origin: HOME_POSITION's geo
 its local x, y, z, or, before a HOME_POSITION arrives, the latest GLOBAL_POSITION_INT minus the
 LOCAL_POSITION_NED of the same moment. Without LOCAL_POSITION_NED, GLOBAL_POSITION_INT is used.
 Altitudes are AMSL throughout (the frame treats them as heights, which is exact enough locally).
+
+Hostile or faulty input is bounded at this edge: every decoded value is validated in the compiled
+pass (:mod:`service.bridge.tracks`, ``Limits``) and a rejected message changes nothing; messages
+from system id 0 are rejected; each source address has a message-rate budget (a token bucket,
+vectorised over the batch); vehicles are bounded in total and per source address, new ones refused
+and counted when full; source addresses are bounded too. Memory of dropped vehicles is given back:
+upkeep moves the live tracks into the lowest slots and shrinks the store. Upkeep runs each of its
+steps, and each vehicle within a step, in isolation, so that one failure cannot stop the rest, and
+a vehicle that cannot be read is listed with its error (``VehicleInfo.invalid_reason``).
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,7 +43,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
-from service.bridge.decode import FrameDecoder
+from service.bridge.decode import META_DATAGRAM, META_SOURCE, FrameDecoder
 from service.bridge.recorder import FlightRecorder
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
 from sim.px4 import FlightMode, LandedState, split_custom_mode
@@ -59,6 +69,18 @@ REQUESTED_RATES_HZ = {
 REQUEST_ROUNDS = 3  # SET_MESSAGE_INTERVAL rounds per vehicle
 VERSION_REQUESTS = 5  # REQUEST_MESSAGE(AUTOPILOT_VERSION) at most, until one arrives
 REQUEST_RETRY_S = 1.0
+MIN_STORE_SLOTS = 64  # the track store never shrinks below this
+REJECT_LOG_PERIOD_S = 10.0  # at most one line per vehicle (and per bridge-wide counter) per period
+REJECT_LOG_LINES = 20  # vehicle lines per period at most; the rest are summed in one line
+SOURCE_REUSE_AFTER_S = 10.0  # a forgotten source address's index is reused only this much later (wall clock)
+
+
+class RefuseReason(enum.Enum):
+    """Why a new vehicle was not tracked."""
+
+    MAX_VEHICLES = "max_vehicles"  # the bridge tracks max_vehicles already
+    MAX_PER_SOURCE = "max_per_source"  # its source address has max_vehicles_per_source already
+    SOURCE_GONE = "source_gone"  # its source address was forgotten while its datagrams were in flight
 
 
 class LinkState(enum.Enum):
@@ -204,6 +226,12 @@ class BridgeSettings:
     receivers: int = 4
     record_db: str | None = None  # SQLite file for flight recording; None: no recording
     record_gap_s: float = 10.0
+    limits: T.Limits = field(default_factory=T.Limits)  # what a decoded value must satisfy to reach a track
+    max_vehicles: int = 2000  # tracked at once; more new ones are refused (counted) until some are dropped
+    max_vehicles_per_source: int = 256  # per source address (ip, port); a router forwarding a fleet is one source
+    max_sources: int = 8192  # source addresses known at once (one with no vehicle is forgotten after drop_after_s)
+    rate_per_source_msg_s: float = 20_000.0  # decoded messages per second per source address (token bucket)
+    burst_per_source_msgs: float = 20_000.0  # the bucket's size: what a source may send at once
 
     def __post_init__(self) -> None:
         if not (0 < self.stale_after_s < self.drop_after_s):
@@ -212,6 +240,16 @@ class BridgeSettings:
             raise BridgeError("at least one listen address is needed")
         if not 1 <= self.receivers <= 16:
             raise BridgeError(f"receivers must be in 1..16, got {self.receivers}")
+        if not 1 <= self.max_vehicles <= 100_000:
+            raise BridgeError(f"max_vehicles must be in 1..100000, got {self.max_vehicles}")
+        if not 1 <= self.max_vehicles_per_source <= self.max_vehicles:
+            raise BridgeError(f"max_vehicles_per_source must be in 1..max_vehicles ({self.max_vehicles}), got {self.max_vehicles_per_source}")
+        if not 1 <= self.max_sources <= 1_000_000:
+            raise BridgeError(f"max_sources must be in 1..1000000, got {self.max_sources}")
+        if not (self.rate_per_source_msg_s > 0 and math.isfinite(self.rate_per_source_msg_s)):
+            raise BridgeError(f"rate_per_source_msg_s must be a positive number, got {self.rate_per_source_msg_s}")
+        if not (self.burst_per_source_msgs >= 1 and math.isfinite(self.burst_per_source_msgs)):
+            raise BridgeError(f"burst_per_source_msgs must be at least 1, got {self.burst_per_source_msgs}")
 
 
 @dataclass(frozen=True)
@@ -242,6 +280,8 @@ class VehicleInfo:
     reboots: int
     out_of_order: int
     position_source: str  # "local", "global" or "none"
+    rejected: dict[str, int] = field(default_factory=dict)  # messages rejected by RejectReason value (those that occurred)
+    invalid_reason: str | None = None  # set when the vehicle's state could not be read (then no position is given)
 
 
 @dataclass(frozen=True)
@@ -270,6 +310,7 @@ class _Track:
     stream_requests: int = 0  # SET_MESSAGE_INTERVAL rounds sent
     version_requests: int = 0  # REQUEST_MESSAGE(AUTOPILOT_VERSION) sent
     next_request_s: float = -math.inf
+    rejected_log_s: float = -math.inf  # when its rejections were last logged
 
     @property
     def uid(self) -> str:
@@ -284,6 +325,13 @@ class BridgeCounters:
     vehicles_dropped: int = 0
     sysid_conflicts: int = 0  # a (sysid, compid) heard from a second address
     receive_errors: int = 0
+    # new vehicles refused, by RefuseReason value; one still sending is refused again in each batch
+    vehicles_refused: dict[str, int] = field(default_factory=lambda: {r.value: 0 for r in RefuseReason})
+    rate_limited_datagrams: int = 0  # datagrams with messages dropped for their source's rate
+    sources_refused: int = 0  # datagrams from a new source address while max_sources were known
+    sources_forgotten: int = 0
+    upkeep_errors: int = 0  # upkeep steps or vehicles that raised (a bug; logged at a bounded rate)
+    read_errors: int = 0  # vehicles that could not be read (listed with invalid_reason)
 
 
 class Bridge:
@@ -293,7 +341,7 @@ class Bridge:
     def __init__(self, settings: BridgeSettings | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings or BridgeSettings()
         self.clock = clock
-        self.store = T.TrackStore()
+        self.store = T.TrackStore(MIN_STORE_SLOTS, self.settings.limits)
         self.decoder = FrameDecoder()  # for ingest(); every receiver thread has its own
         self._rx_decoders: list[FrameDecoder] = []
         self.counters = BridgeCounters()
@@ -301,10 +349,18 @@ class Bridge:
         self._record_lock = threading.Lock()
         self._tracks: dict[int, _Track] = {}  # vehicle key -> track
         self._by_uid: dict[str, _Track] = {}
-        self._free_slots: list[int] = []
-        self._next_slot = 0
+        self._systems: dict[tuple[int, int], int] = {}  # (sysid, compid) -> tracks with it (conflicts)
+        self._next_slot = 0  # slots 0.._next_slot-1 are in use (upkeep keeps them dense)
         self._sources: dict[tuple[str, int], int] = {}
-        self._source_addr: list[tuple[tuple[str, int], int]] = []  # source index -> (address, socket index; -1: ingest())
+        # source index -> (address, socket index; -1: ingest()), None once forgotten
+        self._source_addr: list[tuple[tuple[str, int], int] | None] = []
+        self._free_sources: deque[tuple[float, int]] = deque()  # (wall time forgotten, index) of forgotten sources
+        n = 64
+        self._source_vehicles = np.zeros(n, dtype=np.int64)  # per source index: its tracked vehicles
+        self._source_last_s = np.full(n, -math.inf)  # per source index: its last datagram (service clock)
+        self._tokens = np.zeros(n)  # per source index: the rate budget left, messages
+        self._tokens_t = np.full(n, -math.inf)  # when it was last topped up (-inf: full)
+        self._log_state: dict[str, tuple[float, Any]] = {}  # bounded-rate logging: key -> (last logged, snapshot)
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): _origin_enu
         self._socks: list[socket.socket] = []
@@ -418,6 +474,8 @@ class Bridge:
                 src = self._sources.get(addr)
                 if src is None:
                     src = self._new_source(addr, sock_index)
+                    if src < 0:  # max_sources known: dropped (counted)
+                        continue
                 offsets[n], sizes[n], sources[n] = off, nbytes, src
                 off += nbytes
                 n += 1
@@ -425,13 +483,42 @@ class Bridge:
                 self._ingest_arrays(arr, offsets[:n], sizes[:n], sources[:n], self.clock(), decoder)
 
     def _new_source(self, addr: tuple[str, int], sock_index: int) -> int:
+        """The index of a new source address, or -1 (counted) while max_sources are known. The index
+        of a forgotten one is reused only SOURCE_REUSE_AFTER_S later, so that a batch a receiver read
+        just before is not attributed to another address."""
         with self._lock:
             src = self._sources.get(addr)
-            if src is None:
+            if src is not None:
+                return src
+            if len(self._sources) >= self.settings.max_sources:
+                self.counters.sources_refused += 1
+                return -1
+            if self._free_sources and time.monotonic() - self._free_sources[0][0] >= SOURCE_REUSE_AFTER_S:
+                src = self._free_sources.popleft()[1]
+                self._source_addr[src] = (addr, sock_index)
+            else:
                 src = len(self._source_addr)
                 self._source_addr.append((addr, sock_index))
-                self._sources[addr] = src
+                if src >= self._source_vehicles.size:
+                    self._grow_sources(2 * self._source_vehicles.size)
+            self._source_vehicles[src] = 0
+            self._source_last_s[src] = -math.inf
+            self._tokens[src], self._tokens_t[src] = 0.0, -math.inf  # a full bucket
+            self._sources[addr] = src
             return src
+
+    def _grow_sources(self, n: int) -> None:
+        old = self._source_vehicles.size
+
+        def bigger(a: NDArray, fill: float) -> NDArray:
+            out = np.full(n, fill, dtype=a.dtype)
+            out[:old] = a
+            return out
+
+        self._source_vehicles = bigger(self._source_vehicles, 0)
+        self._source_last_s = bigger(self._source_last_s, -math.inf)
+        self._tokens = bigger(self._tokens, 0.0)
+        self._tokens_t = bigger(self._tokens_t, -math.inf)
 
     def ingest(self, datagrams: Sequence[bytes], addresses: Sequence[tuple[str, int]], now_s: float | None = None) -> None:
         """Ingest datagrams as if received now from the given addresses (tests, replays)."""
@@ -439,9 +526,14 @@ class Bridge:
             raise ValueError("one address per datagram")
         if not datagrams:
             return
+        sources = np.array([self._sources.get(a) if a in self._sources else self._new_source(a, -1) for a in addresses], dtype=np.int32)
+        if np.any(sources < 0):  # from new addresses while max_sources were known: dropped, as the receivers do
+            datagrams = [d for d, src in zip(datagrams, sources.tolist(), strict=True) if src >= 0]
+            sources = sources[sources >= 0]
+            if not datagrams:
+                return
         sizes = np.array([len(d) for d in datagrams], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        sources = np.array([self._sources.get(a) if a in self._sources else self._new_source(a, -1) for a in addresses], dtype=np.int32)
         buf = np.frombuffer(bytearray(b"".join(datagrams)), dtype=np.uint8)  # writable, as in the receive loop: one compiled variant
         with self._lock:
             self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s, self.decoder)
@@ -453,32 +545,91 @@ class Bridge:
         with self._lock:
             self.counters.datagrams += len(offsets)
             self.counters.batches += 1
+            self._source_last_s[sources] = now_s
             if batch.n == 0:
                 return
-            keys = T.vehicle_keys(batch.meta)
-            uniq, inverse = np.unique(keys, return_inverse=True)
+            meta, values = batch.meta, batch.values
+            keys = T.vehicle_keys(meta)
+            uniq, inverse, per_key = np.unique(keys, return_inverse=True, return_counts=True)
+            keep = self._rate_limit(meta, uniq, per_key, now_s)
+            if keep is not None:  # some source over its rate: its excess messages go (rare; the rest as usual)
+                meta, values = meta[keep], values[keep]
+                if meta.shape[0] == 0:
+                    return
+                uniq, inverse, per_key = np.unique(keys[keep], return_inverse=True, return_counts=True)
             slot_of = np.empty(uniq.size, dtype=np.int64)
             for k, key in enumerate(uniq.tolist()):
                 track = self._tracks.get(key)
                 if track is None:
+                    if (key >> 8) & 0xFF == 0:  # system id 0 is MAVLink's broadcast id, never a sender's
+                        self.store.rejected_total[T.R_BAD_SYSID] += int(per_key[k])
+                        slot_of[k] = -1
+                        continue
                     track = self._new_track(key, now_s)
+                    if track is None:
+                        self.store.rejected_total[T.R_VEHICLE_REFUSED] += int(per_key[k])
+                        slot_of[k] = -1
+                        continue
                 slot_of[k] = track.slot
             slots = slot_of[inverse]
-            self.store.apply(batch.meta, batch.values, slots, np.full(batch.n, now_s))
+            if np.any(slot_of < 0):
+                ok = slots >= 0
+                meta, values, slots = meta[ok], values[ok], slots[ok]
+            self.store.apply(meta, values, slots, np.full(slots.size, now_s))
 
-    def _new_track(self, key: int, now_s: float) -> _Track:
+    def _rate_limit(self, meta: NDArray[np.int64], uniq: NDArray[np.int64], per_key: NDArray[np.int64], now_s: float) -> NDArray[np.bool_] | None:
+        """Charge each source's token bucket for its messages in this batch (vectorised over the
+        sources present). None when every source is within budget; else the mask of the messages
+        kept: each source's first ones, as many as its budget allows."""
+        st = self.settings
+        key_src = uniq >> 16  # sorted, as the keys are
+        srcs, first = np.unique(key_src, return_index=True)
+        wanted = np.add.reduceat(per_key, first)
+        elapsed = np.maximum(now_s - self._tokens_t[srcs], 0.0)
+        budget = np.minimum(self._tokens[srcs] + st.rate_per_source_msg_s * elapsed, st.burst_per_source_msgs)
+        self._tokens_t[srcs] = np.maximum(self._tokens_t[srcs], now_s)
+        if np.all(wanted <= budget):
+            self._tokens[srcs] = budget - wanted
+            return None
+        allowed = np.floor(budget).astype(np.int64)
+        self._tokens[srcs] = budget - np.minimum(wanted, allowed)
+        src = meta[:, META_SOURCE]
+        order = np.argsort(src, kind="stable")  # each source's messages in arrival order
+        starts = np.cumsum(wanted) - wanted
+        rank = np.empty(src.size, dtype=np.int64)
+        rank[order] = np.arange(src.size) - np.repeat(starts, wanted)
+        keep = rank < allowed[np.searchsorted(srcs, src)]
+        dropped = int(src.size - np.count_nonzero(keep))
+        self.store.rejected_total[T.R_RATE_LIMITED] += dropped
+        self.counters.rate_limited_datagrams += int(np.unique(meta[~keep, META_DATAGRAM]).size)
+        return keep
+
+    def _new_track(self, key: int, now_s: float) -> _Track | None:
+        """A track for a new vehicle, or None (counted) when the bridge or its source is full."""
         source, sysid, compid = key >> 16, (key >> 8) & 0xFF, key & 0xFF
-        addr, sock_index = self._source_addr[source]
-        if any(t.sysid == sysid and t.compid == compid for t in self._tracks.values()):
+        entry = self._source_addr[source]
+        refused = None
+        if entry is None:
+            refused = RefuseReason.SOURCE_GONE
+        elif len(self._tracks) >= self.settings.max_vehicles:
+            refused = RefuseReason.MAX_VEHICLES
+        elif self._source_vehicles[source] >= self.settings.max_vehicles_per_source:
+            refused = RefuseReason.MAX_PER_SOURCE
+        if refused is not None or entry is None:
+            self.counters.vehicles_refused[refused.value if refused is not None else RefuseReason.SOURCE_GONE.value] += 1
+            return None
+        addr, sock_index = entry
+        if self._systems.get((sysid, compid), 0):
             self.counters.sysid_conflicts += 1
             log.warning("system %d:%d heard from a second address %s:%d; tracked as another vehicle", sysid, compid, *addr)
-        slot = self._free_slots.pop() if self._free_slots else self._next_slot
-        if slot == self._next_slot:
-            self._next_slot += 1
+        slot = self._next_slot
+        self._next_slot += 1
         self.store.reset_slot(slot, now_s)
         track = _Track(slot, source, sysid, compid, addr, sock_index)
         self._tracks[key] = track
         self._by_uid[track.uid] = track
+        self._systems[(sysid, compid)] = self._systems.get((sysid, compid), 0) + 1
+        self._source_vehicles[source] += 1
         self.counters.vehicles_seen += 1
         log.info("new vehicle %s", track.uid)
         return track
@@ -493,33 +644,168 @@ class Bridge:
                 log.exception("bridge upkeep failed")
 
     def upkeep(self) -> None:
-        """Drop vehicles silent for drop_after_s, ask new ones for streams, record flights."""
+        """Choose the frame, drop vehicles silent for drop_after_s (and give their memory back),
+        forget idle source addresses, ask new vehicles for streams, record flights, log rejections.
+        Each step runs even when another fails, and within a step each vehicle on its own: a
+        failure is counted and logged at a bounded rate, never the end of upkeep."""
         now = self.clock()
+        steps: tuple[tuple[str, Callable[[float], None]], ...] = (
+            ("frame", self._upkeep_frame),
+            ("drop", self._upkeep_drop),
+            ("sources", self._upkeep_sources),
+            ("requests", self._upkeep_requests),
+            ("recording", self._upkeep_recording),
+            ("rejections", self._upkeep_log_rejections),
+        )
+        for name, step in steps:
+            try:
+                step(now)
+            except Exception:  # a bug: counted, logged (bounded), and the other steps still run
+                self._upkeep_failed(f"step {name}", now)
+
+    def _upkeep_failed(self, what: str, now: float) -> None:
+        self.counters.upkeep_errors += 1
+        if self._log_due(f"upkeep {what}", now, None):
+            log.exception("bridge upkeep: %s failed (logged at most every %.0f s)", what, REJECT_LOG_PERIOD_S)
+
+    def _log_due(self, key: str, now: float, snapshot: Any) -> bool:
+        """Bounded-rate logging: True at most once per REJECT_LOG_PERIOD_S per key (and only when
+        ``snapshot`` differs from the one logged last, unless it is None)."""
+        last = self._log_state.get(key)
+        if last is not None and (now - last[0] < REJECT_LOG_PERIOD_S or (snapshot is not None and snapshot == last[1])):
+            return False
+        self._log_state[key] = (now, snapshot)
+        return True
+
+    def _upkeep_frame(self, now: float) -> None:
         with self._lock:
-            latest = self.store.latest
             if self._frame is None:
                 self._ensure_frame(None)  # from a home, if one has arrived
+
+    def _upkeep_drop(self, now: float) -> None:
+        with self._lock:
+            latest = self.store.latest
+            dropped = 0
             for key, track in list(self._tracks.items()):
-                if now - latest[track.slot, T.L_LAST_MSG] > self.settings.drop_after_s:
-                    if self.recorder is not None:  # its last samples, then the flight ends with the link
+                silent = now - latest[track.slot, T.L_LAST_MSG]
+                if silent <= self.settings.drop_after_s:
+                    continue
+                if self.recorder is not None:  # its last samples, then the flight ends with the link
+                    try:
                         self._record_track(track)
                         self.recorder.end_flight(track.uid)
-                    del self._tracks[key]
-                    del self._by_uid[track.uid]
-                    self._free_slots.append(track.slot)
-                    self.counters.vehicles_dropped += 1
-                    log.info("vehicle %s dropped: silent for %.0f s", track.uid, now - latest[track.slot, T.L_LAST_MSG])
-            pending = []
+                    except Exception:  # the vehicle goes all the same
+                        self._upkeep_failed(f"recording of dropped {track.uid}", now)
+                self._forget_track(key, track)
+                dropped += 1
+                log.info("vehicle %s dropped: silent for %.0f s", track.uid, silent)
+            if dropped:
+                self._compact()
+
+    def _forget_track(self, key: int, track: _Track) -> None:
+        del self._tracks[key]
+        self._by_uid.pop(track.uid, None)
+        system = (track.sysid, track.compid)
+        left = self._systems.get(system, 1) - 1
+        if left > 0:
+            self._systems[system] = left
+        else:
+            self._systems.pop(system, None)
+        self._source_vehicles[track.source] -= 1
+        self._origins.pop(track.slot, None)
+        self.counters.vehicles_dropped += 1
+
+    def _compact(self) -> None:
+        """Move the tracks in the highest slots into the holes the dropped ones left, so that slots
+        0..n-1 are in use, then shrink the store when under a quarter of it is used (to the next
+        power of two, at least MIN_STORE_SLOTS)."""
+        n = len(self._tracks)
+        used = {t.slot for t in self._tracks.values()}
+        holes = [s for s in range(n) if s not in used]
+        movers = sorted((t for t in self._tracks.values() if t.slot >= n), key=lambda t: t.slot)
+        for track, dst in zip(movers, holes, strict=True):
+            self.store.move(track.slot, dst)
+            cached = self._origins.pop(track.slot, None)
+            if cached is not None:
+                self._origins[dst] = cached
+            track.slot = dst
+        self._next_slot = n
+        capacity = self.store.capacity
+        if capacity > MIN_STORE_SLOTS and n < capacity // 4:
+            self.store.resize(max(MIN_STORE_SLOTS, 1 << max(n - 1, 0).bit_length()))
+            log.debug("track store shrunk from %d to %d slots (%d vehicles)", capacity, self.store.capacity, n)
+
+    def _upkeep_sources(self, now: float) -> None:
+        """Forget source addresses with no vehicle left and no datagram for drop_after_s."""
+        with self._lock:
+            for addr, src in list(self._sources.items()):
+                if self._source_vehicles[src] == 0 and now - self._source_last_s[src] > self.settings.drop_after_s:
+                    del self._sources[addr]
+                    self._source_addr[src] = None
+                    self._free_sources.append((time.monotonic(), src))
+                    self.counters.sources_forgotten += 1
+
+    def _upkeep_requests(self, now: float) -> None:
+        pending = []
+        with self._lock:
             for t in self._tracks.values():
-                if t.sock_index >= 0 and now >= t.next_request_s:
-                    streams = self.settings.request_streams and t.stream_requests < REQUEST_ROUNDS
-                    version = self._wants_version(t)
-                    if streams or version:
-                        pending.append((t, streams, version))
+                try:
+                    if t.sock_index >= 0 and now >= t.next_request_s:
+                        streams = self.settings.request_streams and t.stream_requests < REQUEST_ROUNDS
+                        version = self._wants_version(t)
+                        if streams or version:
+                            pending.append((t, streams, version))
+                except Exception:
+                    self._upkeep_failed(f"requests of {t.uid}", now)
         for track, streams, version in pending:
-            self._send_requests(track, now, streams, version)
-        if self.recorder is not None:
-            self.record_now()
+            try:
+                self._send_requests(track, now, streams, version)
+            except Exception:
+                self._upkeep_failed(f"requests of {track.uid}", now)
+
+    def _upkeep_recording(self, now: float) -> None:
+        if self.recorder is None:
+            return
+        with self._lock:
+            tracks = list(self._tracks.values())
+        for track in tracks:
+            try:
+                self._record_track(track)
+            except Exception:
+                self._upkeep_failed(f"recording of {track.uid}", now)
+
+    def _upkeep_log_rejections(self, now: float) -> None:
+        """Rejections and refusals, summed since they were last logged: at most one line per vehicle
+        per REJECT_LOG_PERIOD_S (REJECT_LOG_LINES vehicles at most, the rest in one line) and one
+        line for the bridge-wide counts."""
+        lines: list[tuple[str, dict[str, int]]] = []
+        more = 0
+        with self._lock:
+            n = self._next_slot
+            store = self.store
+            fresh = store.rejected[:n] - store.rejected_logged[:n]
+            rows = np.flatnonzero(fresh.any(axis=1))
+            if rows.size:
+                by_slot = {t.slot: t for t in self._tracks.values()}
+                for s in rows.tolist():
+                    track = by_slot.get(s)
+                    if track is None or now - track.rejected_log_s < REJECT_LOG_PERIOD_S:
+                        continue
+                    if len(lines) >= REJECT_LOG_LINES:
+                        more += 1
+                        continue
+                    lines.append((track.uid, {T.REJECT_REASONS[r].value: int(c) for r, c in enumerate(fresh[s].tolist()) if c}))
+                    track.rejected_log_s = now
+                    store.rejected_logged[s] = store.rejected[s]
+            totals = {r.value: int(c) for r, c in zip(T.REJECT_REASONS[T.N_VEHICLE_REJECT :], store.rejected_total[T.N_VEHICLE_REJECT :].tolist(), strict=True)}
+            totals |= {f"refused_{k}": v for k, v in self.counters.vehicles_refused.items()}
+            totals["sources_refused"] = self.counters.sources_refused
+        for uid, counts in lines:
+            log.warning("vehicle %s: messages rejected since last reported: %s", uid, ", ".join(f"{k} {v}" for k, v in counts.items()))
+        if more:
+            log.warning("%d more vehicles had messages rejected (see /metrics and the vehicles' 'rejected')", more)
+        if any(totals.values()) and self._log_due("bridge rejections", now, totals):
+            log.warning("bridge totals so far: %s", ", ".join(f"{k} {v}" for k, v in totals.items() if v))
 
     def _wants_version(self, track: _Track) -> bool:
         """AUTOPILOT_VERSION is asked for when a type rule needs it (or with request_streams), until it arrives."""
@@ -617,13 +903,17 @@ class Bridge:
             return self._frame
         latest = self.store.latest
         homes = sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, T.L_HOME_T]))
-        if homes:
-            lt = latest[homes[0][2]]
-            self._frame = LocalFrame(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
-        elif s is not None:
+        # Only validated values reach the store (tracks._apply); a point LocalFrame still refuses is
+        # passed over, never adopted, and the next candidate tried.
+        for _sysid, _compid, slot in homes:
+            lt = latest[slot]
+            self._frame = _frame_or_none(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+            if self._frame is not None:
+                break
+        if self._frame is None and s is not None:
             gp = self.store.ring(s, 1)
             if gp.shape[0]:
-                self._frame = LocalFrame(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
+                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)
         return self._frame
@@ -740,13 +1030,64 @@ class Bridge:
             reboots=int(lt[T.L_REBOOTS]),
             out_of_order=int(lt[T.L_OUT_OF_ORDER]),
             position_source=pos[3] if pos else "none",
+            rejected=self.store.rejected_of(s),
+        )
+
+    def _info_or_invalid(self, track: _Track, now: float) -> VehicleInfo:
+        """_info, or when the vehicle's state cannot be read, what is known without it and the error
+        (no position: the live cycle and the routes leave it out)."""
+        try:
+            return self._info(track, now)
+        except Exception as err:  # one vehicle's bad state must not fail every reader
+            self.counters.read_errors += 1
+            if self._log_due(f"read {track.uid}", now, None):
+                log.exception("vehicle %s cannot be read", track.uid)
+            return self._invalid_info(track, now, f"{type(err).__name__}: {err}")
+
+    def _invalid_info(self, track: _Track, now: float, reason: str) -> VehicleInfo:
+        lt = self.store.latest[track.slot]
+
+        def safe(fn: Callable[[], Any], default: Any) -> Any:
+            try:
+                return fn()
+            except Exception:
+                return default
+
+        return VehicleInfo(
+            uid=track.uid,
+            sysid=track.sysid,
+            compid=track.compid,
+            address=f"{track.address[0]}:{track.address[1]}",
+            vehicle_type=safe(lambda: self._vehicle_type(track), self.settings.type_map.default),
+            link_state=safe(lambda: self._link_state(track.slot, now), LinkState.NO_HEARTBEAT),
+            armed=safe(lambda: self._armed(track.slot), False),
+            mode="unknown",
+            landed_state=LandedState.UNDEFINED,
+            mav_type=None,
+            autopilot=None,
+            position_enu_m=None,
+            velocity_enu_m_s=None,
+            position_t_s=None,
+            setpoint_enu_m=None,
+            setpoint_velocity_enu_m_s=None,
+            setpoint_yaw_rad=None,
+            wind_enu_m_s=None,
+            last_heartbeat_age_s=safe(lambda: None if np.isnan(lt[T.L_LAST_HB]) else float(now - lt[T.L_LAST_HB]), None),
+            data_age_s=safe(lambda: float(now - lt[T.L_LAST_MSG]), math.nan),
+            messages=safe(lambda: int(lt[T.L_MESSAGES]), 0),
+            reboots=safe(lambda: int(lt[T.L_REBOOTS]), 0),
+            out_of_order=safe(lambda: int(lt[T.L_OUT_OF_ORDER]), 0),
+            position_source="none",
+            rejected=safe(lambda: self.store.rejected_of(track.slot), {}),
+            invalid_reason=reason,
         )
 
     def vehicles(self) -> list[VehicleInfo]:
-        """Every tracked vehicle (not yet dropped), by sysid then address."""
+        """Every tracked vehicle (not yet dropped), by sysid then address. A vehicle whose state
+        cannot be read is listed with ``invalid_reason`` and no position; the others as usual."""
         now = self.clock()
         with self._lock:
-            infos = [self._info(t, now) for t in self._tracks.values()]
+            infos = [self._info_or_invalid(t, now) for t in self._tracks.values()]
         return sorted(infos, key=lambda v: (v.sysid, v.compid, v.address))
 
     def _track(self, uid: str) -> _Track:
@@ -757,7 +1098,7 @@ class Bridge:
 
     def vehicle(self, uid: str) -> VehicleInfo:
         with self._lock:
-            return self._info(self._track(uid), self.clock())
+            return self._info_or_invalid(self._track(uid), self.clock())
 
     def history(self, uid: str, duration_s: float, step_s: float) -> VehicleHistory:
         """The last ``duration_s`` of a vehicle resampled every ``step_s`` (linear for position and
@@ -766,12 +1107,17 @@ class Bridge:
             raise BridgeError(f"history needs duration_s > 0 and step_s > 0, got {duration_s}, {step_s}")
         with self._lock:
             track = self._track(uid)
-            pos = self._positions(track)
+            try:
+                pos = self._positions(track)
+                if pos is not None:
+                    t, p, _v, _src = pos
+                    sp_t, sp_pos, sp_vel, sp_yaw = self._setpoints(track)
+                    w_t, wind = self._winds(track)
+            except Exception as err:  # its state cannot be read: a domain error for this vehicle only
+                self.counters.read_errors += 1
+                raise BridgeError(f"vehicle {uid!r} cannot be read: {type(err).__name__}: {err}") from err
             if pos is None:
                 raise BridgeError(f"vehicle {uid!r} has sent no position yet")
-            t, p, _v, _src = pos
-            sp_t, sp_pos, sp_vel, sp_yaw = self._setpoints(track)
-            w_t, wind = self._winds(track)
         n = max(1, math.floor(min(duration_s, t[-1] - t[0]) / step_s + 1e-9) + 1)
         grid = t[-1] - step_s * np.arange(n)[::-1]
         out_pos = _interp_rows(grid, t, p)
@@ -793,15 +1139,33 @@ class Bridge:
                 total[k] += v
         return total
 
+    def rejected_totals(self) -> dict[str, int]:
+        """Messages rejected over the bridge's life, by RejectReason value (every reason)."""
+        with self._lock:
+            return {r.value: int(n) for r, n in zip(T.REJECT_REASONS, self.store.rejected_total.tolist(), strict=True)}
+
     def stats(self) -> dict[str, Any]:
         with self._lock:
+            bridge = self.counters.__dict__.copy()
+            bridge["vehicles_refused"] = dict(self.counters.vehicles_refused)
             return {
                 "decoder": self.decoder_counters(),
                 "apply": dict(zip(("applied", "out_of_order", "reboots", "ignored"), self.store.counters.tolist(), strict=True)),
-                "bridge": self.counters.__dict__.copy(),
+                "bridge": bridge,
+                "rejected": self.rejected_totals(),
                 "vehicles": len(self._tracks),
+                "sources": len(self._sources),
+                "store_slots": self.store.capacity,
                 "recorder": self.recorder.stats if self.recorder is not None else None,
             }
+
+
+def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame | None:
+    try:
+        return LocalFrame(float(lat_deg), float(lon_deg), float(alt_m))
+    except ValueError as err:
+        log.warning("not a frame reference: %s", err)
+        return None
 
 
 def _interp_rows(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -12,15 +12,30 @@ vehicle's boot offset, the smallest ``t_received - t_boot`` seen (the least-dela
 follows slow drift upwards. When ``t_boot`` goes back by more than :data:`REBOOT_BACKSTEP_S` the
 vehicle rebooted: the offset is re-estimated and the reboot counted. A sample not newer than the
 last one in its ring is out of order: dropped and counted.
+
+Validation: every value a message carries into a track is checked in the same compiled pass before
+anything of the vehicle changes (:func:`_reject_reason`, bounds in :class:`Limits`): finite, in
+range (WGS-84 degrees, not 0/0 as a position, altitudes AMSL in a band, local coordinates within a
+box, speeds, accelerations and winds physically plausible; setpoints only on the axes their
+type_mask uses), and a time stamp that does not claim the sample was sent more than
+``Limits.time_ahead_max_s`` after it was received (a clock that jumped forward for good is accepted
+as a reboot after :data:`AHEAD_RESYNC_S`). A rejected message changes nothing a reader sees (not even
+the vehicle's last-message time or message count); it is counted per vehicle and per
+:class:`RejectReason` in :attr:`TrackStore.rejected` and in the totals :attr:`TrackStore.rejected_total`.
 """
 
 from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from service.bridge.decode import FIELDS, MAX_FIELDS, META_COMPID, META_MSGID, META_SOURCE, META_SYSID
+from trajcast.errors import BridgeError
 
 REBOOT_BACKSTEP_S = 2.0
 OFFSET_RELAX = 0.01  # how fast the boot offset follows a clock that runs slow (per message)
@@ -76,8 +91,71 @@ RING_WIND = 256
     L_BATTERY_V,
     L_BATTERY_PCT,
     L_SENSORS_HEALTH,
-) = range(30)
-N_LATEST = 30
+    L_ATT_TB,  # ATTITUDE's boot time, s: attitudes are kept in order as the rings are
+    L_AHEAD_SINCE,  # receive time of the first of the current run of samples rejected for a time ahead (NaN: none)
+) = range(32)
+N_LATEST = 32
+
+
+class RejectReason(enum.Enum):
+    """Why a decoded message was not applied. The first four are judged per message in
+    :func:`_apply` and counted per vehicle; the others are judged by the bridge before a message has a
+    vehicle (totals only)."""
+
+    NON_FINITE = "non_finite"  # a NaN or infinity in a value used
+    OUT_OF_RANGE = "out_of_range"  # outside Limits or the field's defined range
+    ZERO_POSITION = "zero_position"  # lat = lon = 0 (GLOBAL_POSITION_INT, HOME_POSITION): no fix
+    TIME = "time"  # a time stamp ahead of the receive time by more than Limits.time_ahead_max_s
+    BAD_SYSID = "bad_sysid"  # sender system id 0 (the broadcast id)
+    RATE_LIMITED = "rate_limited"  # its source address was over its message rate
+    VEHICLE_REFUSED = "vehicle_refused"  # from a new vehicle refused because the bridge or its source was full
+
+
+REJECT_REASONS: tuple[RejectReason, ...] = tuple(RejectReason)
+R_NON_FINITE, R_OUT_OF_RANGE, R_ZERO_POSITION, R_TIME, R_BAD_SYSID, R_RATE_LIMITED, R_VEHICLE_REFUSED = range(len(REJECT_REASONS))
+N_REJECT = len(REJECT_REASONS)
+N_VEHICLE_REJECT = 4  # the reasons judged per vehicle (the first N_VEHICLE_REJECT)
+R_OK = -1
+
+# Documented constants of the checks that are not settings (see Limits for those that are).
+ACCEL_MAX_M_S2 = 100.0  # setpoint acceleration / force feed-forward, about 10 g
+ANGLE_MAX_RAD = 2.0 * math.pi + 0.01  # attitude and yaw setpoints: [-pi, pi] or [0, 2 pi], either convention
+YAW_RATE_MAX_RAD_S = 20.0
+WIND_DIRECTION_MAX_DEG = 360.0  # WIND.direction, either sign
+AHEAD_RESYNC_S = 3.0  # samples ahead of their receive time for this long: the clock jumped; re-aligned as after a reboot
+HDG_UNKNOWN = 65535.0  # GLOBAL_POSITION_INT.hdg
+HDG_MAX_CDEG = 36000.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The plausibility bounds of :func:`_apply` (settings ``TRAJCAST_MAVLINK_*``)."""
+
+    alt_min_m: float = -500.0  # AMSL, GLOBAL_POSITION_INT.alt, HOME_POSITION.altitude, WIND_COV.wind_alt
+    alt_max_m: float = 10_000.0
+    local_max_m: float = 100_000.0  # |x|, |y| of local positions and setpoints (|z| <= alt_max_m - alt_min_m)
+    speed_max_m_s: float = 100.0  # |velocity| of positions and setpoints
+    wind_max_m_s: float = 60.0  # horizontal wind and |vertical wind|
+    time_ahead_max_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        values = (self.alt_min_m, self.alt_max_m, self.local_max_m, self.speed_max_m_s, self.wind_max_m_s, self.time_ahead_max_s)
+        if not all(math.isfinite(v) for v in values):
+            raise BridgeError(f"MAVLink limits must be finite, got {self}")
+        if not self.alt_min_m < self.alt_max_m:
+            raise BridgeError(f"need alt_min_m < alt_max_m, got {self.alt_min_m}, {self.alt_max_m}")
+        for name in ("local_max_m", "speed_max_m_s", "wind_max_m_s", "time_ahead_max_s"):
+            if not getattr(self, name) > 0:
+                raise BridgeError(f"{name} must be > 0, got {getattr(self, name)}")
+
+    def array(self) -> NDArray[np.float64]:
+        """The kernel's view: columns LIM_*."""
+        return np.array(
+            [self.alt_min_m, self.alt_max_m, self.local_max_m, self.alt_max_m - self.alt_min_m, self.speed_max_m_s, self.wind_max_m_s, self.time_ahead_max_s]
+        )
+
+
+LIM_ALT_MIN, LIM_ALT_MAX, LIM_LOCAL_XY, LIM_LOCAL_Z, LIM_SPEED, LIM_WIND, LIM_AHEAD = range(7)
 
 
 def _cols(msgid: int, names: tuple[str, ...]) -> NDArray[np.int64]:
@@ -188,9 +266,199 @@ def _ring_append(ring: NDArray[np.float64], head: NDArray[np.int64], count: NDAr
     return k
 
 
+@numba.njit(cache=True, inline="always")
+def _finite3(a: float, b: float, c: float) -> bool:
+    return np.isfinite(a) and np.isfinite(b) and np.isfinite(c)
+
+
+@numba.njit(cache=True, inline="always")
+def _in_band(x: float, lo: float, hi: float) -> bool:
+    return lo <= x <= hi  # False for NaN
+
+
+@numba.njit(cache=True, inline="always")
+def _check_geodetic(lat_e7: float, lon_e7: float, alt_m: float, lim: NDArray[np.float64]) -> int:
+    """GLOBAL_POSITION_INT's and HOME_POSITION's point (integers on the wire: always finite)."""
+    if lat_e7 == 0.0 and lon_e7 == 0.0:
+        return R_ZERO_POSITION
+    if not (abs(lat_e7) <= 90e7 and abs(lon_e7) <= 180e7 and _in_band(alt_m, lim[LIM_ALT_MIN], lim[LIM_ALT_MAX])):
+        return R_OUT_OF_RANGE
+    return R_OK
+
+
+@numba.njit(cache=True, inline="always")
+def _check_local(x: float, y: float, z: float, lim: NDArray[np.float64]) -> int:
+    if not _finite3(x, y, z):
+        return R_NON_FINITE
+    if not (abs(x) <= lim[LIM_LOCAL_XY] and abs(y) <= lim[LIM_LOCAL_XY] and abs(z) <= lim[LIM_LOCAL_Z]):
+        return R_OUT_OF_RANGE
+    return R_OK
+
+
+@numba.njit(cache=True, inline="always")
+def _check_vector(x: float, y: float, z: float, limit: float) -> int:
+    if not _finite3(x, y, z):
+        return R_NON_FINITE
+    if not x * x + y * y + z * z <= limit * limit:
+        return R_OUT_OF_RANGE
+    return R_OK
+
+
+@numba.njit(cache=True)
+def _check_setpoint(v: NDArray[np.float64], lim: NDArray[np.float64]) -> int:  # noqa: PLR0911 - a reason code per check
+    """POSITION_TARGET_LOCAL_NED: only what its type_mask uses (ignored axes may be NaN, MAVLink's
+    convention); the used velocity and acceleration components together within their bounds."""
+    mask = np.int64(v[C_SP[12]])
+    sq = 0.0
+    for axis in range(3):
+        if mask & (1 << axis) == 0:
+            x = v[C_SP[1 + axis]]
+            if not np.isfinite(x):
+                return R_NON_FINITE
+            if not abs(x) <= (lim[LIM_LOCAL_Z] if axis == 2 else lim[LIM_LOCAL_XY]):
+                return R_OUT_OF_RANGE
+    for axis in range(3):
+        if mask & (8 << axis) == 0:
+            x = v[C_SP[4 + axis]]
+            if not np.isfinite(x):
+                return R_NON_FINITE
+            sq += x * x
+    if not sq <= lim[LIM_SPEED] * lim[LIM_SPEED]:
+        return R_OUT_OF_RANGE
+    sq = 0.0
+    for axis in range(3):
+        if mask & (64 << axis) == 0:
+            x = v[C_SP[7 + axis]]
+            if not np.isfinite(x):
+                return R_NON_FINITE
+            sq += x * x
+    if not sq <= ACCEL_MAX_M_S2 * ACCEL_MAX_M_S2:
+        return R_OUT_OF_RANGE
+    if mask & 1024 == 0:
+        if not np.isfinite(v[C_SP[10]]):
+            return R_NON_FINITE
+        if not abs(v[C_SP[10]]) <= ANGLE_MAX_RAD:
+            return R_OUT_OF_RANGE
+    if mask & 2048 == 0:
+        if not np.isfinite(v[C_SP[11]]):
+            return R_NON_FINITE
+        if not abs(v[C_SP[11]]) <= YAW_RATE_MAX_RAD_S:
+            return R_OUT_OF_RANGE
+    return R_OK
+
+
+@numba.njit(cache=True)
+def _reject_reason(msgid: int, v: NDArray[np.float64], lim: NDArray[np.float64]) -> int:  # noqa: PLR0911 - a reason code per check
+    """R_OK, or why the values of a message must not reach its vehicle's track (see the module doc).
+    Integers on the wire are finite; only their ranges are checked."""
+    if msgid == LOCAL_POSITION_NED:
+        r = _check_local(v[C_LP[1]], v[C_LP[2]], v[C_LP[3]], lim)
+        return r if r != R_OK else _check_vector(v[C_LP[4]], v[C_LP[5]], v[C_LP[6]], lim[LIM_SPEED])
+    if msgid == GLOBAL_POSITION_INT:
+        r = _check_geodetic(v[C_GP[1]], v[C_GP[2]], v[C_GP[3]] * 1e-3, lim)
+        if r != R_OK:
+            return r
+        if not abs(v[C_GP[4]] * 1e-3) <= lim[LIM_LOCAL_Z]:
+            return R_OUT_OF_RANGE
+        if not (v[C_GP[8]] <= HDG_MAX_CDEG or v[C_GP[8]] == HDG_UNKNOWN):
+            return R_OUT_OF_RANGE
+        return _check_vector(v[C_GP[5]] * 1e-2, v[C_GP[6]] * 1e-2, v[C_GP[7]] * 1e-2, lim[LIM_SPEED])
+    if msgid == POSITION_TARGET_LOCAL_NED:
+        return _check_setpoint(v, lim)
+    if msgid == WIND_COV:
+        wx, wy, wz, alt = v[C_W[1]], v[C_W[2]], v[C_W[3]], v[C_W[4]]
+        if not _finite3(wx, wy, wz) or np.isinf(alt):
+            return R_NON_FINITE
+        if not (wx * wx + wy * wy <= lim[LIM_WIND] * lim[LIM_WIND] and abs(wz) <= lim[LIM_WIND]):
+            return R_OUT_OF_RANGE
+        if not (np.isnan(alt) or _in_band(alt, lim[LIM_ALT_MIN], lim[LIM_ALT_MAX])):  # NaN: unknown (PX4 sends it so)
+            return R_OUT_OF_RANGE
+        return R_OK
+    if msgid == WIND:
+        d, speed, down = v[C_WIND[0]], v[C_WIND[1]], v[C_WIND[2]]
+        if not _finite3(d, speed, down):
+            return R_NON_FINITE
+        if not (abs(d) <= WIND_DIRECTION_MAX_DEG and 0.0 <= speed <= lim[LIM_WIND] and abs(down) <= lim[LIM_WIND]):
+            return R_OUT_OF_RANGE
+        return R_OK
+    if msgid == ATTITUDE:
+        roll, pitch, yaw = v[C_ATT[1]], v[C_ATT[2]], v[C_ATT[3]]
+        if not _finite3(roll, pitch, yaw):
+            return R_NON_FINITE
+        if not (abs(roll) <= ANGLE_MAX_RAD and abs(pitch) <= ANGLE_MAX_RAD and abs(yaw) <= ANGLE_MAX_RAD):
+            return R_OUT_OF_RANGE
+        return R_OK
+    if msgid == HOME_POSITION:
+        r = _check_geodetic(v[C_HOME[0]], v[C_HOME[1]], v[C_HOME[2]] * 1e-3, lim)
+        return r if r != R_OK else _check_local(v[C_HOME[3]], v[C_HOME[4]], v[C_HOME[5]], lim)
+    if msgid == SYS_STATUS:
+        if not -1.0 <= v[C_SYS[1]] <= 100.0:  # battery_remaining: -1 unknown, else percent
+            return R_OUT_OF_RANGE
+        return R_OK
+    return R_OK  # HEARTBEAT, EXTENDED_SYS_STATE, AUTOPILOT_VERSION, COMMAND_ACK: integers used as they are
+
+
+@numba.njit(cache=True, inline="always")
+def _boot_time_s(msgid: int, v: NDArray[np.float64]) -> float:
+    """A message's own time stamp (the vehicle's boot clock), s; NaN for messages without one."""
+    if msgid == LOCAL_POSITION_NED:
+        return v[C_LP[0]] * 1e-3
+    if msgid == GLOBAL_POSITION_INT:
+        return v[C_GP[0]] * 1e-3
+    if msgid == POSITION_TARGET_LOCAL_NED:
+        return v[C_SP[0]] * 1e-3
+    if msgid == ATTITUDE:
+        return v[C_ATT[0]] * 1e-3
+    if msgid == WIND_COV:
+        return v[C_W[0]] * 1e-6
+    return np.nan
+
+
+@numba.njit(cache=True, inline="always")
+def _time_ok(latest: NDArray[np.float64], s: int, t_boot: float, t_recv: float, lim: NDArray[np.float64], counters: NDArray[np.int64]) -> bool:
+    """False when the sample would be placed more than LIM_AHEAD after it was received: a time stamp
+    from the future, which would pull the vehicle's clock offset with it. Samples that stay ahead for
+    AHEAD_RESYNC_S mean the vehicle's clock jumped: the offset is re-estimated (counted as a reboot)."""
+    off = latest[s, L_OFFSET]
+    if np.isnan(off) or t_boot + off - t_recv <= lim[LIM_AHEAD]:
+        latest[s, L_AHEAD_SINCE] = np.nan
+        return True
+    since = latest[s, L_AHEAD_SINCE]
+    if np.isnan(since) or t_recv < since:
+        latest[s, L_AHEAD_SINCE] = t_recv
+        return False
+    if t_recv - since < AHEAD_RESYNC_S:
+        return False
+    latest[s, L_AHEAD_SINCE] = np.nan
+    latest[s, L_OFFSET] = np.nan  # _service_time starts afresh
+    latest[s, L_REBOOTS] += 1.0
+    counters[A_REBOOTS] += 1
+    return True
+
+
 @numba.njit(cache=True, nogil=True)  # other receivers read their sockets meanwhile
 def _apply(
-    meta, values, slots, t_recv, latest, lp, lp_head, lp_count, gp, gp_head, gp_count, sp, sp_head, sp_count, wd, wd_head, wd_count, counters
+    meta,
+    values,
+    slots,
+    t_recv,
+    latest,
+    lp,
+    lp_head,
+    lp_count,
+    gp,
+    gp_head,
+    gp_count,
+    sp,
+    sp_head,
+    sp_count,
+    wd,
+    wd_head,
+    wd_count,
+    counters,
+    lim,
+    rejected,
+    rejected_total,
 ):  # pragma: no cover - compiled
     n = meta.shape[0]
     for j in range(n):
@@ -201,6 +469,15 @@ def _apply(
         msgid = meta[j, META_MSGID]
         v = values[j]
         tr = t_recv[j]
+        # validation first: a rejected message changes nothing of the vehicle but its rejection counts
+        r = _reject_reason(msgid, v, lim)
+        tb = _boot_time_s(msgid, v)
+        if r == R_OK and not np.isnan(tb) and not _time_ok(latest, s, tb, tr, lim, counters):
+            r = R_TIME
+        if r != R_OK:
+            rejected[s, r] += 1
+            rejected_total[r] += 1
+            continue
         latest[s, L_LAST_MSG] = tr
         latest[s, L_MESSAGES] += 1.0
         counters[A_APPLIED] += 1
@@ -209,13 +486,13 @@ def _apply(
             for k in range(5):
                 latest[s, L_TYPE + k] = v[C_HB[k]]
         elif msgid == LOCAL_POSITION_NED:
-            k = _ring_put(lp, lp_head, lp_count, latest, s, v[C_LP[0]] * 1e-3, tr, counters)
+            k = _ring_put(lp, lp_head, lp_count, latest, s, tb, tr, counters)
             if k < 0:
                 continue
             for c in range(1, 7):
                 lp[s, k, c] = v[C_LP[c]]
         elif msgid == GLOBAL_POSITION_INT:
-            k = _ring_put(gp, gp_head, gp_count, latest, s, v[C_GP[0]] * 1e-3, tr, counters)
+            k = _ring_put(gp, gp_head, gp_count, latest, s, tb, tr, counters)
             if k < 0:
                 continue
             gp[s, k, GP_LAT] = v[C_GP[1]] * 1e-7
@@ -225,15 +502,15 @@ def _apply(
             gp[s, k, GP_VX] = v[C_GP[5]] * 1e-2
             gp[s, k, GP_VY] = v[C_GP[6]] * 1e-2
             gp[s, k, GP_VZ] = v[C_GP[7]] * 1e-2
-            gp[s, k, GP_HDG] = v[C_GP[8]] * 1e-2 if v[C_GP[8]] != 65535.0 else np.nan
+            gp[s, k, GP_HDG] = v[C_GP[8]] * 1e-2 if v[C_GP[8]] != HDG_UNKNOWN else np.nan
         elif msgid == POSITION_TARGET_LOCAL_NED:
-            k = _ring_put(sp, sp_head, sp_count, latest, s, v[C_SP[0]] * 1e-3, tr, counters)
+            k = _ring_put(sp, sp_head, sp_count, latest, s, tb, tr, counters)
             if k < 0:
                 continue
             for c in range(1, 14):
                 sp[s, k, c] = v[C_SP[c]]
         elif msgid == WIND_COV:
-            k = _ring_put(wd, wd_head, wd_count, latest, s, v[C_W[0]] * 1e-6, tr, counters)
+            k = _ring_put(wd, wd_head, wd_count, latest, s, tb, tr, counters)
             if k < 0:
                 continue
             for c in range(1, 5):
@@ -252,7 +529,13 @@ def _apply(
             wd[s, k, W_Z] = down
             wd[s, k, W_ALT] = np.nan
         elif msgid == ATTITUDE:
-            latest[s, L_ATT_T] = _service_time(latest, s, v[C_ATT[0]] * 1e-3, tr, counters)
+            last = latest[s, L_ATT_TB]
+            if tb <= last and tb >= last - REBOOT_BACKSTEP_S:  # as the rings judge order
+                latest[s, L_OUT_OF_ORDER] += 1.0
+                counters[A_OUT_OF_ORDER] += 1
+                continue
+            latest[s, L_ATT_TB] = tb
+            latest[s, L_ATT_T] = _service_time(latest, s, tb, tr, counters)
             latest[s, L_ROLL] = v[C_ATT[1]]
             latest[s, L_PITCH] = v[C_ATT[2]]
             latest[s, L_YAW] = v[C_ATT[3]]
@@ -281,11 +564,14 @@ def vehicle_keys(meta: NDArray[np.int64]) -> NDArray[np.int64]:
 
 
 class TrackStore:
-    """The arrays of every tracked vehicle, indexed by slot. Grows by doubling; slots are reused
-    after a vehicle is dropped. Not thread-safe: the bridge holds its lock around every call."""
+    """The arrays of every tracked vehicle, indexed by slot. Grows by doubling; the bridge keeps the
+    slots in use dense (:meth:`move`) and gives memory back with :meth:`resize` once vehicles are
+    dropped. Not thread-safe: the bridge holds its lock around every call."""
 
-    def __init__(self, capacity: int = 64) -> None:
+    def __init__(self, capacity: int = 64, limits: Limits | None = None) -> None:
         self.capacity = 0
+        self.limits = limits or Limits()
+        self._lim = self.limits.array()
         self.latest = np.empty((0, N_LATEST))
         self.lp = np.empty((0, RING_POS, N_LP))
         self.gp = np.empty((0, RING_POS, N_GP))
@@ -293,27 +579,35 @@ class TrackStore:
         self.wd = np.empty((0, RING_WIND, N_W))
         self.heads = np.empty((0, 4), dtype=np.int64)  # lp, gp, sp, wind
         self.counts = np.empty((0, 4), dtype=np.int64)
+        self.rejected = np.empty((0, N_REJECT), dtype=np.int64)  # per vehicle and RejectReason
+        self.rejected_logged = np.empty((0, N_REJECT), dtype=np.int64)  # what the bridge's log has reported of them
         self.counters = np.zeros(N_APPLY_COUNTERS, dtype=np.int64)
-        self._grow(capacity)
+        self.rejected_total = np.zeros(N_REJECT, dtype=np.int64)  # over the store's life, every RejectReason
+        self.resize(capacity)
 
-    def _grow(self, capacity: int) -> None:
-        old = self.capacity
+    def _per_slot(self) -> tuple[str, ...]:
+        return ("latest", "lp", "gp", "sp", "wd", "heads", "counts", "rejected", "rejected_logged")
 
-        def bigger(a: NDArray, fill: float) -> NDArray:
+    def resize(self, capacity: int) -> None:
+        """Reallocate every per-slot array for ``capacity`` slots, keeping the first ones (the old
+        arrays are freed: numpy's large blocks go back to the system)."""
+        keep = min(self.capacity, capacity)
+        for name in self._per_slot():
+            a = getattr(self, name)
+            fill = np.nan if a.dtype == np.float64 else 0
             out = np.full((capacity, *a.shape[1:]), fill, dtype=a.dtype)
-            out[:old] = a
-            return out
-
-        self.latest = bigger(self.latest, np.nan)
-        self.lp, self.gp = bigger(self.lp, np.nan), bigger(self.gp, np.nan)
-        self.sp, self.wd = bigger(self.sp, np.nan), bigger(self.wd, np.nan)
-        self.heads, self.counts = bigger(self.heads, 0), bigger(self.counts, 0)
+            out[:keep] = a[:keep]
+            setattr(self, name, out)
         self.capacity = capacity
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, name).nbytes for name in self._per_slot())
 
     def reset_slot(self, s: int, now_s: float) -> None:
         """Prepare slot s for a new vehicle."""
         if s >= self.capacity:
-            self._grow(max(2 * self.capacity, s + 1))
+            self.resize(max(2 * self.capacity, s + 1))
         self.latest[s] = np.nan
         for c in (L_REBOOTS, L_OUT_OF_ORDER, L_MESSAGES):
             self.latest[s, c] = 0.0
@@ -321,17 +615,51 @@ class TrackStore:
         self.latest[s, L_LAST_MSG] = now_s
         self.heads[s] = 0
         self.counts[s] = 0
+        self.rejected[s] = 0
+        self.rejected_logged[s] = 0
+
+    def move(self, src: int, dst: int) -> None:
+        """Copy vehicle ``src``'s state into slot ``dst`` (whose vehicle is gone); ``src`` is then free."""
+        for name in self._per_slot():
+            a = getattr(self, name)
+            a[dst] = a[src]
 
     def apply(self, meta: NDArray[np.int64], values: NDArray[np.float64], slots: NDArray[np.int64], t_recv: NDArray[np.float64]) -> None:
-        """Write decoded messages (rows of meta/values) into the slots given per row (-1: skip)."""
+        """Validate and write decoded messages (rows of meta/values) into the slots given per row (-1: skip)."""
         if meta.shape[0] == 0:
             return
         h, c = self.heads, self.counts
         lp_h, gp_h, sp_h, wd_h = (np.ascontiguousarray(h[:, k]) for k in range(4))
         lp_c, gp_c, sp_c, wd_c = (np.ascontiguousarray(c[:, k]) for k in range(4))
-        _apply(meta, values, slots, t_recv, self.latest, self.lp, lp_h, lp_c, self.gp, gp_h, gp_c, self.sp, sp_h, sp_c, self.wd, wd_h, wd_c, self.counters)
+        _apply(
+            meta,
+            values,
+            slots,
+            t_recv,
+            self.latest,
+            self.lp,
+            lp_h,
+            lp_c,
+            self.gp,
+            gp_h,
+            gp_c,
+            self.sp,
+            sp_h,
+            sp_c,
+            self.wd,
+            wd_h,
+            wd_c,
+            self.counters,
+            self._lim,
+            self.rejected,
+            self.rejected_total,
+        )
         h[:, 0], h[:, 1], h[:, 2], h[:, 3] = lp_h, gp_h, sp_h, wd_h
         c[:, 0], c[:, 1], c[:, 2], c[:, 3] = lp_c, gp_c, sp_c, wd_c
+
+    def rejected_of(self, s: int) -> dict[str, int]:
+        """Vehicle s's rejected messages by reason (only the reasons that occurred)."""
+        return {REJECT_REASONS[r].value: int(n) for r, n in enumerate(self.rejected[s].tolist()) if n}
 
     def ring(self, s: int, which: int) -> NDArray[np.float64]:
         """A copy of vehicle s's ring ``which`` (0 lp, 1 gp, 2 sp, 3 wind), oldest first."""
