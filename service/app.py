@@ -20,6 +20,7 @@ from models.registry import open_registry
 from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
+from service.bridge.tracks import Limits
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.jobs import JobManager
 from service.live import LiveCycle, PlanStore
@@ -108,6 +109,18 @@ def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
         request_streams=settings.request_streams,
         drop_after_s=settings.vehicle_drop_after_s,
         record_db=str(settings.flights_db) if settings.flights_db else None,
+        limits=Limits(
+            alt_min_m=settings.mavlink_alt_min_m,
+            alt_max_m=settings.mavlink_alt_max_m,
+            local_max_m=settings.mavlink_local_max_m,
+            speed_max_m_s=settings.mavlink_speed_max_m_s,
+            wind_max_m_s=settings.mavlink_wind_max_m_s,
+        ),
+        max_vehicles=settings.mavlink_max_vehicles,
+        max_vehicles_per_source=settings.mavlink_max_vehicles_per_source,
+        max_sources=settings.mavlink_max_sources,
+        rate_per_source_msg_s=settings.mavlink_rate_per_source_msg_s,
+        burst_per_source_msgs=settings.mavlink_burst_per_source_msgs,
     )
 
 

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+if TYPE_CHECKING:
+    from service.bridge.bridge import Bridge
 
 LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 
@@ -20,6 +25,18 @@ class Metrics:
         self.ingest = Gauge("trajcast_ingest_total", "bridge ingest counters (monotonic)", ["counter"], registry=r)
         self.jobs = Gauge("trajcast_jobs", "fine-tune jobs", ["state"], registry=r)
         self.stream_clients = Gauge("trajcast_stream_clients", "WebSocket stream clients connected", registry=r)
+        # bridge-wide, by reason only (per-vehicle counts are in /v1/vehicles: vehicle labels would be unbounded over time)
+        self.mavlink_rejected = Gauge("trajcast_mavlink_rejected_total", "MAVLink messages rejected at the bridge (monotonic)", ["reason"], registry=r)
+        self.vehicles_refused = Gauge("trajcast_vehicles_refused_total", "new MAVLink vehicles refused, per batch (monotonic)", ["reason"], registry=r)
+
+    def update_bridge(self, bridge: Bridge) -> None:
+        """The bridge's ingest, rejection and refusal counters into their gauges (at scrape time)."""
+        for k, v in bridge.decoder_counters().items():
+            self.ingest.labels(k).set(v)
+        for reason, n in bridge.rejected_totals().items():
+            self.mavlink_rejected.labels(reason).set(n)
+        for reason, n in bridge.stats()["bridge"]["vehicles_refused"].items():
+            self.vehicles_refused.labels(reason).set(n)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

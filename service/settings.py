@@ -41,6 +41,17 @@ class ServiceSettings(BaseSettings):
     )
     vehicle_drop_after_s: float = Field(60.0, gt=3.0, le=86_400.0, description="a vehicle silent this long is forgotten (stale after 3 s)")
     request_streams: bool = False
+    # MAVLink edge: plausibility bounds of decoded values and limits per source (docs/mavlink.md)
+    mavlink_alt_min_m: float = Field(-500.0, ge=-11_000.0, le=100_000.0, allow_inf_nan=False, description="lowest plausible altitude AMSL")
+    mavlink_alt_max_m: float = Field(10_000.0, ge=-11_000.0, le=100_000.0, allow_inf_nan=False, description="highest plausible altitude AMSL")
+    mavlink_local_max_m: float = Field(100_000.0, gt=0.0, le=1e7, allow_inf_nan=False, description="largest |x|, |y| of local positions and setpoints")
+    mavlink_speed_max_m_s: float = Field(100.0, gt=0.0, le=10_000.0, allow_inf_nan=False, description="largest plausible speed")
+    mavlink_wind_max_m_s: float = Field(60.0, gt=0.0, le=1000.0, allow_inf_nan=False, description="largest plausible wind")
+    mavlink_max_vehicles: int = Field(2000, ge=1, le=100_000, description="vehicles tracked at once; more new ones are refused and counted")
+    mavlink_max_vehicles_per_source: int = Field(256, ge=1, le=100_000, description="vehicles per source address (ip, port)")
+    mavlink_max_sources: int = Field(8192, ge=1, le=1_000_000, description="source addresses known at once")
+    mavlink_rate_per_source_msg_s: float = Field(20_000.0, gt=0.0, allow_inf_nan=False, description="messages per second per source address; more are dropped")
+    mavlink_burst_per_source_msgs: float = Field(20_000.0, ge=1.0, allow_inf_nan=False, description="what a source may send at once beyond its rate")
 
     auth: bool = True  # False only explicitly (the local demo): every request is then allowed
     jwks_file: Path | None = None
@@ -112,6 +123,10 @@ class ServiceSettings(BaseSettings):
                 raise ValueError("jwt_audience is required with a JWKS")
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
+        if self.mavlink_alt_min_m >= self.mavlink_alt_max_m:
+            raise ValueError("mavlink_alt_min_m must be below mavlink_alt_max_m")
+        if self.mavlink_max_vehicles_per_source > self.mavlink_max_vehicles:
+            raise ValueError("mavlink_max_vehicles_per_source must not exceed mavlink_max_vehicles")
         return self
 
     def minima(self) -> Minima:

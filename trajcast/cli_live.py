@@ -76,6 +76,14 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
         help="forget a vehicle silent this long, seconds (default: 60; stale after 3)",
     )
     br.add_argument("--request-streams", action="store_true", help="ask each new vehicle for the streams the forecasts need (SET_MESSAGE_INTERVAL)")
+    br.add_argument("--max-vehicles", type=int_in(1, 100_000), default=2000, help="vehicles tracked at once; more new ones are refused (default: 2000)")
+    br.add_argument("--max-vehicles-per-source", type=int_in(1, 100_000), default=256, help="vehicles per source address IP:PORT (default: 256)")
+    br.add_argument(
+        "--rate-per-source",
+        type=float_in(1.0, 1e9, what="messages/s"),
+        default=20_000.0,
+        help="messages per second per source address, as much again at once; more are dropped and counted (default: 20000)",
+    )
     br.add_argument("--status-every", type=float_in(0.1, 3600.0), default=5.0, help="seconds between status tables (default: 5)")
     br.add_argument("--duration", type=float_in(0.0, what="seconds", lo_open=True), default=None, help="stop after this many seconds")
 
@@ -148,6 +156,10 @@ def bridge_settings_from_args(args: argparse.Namespace) -> Any:
         request_streams=args.request_streams,
         drop_after_s=args.drop_after,
         record_db=db,
+        max_vehicles=args.max_vehicles,
+        max_vehicles_per_source=min(args.max_vehicles_per_source, args.max_vehicles),
+        rate_per_source_msg_s=args.rate_per_source,
+        burst_per_source_msgs=args.rate_per_source,
     )
 
 

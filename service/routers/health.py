@@ -30,8 +30,7 @@ async def readyz(services: ServicesDep) -> HealthOut:
 async def metrics(services: ServicesDep) -> Response:
     m = services.metrics
     if services.bridge is not None:
-        for k, v in services.bridge.decoder_counters().items():
-            m.ingest.labels(k).set(v)
+        m.update_bridge(services.bridge)
         counts: dict[str, int] = {}
         for veh in services.bridge.vehicles():
             counts[veh.link_state.value] = counts.get(veh.link_state.value, 0) + 1
