@@ -526,7 +526,8 @@ class Bridge:
             raise ValueError("one address per datagram")
         if not datagrams:
             return
-        sources = np.array([self._sources.get(a) if a in self._sources else self._new_source(a, -1) for a in addresses], dtype=np.int32)
+        known = [self._sources.get(a) for a in addresses]  # upkeep may forget one meanwhile: then it is new again
+        sources = np.array([self._new_source(a, -1) if src is None else src for a, src in zip(addresses, known, strict=True)], dtype=np.int32)
         if np.any(sources < 0):  # from new addresses while max_sources were known: dropped, as the receivers do
             datagrams = [d for d, src in zip(datagrams, sources.tolist(), strict=True) if src >= 0]
             sources = sources[sources >= 0]
