@@ -25,6 +25,8 @@ a vehicle that cannot be read is listed with its error (``VehicleInfo.invalid_re
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import enum
 import logging
 import math
@@ -360,6 +362,7 @@ class Bridge:
         self._source_last_s = np.full(n, -math.inf)  # per source index: its last datagram (service clock)
         self._tokens = np.zeros(n)  # per source index: the rate budget left, messages
         self._tokens_t = np.full(n, -math.inf)  # when it was last topped up (-inf: full)
+        self._allowed = np.zeros(n, dtype=np.int64)  # per source index: what the last charge let through
         self._log_state: dict[str, tuple[float, Any]] = {}  # bounded-rate logging: key -> (last logged, snapshot)
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): _origin_enu
@@ -519,6 +522,7 @@ class Bridge:
         self._source_last_s = bigger(self._source_last_s, -math.inf)
         self._tokens = bigger(self._tokens, 0.0)
         self._tokens_t = bigger(self._tokens_t, -math.inf)
+        self._allowed = bigger(self._allowed, 0)
 
     def ingest(self, datagrams: Sequence[bytes], addresses: Sequence[tuple[str, int]], now_s: float | None = None) -> None:
         """Ingest datagrams as if received now from the given addresses (tests, replays)."""
@@ -579,27 +583,19 @@ class Bridge:
             self.store.apply(meta, values, slots, np.full(slots.size, now_s))
 
     def _rate_limit(self, meta: NDArray[np.int64], uniq: NDArray[np.int64], per_key: NDArray[np.int64], now_s: float) -> NDArray[np.bool_] | None:
-        """Charge each source's token bucket for its messages in this batch (vectorised over the
-        sources present). None when every source is within budget; else the mask of the messages
+        """Charge each source's token bucket for its messages in this batch (one compiled pass over
+        the vehicle keys). None when every source is within budget; else the mask of the messages
         kept: each source's first ones, as many as its budget allows."""
         st = self.settings
-        key_src = uniq >> 16  # sorted, as the keys are
-        srcs, first = np.unique(key_src, return_index=True)
-        wanted = np.add.reduceat(per_key, first)
-        elapsed = np.maximum(now_s - self._tokens_t[srcs], 0.0)
-        budget = np.minimum(self._tokens[srcs] + st.rate_per_source_msg_s * elapsed, st.burst_per_source_msgs)
-        self._tokens_t[srcs] = np.maximum(self._tokens_t[srcs], now_s)
-        if np.all(wanted <= budget):
-            self._tokens[srcs] = budget - wanted
+        allowed = self._allowed
+        if not T.charge_tokens(uniq >> 16, per_key, self._tokens, self._tokens_t, now_s, st.rate_per_source_msg_s, st.burst_per_source_msgs, allowed):
             return None
-        allowed = np.floor(budget).astype(np.int64)
-        self._tokens[srcs] = budget - np.minimum(wanted, allowed)
         src = meta[:, META_SOURCE]
         order = np.argsort(src, kind="stable")  # each source's messages in arrival order
-        starts = np.cumsum(wanted) - wanted
+        _srcs, first, wanted = np.unique(src[order], return_index=True, return_counts=True)
         rank = np.empty(src.size, dtype=np.int64)
-        rank[order] = np.arange(src.size) - np.repeat(starts, wanted)
-        keep = rank < allowed[np.searchsorted(srcs, src)]
+        rank[order] = np.arange(src.size) - np.repeat(first, wanted)
+        keep = rank < allowed[src]
         dropped = int(src.size - np.count_nonzero(keep))
         self.store.rejected_total[T.R_RATE_LIMITED] += dropped
         self.counters.rate_limited_datagrams += int(np.unique(meta[~keep, META_DATAGRAM]).size)
@@ -734,6 +730,7 @@ class Bridge:
         capacity = self.store.capacity
         if capacity > MIN_STORE_SLOTS and n < capacity // 4:
             self.store.resize(max(MIN_STORE_SLOTS, 1 << max(n - 1, 0).bit_length()))
+            _release_free_memory()
             log.debug("track store shrunk from %d to %d slots (%d vehicles)", capacity, self.store.capacity, n)
 
     def _upkeep_sources(self, now: float) -> None:
@@ -1159,6 +1156,23 @@ class Bridge:
                 "store_slots": self.store.capacity,
                 "recorder": self.recorder.stats if self.recorder is not None else None,
             }
+
+
+def _release_free_memory() -> None:
+    """Give freed heap memory back to the system (glibc's malloc_trim). Large arrays are mapped and
+    unmapped on their own, but glibc raises its mapping threshold after each such free (up to 32 MiB),
+    so a store that grew in steps holds some of its arrays in the heap, which only trimming returns."""
+    global _malloc_trim  # noqa: PLW0603 - looked up once
+    if _malloc_trim is None:
+        try:
+            _malloc_trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim: Any = None
 
 
 def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame | None:

@@ -347,7 +347,7 @@ def _check_setpoint(v: NDArray[np.float64], lim: NDArray[np.float64]) -> int:  #
     return R_OK
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _reject_reason(msgid: int, v: NDArray[np.float64], lim: NDArray[np.float64]) -> int:  # noqa: PLR0911 - a reason code per check
     """R_OK, or why the values of a message must not reach its vehicle's track (see the module doc).
     Integers on the wire are finite; only their ranges are checked."""
@@ -556,6 +556,45 @@ def _apply(
         elif msgid == AUTOPILOT_VERSION:
             latest[s, L_VENDOR] = v[C_AV[0]]
             latest[s, L_PRODUCT] = v[C_AV[1]]
+
+
+@numba.njit(cache=True)
+def charge_tokens(
+    key_source: NDArray[np.int64],
+    per_key: NDArray[np.int64],
+    tokens: NDArray[np.float64],
+    tokens_t: NDArray[np.float64],
+    now_s: float,
+    rate: float,
+    burst: float,
+    allowed: NDArray[np.int64],
+) -> bool:  # pragma: no cover - compiled
+    """Token buckets per source: top up each source present (``key_source``, sorted, one entry per
+    vehicle key with ``per_key`` messages) at ``rate`` up to ``burst`` since its last top-up, and
+    charge its messages. Returns True if some source is over its budget; then ``allowed[source]``
+    holds how many of its messages may pass (its bucket is emptied to the fraction left)."""
+    n = key_source.size
+    over = False
+    i = 0
+    while i < n:
+        src = key_source[i]
+        wanted = 0
+        j = i
+        while j < n and key_source[j] == src:
+            wanted += per_key[j]
+            j += 1
+        elapsed = max(now_s - tokens_t[src], 0.0)  # a new source (-inf): a full bucket
+        budget = min(tokens[src] + rate * elapsed, burst)
+        tokens_t[src] = max(tokens_t[src], now_s)
+        if wanted <= budget:
+            tokens[src] = budget - wanted
+            allowed[src] = wanted
+        else:
+            allowed[src] = np.int64(np.floor(budget))
+            tokens[src] = budget - allowed[src]
+            over = True
+        i = j
+    return over
 
 
 def vehicle_keys(meta: NDArray[np.int64]) -> NDArray[np.int64]:
