@@ -507,3 +507,18 @@ def test_started_bridge_over_udp_survives_spoofed_homes_bad_values_and_an_id_flo
         want = frame.to_enu_m(HOME[0] * 1e-7, HOME[1] * 1e-7, HOME[2] * 1e-3) + np.array([4.0, 3.0, 5.0])
         np.testing.assert_allclose(real_info.position_enu_m, want, atol=1e-6)
         assert all(v.invalid_reason is None for v in infos) and bridge.counters.upkeep_errors == 0
+
+
+def test_trajcast_bridge_options_set_the_limits(capsys: pytest.CaptureFixture[str]) -> None:
+    from trajcast.cli import build_parser
+    from trajcast.cli_live import bridge_settings_from_args
+
+    parser = build_parser()
+    default = bridge_settings_from_args(parser.parse_args(["bridge", "--no-record"]))
+    assert (default.max_vehicles, default.max_vehicles_per_source, default.rate_per_source_msg_s) == (2000, 256, 20_000.0)
+    args = parser.parse_args(["bridge", "--no-record", "--max-vehicles", "10", "--rate-per-source", "500"])
+    s = bridge_settings_from_args(args)
+    assert (s.max_vehicles, s.max_vehicles_per_source, s.rate_per_source_msg_s, s.burst_per_source_msgs) == (10, 10, 500.0, 500.0)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bridge", "--max-vehicles", "0"])
+    assert "--max-vehicles: must be in 1..100000" in capsys.readouterr().err
