@@ -30,8 +30,7 @@ async def readyz(services: ServicesDep) -> HealthOut:
 async def metrics(services: ServicesDep) -> Response:
     m = services.metrics
     if services.bridge is not None:
-        for k, v in services.bridge.decoder_counters().items():
-            m.ingest.labels(k).set(v)
+        m.update_bridge(services.bridge)
         for k, v in services.bridge.signing_counters().items():
             m.signing.labels(k).set(v)
         counts: dict[str, int] = {}
