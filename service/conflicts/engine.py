@@ -586,8 +586,9 @@ def _cpa_blocked(seg: _Segments, i: IntArray, j: IntArray) -> tuple[FloatArray, 
     return tuple(np.concatenate(col) for col in zip(*parts, strict=True))  # type: ignore[return-value]
 
 
-def _engine_worst(seg: _Segments, chunk_segments: int, limit: int | None, cpa_seg: _Segments) -> tuple[_Kept, int, bool]:
+def _engine_worst(seg: _Segments, chunk_segments: int, limit: int | None, cpa_seg: _Segments, involving: BoolArray | None = None) -> tuple[_Kept, int, bool]:
     """The worst ``limit`` conflicting pairs (all with None), their count (a lower bound when truncated), truncated.
+    With ``involving`` (N,), only pairs with at least one of those vehicles count.
 
     Time chunks are processed in order, and a pair's first loss lies in the first chunk where it loses
     separation: once ``limit`` pairs are kept at the end of a chunk, every pair first found later has a
@@ -618,6 +619,11 @@ def _engine_worst(seg: _Segments, chunk_segments: int, limit: int | None, cpa_se
         for bi, bj in _overlapping_pairs(*boxes, block=per):
             for b0 in range(0, len(bi), per):
                 i, j = bi[b0 : b0 + per], bj[b0 : b0 + per]
+                if involving is not None:
+                    sel = involving[i] | involving[j]
+                    i, j = i[sel], j[sel]
+                    if not len(i):
+                        continue
                 key = i.astype(np.int64) * n + j
                 if truncated and not accepting:  # only the kept pairs can still matter: their last loss
                     pos = np.minimum(np.searchsorted(sorted_keys, key), max(len(sorted_keys) - 1, 0))
@@ -674,6 +680,15 @@ def _detection(kept: _Kept, total: int, truncated: bool, seg: _Segments) -> Dete
     return Detection(found, total, truncated)
 
 
+def _involving(involving: ArrayLike | None, n: int) -> BoolArray | None:
+    if involving is None:
+        return None
+    mask = np.asarray(involving)
+    if mask.dtype != bool or mask.shape != (n,):
+        raise ConflictError(f"involving: must be a boolean array of shape ({n},), got {mask.dtype} {mask.shape}")
+    return mask
+
+
 def _limit(limit: int | None) -> int | None:
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int | np.integer) or limit < 1):
         raise ConflictError(f"limit: must be an integer >= 1 or None (got {limit!r})")
@@ -690,15 +705,17 @@ def detect_worst(
     *,
     limit: int | None,
     chunk_segments: int = CHUNK_SEGMENTS,
+    involving: ArrayLike | None = None,
 ) -> Detection:
     """:func:`detect`'s conflicts, the worst ``limit`` of them, worst first (:func:`worst_first_order`),
     in memory bounded by the block size and ``limit``, not by the number of conflicting pairs (N
-    vehicles at one spot are N (N - 1) / 2 pairs). The same values as :func:`detect` for the pairs kept."""
+    vehicles at one spot are N (N - 1) / 2 pairs). The same values as :func:`detect` for the pairs kept.
+    ``involving`` (N,) bool: only pairs with at least one of these vehicles (None: every pair)."""
     limit = _limit(limit)
     if not isinstance(chunk_segments, int) or chunk_segments < 1:
         raise ConflictError(f"chunk_segments: must be an integer >= 1 (got {chunk_segments!r})")
     seg = _forecast_segments(t_s, pos_m, h_sep_m, v_sep_m, widen_h_m, widen_v_m)
-    return _detection(*_engine_worst(seg, chunk_segments, limit, seg), seg)
+    return _detection(*_engine_worst(seg, chunk_segments, limit, seg, _involving(involving, seg.n)), seg)
 
 
 def detect_state_based_worst(
@@ -709,12 +726,14 @@ def detect_state_based_worst(
     v_sep_m: float | ArrayLike = DEFAULT_V_SEP_M,
     *,
     limit: int | None,
+    involving: ArrayLike | None = None,
 ) -> Detection:
-    """:func:`detect_state_based`'s conflicts, the worst ``limit`` of them, worst first, in bounded memory."""
+    """:func:`detect_state_based`'s conflicts, the worst ``limit`` of them, worst first, in bounded memory
+    (``involving`` as in :func:`detect_worst`)."""
     limit = _limit(limit)
     whole = _state_segments(pos_m, vel_m_s, horizon_s, h_sep_m, v_sep_m)
     pieces = _state_segments(whole.pos_vm[:, 0], whole.vel, float(whole.dt_s[0]), whole.h, whole.v, STATE_PIECES)
-    return _detection(*_engine_worst(pieces, 1, limit, whole), whole)
+    return _detection(*_engine_worst(pieces, 1, limit, whole, _involving(involving, whole.n)), whole)
 
 
 def detect_state_based(

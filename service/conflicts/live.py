@@ -8,7 +8,7 @@ import dataclasses
 import enum
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -74,11 +74,18 @@ def _finite_rows(ids: list[str], *arrays: np.ndarray) -> np.ndarray:
     return ok
 
 
-def find_live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima, limit: int | None) -> LiveConflictSet:
+def _mask(ids: list[str], involving: Callable[[str], bool] | None) -> np.ndarray | None:
+    return None if involving is None else np.fromiter((involving(i) for i in ids), bool, len(ids))
+
+
+def find_live_conflicts(
+    snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima, limit: int | None, involving: Callable[[str], bool] | None = None
+) -> LiveConflictSet:
     """The worst ``limit`` conflicts among the vehicles of one live cycle (all with None), on a common
     grid from the cycle's time; the alert is the raw level by time to loss. Memory is bounded by
     ``limit`` and the engine's block size, not by the number of conflicting pairs. A vehicle with a
-    non-finite value (the live cycle does not forecast those) is left out, never fails the others."""
+    non-finite value (the live cycle does not forecast those) is left out, never fails the others.
+    With ``involving`` (a vehicle id -> bool), only the pairs with at least one such vehicle."""
     ids = sorted(snap.forecasts)
     if len(ids) < 2:
         return LiveConflictSet([], 0, False)
@@ -90,7 +97,7 @@ def find_live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float
         ok = _finite_rows(ids, pos, vel)
         ids, pos, vel = [i for i, good in zip(ids, ok, strict=True) if good], pos[ok], vel[ok]
         h_sep_m, v_sep_m = minima.arrays(snap, ids)
-        det = detect_state_based_worst(pos, vel, horizon_s, h_sep_m, v_sep_m, limit=limit)
+        det = detect_state_based_worst(pos, vel, horizon_s, h_sep_m, v_sep_m, limit=limit, involving=_mask(ids, involving))
         found = [
             dataclasses.replace(c, t_first_loss_s=c.t_first_loss_s + now, t_last_loss_s=c.t_last_loss_s + now, t_cpa_s=c.t_cpa_s + now) for c in det.conflicts
         ]
@@ -115,7 +122,7 @@ def find_live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float
             ids, pos = [i for i, good in zip(ids, ok, strict=True) if good], pos[ok]
             widen_h, widen_v = (None if w is None else w[ok] for w in (widen_h, widen_v))
         h_sep_m, v_sep_m = minima.arrays(snap, ids)
-        det = detect_worst(grid, pos, h_sep_m, v_sep_m, widen_h, widen_v, limit=limit)
+        det = detect_worst(grid, pos, h_sep_m, v_sep_m, widen_h, widen_v, limit=limit, involving=_mask(ids, involving))
         found = det.conflicts
     out = []
     for c in found:

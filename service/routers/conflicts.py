@@ -48,6 +48,24 @@ def _out(a: str, b: str, c: Conflict, ttl: float, alert: AlertLevel) -> Conflict
 CONFLICT_OUT_BYTES = 400  # a ConflictOut in JSON, generously (ids of 128 characters, every number long)
 HEAVY_ERRORS = error_responses(413, 503)  # limits of the request; the conflict check timed out or every slot is busy
 LIMIT_QUERY = Query(None, ge=1, description="at most this many conflicts, the worst first; capped at the service's max_conflicts")
+MAX_VEHICLES_QUERY = 1000
+VEHICLES_QUERY = Query(
+    None,
+    max_length=MAX_VEHICLES_QUERY * 130,
+    description="comma-separated vehicle ids or system ids: only the conflicts that involve one of them (applied before limit)",
+)
+
+
+def parse_vehicles(text: str | None) -> frozenset[str] | None:
+    """``vehicles`` of GET /v1/conflicts: ids or system ids, comma-separated (HTTPException 422 naming it)."""
+    if text is None:
+        return None
+    items = frozenset(x.strip() for x in text.split(",") if x.strip())
+    if not items:
+        raise HTTPException(422, detail="vehicles: give at least one vehicle id or system id")
+    if len(items) > MAX_VEHICLES_QUERY:
+        raise HTTPException(422, detail=f"vehicles: at most {MAX_VEHICLES_QUERY} (got {len(items)})")
+    return items
 
 
 def _cap(services: ServicesDep, limit: int | None) -> int:
@@ -75,8 +93,10 @@ async def get_conflicts(
     v_sep_m: float | None = Query(None, gt=0, le=100_000, allow_inf_nan=False),
     mode: ConflictMode = ConflictMode.FORECAST,
     limit: int | None = LIMIT_QUERY,
+    vehicles: str | None = VEHICLES_QUERY,
 ) -> ConflictList:
     s = services.settings
+    wanted = parse_vehicles(vehicles)
     if services.live is None:
         return ConflictList(t_now_s=0.0, horizon_s=horizon_s, mode=mode.value, conflicts=[])
     if horizon_s > s.live_horizon_s:
@@ -89,8 +109,15 @@ async def get_conflicts(
     k = _cap(services, limit)
     alerts = services.alerts
 
+    involving = None
+    if wanted is not None:
+        sysid_of = {v.uid: str(v.sysid) for v in snap.vehicles}
+
+        def involving(uid: str) -> bool:
+            return uid in wanted or sysid_of.get(uid) in wanted
+
     def work() -> ConflictList:
-        found = find_live_conflicts(snap, mode, horizon_s, minima, k)
+        found = find_live_conflicts(snap, mode, horizon_s, minima, k, involving)
         out = []
         for c in found.conflicts:
             level = (alerts.reported(c.a, c.b) if tracked else None) or c.alert

@@ -457,3 +457,25 @@ def test_bench_quick_rows(capsys: pytest.CaptureFixture[str]) -> None:
     print_rows(rows)
     out = capsys.readouterr().out
     assert "state-based all-pairs reference" in out and "same pairs" in out
+
+
+def test_involving_keeps_only_the_pairs_of_those_vehicles() -> None:
+    """GET /v1/conflicts?vehicles=: the worst pairs that involve the given vehicles, the same values
+    as detect's for those pairs, even when the other pairs are many more than the limit."""
+    t, pos = _dense_traffic(250, 5)
+    ref = _worst_first(detect(t, pos))
+    mask = np.zeros(len(pos), dtype=bool)
+    mask[[3, 40, 41]] = True
+    mine = [c for c in ref if mask[c.i] or mask[c.j]]
+    assert 0 < len(mine) < len(ref)
+    for limit in (None, 1, len(mine)):
+        got = detect_worst(t, pos, limit=limit, involving=mask)
+        assert got.conflicts == (mine if limit is None else mine[:limit])
+    p, v = _random_states(2000, 3)
+    ref_state = _worst_first(detect_state_based(p, v, 60.0))
+    mask = np.zeros(len(p), dtype=bool)
+    mask[sorted({c.i for c in ref_state[:3]})] = True
+    got_state = detect_state_based_worst(p, v, 60.0, limit=None, involving=mask)
+    assert got_state.conflicts == [c for c in ref_state if mask[c.i] or mask[c.j]]
+    with pytest.raises(ConflictError, match="involving"):
+        detect_worst(t, pos, limit=None, involving=np.ones(3, dtype=bool))
