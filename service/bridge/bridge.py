@@ -72,6 +72,8 @@ REQUESTED_RATES_HZ = {
 REQUEST_ROUNDS = 3  # SET_MESSAGE_INTERVAL rounds per vehicle
 VERSION_REQUESTS = 5  # REQUEST_MESSAGE(AUTOPILOT_VERSION) at most, until one arrives
 REQUEST_RETRY_S = 1.0
+SYSID_CONFLICT_LOG_FIRST = 10  # sysid conflicts logged one by one; then at most one line per period
+SYSID_CONFLICT_LOG_PERIOD_S = 10.0
 MIN_STORE_SLOTS = 64  # the track store never shrinks below this
 REJECT_LOG_PERIOD_S = 10.0  # at most one line per vehicle (and per bridge-wide counter) per period
 REJECT_LOG_LINES = 20  # vehicle lines per period at most; the rest are summed in one line
@@ -369,6 +371,7 @@ class Bridge:
         self._log_state: dict[str, tuple[float, Any]] = {}  # bounded-rate logging: key -> (last logged, snapshot)
         self._frame: LocalFrame | None = LocalFrame(*self.settings.reference) if self.settings.reference else None
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): _origin_enu
+        self._conflict_logged_s = -math.inf  # when a sysid conflict was last logged
         self._socks: list[socket.socket] = []
         self._listener_of: list[int] = []  # socket index -> listen address index
         self._threads: list[threading.Thread] = []
@@ -631,7 +634,16 @@ class Bridge:
         addr, sock_index = entry
         if self._systems.get((sysid, compid), 0):
             self.counters.sysid_conflicts += 1
-            log.warning("system %d:%d heard from a second address %s:%d; tracked as another vehicle", sysid, compid, *addr)
+            # a spoofer can make thousands of these: the first few are logged, then one line per 10 s
+            if self.counters.sysid_conflicts <= SYSID_CONFLICT_LOG_FIRST or now_s - self._conflict_logged_s >= SYSID_CONFLICT_LOG_PERIOD_S:
+                self._conflict_logged_s = now_s
+                log.warning(
+                    "system %d:%d heard from a second address %s:%d; tracked as another vehicle (%d such so far)",
+                    sysid,
+                    compid,
+                    *addr,
+                    self.counters.sysid_conflicts,
+                )
         slot = self._next_slot
         self._next_slot += 1
         self.store.reset_slot(slot, now_s)
@@ -1100,6 +1112,21 @@ class Bridge:
         with self._lock:
             infos = [self._info_or_invalid(t, now) for t in self._tracks.values()]
         return sorted(infos, key=lambda v: (v.sysid, v.compid, v.address))
+
+    def vehicle_count(self) -> int:
+        """How many vehicles are tracked (cheap: no vehicle is read)."""
+        with self._lock:
+            return len(self._tracks)
+
+    def link_state_counts(self) -> dict[LinkState, int]:
+        """Tracked vehicles by link state, from their last HEARTBEAT times in one pass (cheap)."""
+        now = self.clock()
+        with self._lock:
+            slots = np.fromiter((t.slot for t in self._tracks.values()), np.int64, len(self._tracks))
+            hb = self.store.latest[slots, T.L_LAST_HB]
+        heard = ~np.isnan(hb)
+        live = heard & (now - np.where(heard, hb, 0.0) < self.settings.stale_after_s)
+        return {LinkState.LIVE: int(live.sum()), LinkState.STALE: int((heard & ~live).sum()), LinkState.NO_HEARTBEAT: int((~heard).sum())}
 
     def _track(self, uid: str) -> _Track:
         track = self._by_uid.get(uid)

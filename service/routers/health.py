@@ -15,7 +15,7 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", response_model=HealthOut, summary="the process is up")
 async def healthz(services: ServicesDep) -> HealthOut:
     auth = "on" if services.settings.auth else "OFF: every request is allowed (local demo only)"
-    n = len(services.bridge.vehicles()) if services.bridge is not None else 0
+    n = services.bridge.vehicle_count() if services.bridge is not None else 0  # a count, not every vehicle read
     return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n)
 
 
@@ -33,11 +33,8 @@ async def metrics(services: ServicesDep) -> Response:
         m.update_bridge(services.bridge)
         for k, v in services.bridge.signing_counters().items():
             m.signing.labels(k).set(v)
-        counts: dict[str, int] = {}
-        for veh in services.bridge.vehicles():
-            counts[veh.link_state.value] = counts.get(veh.link_state.value, 0) + 1
-        for state in ("live", "stale", "no_heartbeat"):
-            m.vehicles.labels(state).set(counts.get(state, 0))
+        for state, n in services.bridge.link_state_counts().items():
+            m.vehicles.labels(state.value).set(n)
     for state, n in services.jobs.counts().items():
         m.jobs.labels(state).set(n)
     return Response(m.render(), media_type="text/plain; version=0.0.4")

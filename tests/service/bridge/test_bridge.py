@@ -396,7 +396,11 @@ def test_liveness_live_stale_dropped_and_back_as_a_new_track(clock: FakeClock) -
     uid = bridge.vehicles()[0].uid
 
     def states() -> dict[int, LinkState]:
-        return {i.sysid: i.link_state for i in bridge.vehicles()}
+        got = {i.sysid: i.link_state for i in bridge.vehicles()}
+        # the cheap counts (/healthz, /metrics) agree with the vehicles read one by one
+        counts = bridge.link_state_counts()
+        assert counts == {s: sum(1 for x in got.values() if x is s) for s in LinkState} and bridge.vehicle_count() == len(got)
+        return got
 
     assert states() == {1: LinkState.LIVE, 2: LinkState.NO_HEARTBEAT}
     clock.t_s = 1002.99
