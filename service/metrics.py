@@ -26,8 +26,12 @@ class Metrics:
         self.signing = Gauge("trajcast_mavlink_signing_total", "MAVLink 2 signing outcomes (monotonic; dropped_* not applied)", ["outcome"], registry=r)
         self.jobs = Gauge("trajcast_jobs", "fine-tune jobs", ["state"], registry=r)
         self.stream_clients = Gauge("trajcast_stream_clients", "WebSocket stream clients connected", registry=r)
-        # bridge-wide, by reason only (per-vehicle counts are in /v1/vehicles: vehicle labels would be unbounded over time)
+        # bridge-wide, by reason; and per vehicle for the vehicles tracked now (bounded by mavlink_max_vehicles:
+        # a dropped vehicle's series goes with it), the same counts as each vehicle's "rejected" in /v1/vehicles
         self.mavlink_rejected = Gauge("trajcast_mavlink_rejected_total", "MAVLink messages rejected at the bridge (monotonic)", ["reason"], registry=r)
+        self.vehicle_rejected = Gauge(
+            "trajcast_mavlink_vehicle_rejected", "MAVLink messages rejected, per tracked vehicle (monotonic while tracked)", ["vehicle", "reason"], registry=r
+        )
         self.vehicles_refused = Gauge("trajcast_vehicles_refused_total", "new MAVLink vehicles refused, per batch (monotonic)", ["reason"], registry=r)
 
     def update_bridge(self, bridge: Bridge) -> None:
@@ -36,6 +40,10 @@ class Metrics:
             self.ingest.labels(k).set(v)
         for reason, n in bridge.rejected_totals().items():
             self.mavlink_rejected.labels(reason).set(n)
+        self.vehicle_rejected.clear()
+        for uid, counts in bridge.rejected_by_vehicle().items():
+            for reason, n in counts.items():
+                self.vehicle_rejected.labels(uid, reason).set(n)
         for reason, n in bridge.stats()["bridge"]["vehicles_refused"].items():
             self.vehicles_refused.labels(reason).set(n)
 

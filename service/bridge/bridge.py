@@ -1177,6 +1177,19 @@ class Bridge:
                 total[k] += v
         return total
 
+    def rejected_by_vehicle(self) -> dict[str, dict[str, int]]:
+        """The tracked vehicles that had messages rejected: vehicle id -> {RejectReason value: count} (cheap: one array read)."""
+        with self._lock:
+            tracks = list(self._tracks.values())
+            if not tracks:
+                return {}
+            slots = np.fromiter((t.slot for t in tracks), np.int64, len(tracks))
+            counts = self.store.rejected[slots]
+        out: dict[str, dict[str, int]] = {}
+        for k in np.flatnonzero(counts.any(axis=1)).tolist():
+            out[tracks[k].uid] = {T.REJECT_REASONS[r].value: int(n) for r, n in enumerate(counts[k].tolist()) if n}
+        return out
+
     def rejected_totals(self) -> dict[str, int]:
         """Messages rejected over the bridge's life, by RejectReason value (every reason)."""
         with self._lock:

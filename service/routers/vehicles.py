@@ -56,6 +56,7 @@ def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> Ve
         has_plan=has_plan,
         state=(VehicleState.INVALID if reason is not None else VehicleState.OK).value,
         invalid_reason=reason,
+        rejected=dict(v.rejected),
     )
 
 

@@ -42,6 +42,10 @@ class VehicleOut(BaseModel):
     has_plan: bool
     state: Literal["ok", "invalid"] = Field("ok", description="invalid: its data cannot be forecast (see invalid_reason); left out of forecasts and conflicts")
     invalid_reason: str | None = Field(None, description="why the vehicle is invalid (a non-finite or out-of-range value, a failed forecast)")
+    rejected: dict[str, int] = Field(
+        default_factory=dict,
+        description="its MAVLink messages the bridge rejected, by reason (non_finite, out_of_range, zero_position, time); those never changed its state",
+    )
 
 
 class VehicleList(BaseModel):

@@ -96,6 +96,10 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         }
         assert rejected.get("non_finite", 0) > 0 and rejected.get("out_of_range", 0) > 0, rejected
         assert rejected.get("bad_sysid", 0) > 0, rejected
+        # and per vehicle: the NaN vehicle's own count, in its listing and in /metrics
+        (nan_vehicle,) = by_sysid[201]
+        assert nan_vehicle["rejected"].get("non_finite", 0) > 0, nan_vehicle
+        assert f'trajcast_mavlink_vehicle_rejected{{vehicle="{nan_vehicle["id"]}",reason="non_finite"}}' in metrics
 
         # the real pair's conflict is still reported: among the crowd's own, asked for by vehicle
         ids = ",".join(v["id"] for v in real)
