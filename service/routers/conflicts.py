@@ -48,10 +48,10 @@ def _out(a: str, b: str, c: Conflict, ttl: float, alert: AlertLevel) -> Conflict
 CONFLICT_OUT_BYTES = 400  # a ConflictOut in JSON, generously (ids of 128 characters, every number long)
 HEAVY_ERRORS = error_responses(413, 503)  # limits of the request; the conflict check timed out or every slot is busy
 LIMIT_QUERY = Query(None, ge=1, description="at most this many conflicts, the worst first; capped at the service's max_conflicts")
-MAX_VEHICLES_QUERY = 1000
+MAX_VEHICLES_QUERY = 100
 VEHICLES_QUERY = Query(
     None,
-    max_length=MAX_VEHICLES_QUERY * 130,
+    max_length=2048,  # a URL stays well inside what HTTP servers take
     description="comma-separated vehicle ids or system ids: only the conflicts that involve one of them (applied before limit)",
 )
 

@@ -47,13 +47,15 @@ def test_csv_export_is_the_standard_flight_format(tmp_path: Path, bebop: Vehicle
 
 
 def test_reads_the_shared_real_flights(shared_flights: Path) -> None:
+    """The thirteen real Crazyflie flights of ../shared/flights (README there): 20-40 s at 100 Hz, no
+    yaw setpoint, no wind measured, tracked within decimetres (the fast ones lag their setpoint more)."""
     files = sorted(shared_flights.glob("*/*.csv"))
-    assert len(files) == 3
+    assert len(files) == 13
     for path in files:
         f = Flight.from_csv(path)
-        assert f.n_samples > 1000 and 15.0 < f.duration_s < 30.0
+        assert f.n_samples > 2000 and 20.0 < f.duration_s < 40.0, path.name
         assert np.all(f.psi_d_rad == 0.0) and np.all(f.wind_m_s == 0.0)
-        assert np.median(f.tracking_error_m()) < 0.5
+        assert np.median(f.tracking_error_m()) < 0.7, path.name
 
 
 @pytest.mark.parametrize(

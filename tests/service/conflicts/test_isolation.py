@@ -77,9 +77,16 @@ def test_a_hostile_vehicle_is_marked_and_the_pair_beside_it_still_conflicts(host
             assert snap.state(info[0].uid) is VehicleState.INVALID and snap.errors[info[0].uid], (sysid, snap.errors)
     by_uid = {v.uid: v for v in bridge.vehicles()}
     reasons = " ".join(snap.errors.values())
-    if by_uid.get(uid_of(bridge, 4)) and by_uid[uid_of(bridge, 4)].invalid_reason is None:
+
+    def reached_the_live_side(sysid: int) -> bool:  # the bridge kept its position (its edge checks did not reject it)
+        v = by_uid.get(uid_of(bridge, sysid))
+        return v is not None and v.invalid_reason is None and v.position_enu_m is not None
+
+    if reached_the_live_side(4):
         assert "farther than" in reasons  # 1e38 m from the reference
-    if by_uid.get(uid_of(bridge, 5)) and by_uid[uid_of(bridge, 5)].invalid_reason is None:
+    else:  # the bridge rejected every position it sent: counted, nothing to forecast
+        assert by_uid[uid_of(bridge, 4)].rejected.get("out_of_range", 0) > 0
+    if reached_the_live_side(5):
         assert "height outside" in reasons  # 2 km below the reference
     for mode in ConflictMode:
         found = live_conflicts(snap, mode, 60.0, MINIMA, 10)

@@ -181,10 +181,14 @@ def test_hostile_live_vehicle_is_invalid_and_the_others_still_conflict(serve: Ca
         for sysid in (3, 4):
             if sysid not in listed:  # a bridge that refuses the values outright never lists the vehicle: nothing to serve
                 continue
+            fc = httpx.get(f"{s.base}/v1/vehicles/{sysid}/forecast", headers=h, timeout=TIMEOUT)
+            if listed[sysid]["position_enu_m"] is None:  # the bridge rejected every position: counted, nothing to forecast
+                assert sum(listed[sysid]["rejected"].values()) > 0 and listed[sysid]["state"] == "ok", listed[sysid]
+                assert fc.status_code == 409, fc.text
+                continue
             assert listed[sysid]["state"] == "invalid" and listed[sysid]["invalid_reason"], listed[sysid]
             one = httpx.get(f"{s.base}/v1/vehicles/{sysid}", headers=h, timeout=TIMEOUT).json()
             assert one["state"] == "invalid"
-            fc = httpx.get(f"{s.base}/v1/vehicles/{sysid}/forecast", headers=h, timeout=TIMEOUT)
             assert fc.status_code == 409 and "cannot be forecast" in fc.json()["detail"], fc.text
         assert httpx.get(f"{s.base}/v1/vehicles/1/forecast?horizon_s=10", headers=h, timeout=TIMEOUT).status_code == 200
     finally:
