@@ -57,8 +57,9 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         fleet = start_converging_fleet(port, 45.0)
         _wait("the real pair", lambda: len(_real(_get(s, "/v1/vehicles").json()["vehicles"])) == 2, 60.0)
         late = (H.nan_position, H.nan_wind, H.huge_position, H.deep_altitude, H.time_backwards, H.id_flood, H.crowd)
-        senders += [H.Sender(target, make()).start() for make in late]
-        flood_address = senders[-2].addresses[0]
+        by_attack = {make.__name__: H.Sender(target, make()).start() for make in late}
+        senders += by_attack.values()
+        flood_address = by_attack["id_flood"].addresses[0]
         time.sleep(4.0)
 
         # still answering
@@ -85,9 +86,10 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         from_flood = [v for v in vehicles if v["address"] == flood_address]
         assert 0 < len(from_flood) <= s.settings.mavlink_max_vehicles_per_source
         # the vehicles that cannot be forecast are marked, with the reason, and have no forecast
-        for sysid in (201, 203):  # NaN position, 1e38 position: their positions never became tracks
-            for v in by_sysid.get(sysid, []):
-                assert v["position_enu_m"] is None or v["state"] == "invalid", v
+        for name in ("nan_position", "huge_position", "deep_altitude"):  # rejected at the edge, or refused by the live cycle
+            (v,) = [v for v in vehicles if v["address"] == by_attack[name].addresses[0]]
+            assert v["position_enu_m"] is None or v["state"] == "invalid", (name, v)
+            assert v["state"] == "ok" or v["invalid_reason"], (name, v)
         metrics = httpx.get(f"{s.base}/metrics", timeout=TIMEOUT).text
         rejected = {
             line.split('reason="')[1].split('"')[0]: float(line.rsplit(" ", 1)[1])
@@ -97,9 +99,10 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         assert rejected.get("non_finite", 0) > 0 and rejected.get("out_of_range", 0) > 0, rejected
         assert rejected.get("bad_sysid", 0) > 0, rejected
         # and per vehicle: the NaN vehicle's own count, in its listing and in /metrics
-        (nan_vehicle,) = by_sysid[201]
+        (nan_vehicle,) = [v for v in vehicles if v["address"] == by_attack["nan_position"].addresses[0]]
         assert nan_vehicle["rejected"].get("non_finite", 0) > 0, nan_vehicle
-        assert f'trajcast_mavlink_vehicle_rejected{{vehicle="{nan_vehicle["id"]}",reason="non_finite"}}' in metrics
+        per_vehicle = [line for line in metrics.splitlines() if line.startswith("trajcast_mavlink_vehicle_rejected{")]
+        assert any(f'vehicle="{nan_vehicle["id"]}"' in line and 'reason="non_finite"' in line for line in per_vehicle), per_vehicle[:5]
 
         # the real pair's conflict is still reported: among the crowd's own, asked for by vehicle
         ids = ",".join(v["id"] for v in real)
