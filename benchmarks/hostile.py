@@ -260,7 +260,7 @@ class CaseResult:
     conflicts_ms: float = math.nan
     conflicts_bytes: int = 0
     pair_reported: bool = False
-    stream_snapshot: bool = False
+    stream_snapshot_bytes: int = 0  # the first snapshot with vehicles (0: none within 5 s)
     request_status: int = 0  # the HTTP attack's own answer
     request_s: float = math.nan
     response_bytes: int = 0
@@ -343,20 +343,22 @@ def _healthz_while(client: Any, base: str, busy: Callable[[], bool], min_samples
     return lat, failed
 
 
-def _stream_snapshot(base: str, timeout_s: float = 5.0) -> bool:
+def _stream_snapshot(base: str, timeout_s: float = 5.0) -> int:
+    """The size in bytes of the first stream snapshot with vehicles in it (0: none within timeout_s)."""
     from websockets.sync.client import connect
 
     url = base.replace("http://", "ws://") + "/v1/stream"
     try:
-        with connect(url, open_timeout=timeout_s, close_timeout=2.0) as ws:
+        with connect(url, open_timeout=timeout_s, close_timeout=2.0, max_size=None) as ws:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
-                msg = json.loads(ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+                raw = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+                msg = json.loads(raw)
                 if msg.get("type") == "snapshot" and msg.get("vehicles"):
-                    return True
+                    return len(raw)
     except Exception:
-        return False
-    return False
+        return 0
+    return 0
 
 
 def pair_reported(conflicts: dict[str, Any]) -> bool:
@@ -424,7 +426,7 @@ def run_case(name: str, code: Path | None, settle_s: float = 6.0) -> CaseResult:
                         ids = ",".join(v["id"] for v in client.get(f"{svc.base}/v1/vehicles", timeout=30.0).json()["vehicles"] if v["sysid"] in (1, 2))
                         r2 = client.get(f"{svc.base}/v1/conflicts", params={"vehicles": ids}, timeout=60.0)
                         res.pair_reported = r2.status_code == 200 and pair_reported(r2.json())
-            res.stream_snapshot = _stream_snapshot(svc.base)
+            res.stream_snapshot_bytes = _stream_snapshot(svc.base)
         finally:
             for s in senders:
                 s.stop()
@@ -471,7 +473,7 @@ COLUMNS = [
     ("conflicts ms", "conflicts_ms", "{:.0f}"),
     ("conflicts KB", "conflicts_bytes", "{:.0f}"),
     ("pair found", "pair_reported", "{}"),
-    ("stream", "stream_snapshot", "{}"),
+    ("stream KB", "stream_snapshot_bytes", "{:.0f}"),
     ("request", "request_status", "{}"),
     ("request s", "request_s", "{:.2f}"),
     ("response MB", "response_bytes", "{:.2f}"),
@@ -482,8 +484,8 @@ COLUMNS = [
 
 def _cell(row: CaseResult, attr: str, fmt: str) -> str:
     v = getattr(row, attr)
-    if attr == "conflicts_bytes":
-        v = v / 1e3
+    if attr in ("conflicts_bytes", "stream_snapshot_bytes"):
+        v = v / 1e3 if v else math.nan
     elif attr == "response_bytes":
         v = v / 1e6 if v else math.nan
     elif attr == "request_status" and not v:
