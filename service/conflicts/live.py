@@ -146,13 +146,29 @@ class LiveAlerts:
         self.tracker: AlertTracker[tuple[str, str]] = tracker or AlertTracker()
         self.levels: dict[tuple[str, str], AlertLevel] = {}
         self.last = LiveConflictSet([], 0, False)
+        self._last_query: tuple[float, float, Minima, int | None] | None = None  # (cycle t_s, horizon_s, minima, limit) of last
 
     def update(self, snap: LiveSnapshot, horizon_s: float, minima: Minima, limit: int | None = None) -> list[LiveConflict]:
         self.last = find_live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima, limit)
+        self._last_query = (snap.t_s, horizon_s, minima, limit)
         found = self.last.conflicts
         raw = {pair_key(c.a, c.b): c.alert for c in found}
         self.levels = self.tracker.update(raw, snap.t_s)
         return found
+
+    def cached(self, snap: LiveSnapshot, horizon_s: float, minima: Minima, limit: int) -> LiveConflictSet | None:
+        """The cycle's own forecast-mode conflicts when they answer this query (the same cycle, horizon
+        and minima, and no more than the cycle kept), cut to ``limit``; None when they do not."""
+        query = self._last_query
+        if query is None:
+            return None
+        t_s, horizon, kept_minima, kept_limit = query
+        if t_s != snap.t_s or horizon != horizon_s or kept_minima != minima or (kept_limit is not None and limit > kept_limit):
+            return None
+        last = self.last
+        if len(last.conflicts) <= limit:
+            return last
+        return LiveConflictSet(last.conflicts[:limit], max(last.total_at_least, len(last.conflicts)), True)
 
     def reported(self, a: str, b: str) -> AlertLevel | None:
         return self.levels.get(pair_key(a, b))

@@ -19,7 +19,7 @@ from fastapi import APIRouter, HTTPException, Query
 
 from service.conflicts.alerts import AlertLevel, level_for
 from service.conflicts.engine import Conflict, detect_worst
-from service.conflicts.live import ConflictMode, Minima, find_live_conflicts
+from service.conflicts.live import ConflictMode, LiveConflictSet, Minima, find_live_conflicts
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.heavy import BusyError, WorkTimeoutError
 from service.schemas.requests import ConflictCheckRequest
@@ -116,14 +116,21 @@ async def get_conflicts(
         def involving(uid: str) -> bool:
             return uid in wanted or sysid_of.get(uid) in wanted
 
-    def work() -> ConflictList:
-        found = find_live_conflicts(snap, mode, horizon_s, minima, k, involving)
+    def answer(found: LiveConflictSet) -> ConflictList:
         out = []
         for c in found.conflicts:
             level = (alerts.reported(c.a, c.b) if tracked else None) or c.alert
             out.append(_out(c.a, c.b, c.conflict, c.time_to_loss_s, level))
         t_now = snap.t_s if math.isfinite(snap.t_s) else 0.0
         return ConflictList(t_now_s=t_now, horizon_s=horizon_s, mode=mode.value, conflicts=out, truncated=found.truncated, total_at_least=found.total_at_least)
+
+    # the live loop's own answer (forecast mode, its horizon and minima, this cycle): no work again
+    cached = alerts.cached(snap, horizon_s, minima, k) if mode is ConflictMode.FORECAST and wanted is None else None
+    if cached is not None:
+        return answer(cached)
+
+    def work() -> ConflictList:
+        return answer(find_live_conflicts(snap, mode, horizon_s, minima, k, involving))
 
     return await _heavy(services, work, "the live conflicts")
 

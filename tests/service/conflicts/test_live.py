@@ -60,3 +60,24 @@ def test_settings_declare_minima_per_type() -> None:
     assert m.of("bebop-like") == (30.0, 10.0) and m.of("paper-quadrotor") == (s.h_sep_m, s.v_sep_m) == (50.0, 15.0)
     with pytest.raises(ValueError, match="h_sep_m"):
         ServiceSettings(auth=False, separation_by_type={"x": {"h_sep_m": -1.0, "v_sep_m": 10.0}})
+
+
+def test_the_cycles_own_conflicts_answer_the_same_query_only(snap: LiveSnapshot) -> None:
+    """GET /v1/conflicts reuses what the live loop found for this cycle (same horizon, minima, at most
+    as many), value for value; any other query, or another cycle, is computed anew."""
+    from service.conflicts.live import LiveAlerts, find_live_conflicts
+
+    minima = Minima(50.0, 15.0)
+    alerts = LiveAlerts()
+    assert alerts.cached(snap, 60.0, minima, 10) is None  # no cycle yet
+    alerts.update(snap, 60.0, minima, 10)
+    fresh = find_live_conflicts(snap, ConflictMode.FORECAST, 60.0, Minima(50.0, 15.0), 10)
+    assert len(fresh.conflicts) == 2  # a-b at 30 m and b-c at 40 m
+    assert alerts.cached(snap, 60.0, Minima(50.0, 15.0), 10) == fresh  # equal minima, a new object
+    one = alerts.cached(snap, 60.0, minima, 1)
+    assert one is not None and one.conflicts == fresh.conflicts[:1] and one.truncated and one.total_at_least == 2
+    assert alerts.cached(snap, 30.0, minima, 10) is None  # another horizon
+    assert alerts.cached(snap, 60.0, Minima(80.0, 15.0), 10) is None  # other minima
+    assert alerts.cached(snap, 60.0, minima, 11) is None  # more than the cycle kept
+    later = LiveSnapshot(NOW_S + 1.0, snap.forecasts, snap.vehicles)
+    assert alerts.cached(later, 60.0, minima, 10) is None  # another cycle
