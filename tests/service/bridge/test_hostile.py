@@ -25,6 +25,7 @@ from service.bridge import tracks as T  # noqa: N812
 from service.bridge.bridge import MIN_STORE_SLOTS, Bridge, BridgeSettings, LinkState, VehicleInfo
 from service.metrics import Metrics
 from service.settings import ServiceSettings
+from tests.service.bridge.test_bridge import FakeClock
 from trajcast.errors import BridgeError
 
 REF = (47.397742, 8.545594, 488.0)
@@ -33,14 +34,6 @@ ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_E
 INT32_MAX = 2_147_483_647
 NAN = math.nan
 WAIT_S = 10.0
-
-
-class FakeClock:
-    def __init__(self, t_s: float = 1000.0) -> None:
-        self.t_s = t_s
-
-    def __call__(self) -> float:
-        return self.t_s
 
 
 class Vehicle:
