@@ -35,6 +35,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
+
 REFERENCE = (47.397742, 8.545594, 488.0)  # the converging scenario's reference: the real vehicles' frame
 QUAD, PX4 = mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -233,7 +235,7 @@ def conflicts_check_body(n: int) -> dict[str, Any]:
 
 def batch_forecast_body(vehicles: int, points: int) -> dict[str, Any]:
     one = {
-        "vehicle_type": "paper-quadrotor",
+        "vehicle_type": DEFAULT_VEHICLE_TYPE,
         "history": {"t_s": [0, 0.5, 1], "positions_m": [[0, 0, 10]] * 3, "setpoints_m": [[0, 0, 10]] * 3},
         "horizon_s": 300,
         "step_s": 300 / points,

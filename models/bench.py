@@ -20,6 +20,7 @@ from models.train import get_preset
 from sim.dataset import generate
 from sim.params import load_profile
 from trajcast.benchutil import best_of
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")
 
@@ -38,7 +39,7 @@ class Row:
 
 def bench_train(quick: bool = False) -> list[Row]:
     """Training time per family and preset on the paper dataset; fine-tuning on a 100 s flight."""
-    quad, bebop = load_profile("paper-quadrotor"), load_profile("bebop-like")
+    quad, bebop = load_profile(DEFAULT_VEHICLE_TYPE), load_profile("bebop-like")
     n_flights, field_s = (10, 20.0) if quick else (100, 100.0)
     flights = generate(quad, n_flights, 10.0, seed=0).flights()
     field = generate(bebop, 1, field_s, seed=2, scenario="paper-field1").flight(0)
@@ -72,7 +73,7 @@ def _done(tr: dict[str, Any]) -> str:
 def bench_rollout(quick: bool = False, repeats: int = 3) -> list[Row]:
     """Open-loop rollouts (1,000 vehicles x 60 s; one vehicle x 60 s) and one-step throughput."""
     torch.manual_seed(0)
-    quad = load_profile("paper-quadrotor")
+    quad = load_profile(DEFAULT_VEHICLE_TYPE)
     n_veh, dur_s = (100, 10.0) if quick else (1000, 60.0)
     train_flights = generate(quad, 10, 5.0, seed=0).flights()
     models = {fam: pipeline.fit(fam, train_flights, get_preset("quick")).model for fam in FAMILIES}

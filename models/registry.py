@@ -74,6 +74,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 import trajcast
+from trajcast.defaults import data_dir
 from trajcast.errors import RegistryError
 
 log = logging.getLogger(__name__)
@@ -169,10 +170,7 @@ def default_root() -> Path:
     env = os.environ.get("TRAJCAST_REGISTRY")
     if env:
         return Path(env).expanduser()
-    xdg = os.environ.get("XDG_DATA_HOME")
-    # The XDG spec says to ignore a relative value.
-    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".local" / "share"
-    return base / "trajcast" / "models"
+    return data_dir() / "models"
 
 
 def open_registry(root: str | Path | None = None, builtin: Path | None = BUILTIN_DIR) -> Registry:

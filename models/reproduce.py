@@ -34,6 +34,7 @@ from models.train import get_preset
 from sim.dataset import generate
 from sim.flight import Flight
 from sim.params import load_profile
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import ModelError
 
 log = logging.getLogger(__name__)
@@ -119,7 +120,7 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
     families = ("paper-mlp", "paper-lstm", "delta-mlp")
     stages = _Stages(["data", *[f"train {f}" for f in families], "figure 5", "figure 6", "hybrid bebop-like", "hybrid real flights", "write"], progress)
     results: dict[str, Any] = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}}
-    quad, bebop = load_profile("paper-quadrotor"), load_profile("bebop-like")
+    quad, bebop = load_profile(DEFAULT_VEHICLE_TYPE), load_profile("bebop-like")
 
     # 1. the paper's dataset and test flight ------------------------------------------------------------
     def data() -> tuple[list[Flight], Flight, Flight, Flight]:

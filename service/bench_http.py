@@ -72,6 +72,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
+
 log = logging.getLogger(__name__)
 
 TARGET_FORECASTS_PER_S = 1000.0
@@ -131,12 +133,12 @@ class Traffic:
     now_s: float
 
 
-def fleet_traffic(n: int, seed: int = 0, plan_every_s: float = PLAN_EVERY_S, vehicle_type: str = "paper-quadrotor") -> Traffic:
+def fleet_traffic(n: int, seed: int = 0, plan_every_s: float = PLAN_EVERY_S, vehicle_type: str = DEFAULT_VEHICLE_TYPE) -> Traffic:
     """``n`` vehicles' forecast requests at t = NOW_S of simulated smooth-turn flights, and the truth."""
     from sim.dataset import generate
     from sim.params import load_profile
 
-    profile = load_profile("paper-quadrotor")
+    profile = load_profile(DEFAULT_VEHICLE_TYPE)
     rng = np.random.default_rng(seed)
     side_m = math.sqrt(n / DENSITY_PER_KM2) * 1000.0
     offsets = np.zeros((n, 3))
@@ -602,14 +604,14 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
     from service.bridge.bench_ingest import _drain
     from service.bridge.bridge import Bridge, BridgeSettings
-    from sim.fleet import Fleet
-    from sim.fleet_scenario import load_scenario
-    from sim.mavlink_fleet import FleetLink
+    from sim.fleet.link import FleetLink
+    from sim.fleet.scenario import load_scenario
+    from sim.fleet.stack import Fleet
 
     # MAVLink has 255 system ids: groups of up to 250 vehicles, each group's homes 2.2 km further
     # north; the bridge tells vehicles apart by (address, sysid), as it does real ones
     groups = -(-n_vehicles // 250)
-    scenario = load_scenario("smooth-turn", -(-n_vehicles // groups), "paper-quadrotor")
+    scenario = load_scenario("smooth-turn", -(-n_vehicles // groups), DEFAULT_VEHICLE_TYPE)
     per_group = len(scenario.vehicles)
     vehicles = [dataclasses.replace(v, home_lat_deg=v.home_lat_deg + 0.02 * g) for g in range(groups) for v in scenario.vehicles][:n_vehicles]
     fleet = Fleet(vehicles, scenario.wind.select(np.arange(len(vehicles)) % per_group))  # the same winds, group by group
@@ -701,7 +703,7 @@ def _accuracy_row(engine: Any, spec: str, traffic: Traffic, plan: str, model: st
 def bench_forecast_http(
     quick: bool = False,
     registry: str | Path | None = None,
-    vehicle_type: str = "paper-quadrotor",
+    vehicle_type: str = DEFAULT_VEHICLE_TYPE,
     config: BenchConfig | None = None,
     seed: int = 0,
 ) -> list[dict[str, Any]]:

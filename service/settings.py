@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.bridge.signing import SigningMode
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 if TYPE_CHECKING:
     from service.bridge.signing import SigningSettings
@@ -39,7 +40,7 @@ class ServiceSettings(BaseSettings):
     flights_db: Path | None = Field(None, description="SQLite file of recorded flights (None: no recording)")
     jobs_db: Path | None = Field(None, description="SQLite file of fine-tune job records (default: jobs.sqlite in the registry's root)")
     finetune_preset: Literal["fast", "paper", "quick"] = Field("fast", description="training preset of fine-tune jobs (quick: seconds, for tests)")
-    default_vehicle_type: str = "paper-quadrotor"
+    default_vehicle_type: str = DEFAULT_VEHICLE_TYPE
     vehicle_types: dict[int, str] = Field(default_factory=dict, description="MAVLink sysid -> vehicle type")
     vehicle_type_rules: list[str] = Field(
         default_factory=list,

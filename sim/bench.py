@@ -23,6 +23,7 @@ from sim.mobility import SmoothTurnConfig, smooth_turn
 from sim.params import load_profile
 from sim.simulator import CHUNK_STEPS, DT_S, initial_states
 from sim.wind import DrydenConfig, DrydenWind
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 REPEATS = 3
 
@@ -95,7 +96,7 @@ def _reference(b: int, steps: int, profile: str) -> BenchRow:
 
 
 def _paper_dataset(repeats: int) -> BenchRow:
-    p = load_profile("paper-quadrotor")
+    p = load_profile(DEFAULT_VEHICLE_TYPE)
     generate(p, 2, 0.5, seed=0)  # warm up
     best = float("inf")
     for _ in range(repeats):
@@ -106,7 +107,7 @@ def _paper_dataset(repeats: int) -> BenchRow:
     return BenchRow(f"paper dataset 100 x 10 s (best of {repeats})", "batched kernel", 100, 1000, best, 100 * 1000 / best, peak / 2**20)
 
 
-def run_bench(quick: bool = False, profile: str = "paper-quadrotor") -> list[BenchRow]:
+def run_bench(quick: bool = False, profile: str = DEFAULT_VEHICLE_TYPE) -> list[BenchRow]:
     scale = 0.1 if quick else 1.0
     cases = [(1, 20_000, 2_000), (100, 5_000, 50), (10_000, 2_048, 2)]
     rows: list[BenchRow] = []

@@ -8,9 +8,10 @@ import socket
 import time
 from typing import Any
 
-from sim.fleet import Fleet
-from sim.fleet_scenario import load_scenario
-from sim.mavlink_fleet import DEFAULT_RATES_HZ, FleetLink, run
+from sim.fleet.link import DEFAULT_RATES_HZ, FleetLink, run
+from sim.fleet.scenario import load_scenario
+from sim.fleet.stack import Fleet
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 WARMUP_S = 25.0  # fleet time flown before measuring, so that every vehicle is airborne
 
@@ -23,7 +24,7 @@ def bench_fleet(sizes: list[int], seconds: float) -> list[dict[str, Any]]:
     target = sink.getsockname()
     try:
         for n in sizes:
-            scenario = load_scenario("smooth-turn", n, "paper-quadrotor")
+            scenario = load_scenario("smooth-turn", n, DEFAULT_VEHICLE_TYPE)
             fleet = Fleet(scenario.vehicles, scenario.wind)
             link = FleetLink(fleet, [target] * n, bind_host="127.0.0.1")
             try:

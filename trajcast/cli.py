@@ -17,6 +17,7 @@ from trajcast.cli_flights import add_flight_commands, cmd_flights
 from trajcast.cli_live import add_live_commands, cmd_bench_fleet, cmd_bench_ingest, cmd_bridge, cmd_fleet
 from trajcast.cli_models import add_model_commands, cmd_evaluate, cmd_finetune, cmd_models, cmd_predict, cmd_reproduce, cmd_train, configure_torch
 from trajcast.cli_service import add_service_commands, cmd_bench_conflicts, cmd_bench_forecast_http, cmd_serve
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import TrajcastError
 
 log = logging.getLogger("trajcast")
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sim = sub.add_parser("simulate", help="generate a dataset of simulated flights")
-    sim.add_argument("--profile", default="paper-quadrotor", help="vehicle profile name or .toml path (default: paper-quadrotor)")
+    sim.add_argument("--profile", default=DEFAULT_VEHICLE_TYPE, help="vehicle profile name or .toml path (default: %(default)s)")
     sim.add_argument("--flights", type=_positive_int, default=100, help="number of flights (default: 100)")
     sim.add_argument("--duration", type=_seconds, default=None, help="seconds per flight (default: the scenario's)")
     sim.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcast.argtypes import float_in, int_in
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE, data_dir
 from trajcast.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -48,9 +49,7 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 def default_demo_dir() -> Path:
     """``$XDG_DATA_HOME/trajcast/demo``, else ``~/.local/share/trajcast/demo`` (the registry's base)."""
-    xdg = os.environ.get("XDG_DATA_HOME")
-    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".local" / "share"
-    return base / "trajcast" / "demo"
+    return data_dir() / "demo"
 
 
 def add_demo_command(sub: Any) -> None:
@@ -94,7 +93,7 @@ class Example:
 def example_calls(base: str) -> list[Example]:
     """The curl calls the demo prints (and its test runs)."""
     body = {
-        "vehicle_type": "paper-quadrotor",
+        "vehicle_type": DEFAULT_VEHICLE_TYPE,
         "history": {"t_s": [0.0, 0.5, 1.0], "positions_m": [[0, 0, 10]] * 3, "setpoints_m": [[0, 0, 10]] * 3},
         "plan": {"waypoints": [{"t_s": 11.0, "position_m": [50, 0, 10]}]},
         "horizon_s": 20,
@@ -239,14 +238,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace, stop_requested: threading.Event) -> int:
     from pydantic import ValidationError
 
-    from sim.fleet_scenario import load_scenario
+    from sim.fleet.scenario import load_scenario
 
     demo_dir: Path = (args.dir or default_demo_dir()).expanduser()
     try:
         demo_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(f"--dir: cannot create {demo_dir}: {err.strerror}") from err
-    scenario = load_scenario(SCENARIO, args.vehicles, "paper-quadrotor")  # checked here, flown by the subprocess
+    scenario = load_scenario(SCENARIO, args.vehicles, DEFAULT_VEHICLE_TYPE)  # checked here, flown by the subprocess
     loss_t_s = scenario.expect_loss.t_s if scenario.expect_loss is not None else None
     http_sock = _reserve_tcp(args.port)
     port = int(http_sock.getsockname()[1])

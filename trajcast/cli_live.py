@@ -14,6 +14,7 @@ import threading
 from typing import Any
 
 from trajcast.argtypes import float_in, int_in
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import FleetError
 
 log = logging.getLogger(__name__)
@@ -25,7 +26,7 @@ _vehicles = int_in(1, 255, "an integer (vehicles, one MAVLink system id each)")
 
 
 def _target(text: str) -> tuple[str, int]:
-    from sim.mavlink_fleet import parse_udp_target
+    from sim.fleet.link import parse_udp_target
 
     try:
         return parse_udp_target(text)
@@ -45,7 +46,7 @@ def resolve_target(host: str, port: int) -> str:
 def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], bench_sub: Any) -> None:
     fl = sub.add_parser("fleet", help="simulated PX4-like quadrotors speaking MAVLink 2 over UDP")
     fl.add_argument("--vehicles", type=_vehicles, default=None, help="number of vehicles (default: the scenario's, or 1)")
-    fl.add_argument("--profile", default="paper-quadrotor", help="vehicle profile for vehicles that do not name one (default: paper-quadrotor)")
+    fl.add_argument("--profile", default=DEFAULT_VEHICLE_TYPE, help="vehicle profile for vehicles that do not name one (default: %(default)s)")
     fl.add_argument("--target", type=_target, default=("127.0.0.1", 14550), help="where the vehicles send: udp:HOST:PORT (default: udp:127.0.0.1:14550)")
     fl.add_argument("--port-per-vehicle", action="store_true", help="the i-th vehicle (system i by default) sends to PORT + i - 1 (PX4 SITL: 14540, 14541 ...)")
     fl.add_argument("--scenario", default=None, help="a shipped scenario name (converging, smooth-turn) or a .toml file; default: idle vehicles")
@@ -70,7 +71,7 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
             "sysid, mav_type, autopilot (HEARTBEAT; numbers or names such as quadrotor, px4, ardupilotmega), vendor_id, product_id (AUTOPILOT_VERSION)"
         ),
     )
-    br.add_argument("--default-vehicle-type", default="paper-quadrotor", help="vehicle type of the others (default: paper-quadrotor)")
+    br.add_argument("--default-vehicle-type", default=DEFAULT_VEHICLE_TYPE, help="vehicle type of the others (default: %(default)s)")
     br.add_argument(
         "--drop-after",
         type=float_in(3.0, 86_400.0, what="seconds", lo_open=True),
@@ -256,9 +257,9 @@ def _print_vehicles(bridge: Any) -> None:
 
 
 def cmd_fleet(args: argparse.Namespace) -> int:
-    from sim.fleet import Fleet
-    from sim.fleet_scenario import load_scenario
-    from sim.mavlink_fleet import KEPT_UP_FRACTION, FleetLink, run
+    from sim.fleet.link import KEPT_UP_FRACTION, FleetLink, run
+    from sim.fleet.scenario import load_scenario
+    from sim.fleet.stack import Fleet
 
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise FleetError(f"--duration must be a positive number of seconds, got {args.duration}")

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcast.argtypes import hparam
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 MODES = ("open-loop", "one-step")
 TORCH_THREADS_ENV = "TRAJCAST_TORCH_THREADS"
@@ -65,7 +66,7 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
 
     ft = sub.add_parser("finetune", help="fine-tune a registered model on a few flights of a vehicle type (the hybrid framework)")
     ft.add_argument("--vehicle-type", required=True, help="vehicle type name to register the fine-tuned model under")
-    ft.add_argument("--base", default="paper-quadrotor", help="base model TYPE[@VERSION] (default: paper-quadrotor)")
+    ft.add_argument("--base", default=DEFAULT_VEHICLE_TYPE, help="base model TYPE[@VERSION] (default: %(default)s)")
     ft.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog); repeatable")
     ft.add_argument("--preset", default="fast", help="preset whose fine-tuning variant to use: fast (default), paper, quick")
     ft.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from trajcast.argtypes import int_in
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -24,7 +25,7 @@ def add_service_commands(sub: Any, bench_sub: Any) -> None:
     bh.add_argument("--json", action="store_true", help="print JSON instead of a table")
     bh.add_argument("--quick", action="store_true", help="small sizes and short runs (a smoke run)")
     bh.add_argument("--registry", type=Path, default=None, help="model registry (default: a temporary one with the built-in models only)")
-    bh.add_argument("--vehicle-type", default="paper-quadrotor", help="the vehicle type whose model serves (default: paper-quadrotor)")
+    bh.add_argument("--vehicle-type", default=DEFAULT_VEHICLE_TYPE, help="the vehicle type whose model serves (default: %(default)s)")
     sv = sub.add_parser("serve", help="the REST service (forecasts, vehicles, conflicts, models)")
     sv.add_argument("--host", default=None, help="bind address (default: $TRAJCAST_HOST or 127.0.0.1)")
     sv.add_argument("--port", type=int_in(0, 65535), default=None, help="port (default: $TRAJCAST_PORT or 8000)")

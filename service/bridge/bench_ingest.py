@@ -1,6 +1,6 @@
 """``trajcast bench ingest``: sustained MAVLink ingest on loopback, the bridge against plain pymavlink.
 
-Traffic: one second of real fleet telemetry (``sim.mavlink_fleet``: PX4 Onboard rates, one datagram
+Traffic: one second of real fleet telemetry (``sim.fleet.link``: PX4 Onboard rates, one datagram
 per vehicle per 0.01 s period) is captured once, then replayed in a loop by sender processes, each
 vehicle from its own UDP socket, at real-time pace. Sizes are given in vehicles (1,000 vehicles is
 about 207,500 msg/s). For each size the same senders feed, in turn:
@@ -30,6 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge, BridgeSettings
 from service.bridge.decode import META_DATAGRAM, FrameDecoder
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +51,11 @@ class Capture:
 
 
 def capture_traffic(n_vehicles: int = CAPTURE_VEHICLES) -> Capture:
-    from sim.fleet import Fleet
-    from sim.fleet_scenario import load_scenario
-    from sim.mavlink_fleet import FleetLink
+    from sim.fleet.link import FleetLink
+    from sim.fleet.scenario import load_scenario
+    from sim.fleet.stack import Fleet
 
-    scenario = load_scenario("smooth-turn", n_vehicles, "paper-quadrotor")
+    scenario = load_scenario("smooth-turn", n_vehicles, DEFAULT_VEHICLE_TYPE)
     fleet = Fleet(scenario.vehicles, scenario.wind)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)

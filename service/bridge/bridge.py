@@ -48,8 +48,9 @@ from service.bridge import tracks as T  # noqa: N812 - the track layout constant
 from service.bridge.decode import META_DATAGRAM, META_SOURCE, FrameDecoder
 from service.bridge.recorder import FlightRecorder
 from service.bridge.signing import SignatureScreen, SigningCounters, SigningSettings
+from sim.fleet.px4 import FlightMode, LandedState, split_custom_mode
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
-from sim.px4 import FlightMode, LandedState, split_custom_mode
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import BridgeError
 
 log = logging.getLogger(__name__)
@@ -182,7 +183,7 @@ class VehicleTypeMap:
     AUTOPILOT_VERSION fields matches once the vehicle has sent one (the bridge asks for it)."""
 
     rules: tuple[TypeRule, ...] = ()
-    default: str = "paper-quadrotor"
+    default: str = DEFAULT_VEHICLE_TYPE
 
     @property
     def needs_autopilot_version(self) -> bool:

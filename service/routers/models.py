@@ -12,6 +12,7 @@ from service.request_guards import UPLOAD_MEDIA_TYPES_KEY
 from service.routers.jobs import job_out
 from service.schemas.requests import ActivateRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, JobOut, ModelList, ModelVersionOut, error_responses
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import RegistryError, TrajcastError
 
 router = APIRouter(prefix="/v1/models", tags=["models"], responses=error_responses(*AUTH_ERRORS))
@@ -147,4 +148,4 @@ def _default_base(services: ServicesDep, vehicle_type: str) -> str:
     try:
         return services.engine.resolve_spec(vehicle_type)
     except UnknownModelError:
-        return services.engine.resolve_spec("paper-quadrotor")
+        return services.engine.resolve_spec(DEFAULT_VEHICLE_TYPE)

@@ -517,7 +517,7 @@ def test_compose_builds_the_image_from_the_repository_root(compose: dict[str, An
 
 def test_the_fleet_flies_converging_to_the_services_mavlink_listener(final: list[Instruction], compose: dict[str, Any]) -> None:
     from service.bridge.bridge import parse_listen
-    from sim.fleet_scenario import list_scenarios
+    from sim.fleet.scenario import list_scenarios
 
     fleet = compose["services"]["fleet"]
     args = trajcast_args(fleet["command"])

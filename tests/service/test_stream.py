@@ -43,8 +43,8 @@ from service.stream import (
     parse_client_message,
     tracked_alerts,
 )
+from sim.fleet.px4 import LandedState
 from sim.frames import LocalFrame
-from sim.px4 import LandedState
 from tests.conftest import free_udp_port
 from tests.service.conftest import READ_KEY, WRITE_KEY, Running, start_converging_fleet
 

@@ -2,7 +2,7 @@
 recording, and the errors it raises.
 
 Most tests feed :meth:`Bridge.ingest` with frames encoded by pymavlink (no sockets, a fake clock);
-the end-to-end ones run an in-process simulated fleet (``sim.fleet`` + ``sim.mavlink_fleet``) that
+the end-to-end ones run an in-process simulated fleet (``sim.fleet.stack`` + ``sim.fleet.link``) that
 sends real UDP datagrams to a started bridge on loopback.
 """
 
@@ -25,11 +25,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.recorder import list_flights, load_flight
-from sim.fleet import Fleet
-from sim.fleet_scenario import home_offsets_enu_m, load_scenario
+from sim.fleet.link import STREAMS, FleetLink, Stream
+from sim.fleet.px4 import FlightMode, LandedState
+from sim.fleet.scenario import home_offsets_enu_m, load_scenario
+from sim.fleet.stack import Fleet
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
-from sim.mavlink_fleet import STREAMS, FleetLink, Stream
-from sim.px4 import FlightMode, LandedState
 from trajcast.errors import BridgeError
 
 REF = (47.397742, 8.545594, 488.0)  # PX4 SITL's home; the converging scenario's reference
@@ -173,7 +173,7 @@ def converging() -> Iterator[FleetRun]:
     run.lp = [[] for _ in range(fleet.n)]
     run.sp = [np.full(11, np.nan) for _ in range(fleet.n)]
     run.wind = [[] for _ in range(fleet.n)]
-    # As sim.mavlink_fleet.run does: numba's worker threads only spin on a 2-vehicle step (here
+    # As sim.fleet.link.run does: numba's worker threads only spin on a 2-vehicle step (here
     # they made the fleet 10x slower next to the bridge's threads). Thread-local, restored after.
     numba_threads = numba.get_num_threads()
     numba.set_num_threads(1)

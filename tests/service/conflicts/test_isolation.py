@@ -23,7 +23,7 @@ from service.bridge.bridge import Bridge, BridgeSettings, LinkState, VehicleInfo
 from service.conflicts.live import ConflictMode, Minima, find_live_conflicts, live_conflicts
 from service.forecast import ActiveVersions, Forecast, ForecastEngine, ForecastInput
 from service.live import LiveCycle, LiveLimits, LiveSnapshot, PlanStore, VehicleState, check_forecast, check_input, check_vehicle
-from sim.px4 import LandedState
+from sim.fleet.px4 import LandedState
 from tests.service.bridge.test_bridge import REF, FakeClock, Vehicle, e7
 
 ADDR_BASE = ("10.0.0.1", 14550)

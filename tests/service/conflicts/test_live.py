@@ -10,7 +10,7 @@ from service.conflicts.live import ConflictMode, Minima, live_conflicts
 from service.forecast import Forecast
 from service.live import LiveSnapshot
 from service.settings import ServiceSettings
-from sim.px4 import LandedState
+from sim.fleet.px4 import LandedState
 
 NOW_S = 100.0
 

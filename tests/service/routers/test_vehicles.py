@@ -8,7 +8,7 @@ from service.app import create_app
 from service.bridge.bridge import LinkState
 from service.schemas.responses import VehicleOut
 from service.settings import ServiceSettings
-from sim.px4 import LandedState
+from sim.fleet.px4 import LandedState
 
 
 def test_schema_states_are_the_bridge_enums() -> None:

@@ -2,7 +2,7 @@
 
 PX4 puts its flight mode in HEARTBEAT.custom_mode as ``main << 16 | sub << 24`` (main and sub
 modes of ``px4_custom_mode.h``); a ground station decodes it with the same layout. The simulated
-vehicles (:mod:`sim.fleet`) fly a handful of these modes.
+vehicles (:mod:`sim.fleet.stack`) fly a handful of these modes.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The fleet's MAVLink side (sim.mavlink_fleet.FleetLink) in process: one real UDP socket on
+"""The fleet's MAVLink side (sim.fleet.link.FleetLink) in process: one real UDP socket on
 127.0.0.1 is the vehicles' target and the client that commands them; frames are parsed with
 pymavlink and compared with the fleet's state at the period they were sent in.
 
@@ -23,12 +23,12 @@ import pytest
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim import mavlink_fleet
-from sim.fleet import Fleet, FleetVehicle
+from sim.fleet import link as fleet_link
+from sim.fleet.link import DEFAULT_RATES_HZ, FleetLink, Stream
+from sim.fleet.px4 import FlightMode, LandedState
+from sim.fleet.stack import Fleet, FleetVehicle
 from sim.frames import LocalFrame
-from sim.mavlink_fleet import DEFAULT_RATES_HZ, FleetLink, Stream
 from sim.params import VehicleParams
-from sim.px4 import FlightMode, LandedState
 from sim.wind import DrydenWind
 
 GCS = (245, 190)  # the client's system and component (MAVSDK's defaults)
@@ -510,7 +510,7 @@ def test_datagrams_stay_within_1400_bytes(rig: Rig) -> None:
 
 def test_a_period_too_big_for_one_datagram_is_split_without_loss(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
     _all_streams_every_period(rig, 0)
-    monkeypatch.setattr(mavlink_fleet, "MAX_DATAGRAM_BYTES", 150)
+    monkeypatch.setattr(fleet_link, "MAX_DATAGRAM_BYTES", 150)
     rig.client.sizes.clear()
     sent = rig.link.stats.datagrams_sent
     samples = rig.pump(50)
@@ -533,7 +533,7 @@ class FakeClock:
         return self.now_s
 
 
-def _paced_run(rig: Rig, step_periods: float, duration_s: float) -> tuple[mavlink_fleet.RunStats, float]:
+def _paced_run(rig: Rig, step_periods: float, duration_s: float) -> tuple[fleet_link.RunStats, float]:
     """run() on a fake clock where each fleet step costs ``step_periods`` periods of wall time; (stats, wall time it spent)."""
     clock = FakeClock()
     step, poll = rig.fleet.step, rig.link.poll
@@ -552,7 +552,7 @@ def _paced_run(rig: Rig, step_periods: float, duration_s: float) -> tuple[mavlin
 
     rig.fleet.step, rig.link.poll = slow_step, waiting_poll  # type: ignore[method-assign]
     t0 = clock.now_s
-    stats = mavlink_fleet.run(rig.fleet, rig.link, duration_s=duration_s, clock=clock)
+    stats = fleet_link.run(rig.fleet, rig.link, duration_s=duration_s, clock=clock)
     return stats, clock.now_s - t0
 
 
@@ -564,7 +564,7 @@ def test_a_fleet_that_cannot_keep_up_reports_its_real_pace(rig: Rig) -> None:
     assert stats.slipped_s > 0 and stats.late_periods > 0
     assert stats.wall_s == pytest.approx(wall_s)
     assert stats.realtime_factor == pytest.approx(1.0 / 3.0, rel=1e-6)
-    assert stats.pace(1.0) < mavlink_fleet.KEPT_UP_FRACTION
+    assert stats.pace(1.0) < fleet_link.KEPT_UP_FRACTION
 
 
 def test_a_fleet_that_keeps_up_reports_real_time(rig: Rig) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 from pymavlink import mavutil
 
-from sim.fleet_scenario import load_scenario
+from sim.fleet.scenario import load_scenario
 
 M = mavutil.mavlink
 OUR_SYSID, OUR_COMPID = 245, 190  # MAVSDK's defaults as a ground station

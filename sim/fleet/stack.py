@@ -17,7 +17,7 @@ vehicles in one batch) at 0.01 s, under a small PX4-like flight stack:
 The controller's reference is the mode's target after a PX4-like limiter (horizontal speed
 ``MPC_XY_VEL_MAX``, climb and descent rates), and that reference is what the vehicle reports as its
 setpoint. Everything is in each vehicle's local ENU frame with its home as origin; NED and
-geodetic coordinates exist only in the MAVLink layer (:mod:`sim.mavlink_fleet`).
+geodetic coordinates exist only in the MAVLink layer (:mod:`sim.fleet.link`).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.dynamics import N_REF, hover_state
+from sim.fleet.px4 import PX4_DEFAULTS, FlightMode, LandedState
 from sim.params import VehicleParams
-from sim.px4 import PX4_DEFAULTS, FlightMode, LandedState
 from sim.simulator import DT_S, Simulator
 from sim.wind import DrydenWind
 
@@ -209,7 +209,7 @@ class Fleet:
         type_mask: int,
     ) -> None:
         """A SET_POSITION_TARGET_LOCAL_NED, already in local ENU (the type_mask bits are per NED
-        axis; :mod:`sim.mavlink_fleet` swaps them to ENU order before calling)."""
+        axis; :mod:`sim.fleet.link` swaps them to ENU order before calling)."""
         sp = self.offboard[i]
         sp[0:3], sp[3:6], sp[6:9] = pos_enu_m, vel_enu_m_s, acc_enu_m_s2
         sp[9], sp[10] = yaw_rad, yaw_rate_rad_s

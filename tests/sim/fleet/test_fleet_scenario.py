@@ -1,4 +1,4 @@
-"""Fleet scenarios (sim.fleet_scenario): the shipped files, the built-in fleets, path tables, and
+"""Fleet scenarios (sim.fleet.scenario): the shipped files, the built-in fleets, path tables, and
 the errors a bad scenario file gets (a FleetError naming the field at fault)."""
 
 from __future__ import annotations
@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.fleet import Fleet
-from sim.fleet_scenario import (
+from sim.fleet.scenario import (
     IDLE_SPACING_M,
     MISSION_SPACING_M,
     SCENARIO_DIR,
@@ -20,6 +19,7 @@ from sim.fleet_scenario import (
     load_scenario,
     path_table,
 )
+from sim.fleet.stack import Fleet
 from trajcast.errors import FleetError
 
 PROFILE = "paper-quadrotor"

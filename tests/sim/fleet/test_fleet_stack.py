@@ -1,4 +1,4 @@
-"""The simulated fleet's flight stack (sim.fleet, sim.px4), in process: no sockets, no MAVLink.
+"""The simulated fleet's flight stack (sim.fleet.stack, sim.fleet.px4), in process: no sockets, no MAVLink.
 
 Each test builds a small :class:`~sim.fleet.Fleet` and steps it period by period (0.01 s of fleet
 time, no real-time pacing), then checks what a PX4 vehicle would do: modes, landed states,
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from sim.fleet import MASK_ACC, MASK_POS, MASK_VEL, MASK_YAW, MASK_YAW_RATE, CommandResult, Fleet, FleetVehicle
-from sim.fleet_scenario import FleetScenario, home_offsets_enu_m, load_scenario
+from sim.fleet.px4 import PX4_DEFAULTS, FlightMode, LandedState, Px4AutoSubMode, Px4MainMode, custom_mode, split_custom_mode
+from sim.fleet.scenario import FleetScenario, home_offsets_enu_m, load_scenario
+from sim.fleet.stack import MASK_ACC, MASK_POS, MASK_VEL, MASK_YAW, MASK_YAW_RATE, CommandResult, Fleet, FleetVehicle
 from sim.params import VehicleParams
-from sim.px4 import PX4_DEFAULTS, FlightMode, LandedState, Px4AutoSubMode, Px4MainMode, custom_mode, split_custom_mode
 from sim.wind import DrydenConfig, DrydenWind, StaticWindMode
 
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's home
@@ -34,7 +34,7 @@ Setpoint = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], 
 
 @pytest.fixture(scope="module", autouse=True)
 def _one_numba_thread() -> Iterator[None]:
-    """One numba worker thread, as sim.mavlink_fleet.run uses: on this shared 2-core machine a
+    """One numba worker thread, as sim.fleet.link.run uses: on this shared 2-core machine a
     second thread made a 2-vehicle step ~10x slower (thread wake-ups for a tiny batch)."""
     before = numba.get_num_threads()
     numba.set_num_threads(1)

@@ -1,6 +1,6 @@
 """Fleet scenarios: files that declare the simulated vehicles of ``trajcast fleet``.
 
-A scenario is a TOML file (shipped ones live in ``sim/fleets/``, named by their stem)::
+A scenario is a TOML file (shipped ones live in ``sim/fleet/scenarios/``, named by their stem)::
 
     description = "..."
     reference = [47.397742, 8.545594, 488.0]   # lat_deg, lon_deg, alt_m: origin of the ENU
@@ -39,14 +39,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.fleet import FleetVehicle, SetpointTable
+from sim.fleet.stack import FleetVehicle, SetpointTable
 from sim.frames import LocalFrame
 from sim.mobility import SmoothTurnConfig, smooth_turn
 from sim.params import VehicleParams, load_profile
 from sim.wind import DrydenConfig, DrydenWind, StaticWindMode
 from trajcast.errors import FleetError, ProfileError
 
-SCENARIO_DIR = Path(__file__).with_name("fleets")
+SCENARIO_DIR = Path(__file__).with_name("scenarios")
 PX4_SITL_HOME = (47.397742, 8.545594, 488.0)  # lat_deg, lon_deg, alt_m
 TABLE_DT_S = 0.1  # scripted missions are sampled this often and interpolated linearly
 MAX_VEHICLES = 255  # one MAVLink system id each

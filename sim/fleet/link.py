@@ -5,7 +5,7 @@ and speaks like PX4 SITL: telemetry streams at PX4's Onboard-link rates (changea
 MAV_CMD_SET_MESSAGE_INTERVAL), COMMAND_ACK for every command addressed to it, replies to whoever
 sent the command. As PX4 does, the messages a vehicle has due in one period leave in one UDP
 datagram. The frame conversions (ENU -> NED, local -> WGS-84) happen here, through
-:mod:`sim.frames`; :mod:`sim.fleet` knows nothing of MAVLink.
+:mod:`sim.frames`; :mod:`sim.fleet.stack` knows nothing of MAVLink.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim.fleet import CommandResult, Fleet
+from sim.fleet.px4 import FlightMode, LandedState, split_custom_mode
+from sim.fleet.stack import CommandResult, Fleet
 from sim.frames import (
     attitude_enu_to_ned_rad,
     ecef_to_geodetic,
@@ -36,7 +37,6 @@ from sim.frames import (
     yaw_enu_to_ned_rad,
     yaw_ned_to_enu_rad,
 )
-from sim.px4 import FlightMode, LandedState, split_custom_mode
 
 log = logging.getLogger(__name__)
 
