@@ -1,1 +1,1 @@
-"""Trajectory models, training, fine-tuning and the model registry (built in the models issue)."""
+"""Trajectory models, training, fine-tuning, evaluation, flight-log import and the model registry."""

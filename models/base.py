@@ -86,12 +86,6 @@ class FlightBatch:
             raise ModelError(f"flights in one batch must have equal length, got lengths {sorted(n)}")
         return cls(torch.from_numpy(np.stack([flight_inputs(f) for f in flights])).float())
 
-    @classmethod
-    def from_arrays(cls, x: NDArray[np.floating]) -> FlightBatch:
-        if x.ndim != 3 or x.shape[2] != N_INPUTS:
-            raise ModelError(f"inputs must have shape (B, N, {N_INPUTS}), got {x.shape}")
-        return cls(torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32))
-
 
 def pad_front(x: torch.Tensor, rows: int) -> torch.Tensor:
     """(B, N, F) -> (B, rows + N, F), the first row repeated in front."""

@@ -1,1 +1,1 @@
-"""The FastAPI service and the MAVLink bridge (built in the service and MAVLink issues)."""
+"""The FastAPI service: REST forecasts, the MAVLink bridge, live forecasts and conflicts, the stream, auth."""

@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -431,7 +430,3 @@ def validate_input(inp: ForecastInput, max_horizon_s: float) -> None:
             raise ForecastError("plan: one position of 3 per time")
         if inp.plan_t_s.size and (inp.plan_t_s[0] <= inp.t_s[-1] or np.any(np.diff(inp.plan_t_s) <= 0)):
             raise ForecastError("plan.t_s must increase strictly and start after the last history time")
-
-
-def elapsed_ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1000.0
