@@ -1,40 +1,10 @@
 """Conflict detection along forecasts and from current states, and DAIDALUS-style alerting.
 
-:mod:`service.conflicts.engine` finds every pair that loses separation (broad phase on a spatial
-index, exact narrow phase; :func:`detect_worst` keeps only the worst K, in bounded memory);
-:mod:`service.conflicts.alerts` turns times to loss into alert levels that do not flicker; :mod:`service.conflicts.bench` is ``trajcast bench conflicts``.
+- :mod:`~service.conflicts.engine`: every pair that loses separation, or only the worst K in bounded
+  memory; the definitions it computes exactly;
+- :mod:`~service.conflicts.segments`: its input as linear segments, and the exact per-segment solution;
+- :mod:`~service.conflicts.broadphase`: the candidate pairs, from boxes on a grid or a k-d tree;
+- :mod:`~service.conflicts.reference`: the all-pairs references the engine is tested against;
+- :mod:`~service.conflicts.alerts`: times to loss turned into alert levels that do not flicker;
+- :mod:`~service.conflicts.live`: the live vehicles' conflicts.
 """
-
-from service.conflicts.alerts import AlertLevel, AlertPolicy, AlertThresholds, AlertTracker, level_for, pair_key, raw_levels
-from service.conflicts.engine import (
-    DEFAULT_H_SEP_M,
-    DEFAULT_V_SEP_M,
-    Conflict,
-    Detection,
-    all_pairs_state_based,
-    detect,
-    detect_brute_force,
-    detect_state_based,
-    detect_state_based_worst,
-    detect_worst,
-)
-
-__all__ = [
-    "DEFAULT_H_SEP_M",
-    "DEFAULT_V_SEP_M",
-    "AlertLevel",
-    "AlertPolicy",
-    "AlertThresholds",
-    "AlertTracker",
-    "Conflict",
-    "Detection",
-    "all_pairs_state_based",
-    "detect",
-    "detect_brute_force",
-    "detect_state_based",
-    "detect_state_based_worst",
-    "detect_worst",
-    "level_for",
-    "pair_key",
-    "raw_levels",
-]

@@ -51,7 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from service.conflicts.engine import Conflict, Detection, all_pairs_state_based, detect, detect_brute_force, detect_state_based, detect_worst
+from service.conflicts.engine import Conflict, Detection, detect, detect_state_based, detect_worst
+from service.conflicts.reference import all_pairs_state_based, detect_brute_force
 from trajcast.benchutil import best_of
 
 log = logging.getLogger(__name__)

@@ -9,15 +9,8 @@ import numpy as np
 import pytest
 
 from service.conflicts.bench import TrafficConfig, random_traffic
-from service.conflicts.engine import (
-    Conflict,
-    all_pairs_state_based,
-    detect,
-    detect_brute_force,
-    detect_state_based,
-    detect_state_based_worst,
-    detect_worst,
-)
+from service.conflicts.engine import Conflict, detect, detect_state_based, detect_state_based_worst, detect_worst
+from service.conflicts.reference import all_pairs_state_based, detect_brute_force
 from trajcast.errors import ConflictError
 
 T60 = np.arange(0.0, 61.0, 1.0)  # 60 s at 1 s
