@@ -34,7 +34,7 @@ def add_flight_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) -
 
 
 def cmd_flights(args: argparse.Namespace) -> int:
-    from service.bridge.recorder import default_db_path, export_flight, list_flights
+    from service.bridge.flightdb import default_db_path, export_flight, list_flights
 
     db: Path = args.db if args.db is not None else default_db_path()
     if args.what == "export":

@@ -12,23 +12,9 @@ recorded. Within a flight a sample whose ``t`` is not greater than the last reco
 (duplicate, out of order) or that has a non-finite value is dropped and counted, so a recorded
 flight always satisfies the CSV's strictly increasing ``t``.
 
-:func:`list_flights`, :func:`load_flight` and :func:`export_flight` read a database, also while a
-recorder writes it (WAL readers see the last commit). ``trajcast flights list|export`` wrap them.
-
-Schema (``PRAGMA application_id`` = :data:`APPLICATION_ID`, ``PRAGMA user_version`` =
-:data:`SCHEMA_VERSION`)::
-
-    flights(flight_id INTEGER PRIMARY KEY AUTOINCREMENT, vehicle_uid TEXT, vehicle_type TEXT,
-            start_t_s REAL, end_t_s REAL, n_samples INTEGER, n_dropped INTEGER,
-            start_utc TEXT, end_utc TEXT NULL, end_reason TEXT NULL)
-    samples(flight_id INTEGER, t_s REAL, x_d_m, y_d_m, z_d_m, psi_d_rad, x_m, y_m, z_m,
-            w_x_m_s, w_y_m_s, w_z_m_s REAL)    -- index samples_by_flight (flight_id, t_s)
-
-``t_s`` is stored on the service clock; :func:`load_flight` makes it relative to the flight start.
-``flights.n_samples`` and ``end_t_s`` are updated in the same transaction as the samples, so they
-always agree with the ``samples`` table. ``end_reason`` is NULL while a flight is being recorded;
-a recorder that opens a database marks flights left open by a killed recorder ``interrupted``.
-One recorder writes a database at a time: it holds an exclusive ``flock`` on ``<db>.lock``.
+The file's schema, and its readers, are in :mod:`service.bridge.flightdb`. A recorder that opens a
+database marks flights left open by a killed recorder ``interrupted``. One recorder writes a
+database at a time: it holds an exclusive ``flock`` on ``<db>.lock``.
 """
 
 from __future__ import annotations
@@ -41,7 +27,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
@@ -50,7 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.flight import CSV_COLUMNS, Flight
+from service.bridge.flightdb import SAMPLE_COLUMNS, SCHEMA, connect
+from sim.flight import CSV_COLUMNS
 from trajcast.errors import RecorderError
 
 try:  # POSIX; without it (Windows) the single-writer lock is skipped
@@ -60,34 +47,9 @@ except ImportError:  # pragma: no cover
 
 log = logging.getLogger(__name__)
 
-APPLICATION_ID = 0x544A4346  # "TJCF": marks a trajcast flight database
-SCHEMA_VERSION = 1
-FLIGHTS_DB_ENV = "TRAJCAST_FLIGHTS_DB"
-DEFAULT_DB_NAME = "trajcast-flights.sqlite"
 N_COLUMNS = len(CSV_COLUMNS)  # 11
-SAMPLE_COLUMNS = ("t_s", "x_d_m", "y_d_m", "z_d_m", "psi_d_rad", "x_m", "y_m", "z_m", "w_x_m_s", "w_y_m_s", "w_z_m_s")
 END_REASONS = ("disarm", "gap", "ended", "closed", "interrupted")
 
-_SCHEMA = (
-    """CREATE TABLE IF NOT EXISTS flights (
-        flight_id INTEGER PRIMARY KEY AUTOINCREMENT,
-        vehicle_uid TEXT NOT NULL,
-        vehicle_type TEXT NOT NULL,
-        start_t_s REAL NOT NULL,
-        end_t_s REAL NOT NULL,
-        n_samples INTEGER NOT NULL DEFAULT 0,
-        n_dropped INTEGER NOT NULL DEFAULT 0,
-        start_utc TEXT NOT NULL,
-        end_utc TEXT,
-        end_reason TEXT)""",
-    "CREATE INDEX IF NOT EXISTS flights_by_vehicle ON flights (vehicle_uid, flight_id)",
-    f"""CREATE TABLE IF NOT EXISTS samples (
-        flight_id INTEGER NOT NULL REFERENCES flights (flight_id),
-        {", ".join(f"{c} REAL NOT NULL" for c in SAMPLE_COLUMNS)})""",
-    "CREATE INDEX IF NOT EXISTS samples_by_flight ON samples (flight_id, t_s)",
-    f"PRAGMA application_id = {APPLICATION_ID}",
-    f"PRAGMA user_version = {SCHEMA_VERSION}",
-)
 _INSERT_SAMPLES = f"INSERT INTO samples (flight_id, {', '.join(SAMPLE_COLUMNS)}) VALUES ({', '.join('?' * (N_COLUMNS + 1))})"
 _INSERT_FLIGHT = "INSERT INTO flights (vehicle_uid, vehicle_type, start_t_s, end_t_s, start_utc) VALUES (?, ?, ?, ?, ?)"
 _UPDATE_FLIGHT = "UPDATE flights SET n_samples = n_samples + ?, end_t_s = ?, n_dropped = n_dropped + ? WHERE flight_id = ?"
@@ -99,54 +61,11 @@ _START, _ROWS, _END = 0, 1, 2
 _ERROR_LOG_EVERY_S = 30.0
 
 
-def default_db_path() -> Path:
-    """``$TRAJCAST_FLIGHTS_DB``, else ``trajcast-flights.sqlite`` in the current directory."""
-    return Path(os.environ.get(FLIGHTS_DB_ENV) or DEFAULT_DB_NAME)
-
-
 def _utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 # --- opening a database ---------------------------------------------------------------------------
-
-
-def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
-    """A connection to a trajcast flight database (``create``: a missing or empty file gets the schema).
-
-    Raises :class:`RecorderError` naming ``path`` when the file is missing (and not ``create``), is
-    not an SQLite database, is another application's database, or has a newer schema."""
-    if path.is_dir():
-        raise RecorderError(f"flight database {path} is a directory")
-    if not create and not path.is_file():
-        raise RecorderError(f"flight database not found: {path}")
-    # mode=rw for readers: never create a file; the recorder may (mode=rwc).
-    uri = f"{path.resolve().as_uri()}?mode={'rwc' if create else 'rw'}"
-    try:
-        conn = sqlite3.connect(uri, uri=True, timeout=10.0, isolation_level=None, check_same_thread=False)
-    except sqlite3.Error as err:
-        raise RecorderError(f"cannot open flight database {path}: {err}") from err
-    try:
-        app_id = conn.execute("PRAGMA application_id").fetchone()[0]  # reads the header: garbage fails here
-        version = conn.execute("PRAGMA user_version").fetchone()[0]
-        if app_id == 0 and version == 0:
-            n_objects = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
-            if n_objects or not create:
-                what = "another application's SQLite database" if n_objects else "an empty SQLite database"
-                raise RecorderError(f"{path} is not a trajcast flight database ({what})")
-        elif app_id != APPLICATION_ID:
-            raise RecorderError(f"{path} is not a trajcast flight database (application_id {app_id:#x})")
-        elif version > SCHEMA_VERSION:
-            raise RecorderError(f"{path} has flight database schema {version}, newer than this trajcast's {SCHEMA_VERSION}")
-        elif version < 1:
-            raise RecorderError(f"{path} has an unknown flight database schema version {version}")
-    except sqlite3.Error as err:
-        conn.close()
-        raise RecorderError(f"{path} is not a readable SQLite database: {err}") from err
-    except RecorderError:
-        conn.close()
-        raise
-    return conn
 
 
 def _init_for_writing(conn: sqlite3.Connection, path: Path) -> None:
@@ -161,7 +80,7 @@ def _init_for_writing(conn: sqlite3.Connection, path: Path) -> None:
         conn.execute("PRAGMA synchronous = NORMAL")
         conn.execute("PRAGMA cache_size = -32768")  # 32 MiB: the tail pages of ~1000 open flights' index ranges
         conn.execute("BEGIN IMMEDIATE")
-        for statement in _SCHEMA:  # not executescript: it would COMMIT first
+        for statement in SCHEMA:  # not executescript: it would COMMIT first
             conn.execute(statement)
         n = conn.execute("UPDATE flights SET end_reason = 'interrupted' WHERE end_reason IS NULL").rowcount
         conn.execute("COMMIT")
@@ -234,7 +153,7 @@ class FlightRecorder:
         self.gap_s = float(gap_s)
         self.max_pending_rows = int(max_pending_rows)
         self._on_commit = on_commit
-        conn = _connect(self.path, create=True)
+        conn = connect(self.path, create=True)
         try:
             self._lock_fd = _lock(self.path)
         except RecorderError:
@@ -617,110 +536,3 @@ class FlightRecorder:
             self._on_commit(self.stats)
         except Exception:
             log.exception("on_commit callback failed")
-
-
-# --- reading a database ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FlightInfo:
-    """One recorded flight. Times ``*_t_s`` are on the recording service's clock."""
-
-    flight_id: int
-    vehicle_uid: str
-    vehicle_type: str
-    start_t_s: float
-    end_t_s: float  # t of the last committed sample
-    n_samples: int
-    n_dropped: int  # samples dropped (non-increasing t, non-finite values)
-    start_utc: str  # wall clock of the first sample, ISO 8601 UTC
-    end_utc: str | None
-    end_reason: str | None  # one of END_REASONS; None while being recorded
-
-    @property
-    def duration_s(self) -> float:
-        return self.end_t_s - self.start_t_s
-
-    @property
-    def exportable(self) -> bool:
-        """A standard flight CSV needs at least 2 samples."""
-        return self.n_samples >= 2
-
-    def to_json(self) -> dict[str, Any]:
-        return {**asdict(self), "duration_s": self.duration_s, "exportable": self.exportable}
-
-
-_FLIGHT_FIELDS = "flight_id, vehicle_uid, vehicle_type, start_t_s, end_t_s, n_samples, n_dropped, start_utc, end_utc, end_reason"
-
-
-def list_flights(path: Path | str) -> list[FlightInfo]:
-    """Every flight in the database, by flight_id. :class:`RecorderError` for a missing or invalid file."""
-    path = Path(path)
-    conn = _connect(path, create=False)
-    try:
-        rows = conn.execute(f"SELECT {_FLIGHT_FIELDS} FROM flights ORDER BY flight_id").fetchall()
-    except sqlite3.Error as err:
-        raise RecorderError(f"cannot read flight database {path}: {err}") from err
-    finally:
-        conn.close()
-    return [FlightInfo(*r) for r in rows]
-
-
-def load_flight(path: Path | str, flight_id: int) -> Flight:
-    """A recorded flight as a :class:`~sim.flight.Flight` with ``t`` relative to its first sample.
-
-    ``meta``: source, flight_id, vehicle_uid, vehicle_type, start_t_s (service clock), start_utc,
-    end_reason, n_dropped. :class:`RecorderError` for an unknown flight or one with < 2 samples."""
-    path = Path(path)
-    conn = _connect(path, create=False)
-    try:
-        conn.execute("BEGIN")  # one snapshot for the flight row and its samples
-        row = conn.execute(f"SELECT {_FLIGHT_FIELDS} FROM flights WHERE flight_id = ?", (int(flight_id),)).fetchone()
-        if row is None:
-            raise RecorderError(f"no flight {flight_id} in {path}")
-        info = FlightInfo(*row)
-        data = conn.execute(f"SELECT {', '.join(SAMPLE_COLUMNS)} FROM samples WHERE flight_id = ? ORDER BY t_s", (info.flight_id,)).fetchall()
-        conn.execute("COMMIT")
-    except sqlite3.Error as err:
-        raise RecorderError(f"cannot read flight {flight_id} from {path}: {err}") from err
-    finally:
-        conn.close()
-    if len(data) < 2:
-        raise RecorderError(f"flight {flight_id} in {path} has {len(data)} sample(s); a flight needs at least 2")
-    a = np.asarray(data, dtype=np.float64)
-    t = a[:, 0] - a[0, 0]
-    if np.any(np.diff(t) <= 0):  # never written so; a database edited by hand
-        raise RecorderError(f"flight {flight_id} in {path}: t does not increase strictly")
-    meta = {
-        "source": f"{path}#flight={info.flight_id}",
-        "flight_id": info.flight_id,
-        "vehicle_uid": info.vehicle_uid,
-        "vehicle_type": info.vehicle_type,
-        "start_t_s": float(a[0, 0]),
-        "start_utc": info.start_utc,
-        "end_reason": info.end_reason,
-        "n_dropped": info.n_dropped,
-    }
-    return Flight(t, a[:, 1:4].copy(), a[:, 4].copy(), a[:, 5:8].copy(), a[:, 8:11].copy(), meta)
-
-
-def export_flight(path: Path | str, flight_id: int, out_csv: Path | str) -> Flight:
-    """Write a recorded flight as the standard flight CSV (``Flight.to_csv``) and return it.
-
-    The CSV keeps 9 significant digits; samples whose ``t`` would print equal to the previous one's
-    (sub-microsecond spacing) are left out, so the file always has strictly increasing ``t``."""
-    flight = load_flight(path, flight_id)
-    printed = np.array([float(f"{v:.9g}") for v in flight.t_s.tolist()])
-    keep = np.ones(printed.size, dtype=bool)
-    keep[1:] = printed[1:] > np.maximum.accumulate(printed)[:-1]
-    if not keep.all():
-        n = int(np.count_nonzero(~keep))
-        log.warning("flight %d: %d sample(s) closer than the CSV's 9 significant digits left out", flight_id, n)
-        flight = Flight(flight.t_s[keep], flight.pos_d_m[keep], flight.psi_d_rad[keep], flight.pos_m[keep], flight.wind_m_s[keep], flight.meta)
-    out = Path(out_csv)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        flight.to_csv(out)
-    except OSError as err:
-        raise RecorderError(f"cannot write {out}: {err}") from err
-    return flight

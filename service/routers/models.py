@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Query, Request
 
 from models.registry import ArtifactInfo, parse_spec, validate_vehicle_type
-from service.bridge.recorder import list_flights, load_flight
+from service.bridge.flightdb import list_flights, load_flight
 from service.deps import AdminPrincipal, ReadPrincipal, ServicesDep
 from service.forecast import UnknownModelError
 from service.request_guards import UPLOAD_MEDIA_TYPES_KEY

@@ -283,7 +283,7 @@ def test_finetune_on_a_recorded_flight(serve: Callable[..., Running], tmp_path: 
         check=False,
     )
     assert fleet.returncode == 0, fleet.stderr
-    from service.bridge.recorder import list_flights
+    from service.bridge.flightdb import list_flights
 
     deadline = time.monotonic() + 10.0
     flights = []

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.bridge.recorder import APPLICATION_ID, SCHEMA_VERSION, FlightRecorder, export_flight, list_flights, load_flight
+from service.bridge.flightdb import APPLICATION_ID, SCHEMA_VERSION, export_flight, list_flights, load_flight
+from service.bridge.recorder import FlightRecorder
 from sim.flight import CSV_COLUMNS, Flight
 from trajcast.errors import RecorderError
 
