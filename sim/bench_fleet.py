@@ -8,9 +8,10 @@ import socket
 import time
 from typing import Any
 
-from sim.fleet.link import DEFAULT_RATES_HZ, FleetLink, run
+from sim.fleet.link import FleetLink, run
 from sim.fleet.scenario import load_scenario
 from sim.fleet.stack import Fleet
+from sim.fleet.telemetry import DEFAULT_RATES_HZ
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 WARMUP_S = 25.0  # fleet time flown before measuring, so that every vehicle is airborne

@@ -18,8 +18,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim.fleet.link import DEFAULT_RATES_HZ, KEPT_UP_FRACTION
+from sim.fleet.link import KEPT_UP_FRACTION
 from sim.fleet.scenario import list_scenarios
+from sim.fleet.telemetry import DEFAULT_RATES_HZ
 
 REPO = Path(__file__).resolve().parents[1]
 Run = subprocess.CompletedProcess[str]

@@ -25,10 +25,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.flightdb import list_flights, load_flight
-from sim.fleet.link import STREAMS, FleetLink, Stream
+from sim.fleet.link import FleetLink
 from sim.fleet.px4 import FlightMode, LandedState
 from sim.fleet.scenario import home_offsets_enu_m, load_scenario
 from sim.fleet.stack import Fleet
+from sim.fleet.telemetry import STREAMS, Stream
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
 from trajcast.errors import BridgeError
 

@@ -24,9 +24,10 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.fleet import link as fleet_link
-from sim.fleet.link import DEFAULT_RATES_HZ, FleetLink, Stream
+from sim.fleet.link import FleetLink
 from sim.fleet.px4 import FlightMode, LandedState
 from sim.fleet.stack import Fleet, FleetVehicle
+from sim.fleet.telemetry import DEFAULT_RATES_HZ, Stream
 from sim.frames import LocalFrame
 from sim.params import VehicleParams
 from sim.wind import DrydenWind
