@@ -248,7 +248,7 @@ def _server_main(conn: Any, settings: dict[str, Any]) -> None:
 
     from service.app import create_app
     from service.settings import ServiceSettings
-    from trajcast.cli_models import configure_torch
+    from trajcast.cli.models import configure_torch
 
     configure_torch()  # as `trajcast serve`
     # IPPROTO_TCP explicitly, as uvicorn's own sockets: asyncio sets TCP_NODELAY on the accepted

@@ -271,7 +271,7 @@ def test_defaults_are_px4_sitls_ground_station_link_and_the_bridges_port() -> No
     """Without options the vehicles send to 127.0.0.1:14550 (a ground station, or the bridge) and the
     bridge listens on 0.0.0.0:14550 with a 3 s stale / 60 s drop."""
     from trajcast.cli import build_parser
-    from trajcast.cli_live import bridge_settings_from_args
+    from trajcast.cli.live import bridge_settings_from_args
 
     parser = build_parser()
     fleet = parser.parse_args(["fleet"])

@@ -268,7 +268,7 @@ def trajcast_args(argv: list[str]) -> Any:
 
 def settings_from(env: dict[str, str], argv: list[str], monkeypatch: pytest.MonkeyPatch) -> Any:
     """What ``trajcast serve`` would run with: the environment, then its command line."""
-    from trajcast.cli_service import load_settings
+    from trajcast.cli.serve import load_settings
 
     for key, value in env.items():
         monkeypatch.setenv(key, value)

@@ -504,7 +504,7 @@ def test_started_bridge_over_udp_survives_spoofed_homes_bad_values_and_an_id_flo
 
 def test_trajcast_bridge_options_set_the_limits(capsys: pytest.CaptureFixture[str]) -> None:
     from trajcast.cli import build_parser
-    from trajcast.cli_live import bridge_settings_from_args
+    from trajcast.cli.live import bridge_settings_from_args
 
     parser = build_parser()
     default = bridge_settings_from_args(parser.parse_args(["bridge", "--no-record"]))

@@ -1,4 +1,4 @@
-"""Live MAVLink commands: ``trajcast fleet`` and the fleet / ingest benchmarks."""
+"""Live MAVLink commands: ``trajcast fleet`` (simulated vehicles) and ``trajcast bridge`` (listen, track, record)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,10 @@ import math
 import os
 import signal
 import socket
-import sys
 import threading
 from typing import Any
 
-from trajcast.argtypes import float_in, int_in
+from trajcast.cli.argtypes import float_in, int_in
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import FleetError
 
@@ -43,7 +42,7 @@ def resolve_target(host: str, port: int) -> str:
         raise FleetError(f"--target: cannot resolve host {host!r}: {getattr(err, 'strerror', None) or err}") from err
 
 
-def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], bench_sub: Any) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     fl = sub.add_parser("fleet", help="simulated PX4-like quadrotors speaking MAVLink 2 over UDP")
     fl.add_argument("--vehicles", type=_vehicles, default=None, help="number of vehicles (default: the scenario's, or 1)")
     fl.add_argument("--profile", default=DEFAULT_VEHICLE_TYPE, help="vehicle profile for vehicles that do not name one (default: %(default)s)")
@@ -55,6 +54,7 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     fl.add_argument("--bind", default="0.0.0.0", help="address the vehicles' sockets bind to (default: 0.0.0.0)")
     fl.add_argument("--seed", type=int, default=0, help="random seed of position noise (default: 0)")
     fl.add_argument("--skip", type=float_in(0.0, 3600.0), default=0.0, help="fly the first SKIP seconds of the scenario at once, silently (default: 0)")
+    fl.set_defaults(func=cmd_fleet)
 
     br = sub.add_parser("bridge", help="listen for MAVLink vehicles, track them and record their flights")
     br.add_argument("--listen", action="append", default=None, help="udpin:HOST:PORT, repeatable (default: udpin:0.0.0.0:14550)")
@@ -106,47 +106,11 @@ def add_live_commands(sub: Any, parser_class: type[argparse.ArgumentParser], ben
     )
     br.add_argument("--status-every", type=float_in(0.1, 3600.0), default=5.0, help="seconds between status tables (default: 5)")
     br.add_argument("--duration", type=float_in(0.0, what="seconds", lo_open=True), default=None, help="stop after this many seconds")
-
-    bf = bench_sub.add_parser("fleet", help="simulated vehicles in one process: can they keep real time at PX4's default rates?")
-    bf.add_argument("--vehicles", type=int, nargs="+", default=[10, 50, 100, 150], help="fleet sizes to run (default: 10 50 100 150)")
-    bf.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds per size (default: 10)")
-    bf.add_argument("--json", action="store_true", help="print JSON instead of a table")
-
-    bi = bench_sub.add_parser("ingest", help="sustained MAVLink ingest on loopback: the bridge vs plain pymavlink, loss and CPU")
-    bi.add_argument("--vehicles", type=int, nargs="+", default=[250, 500, 1000], help="simulated vehicles per run (default: 250 500 1000)")
-    bi.add_argument("--seconds", type=float, default=5.0, help="seconds of traffic per run (default: 5)")
-    bi.add_argument("--json", action="store_true", help="print JSON instead of a table")
-
-
-def cmd_bench_ingest(args: argparse.Namespace) -> int:
-    from service.bridge.bench_ingest import bench_ingest
-
-    if any(not (1 <= n <= 2000) for n in args.vehicles):
-        raise FleetError("--vehicles: each size must be in 1..2000")
-    if not (0 < args.seconds <= 600):
-        raise FleetError(f"--seconds must be in (0, 600], got {args.seconds}")
-    rows = bench_ingest(args.vehicles, args.seconds)
-    if args.json:
-        print(json.dumps({"rows": rows}, indent=2))
-        return 0
-    header = (
-        f"{'implementation':<10} {'vehicles':>8} {'offered msg/s':>13} {'sent msg/s':>11} {'received msg/s':>14} {'applied msg/s':>13} {'loss %':>7} "
-        f"{'kernel drops':>12} {'tracked':>7} {'rx CPU %':>8} {'tx CPU %':>8} {'datagrams/s':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        print(
-            f"{r['implementation']:<10} {r['vehicles']:>8} {r['offered_msg_per_s']:>13,.0f} {r['sent_msg_per_s']:>11,.0f} {r['received_msg_per_s']:>14,.0f} "
-            f"{r['applied_msg_per_s']:>13,.0f} {r['loss_pct']:>7.2f} {r['kernel_drops']:>12} {r['vehicles_tracked']:>7} "
-            f"{r['receiver_cpu_pct']:>8.0f} {r['sender_cpu_pct']:>8.0f} "
-            f"{r['datagrams_per_s']:>11,.0f}"
-        )
-    return 0
+    br.set_defaults(func=cmd_bridge, passive_omp=True)
 
 
 def bridge_settings_from_args(args: argparse.Namespace) -> Any:
-    """BridgeSettings from the ``trajcast bridge`` options (shared with ``trajcast serve`` later)."""
+    """BridgeSettings from the ``trajcast bridge`` options."""
     from service.bridge.bridge import BridgeSettings, VehicleTypeMap, parse_listen, parse_type_rule
     from service.bridge.recorder import default_db_path
     from trajcast.errors import BridgeError
@@ -309,30 +273,4 @@ def cmd_fleet(args: argparse.Namespace) -> int:
             args.speedup,
             len(sysids),
         )
-    return 0
-
-
-def cmd_bench_fleet(args: argparse.Namespace) -> int:
-    from sim.bench_fleet import bench_fleet
-
-    if any(not (1 <= n <= 255) for n in args.vehicles):
-        raise FleetError("--vehicles: each size must be in 1..255")
-    if not (args.seconds > 0 and math.isfinite(args.seconds)):
-        raise FleetError(f"--seconds must be positive, got {args.seconds}")
-    rows = bench_fleet(args.vehicles, args.seconds)
-    if args.json:
-        print(json.dumps({"rows": rows}, indent=2))
-        return 0
-    header = (
-        f"{'vehicles':>8} {'wall s':>7} {'fleet s':>8} {'real-time':>9} {'late %':>7} {'max lag ms':>10} "
-        f"{'CPU %':>6} {'msg/s sent':>11} {'expected':>9} {'datagrams/s':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        print(
-            f"{r['vehicles']:>8} {r['wall_s']:>7.1f} {r['fleet_s']:>8.1f} {r['realtime_factor']:>9.3f} {r['late_pct']:>7.2f} {r['max_lag_ms']:>10.1f} "
-            f"{r['cpu_pct']:>6.0f} {r['msg_per_s']:>11,.0f} {r['expected_msg_per_s']:>9,.0f} {r['datagrams_per_s']:>11,.0f}"
-        )
-    sys.stdout.flush()
     return 0

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trajcast.argtypes import float_in, int_in
+from trajcast.cli.argtypes import float_in, int_in
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE, data_dir
 from trajcast.errors import ConfigError
 
@@ -52,7 +52,7 @@ def default_demo_dir() -> Path:
     return data_dir() / "demo"
 
 
-def add_demo_command(sub: Any) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     dm = sub.add_parser("demo", help="the service and a simulated fleet on loopback, auth off: the quickest look at trajcast")
     dm.add_argument("--port", type=int_in(0, 65535), default=DEFAULT_PORT, metavar="P", help=f"HTTP port on {HOST} (default: {DEFAULT_PORT}; 0: a free one)")
     dm.add_argument(
@@ -77,6 +77,7 @@ def add_demo_command(sub: Any) -> None:
         metavar="S",
         help=f"fast-forward the fleet's first SKIP seconds; the pair loses separation at t = 60.1 s (default: {DEFAULT_SKIP_S:g})",
     )
+    dm.set_defaults(func=cmd_demo, passive_omp=True)
 
 
 @dataclass(frozen=True)
@@ -261,7 +262,7 @@ def _demo(args: argparse.Namespace, stop_requested: threading.Event) -> int:
     code = 0
     try:
         from service.settings import ServiceSettings
-        from trajcast.cli_models import configure_torch
+        from trajcast.cli.models import configure_torch
 
         configure_torch()
         try:
@@ -292,9 +293,9 @@ def _serve(settings: Any, sock: socket.socket, fleet: FleetProcess, banner: list
     import uvicorn
 
     from service.app import create_app
-    from trajcast.cli_service import _server_class
+    from trajcast.cli.serve import server_class
 
-    base = _server_class()
+    base = server_class()
 
     class DemoServer(base):  # type: ignore[misc, valid-type]
         async def startup(self, sockets: list[socket.socket] | None = None) -> None:

@@ -1,4 +1,4 @@
-"""The model commands of the CLI: train, finetune, predict, evaluate, models list/show, reproduce, bench.
+"""The model commands of the CLI: train, finetune, predict, evaluate, reproduce, models list/show.
 
 Output goes to stdout; errors are :class:`~trajcast.errors.TrajcastError` and become one line on
 stderr with exit code 2 in :mod:`trajcast.cli`.
@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from trajcast.argtypes import hparam
+from trajcast.cli.argtypes import hparam
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 MODES = ("open-loop", "one-step")
@@ -41,7 +41,7 @@ def configure_torch() -> None:
     torch.set_num_threads(n)
 
 
-def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     def registry_arg(p: argparse.ArgumentParser) -> None:
         p.add_argument("--registry", type=Path, default=None, help="model registry directory (default: $TRAJCAST_REGISTRY or the per-user data directory)")
 
@@ -63,6 +63,7 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     tr.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     registry_arg(tr)
+    tr.set_defaults(func=cmd_train, needs_torch=True)
 
     ft = sub.add_parser("finetune", help="fine-tune a registered model on a few flights of a vehicle type (the hybrid framework)")
     ft.add_argument("--vehicle-type", required=True, help="vehicle type name to register the fine-tuned model under")
@@ -72,6 +73,7 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     ft.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     ft.add_argument("--no-progress", action="store_true", help="no progress bar")
     registry_arg(ft)
+    ft.set_defaults(func=cmd_finetune, needs_torch=True)
 
     pr = sub.add_parser("predict", help="predict a flight's positions from its setpoints (and wind)")
     pr.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
@@ -79,12 +81,14 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     pr.add_argument("--mode", required=True, choices=MODES, help="open-loop (only the initial position is known) or one-step")
     pr.add_argument("--out", type=Path, required=True, help="output CSV: t,x,y,z and interval columns when the model has them")
     registry_arg(pr)
+    pr.set_defaults(func=cmd_predict, needs_torch=True)
 
     ev = sub.add_parser("evaluate", help="errors of a model on a flight in both modes, beside the baselines")
     ev.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
     ev.add_argument("--flight", type=Path, required=True, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
     ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
     registry_arg(ev)
+    ev.set_defaults(func=cmd_evaluate, needs_torch=True)
 
     rp = sub.add_parser("reproduce", help="the paper's experiments end to end: dataset, training, figures 5, 6, 9-11 and a results table")
     rp.add_argument("--out", type=Path, required=True, help="output directory for results.json, results.md and the PNG figures")
@@ -92,15 +96,18 @@ def add_model_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) ->
     rp.add_argument("--real-flights", type=Path, default=None, help="folder of the real flights (default: ../shared/flights/nanobench next to the checkout)")
     rp.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_reproduce, needs_torch=True)
 
     mo = sub.add_parser("models", help="registered models")
-    mo_sub = mo.add_subparsers(dest="what", required=True, parser_class=parser_class)
+    mo_sub = mo.add_subparsers(dest="what", required=True)
     ml = mo_sub.add_parser("list", help="list every registered model")
     ml.add_argument("--json", action="store_true", help="print JSON")
     registry_arg(ml)
+    ml.set_defaults(func=cmd_models_list, needs_torch=True)
     ms = mo_sub.add_parser("show", help="show one model's metadata")
     ms.add_argument("spec", help="TYPE[@VERSION]")
     registry_arg(ms)
+    ms.set_defaults(func=cmd_models_show, needs_torch=True)
 
 
 # --- handlers -------------------------------------------------------------------------------------
@@ -218,7 +225,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     real = args.real_flights
     if real is None:
-        real = Path(__file__).resolve().parents[1].parent / "shared" / "flights" / "nanobench"
+        real = Path(__file__).resolve().parents[3] / "shared" / "flights" / "nanobench"  # beside the checkout
     config = quick_config(real, args.seed) if args.quick else replace(ReproduceConfig(), real_flights_dir=real, seed=args.seed)
     results = reproduce(args.out, config, progress=_progress(args))
     print((args.out / "results.md").read_text(encoding="utf-8"))
@@ -228,25 +235,27 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_models(args: argparse.Namespace) -> int:
+def cmd_models_list(args: argparse.Namespace) -> int:
     reg = _registry(args)
-    if args.what == "list":
-        infos = reg.list()
-        if args.json:
-            print(json.dumps([_info_json(i) for i in infos], indent=2))
-            return 0
-        if not infos:
-            print(f"no models in {reg.root}")
-            return 0
-        print(f"{'model':<28} {'source':<8} {'family':<11} {'step s':>7} {'parent':<24} {'created':<20} problem")
-        for i in infos:
-            m = i.metadata
-            print(
-                f"{i.spec:<28} {i.source:<8} {m.get('family', '-'):<11} {m.get('dt_s', float('nan')):>7.3g} {m.get('parent') or '-':<24} "
-                f"{str(m.get('created_utc', '-'))[:19]:<20} {i.problem or ''}"
-            )
+    infos = reg.list()
+    if args.json:
+        print(json.dumps([_info_json(i) for i in infos], indent=2))
         return 0
-    info = reg.resolve(args.spec)
+    if not infos:
+        print(f"no models in {reg.root}")
+        return 0
+    print(f"{'model':<28} {'source':<8} {'family':<11} {'step s':>7} {'parent':<24} {'created':<20} problem")
+    for i in infos:
+        m = i.metadata
+        print(
+            f"{i.spec:<28} {i.source:<8} {m.get('family', '-'):<11} {m.get('dt_s', float('nan')):>7.3g} {m.get('parent') or '-':<24} "
+            f"{str(m.get('created_utc', '-'))[:19]:<20} {i.problem or ''}"
+        )
+    return 0
+
+
+def cmd_models_show(args: argparse.Namespace) -> int:
+    info = _registry(args).resolve(args.spec)
     print(json.dumps(_info_json(info), indent=2))
     return 0
 

@@ -11,9 +11,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
 
-from trajcast.argtypes import int_in
+from trajcast.cli.argtypes import int_in
 
 DB_HELP = "flight database (default: $TRAJCAST_FLIGHTS_DB, else ./trajcast-flights.sqlite)"
 
@@ -21,27 +20,39 @@ DB_HELP = "flight database (default: $TRAJCAST_FLIGHTS_DB, else ./trajcast-fligh
 _flight_id = int_in(1, what="a flight id (an integer)")
 
 
-def add_flight_commands(sub: Any, parser_class: type[argparse.ArgumentParser]) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     fl = sub.add_parser("flights", help="flights recorded by the MAVLink bridge")
-    fl_sub = fl.add_subparsers(dest="what", required=True, parser_class=parser_class)
+    fl_sub = fl.add_subparsers(dest="what", required=True)
     fls = fl_sub.add_parser("list", help="list the recorded flights")
     fls.add_argument("--db", type=Path, default=None, help=DB_HELP)
     fls.add_argument("--json", action="store_true", help="print JSON")
+    fls.set_defaults(func=cmd_flights_list)
     fex = fl_sub.add_parser("export", help="write one recorded flight as a standard flight CSV")
     fex.add_argument("id", type=_flight_id, help="flight id (see 'trajcast flights list')")
     fex.add_argument("--out", type=Path, required=True, help="output CSV (t,x_d,y_d,z_d,psi_d,x,y,z,w_x,w_y,w_z)")
     fex.add_argument("--db", type=Path, default=None, help=DB_HELP)
+    fex.set_defaults(func=cmd_flights_export)
 
 
-def cmd_flights(args: argparse.Namespace) -> int:
-    from service.bridge.recorder import default_db_path, export_flight, list_flights
+def _db(args: argparse.Namespace) -> Path:
+    from service.bridge.recorder import default_db_path
 
-    db: Path = args.db if args.db is not None else default_db_path()
-    if args.what == "export":
-        flight = export_flight(db, args.id, args.out)
-        m = flight.meta
-        print(f"wrote flight {args.id} ({m['vehicle_uid']}, {m['vehicle_type']}, {flight.n_samples} samples, {flight.duration_s:.1f} s) to {args.out}")
-        return 0
+    return args.db if args.db is not None else default_db_path()
+
+
+def cmd_flights_export(args: argparse.Namespace) -> int:
+    from service.bridge.recorder import export_flight
+
+    flight = export_flight(_db(args), args.id, args.out)
+    m = flight.meta
+    print(f"wrote flight {args.id} ({m['vehicle_uid']}, {m['vehicle_type']}, {flight.n_samples} samples, {flight.duration_s:.1f} s) to {args.out}")
+    return 0
+
+
+def cmd_flights_list(args: argparse.Namespace) -> int:
+    from service.bridge.recorder import list_flights
+
+    db = _db(args)
     infos = list_flights(db)
     if args.json:
         print(json.dumps([i.to_json() for i in infos], indent=2))
