@@ -2,8 +2,10 @@
 Modeling for Unmanned Aerial Vehicles".
 
 The distribution has three packages beside this one: ``sim`` (physics and datasets), ``models``
-(trajectory models) and ``service`` (the API). This package holds what they share: the version,
-the error base class and the command-line entry point.
+(trajectory models) and ``service`` (the API). This package holds what they share (the version,
+the domain errors in :mod:`trajcast.errors`, the defaults in :mod:`trajcast.defaults`) and the
+shell on top of them: :mod:`trajcast.cli`, the command line, and :mod:`trajcast.bench`, the
+benchmarks. ``sim``, ``models`` and ``service`` import no module of the shell.
 """
 
 from importlib.metadata import PackageNotFoundError, version

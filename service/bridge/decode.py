@@ -3,7 +3,7 @@
 Why: the bridge must ingest at least 200,000 messages/s on 2 cores without loss, and pymavlink's
 ``parse_buffer`` manages about 60-85k/s (one Python object per message). Here one compiled call
 (numba) walks a whole batch of datagrams and writes the messages of :data:`DECODED_MESSAGES` into
-two arrays. ``service.bridge.bench_decode`` measures both on the same traffic.
+two arrays. ``trajcast.bench.decode`` measures both on the same traffic.
 
 The layouts are not written by hand: payload lengths, per-field wire offsets and types come from
 pymavlink's own generated classes (``unpacker.format``, ``ordered_fieldnames``, ``fieldtypes``;

@@ -2,7 +2,7 @@
 
 :mod:`service.conflicts.engine` finds every pair that loses separation (broad phase on a spatial
 index, exact narrow phase; :func:`detect_worst` keeps only the worst K, in bounded memory);
-:mod:`service.conflicts.alerts` turns times to loss into alert levels that do not flicker; :mod:`service.conflicts.bench` is ``trajcast bench conflicts``.
+:mod:`service.conflicts.alerts` turns times to loss into alert levels that do not flicker; :mod:`trajcast.bench.conflicts` is ``trajcast bench conflicts``.
 """
 
 from service.conflicts.alerts import AlertLevel, AlertPolicy, AlertThresholds, AlertTracker, level_for, pair_key, raw_levels

@@ -17,9 +17,9 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from benchmarks import hostile as H  # noqa: N812
 from tests.conftest import free_udp_port
 from tests.service.conftest import READ_KEY, Running, start_converging_fleet
+from trajcast.bench import hostile as H  # noqa: N812
 
 TIMEOUT = httpx.Timeout(10.0)
 

@@ -60,7 +60,7 @@ def _print_json(report: object) -> None:
 
 
 def run_sim(args: argparse.Namespace) -> int:
-    from sim.bench import peak_rss_mib, rows_as_dicts, run_bench
+    from trajcast.bench.sim import peak_rss_mib, rows_as_dicts, run_bench
 
     rows = run_bench(quick=args.quick)
     if args.json:
@@ -84,7 +84,7 @@ def run_sim(args: argparse.Namespace) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from models.bench import bench_train, print_rows
+    from trajcast.bench.models import bench_train, print_rows
 
     rows = bench_train(quick=args.quick)
     if args.json:
@@ -95,7 +95,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_rollout(args: argparse.Namespace) -> int:
-    from models.bench import bench_rollout, print_rows
+    from trajcast.bench.models import bench_rollout, print_rows
 
     rows = bench_rollout(quick=args.quick)
     if args.json:
@@ -106,7 +106,7 @@ def run_rollout(args: argparse.Namespace) -> int:
 
 
 def run_fleet(args: argparse.Namespace) -> int:
-    from sim.bench_fleet import bench_fleet
+    from trajcast.bench.fleet import bench_fleet
 
     if any(not (1 <= n <= 255) for n in args.vehicles):
         raise FleetError("--vehicles: each size must be in 1..255")
@@ -131,7 +131,7 @@ def run_fleet(args: argparse.Namespace) -> int:
 
 
 def run_ingest(args: argparse.Namespace) -> int:
-    from service.bridge.bench_ingest import bench_ingest
+    from trajcast.bench.ingest import bench_ingest
 
     if any(not (1 <= n <= 2000) for n in args.vehicles):
         raise FleetError("--vehicles: each size must be in 1..2000")
@@ -158,7 +158,7 @@ def run_ingest(args: argparse.Namespace) -> int:
 
 
 def run_conflicts(args: argparse.Namespace) -> int:
-    from service.conflicts.bench import bench_conflicts, print_rows
+    from trajcast.bench.conflicts import bench_conflicts, print_rows
 
     rows = bench_conflicts(quick=args.quick)
     if args.json:
@@ -169,7 +169,7 @@ def run_conflicts(args: argparse.Namespace) -> int:
 
 
 def run_forecast_http(args: argparse.Namespace) -> int:
-    from service.bench_http import bench_forecast_http, print_rows, targets
+    from trajcast.bench.forecast_http import bench_forecast_http, print_rows, targets
 
     rows = bench_forecast_http(quick=args.quick, registry=args.registry, vehicle_type=args.vehicle_type)
     if args.json:

@@ -8,7 +8,6 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from service.conflicts.bench import TrafficConfig, random_traffic
 from service.conflicts.engine import (
     Conflict,
     all_pairs_state_based,
@@ -18,6 +17,7 @@ from service.conflicts.engine import (
     detect_state_based_worst,
     detect_worst,
 )
+from trajcast.bench.conflicts import TrafficConfig, random_traffic
 from trajcast.errors import ConflictError
 
 T60 = np.arange(0.0, 61.0, 1.0)  # 60 s at 1 s
@@ -443,7 +443,7 @@ def test_detect_worst_at_one_spot_and_bad_limits() -> None:
 
 
 def test_bench_quick_rows(capsys: pytest.CaptureFixture[str]) -> None:
-    from service.conflicts.bench import bench_conflicts, print_rows
+    from trajcast.bench.conflicts import bench_conflicts, print_rows
 
     a, b = random_traffic(50, 3), random_traffic(50, 3)
     assert np.array_equal(a.pos_m, b.pos_m)  # seeded

@@ -602,11 +602,11 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     """A bridge holding ``n_vehicles`` simulated vehicles as the live loop finds it: a smooth-turn
     fleet (sim) flown for ``fleet_s``, its MAVLink datagrams of the last ``telemetry_s`` sent over
     loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
-    from service.bridge.bench_ingest import _drain
     from service.bridge.bridge import Bridge, BridgeSettings
     from sim.fleet.link import FleetLink
     from sim.fleet.scenario import load_scenario
     from sim.fleet.stack import Fleet
+    from trajcast.bench.ingest import drain
 
     # MAVLink has 255 system ids: groups of up to 250 vehicles, each group's homes 2.2 km further
     # north; the bridge tells vehicles apart by (address, sysid), as it does real ones
@@ -632,7 +632,7 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
         while fleet.t_s < fleet_s - 1e-9:
             fleet.step()
             link.send_due()
-            got = _drain(rx)
+            got = drain(rx)
             if got:
                 bridge.ingest([d for d, _ in got], [a for _, a in got], now_s=fleet.t_s)
     finally:

@@ -8,7 +8,7 @@ converging`` (whose pair loses separation at fleet time 60.1 s) for every case, 
 measures: /healthz latency while it runs, /v1/vehicles and /v1/conflicts (status, time, size,
 whether the real pair's conflict is still there), a stream snapshot, the service's RSS.
 
-    python -m benchmarks.hostile [--cases a,b] [--code DIR] [--json]
+    python -m trajcast.bench.hostile [--cases a,b] [--code DIR] [--json]
 
 ``--code DIR`` runs the service and fleet from another checkout (PYTHONPATH=DIR), so that the same
 cases measure an older version side by side (for example a ``git worktree`` of the previous commit).
@@ -507,7 +507,7 @@ def table(rows: list[CaseResult], label: str = "") -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.hostile", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m trajcast.bench.hostile", description=__doc__.split("\n\n")[0])
     p.add_argument("--cases", default=",".join(ALL_CASES), help=f"comma-separated, of: {', '.join(ALL_CASES)}")
     p.add_argument("--code", type=Path, action="append", default=None, help="run the service from this checkout (repeatable: side by side)")
     p.add_argument("--json", action="store_true")

@@ -19,7 +19,7 @@ from models.base import FlightBatch, GenericLoop, Mode, predict, predict_open_lo
 from models.train import get_preset
 from sim.dataset import generate
 from sim.params import load_profile
-from trajcast.benchutil import best_of
+from trajcast.bench.common import best_of
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")

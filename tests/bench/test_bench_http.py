@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.bench_http import BenchConfig, bench_forecast_http, print_rows, targets
+from trajcast.bench.forecast_http import BenchConfig, bench_forecast_http, print_rows, targets
 
 TINY = BenchConfig(
     warmup_s=0.2,

@@ -26,7 +26,7 @@ vary by tens of percent between runs. Measured (best of 3, 2 cores shared): fore
 about 50-75 ms, 19 MiB; state-based N = 5,000 about 17-26 ms against 4.6 s and 3.6 GiB for the
 all-pairs reference (~180-270x).
 
-Dense rows (:func:`bench_dense`, ``python -m service.conflicts.bench --dense``): N vehicles hovering
+Dense rows (:func:`bench_dense`, ``python -m trajcast.bench.conflicts --dense``): N vehicles hovering
 within a few metres of one spot, every pair in conflict (issue 13: spoofed vehicles, a hostile
 POST /v1/conflicts/check). ``unbounded`` is the service before the fix: every pair through
 :func:`detect` and into the answer; ``bounded`` is :func:`detect_worst` with the service's default
@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from service.conflicts.engine import Conflict, Detection, all_pairs_state_based, detect, detect_brute_force, detect_state_based, detect_worst
-from trajcast.benchutil import best_of
+from trajcast.bench.common import best_of
 
 log = logging.getLogger(__name__)
 
@@ -255,7 +255,7 @@ def bench_dense(cases: Sequence[tuple[str, int, int]] = DENSE_CASES, unbounded: 
     rows: list[dict[str, Any]] = []
     for case, n, t_points in cases:
         for kind in ("unbounded", "bounded") if unbounded else ("bounded",):
-            argv = [sys.executable, "-m", "service.conflicts.bench", "--dense-row", case, str(n), str(t_points), kind]
+            argv = [sys.executable, "-m", "trajcast.bench.conflicts", "--dense-row", case, str(n), str(t_points), kind]
             done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, check=True)
             row = json.loads(done.stdout.strip().splitlines()[-1])
             log.info("dense %s", row)

@@ -1,6 +1,6 @@
 """The cost of MAVLink 2 signing in the bridge: decode + :class:`SignatureScreen` per message.
 
-The same PX4-like capture as :mod:`service.bridge.bench_decode` (50 vehicles), decoded in batches
+The same PX4-like capture as :mod:`trajcast.bench.decode` (50 vehicles), decoded in batches
 of 256 datagrams, four ways: no screen (signing off), the screen in verify mode on unsigned traffic
 (the fast path: one array reduction per batch), require mode on unsigned traffic from systems with
 keys (every message dropped by array operations), and every frame signed by pymavlink with the key
@@ -14,10 +14,10 @@ import logging
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from service.bridge.bench_decode import realistic_capture
 from service.bridge.decode import FrameDecoder, pack_datagrams
 from service.bridge.signing import SignatureScreen, SigningMode, SigningSettings, passphrase_key, wall_timestamp
-from trajcast.benchutil import best_of
+from trajcast.bench.common import best_of
+from trajcast.bench.decode import realistic_capture
 
 logger = logging.getLogger(__name__)
 BATCH_DATAGRAMS = 256

@@ -18,7 +18,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from service.bridge.decode import FrameDecoder, pack_datagrams
-from trajcast.benchutil import best_of
+from trajcast.bench.common import best_of
 
 logger = logging.getLogger(__name__)
 

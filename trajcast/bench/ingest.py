@@ -68,12 +68,12 @@ def capture_traffic(n_vehicles: int = CAPTURE_VEHICLES) -> Capture:
         while fleet.t_s < 25.0:  # airborne, streams in phase
             fleet.step()
             link.send_due()
-            _drain(rx)
+            drain(rx)
         periods: list[list[tuple[int, bytes, int]]] = []
         for _ in range(PERIODS):
             fleet.step()
             link.send_due()
-            got = _drain(rx)
+            got = drain(rx)
             batch = decoder.decode_datagrams([d for d, _ in got])
             frames = np.bincount(batch.meta[:, META_DATAGRAM], minlength=len(got)) if got else np.zeros(0, int)
             frames = frames + _undecoded_frames(got, batch.meta[:, META_DATAGRAM])
@@ -95,7 +95,7 @@ def _undecoded_frames(got: list[tuple[bytes, Any]], decoded_datagram: np.ndarray
     return out
 
 
-def _drain(sock: socket.socket) -> list[tuple[bytes, Any]]:
+def drain(sock: socket.socket) -> list[tuple[bytes, Any]]:
     out = []
     while True:
         try:
