@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from service.conflicts.engine import Conflict, Detection, all_pairs_state_based, detect, detect_brute_force, detect_state_based, detect_worst
-from trajcast.bench.common import best_of
+from trajcast.bench.common import best_of, print_table
 
 log = logging.getLogger(__name__)
 
@@ -177,16 +177,15 @@ def bench_conflicts(sizes: Sequence[int] = (100, 1000, 10000), quick: bool = Fal
 
 def print_rows(rows: list[dict[str, Any]]) -> None:
     """The table of :func:`bench_conflicts` (CLI output)."""
-    header = f"{'mode':<34} {'N':>6} {'seconds':>9} {'pairs':>7} {'peak MiB':>9}  check"
-    print(header)
-    print("-" * len(header))
+    table = []
     for r in rows:
         check = []
         if "same_pairs" in r:
             check.append("same pairs" if r["same_pairs"] else "DIFFERENT PAIRS")
         if "speedup" in r:
             check.append(f"state-based engine {r['speedup']:,.0f}x faster")
-        print(f"{r['mode']:<34} {r['n']:>6} {r['seconds']:>9.4f} {r['pairs']:>7} {r['peak_mib']:>9.1f}  {', '.join(check)}")
+        table.append((r["mode"], r["n"], r["seconds"], r["pairs"], r["peak_mib"], ", ".join(check)))
+    print_table(("mode", "N", "seconds", "pairs", "peak MiB", "check"), table, ("<", ">", ">.4f", ">", ">.1f", "<"))
     print(f"traffic: {TrafficConfig().density_per_km2:g} vehicles/km^2 (10,000 in 40 km x 40 km), 30-120 m, 5-15 m/s, 60 s at 1 s; minima 50 m / 15 m")
 
 
@@ -268,12 +267,10 @@ def _as_detection(found: list[Conflict]) -> Detection:
 
 
 def print_dense(rows: list[dict[str, Any]]) -> None:
-    header = f"{'case':<16} {'N':>5} {'kind':<10} {'seconds':>8} {'peak MiB':>9} {'answered':>9} {'total':>9} {'answer MB':>10}"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        mb = r["answer_bytes"] / 1e6
-        print(f"{r['case']:<16} {r['n']:>5} {r['kind']:<10} {r['seconds']:>8.2f} {r['peak_mib']:>9.1f} {r['pairs']:>9} {r['total']:>9} {mb:>10.2f}")
+    """The table of :func:`bench_dense`."""
+    table = [(r["case"], r["n"], r["kind"], r["seconds"], r["peak_mib"], r["pairs"], r["total"], r["answer_bytes"] / 1e6) for r in rows]
+    headers = ("case", "N", "kind", "seconds", "peak MiB", "answered", "total", "answer MB")
+    print_table(headers, table, ("<", ">", "<", ">.2f", ">.1f", ">", ">", ">.2f"))
     print(f"N vehicles {0.001:g} m apart on a line at one spot, every pair in conflict; bounded: the worst {DENSE_LIMIT}; peak RSS above the start")
 
 

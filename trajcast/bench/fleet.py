@@ -11,6 +11,7 @@ from typing import Any
 from sim.fleet.link import DEFAULT_RATES_HZ, FleetLink, run
 from sim.fleet.scenario import load_scenario
 from sim.fleet.stack import Fleet
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 WARMUP_S = 25.0  # fleet time flown before measuring, so that every vehicle is airborne
@@ -53,3 +54,22 @@ def bench_fleet(sizes: list[int], seconds: float) -> list[dict[str, Any]]:
     finally:
         sink.close()
     return rows
+
+
+COLUMNS = (  # header, format spec, row key
+    ("vehicles", ">", "vehicles"),
+    ("wall s", ">.1f", "wall_s"),
+    ("fleet s", ">.1f", "fleet_s"),
+    ("real-time", ">.3f", "realtime_factor"),
+    ("late %", ">.2f", "late_pct"),
+    ("max lag ms", ">.1f", "max_lag_ms"),
+    ("CPU %", ">.0f", "cpu_pct"),
+    ("msg/s sent", ">,.0f", "msg_per_s"),
+    ("expected", ">,.0f", "expected_msg_per_s"),
+    ("datagrams/s", ">,.0f", "datagrams_per_s"),
+)
+
+
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    """The table of :func:`bench_fleet` (CLI output)."""
+    print_table([c[0] for c in COLUMNS], [[r[c[2]] for c in COLUMNS] for r in rows], [c[1] for c in COLUMNS])

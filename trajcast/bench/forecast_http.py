@@ -72,6 +72,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 log = logging.getLogger(__name__)
@@ -246,9 +247,9 @@ def _server_main(conn: Any, settings: dict[str, Any]) -> None:
     """Child process: the service under uvicorn on a loopback socket bound here (its port sent back)."""
     import uvicorn
 
+    from models.runtime import configure_torch
     from service.app import create_app
     from service.settings import ServiceSettings
-    from trajcast.cli.models import configure_torch
 
     configure_torch()  # as `trajcast serve`
     # IPPROTO_TCP explicitly, as uvicorn's own sockets: asyncio sets TCP_NODELAY on the accepted
@@ -778,20 +779,28 @@ def print_rows(rows: Sequence[dict[str, Any]]) -> None:
     if rows:
         print(f"model {rows[0]['model']}; 60 s horizon at 1 s, 2 s of history at 10 Hz, 6 planned waypoints")
     load = [r for r in rows if r["case"] in ("http", "in-process")]
-    header = (
-        f"{'transport':<10} {'endpoint':<30} {'conn':>4} {'veh/req':>7} {'forecasts/s':>11} {'req/s':>8} {'p50 ms':>8} {'p90 ms':>8} "
-        f"{'p99 ms':>8} {'errors':>6} {'server %':>8} {'client %':>8} {'other %':>7}"
+    print_table(
+        ("transport", "endpoint", "conn", "veh/req", "forecasts/s", "req/s", "p50 ms", "p90 ms", "p99 ms", "errors", "server %", "client %", "other %"),
+        [
+            (
+                _transport(r),
+                r["endpoint"],
+                r["concurrency"],
+                r["vehicles_per_request"],
+                r["forecasts_per_s"],
+                r["requests_per_s"],
+                r["p50_ms"],
+                r["p90_ms"],
+                r["p99_ms"],
+                r["errors"],
+                r["server_cpu_pct"],
+                r.get("client_cpu_pct"),
+                r.get("other_cpu_pct"),
+            )
+            for r in load
+        ],
+        ("<", "<", ">", ">", ">,.0f", ">,.1f", ">.1f", ">.1f", ">.1f", ">", ">.0f", ">.0f", ">.0f"),
     )
-    print(header)
-    print("-" * len(header))
-    for r in load:
-        cli = f"{r['client_cpu_pct']:>8.0f}" if "client_cpu_pct" in r else f"{'-':>8}"
-        oth = f"{r['other_cpu_pct']:>7.0f}" if "other_cpu_pct" in r else f"{'-':>7}"
-        print(
-            f"{_transport(r):<10} {r['endpoint']:<30} {r['concurrency']:>4} {r['vehicles_per_request']:>7} {r['forecasts_per_s']:>11,.0f} "
-            f"{r['requests_per_s']:>8,.1f} {r['p50_ms']:>8.1f} {r['p90_ms']:>8.1f} {r['p99_ms']:>8.1f} {r['errors']:>6} "
-            f"{r['server_cpu_pct']:>8.0f} {cli} {oth}"
-        )
     http = [r for r in load if r["case"] == "http"]
     if http:
         print(f"service vs engine on the same input: max difference {http[0]['max_diff_vs_engine_m']:.2e} m")
@@ -803,15 +812,15 @@ def print_rows(rows: Sequence[dict[str, Any]]) -> None:
     if bd:
         sizes = sorted({r["vehicles_per_request"] for r in bd})
         print()
-        head = f"{'where the time goes (in-process, ms per forecast)':<44}" + "".join(f"{f'B={b} wall':>11}{f'B={b} CPU':>11}" for b in sizes)
-        print(head)
-        print("-" * len(head))
+        table = []
         for stage in dict.fromkeys(r["stage"] for r in bd):
-            cells = ""
+            cells: list[object] = [stage]
             for b in sizes:
                 r = next(x for x in bd if x["stage"] == stage and x["vehicles_per_request"] == b)
-                cells += f"{r['wall_ms_per_forecast']:>11.3f}{r['cpu_ms_per_forecast']:>11.3f}"
-            print(f"{stage:<44}{cells}")
+                cells += [r["wall_ms_per_forecast"], r["cpu_ms_per_forecast"]]
+            table.append(cells)
+        headers = ["where the time goes (in-process, ms per forecast)", *(h for b in sizes for h in (f"B={b} wall", f"B={b} CPU"))]
+        print_table(headers, table, ["<", *([">.3f"] * (2 * len(sizes)))])
     for r in rows:
         if r["case"] == "live cycle":
             print()
@@ -824,15 +833,11 @@ def print_rows(rows: Sequence[dict[str, Any]]) -> None:
     acc = [r for r in rows if r["case"] == "accuracy"]
     if acc:
         print()
-        h = f"{'accuracy vs flown truth (60 s at 1 s)':<40} {'N':>5} {'RMSE m':>8} {'err@60s m':>10} {'p90@60s m':>10}"
-        h += f" {'baseline RMSE m':>16} {'baseline @60s m':>16}"
-        print(h)
-        print("-" * len(h))
-        for r in acc:
-            print(
-                f"{r['plan']:<40} {r['vehicles']:>5} {r['rmse_m']:>8.3f} {r['err_60s_m']:>10.3f} {r['err_60s_p90_m']:>10.3f} "
-                f"{r['baseline_rmse_m']:>16.3f} {r['baseline_err_60s_m']:>16.3f}"
-            )
+        print_table(
+            ("accuracy vs flown truth (60 s at 1 s)", "N", "RMSE m", "err@60s m", "p90@60s m", "baseline RMSE m", "baseline @60s m"),
+            [(r["plan"], r["vehicles"], r["rmse_m"], r["err_60s_m"], r["err_60s_p90_m"], r["baseline_rmse_m"], r["baseline_err_60s_m"]) for r in acc],
+            ("<", ">", ">.3f", ">.3f", ">.3f", ">.3f", ">.3f"),
+        )
     t = targets(rows)
     print()
     best = t["best_within_p99"]

@@ -35,6 +35,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 REFERENCE = (47.397742, 8.545594, 488.0)  # the converging scenario's reference: the real vehicles' frame
@@ -464,46 +465,45 @@ def _http_attack(client: Any, base: str, name: str, res: CaseResult) -> None:
 HTTP_CASES = ("baseline", "conflicts-check-2000", "conflicts-check-3000", "batch-200x10000", "unknown-keys-600k")
 ALL_CASES = (*HTTP_CASES[:1], *MAVLINK_ATTACKS, *HTTP_CASES[1:])
 
-COLUMNS = [
-    ("case", "case", "{}"),
-    ("healthz p50 ms", "healthz_ms_p50", "{:.1f}"),
-    ("healthz max ms", "healthz_ms_max", "{:.0f}"),
-    ("healthz failed", "healthz_failed", "{}"),
-    ("vehicles", "vehicles_status", "{}"),
-    ("listed", "vehicles_listed", "{}"),
-    ("conflicts", "conflicts_status", "{}"),
-    ("conflicts ms", "conflicts_ms", "{:.0f}"),
-    ("conflicts KB", "conflicts_bytes", "{:.0f}"),
-    ("pair found", "pair_reported", "{}"),
-    ("stream KB", "stream_snapshot_bytes", "{:.0f}"),
-    ("request", "request_status", "{}"),
-    ("request s", "request_s", "{:.2f}"),
-    ("response MB", "response_bytes", "{:.2f}"),
-    ("RSS MB", "rss_mb", "{:.0f}"),
-    ("notes", "notes", "{}"),
+COLUMNS = [  # header, CaseResult attribute, format spec
+    ("case", "case", "<"),
+    ("healthz p50 ms", "healthz_ms_p50", "<.1f"),
+    ("healthz max ms", "healthz_ms_max", "<.0f"),
+    ("healthz failed", "healthz_failed", "<"),
+    ("vehicles", "vehicles_status", "<"),
+    ("listed", "vehicles_listed", "<"),
+    ("conflicts", "conflicts_status", "<"),
+    ("conflicts ms", "conflicts_ms", "<.0f"),
+    ("conflicts KB", "conflicts_bytes", "<.0f"),
+    ("pair found", "pair_reported", "<"),
+    ("stream KB", "stream_snapshot_bytes", "<.0f"),
+    ("request", "request_status", "<"),
+    ("request s", "request_s", "<.2f"),
+    ("response MB", "response_bytes", "<.2f"),
+    ("RSS MB", "rss_mb", "<.0f"),
+    ("notes", "notes", "<"),
 ]
 
 
-def _cell(row: CaseResult, attr: str, fmt: str) -> str:
+def _value(row: CaseResult, attr: str) -> object:
+    """The value a cell shows: sizes in KB or MB, notes as k=v text; None (shown as -) when not measured."""
     v = getattr(row, attr)
     if attr in ("conflicts_bytes", "stream_snapshot_bytes"):
-        v = v / 1e3 if v else math.nan
+        v = v / 1e3 if v else None
     elif attr == "response_bytes":
-        v = v / 1e6 if v else math.nan
+        v = v / 1e6 if v else None
     elif attr == "request_status" and not v:
-        return "-"
+        return None
     if isinstance(v, float) and math.isnan(v):
-        return "-"
+        return None
     if isinstance(v, dict):
-        return ", ".join(f"{k}={x}" for k, x in v.items()) or ""
-    return fmt.format(v)
+        return ", ".join(f"{k}={x}" for k, x in v.items())
+    return v
 
 
-def table(rows: list[CaseResult], label: str = "") -> str:
-    head = [c[0] for c in COLUMNS]
-    body = [[_cell(r, a, f) for _, a, f in COLUMNS] for r in rows]
-    lines = [f"| {' | '.join(head)} |", f"|{'|'.join('---' for _ in head)}|", *(f"| {' | '.join(b)} |" for b in body)]
-    return (f"{label}\n" if label else "") + "\n".join(lines)
+def print_rows(rows: list[CaseResult]) -> None:
+    """The cases' results as a Markdown table (CLI output)."""
+    print_table([c[0] for c in COLUMNS], [[_value(r, a) for _, a, _ in COLUMNS] for r in rows], [c[2] for c in COLUMNS], markdown=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -525,7 +525,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({k: [asdict(r) for r in v] for k, v in results.items()}, indent=1, default=str))
     else:
         for label, rows in results.items():
-            print(table(rows, f"## {label}"))
+            print(f"## {label}")
+            print_rows(rows)
             print()
     return 0
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import socket
 import threading
 import time
@@ -30,6 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge, BridgeSettings
 from service.bridge.decode import META_DATAGRAM, FrameDecoder
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 log = logging.getLogger(__name__)
@@ -271,5 +271,22 @@ def bench_ingest(sizes: list[int], seconds: float, receivers: int = 4) -> list[d
     return rows
 
 
-def cpu_count() -> int:
-    return os.cpu_count() or 1
+COLUMNS = (  # header, format spec, row key
+    ("implementation", "<", "implementation"),
+    ("vehicles", ">", "vehicles"),
+    ("offered msg/s", ">,.0f", "offered_msg_per_s"),
+    ("sent msg/s", ">,.0f", "sent_msg_per_s"),
+    ("received msg/s", ">,.0f", "received_msg_per_s"),
+    ("applied msg/s", ">,.0f", "applied_msg_per_s"),
+    ("loss %", ">.2f", "loss_pct"),
+    ("kernel drops", ">", "kernel_drops"),
+    ("tracked", ">", "vehicles_tracked"),
+    ("rx CPU %", ">.0f", "receiver_cpu_pct"),
+    ("tx CPU %", ">.0f", "sender_cpu_pct"),
+    ("datagrams/s", ">,.0f", "datagrams_per_s"),
+)
+
+
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    """The table of :func:`bench_ingest` (CLI output)."""
+    print_table([c[0] for c in COLUMNS], [[r[c[2]] for c in COLUMNS] for r in rows], [c[1] for c in COLUMNS])

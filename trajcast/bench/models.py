@@ -19,7 +19,7 @@ from models.base import FlightBatch, GenericLoop, Mode, predict, predict_open_lo
 from models.train import get_preset
 from sim.dataset import generate
 from sim.params import load_profile
-from trajcast.bench.common import best_of
+from trajcast.bench.common import best_of, print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")
@@ -106,9 +106,9 @@ def bench_rollout(quick: bool = False, repeats: int = 3) -> list[Row]:
 
 
 def print_rows(rows: list[Row]) -> None:
-    header = f"{'case':<44} {'model':<30} {'seconds':>9} {'rate /s':>14}  detail"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        rate = f"{r.rate:,.0f}" if r.rate else "-"
-        print(f"{r.case:<44} {r.model:<30} {r.seconds:>9.3f} {rate:>14}  {r.detail}")
+    """The table of :func:`bench_train` or :func:`bench_rollout` (CLI output)."""
+    print_table(
+        ("case", "model", "seconds", "rate /s", "detail"),
+        [(r.case, r.model, r.seconds, r.rate or None, r.detail) for r in rows],
+        ("<", "<", ">.3f", ">,.0f", "<"),
+    )

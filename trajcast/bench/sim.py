@@ -23,6 +23,7 @@ from sim.mobility import SmoothTurnConfig, smooth_turn
 from sim.params import load_profile
 from sim.simulator import CHUNK_STEPS, DT_S, initial_states
 from sim.wind import DrydenConfig, DrydenWind
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 REPEATS = 3
@@ -138,3 +139,18 @@ def peak_rss_mib() -> float:
 
 def rows_as_dicts(rows: list[BenchRow]) -> list[dict[str, object]]:
     return [asdict(r) for r in rows]
+
+
+def print_rows(rows: list[BenchRow]) -> None:
+    """The table of :func:`run_bench`, the batched / reference ratio per B and the process's peak RSS (CLI output)."""
+    headers = ("case", "implementation", "vehicles", "steps", "seconds", "vehicle-steps/s", "peak MiB")
+    specs = ("<", "<", ">", ">", ">.4f", ">,.0f", ">.1f")
+    print_table(headers, [(r.case, r.implementation, r.vehicles, r.steps, r.seconds, r.vehicle_steps_per_s or None, r.peak_traced_mib) for r in rows], specs)
+    by_b: dict[int, dict[str, float]] = {}
+    for r in rows:
+        if r.case.startswith("step"):
+            by_b.setdefault(r.vehicles, {})[r.implementation] = r.vehicle_steps_per_s
+    for b, v in sorted(by_b.items()):
+        if len(v) == 2:
+            print(f"B={b}: batched / reference = {v['batched kernel'] / v['per-vehicle reference']:,.0f}x")
+    print(f"process peak RSS {peak_rss_mib():.0f} MiB")

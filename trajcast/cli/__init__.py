@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when libgomp loads, at the first parallel call
     try:
         if args.needs_torch:
-            from trajcast.cli.models import configure_torch
+            from models.runtime import configure_torch
 
             configure_torch()
         return int(args.func(args))

@@ -60,26 +60,13 @@ def _print_json(report: object) -> None:
 
 
 def run_sim(args: argparse.Namespace) -> int:
-    from trajcast.bench.sim import peak_rss_mib, rows_as_dicts, run_bench
+    from trajcast.bench.sim import peak_rss_mib, print_rows, rows_as_dicts, run_bench
 
     rows = run_bench(quick=args.quick)
     if args.json:
         _print_json({"rows": rows_as_dicts(rows), "peak_rss_mib": peak_rss_mib()})
-        return 0
-    header = f"{'case':<40} {'implementation':<22} {'vehicles':>8} {'steps':>7} {'seconds':>9} {'vehicle-steps/s':>16} {'peak MiB':>9}"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        rate = f"{r.vehicle_steps_per_s:,.0f}" if r.vehicle_steps_per_s else "-"
-        print(f"{r.case:<40} {r.implementation:<22} {r.vehicles:>8} {r.steps:>7} {r.seconds:>9.4f} {rate:>16} {r.peak_traced_mib:>9.1f}")
-    by_b: dict[int, dict[str, float]] = {}
-    for r in rows:
-        if r.case.startswith("step"):
-            by_b.setdefault(r.vehicles, {})[r.implementation] = r.vehicle_steps_per_s
-    for b, v in sorted(by_b.items()):
-        if len(v) == 2:
-            print(f"B={b}: batched / reference = {v['batched kernel'] / v['per-vehicle reference']:,.0f}x")
-    print(f"process peak RSS {peak_rss_mib():.0f} MiB")
+    else:
+        print_rows(rows)
     return 0
 
 
@@ -106,7 +93,7 @@ def run_rollout(args: argparse.Namespace) -> int:
 
 
 def run_fleet(args: argparse.Namespace) -> int:
-    from trajcast.bench.fleet import bench_fleet
+    from trajcast.bench.fleet import bench_fleet, print_rows
 
     if any(not (1 <= n <= 255) for n in args.vehicles):
         raise FleetError("--vehicles: each size must be in 1..255")
@@ -115,23 +102,13 @@ def run_fleet(args: argparse.Namespace) -> int:
     rows = bench_fleet(args.vehicles, args.seconds)
     if args.json:
         _print_json({"rows": rows})
-        return 0
-    header = (
-        f"{'vehicles':>8} {'wall s':>7} {'fleet s':>8} {'real-time':>9} {'late %':>7} {'max lag ms':>10} "
-        f"{'CPU %':>6} {'msg/s sent':>11} {'expected':>9} {'datagrams/s':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        print(
-            f"{r['vehicles']:>8} {r['wall_s']:>7.1f} {r['fleet_s']:>8.1f} {r['realtime_factor']:>9.3f} {r['late_pct']:>7.2f} {r['max_lag_ms']:>10.1f} "
-            f"{r['cpu_pct']:>6.0f} {r['msg_per_s']:>11,.0f} {r['expected_msg_per_s']:>9,.0f} {r['datagrams_per_s']:>11,.0f}"
-        )
+    else:
+        print_rows(rows)
     return 0
 
 
 def run_ingest(args: argparse.Namespace) -> int:
-    from trajcast.bench.ingest import bench_ingest
+    from trajcast.bench.ingest import bench_ingest, print_rows
 
     if any(not (1 <= n <= 2000) for n in args.vehicles):
         raise FleetError("--vehicles: each size must be in 1..2000")
@@ -140,20 +117,8 @@ def run_ingest(args: argparse.Namespace) -> int:
     rows = bench_ingest(args.vehicles, args.seconds)
     if args.json:
         _print_json({"rows": rows})
-        return 0
-    header = (
-        f"{'implementation':<10} {'vehicles':>8} {'offered msg/s':>13} {'sent msg/s':>11} {'received msg/s':>14} {'applied msg/s':>13} {'loss %':>7} "
-        f"{'kernel drops':>12} {'tracked':>7} {'rx CPU %':>8} {'tx CPU %':>8} {'datagrams/s':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        print(
-            f"{r['implementation']:<10} {r['vehicles']:>8} {r['offered_msg_per_s']:>13,.0f} {r['sent_msg_per_s']:>11,.0f} {r['received_msg_per_s']:>14,.0f} "
-            f"{r['applied_msg_per_s']:>13,.0f} {r['loss_pct']:>7.2f} {r['kernel_drops']:>12} {r['vehicles_tracked']:>7} "
-            f"{r['receiver_cpu_pct']:>8.0f} {r['sender_cpu_pct']:>8.0f} "
-            f"{r['datagrams_per_s']:>11,.0f}"
-        )
+    else:
+        print_rows(rows)
     return 0
 
 

@@ -261,8 +261,8 @@ def _demo(args: argparse.Namespace, stop_requested: threading.Event) -> int:
         raise
     code = 0
     try:
+        from models.runtime import configure_torch
         from service.settings import ServiceSettings
-        from trajcast.cli.models import configure_torch
 
         configure_torch()
         try:

@@ -16,29 +16,6 @@ from trajcast.cli.argtypes import hparam
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 MODES = ("open-loop", "one-step")
-TORCH_THREADS_ENV = "TRAJCAST_TORCH_THREADS"
-
-
-def configure_torch() -> None:
-    """Torch's intra-op threads for a model command: ``$TRAJCAST_TORCH_THREADS``, default 1.
-
-    The models are tiny, so a second thread buys little; and when the cores are busy (two trainings
-    at once, or the simulator's numba threads), torch's waiting worker threads made one quick LSTM
-    training take 290 s instead of 3 s (measured on this project's 2-core machine)."""
-    import os
-
-    from trajcast.errors import TrajcastError
-
-    raw = os.environ.get(TORCH_THREADS_ENV, "1")
-    try:
-        n = int(raw)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise TrajcastError(f"{TORCH_THREADS_ENV} must be a positive integer, got {raw!r}")
-    import torch
-
-    torch.set_num_threads(n)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
