@@ -1,13 +1,10 @@
 """``trajcast bench forecast-http``: the forecast service under real HTTP load on loopback, beside the
 in-process engine, and the live cycle of 1,000 vehicles.
 
-Traffic (:func:`fleet_traffic`, seeded): smooth-turn flights of the paper's dataset (``sim``, the
-paper-quadrotor profile, Dryden wind with static wind 0-9 m/s), each moved to its own place in a
-square at 6.25 vehicles/km^2 (the conflict bench's density; the model is translation invariant).
-Each vehicle's forecast request is what a client would send at t = 4 s of its flight: 2 s of history
-at 10 Hz (times, positions, setpoints, wind, yaw setpoints; 21 samples, millimetres), a plan of six
-time-stamped waypoints of its desired path (every 10 s up to 60 s ahead) and ``horizon_s`` 60 at
-``step_s`` 1. The flown positions at the forecast times are kept as the truth.
+Traffic (:func:`~trajcast.bench.forecast_traffic.fleet_traffic`, seeded): each vehicle's request
+at t = 4 s of a simulated smooth-turn flight, 2 s of history at 10 Hz and a plan of six waypoints,
+60 s ahead at 1 s; the flown positions are the truth. The server and the load generator are
+:mod:`trajcast.bench.http_load`.
 
 Rows, one after the other on the same machine:
 
@@ -51,28 +48,25 @@ everyone else's).
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import logging
 import math
-import multiprocessing as mp
 import os
-import signal
 import socket
 import statistics
 import tempfile
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from trajcast.bench.common import print_table
+from trajcast.bench.forecast_traffic import HORIZON_S, PLAN_EVERY_S, STEP_S, Traffic, encode, fleet_traffic, request_inputs
+from trajcast.bench.http_load import Server, drive_load, machine_cpu_s, own_cpu_s, percentiles_ms
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 log = logging.getLogger(__name__)
@@ -80,17 +74,8 @@ log = logging.getLogger(__name__)
 TARGET_FORECASTS_PER_S = 1000.0
 TARGET_P99_MS = 50.0
 LIVE_BUDGET_S = 1.0
-HISTORY_S = 2.0
-HISTORY_HZ = 10.0
-NOW_S = 4.0  # the request is made at this time of each simulated flight (airborne, turning)
-HORIZON_S = 60.0
-STEP_S = 1.0
-PLAN_EVERY_S = 10.0  # the bench's plan: a waypoint every 10 s up to the horizon
 DENSE_PLAN_EVERY_S = 0.5  # the accuracy rows' second plan
-DENSITY_PER_KM2 = 6.25
-SIM_CHUNK = 100  # flights simulated at once (64 s at 0.01 s: ~50 MB a chunk)
 H_SEP_M, V_SEP_M = 50.0, 15.0
-START_TIMEOUT_S = 120.0
 LIVE_FLEET_S = 30.0  # the live rows' fleet: airborne (take-off and climb done) ...
 LIVE_TELEMETRY_S = 4.0  # ... and its last seconds of telemetry ingested (the live history is 2 s)
 
@@ -124,327 +109,10 @@ QUICK = BenchConfig(
 )
 
 
-# --- traffic ------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Traffic:
-    bodies: list[dict[str, Any]]  # POST /v1/forecasts bodies, one per vehicle
-    truth_m: NDArray[np.float64]  # (N, M, 3) flown positions at the forecast times
-    now_s: float
-
-
-def fleet_traffic(n: int, seed: int = 0, plan_every_s: float = PLAN_EVERY_S, vehicle_type: str = DEFAULT_VEHICLE_TYPE) -> Traffic:
-    """``n`` vehicles' forecast requests at t = NOW_S of simulated smooth-turn flights, and the truth."""
-    from sim.dataset import generate
-    from sim.params import load_profile
-
-    profile = load_profile(DEFAULT_VEHICLE_TYPE)
-    rng = np.random.default_rng(seed)
-    side_m = math.sqrt(n / DENSITY_PER_KM2) * 1000.0
-    offsets = np.zeros((n, 3))
-    offsets[:, :2] = rng.uniform(-side_m / 2, side_m / 2, (n, 2))
-    t_hist = NOW_S - HISTORY_S + np.arange(round(HISTORY_S * HISTORY_HZ) + 1) / HISTORY_HZ
-    n_plan = math.floor(HORIZON_S / plan_every_s + 1e-9)
-    t_plan = NOW_S + plan_every_s * np.arange(1, n_plan + 1)
-    t_out = NOW_S + STEP_S * np.arange(1, math.floor(HORIZON_S / STEP_S + 1e-9) + 1)
-    bodies: list[dict[str, Any]] = []
-    truth = np.empty((n, t_out.size, 3))
-    for c0 in range(0, n, SIM_CHUNK):
-        k = min(SIM_CHUNK, n - c0)
-        ds = generate(profile, k, duration_s=NOW_S + HORIZON_S + 0.02, seed=seed * 1_000_003 + c0 + 1)
-        dt = float(ds.metadata["dt_s"])
-
-        def at(t: NDArray[np.float64], dt: float = dt) -> NDArray[np.intp]:
-            return np.rint(t / dt).astype(np.intp)
-
-        ih, ip, io = at(t_hist), at(t_plan), at(t_out)
-        for j in range(k):
-            off = offsets[c0 + j]
-            truth[c0 + j] = ds.pos_m[j, io] + off
-            plan = ds.pos_d_m[j, ip] + off
-            bodies.append(
-                {
-                    "vehicle_type": vehicle_type,
-                    "history": {
-                        "t_s": np.round(t_hist, 3).tolist(),
-                        "positions_m": np.round(ds.pos_m[j, ih] + off, 3).tolist(),
-                        "setpoints_m": np.round(ds.pos_d_m[j, ih] + off, 3).tolist(),
-                        "wind_m_s": np.round(ds.wind_m_s[j, ih], 3).tolist(),
-                        "yaw_setpoints_rad": np.round(ds.psi_d_rad[j, ih], 4).tolist(),
-                    },
-                    "plan": {
-                        "waypoints": [
-                            {"t_s": round(float(t), 3), "position_m": np.round(p, 3).tolist(), "yaw_rad": round(float(y), 4)}
-                            for t, p, y in zip(t_plan, plan, ds.psi_d_rad[j, ip], strict=True)
-                        ]
-                    },
-                    "horizon_s": HORIZON_S,
-                    "step_s": STEP_S,
-                }
-            )
-    return Traffic(bodies, truth, NOW_S)
-
-
-def _inputs(bodies: Sequence[dict[str, Any]]) -> list[Any]:
-    """The engine's inputs, parsed from the bodies exactly as the service does."""
-    from service.routers.forecasts import to_input
-    from service.schemas.requests import ForecastRequest
-
-    return [to_input(ForecastRequest.model_validate(b)) for b in bodies]
-
-
-def _encode(body: Any) -> bytes:
-    return json.dumps(body, separators=(",", ":")).encode()
-
-
-# --- CPU accounting -----------------------------------------------------------------------------------
-
-
-def _proc_cpu_s(pid: int) -> float:
-    """user + system CPU seconds of a process (all its threads), from /proc; NaN where unavailable."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return math.nan
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _machine_cpu_s() -> float:
-    """Busy CPU seconds of the whole machine (all cores) since boot, from /proc/stat; NaN where unavailable."""
-    try:
-        first = Path("/proc/stat").read_text().splitlines()[0].split()
-    except (OSError, IndexError):
-        return math.nan
-    v = [int(x) for x in first[1:9]]
-    return (sum(v) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")  # all but idle and iowait
-
-
-def _own_cpu_s() -> float:
-    return time.process_time()  # this process, all its threads (nanosecond resolution)
-
-
-def _percentiles_ms(seconds: Sequence[float]) -> dict[str, float]:
-    if not seconds:
-        return {"p50_ms": math.nan, "p90_ms": math.nan, "p99_ms": math.nan}
-    p = np.percentile(np.asarray(seconds) * 1000.0, [50, 90, 99])
-    return {"p50_ms": float(p[0]), "p90_ms": float(p[1]), "p99_ms": float(p[2])}
-
-
-# --- the server process -------------------------------------------------------------------------------
-
-
-def _server_stack() -> str:
-    """What uvicorn's "auto" picks here: httptools and uvloop when installed, else h11 and asyncio."""
-    import importlib.util
-
-    http = "httptools" if importlib.util.find_spec("httptools") else "h11"
-    loop = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"
-    return f"uvicorn {http} {loop}"
-
-
-def _server_main(conn: Any, settings: dict[str, Any]) -> None:
-    """Child process: the service under uvicorn on a loopback socket bound here (its port sent back)."""
-    import uvicorn
-
-    from models.runtime import configure_torch
-    from service.app import create_app
-    from service.settings import ServiceSettings
-
-    configure_torch()  # as `trajcast serve`
-    # IPPROTO_TCP explicitly, as uvicorn's own sockets: asyncio sets TCP_NODELAY on the accepted
-    # connections only then (with proto 0 every response body waited ~40 ms for a delayed ACK)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    conn.send({"port": int(sock.getsockname()[1]), "stack": _server_stack()})
-    conn.close()
-    app = create_app(ServiceSettings(**settings))
-    uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on")).run(sockets=[sock])
-
-
-class _Server:
-    """The service in a child process, started and stopped (SIGTERM: uvicorn's graceful shutdown)."""
-
-    def __init__(self, settings: dict[str, Any]) -> None:
-        import httpx
-
-        ctx = mp.get_context("spawn")  # no fork of a process that has torch and numba threads
-        parent, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_server_main, args=(child, settings), daemon=True)
-        self.proc.start()
-        child.close()
-        if not parent.poll(START_TIMEOUT_S):
-            self.stop()
-            raise RuntimeError("the benchmark server did not start")
-        try:
-            hello = parent.recv()
-        except EOFError as err:
-            self.stop()
-            raise RuntimeError("the benchmark server failed at start-up") from err
-        self.base = f"http://127.0.0.1:{hello['port']}"
-        self.stack = str(hello["stack"])
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                if httpx.get(f"{self.base}/readyz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if not self.proc.is_alive() or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("the benchmark server did not become ready")
-            time.sleep(0.1)
-
-    @property
-    def pid(self) -> int:
-        return int(self.proc.pid or 0)
-
-    def stop(self) -> None:
-        if self.proc.is_alive() and self.proc.pid is not None:
-            os.kill(self.proc.pid, signal.SIGTERM)
-        self.proc.join(timeout=20)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(timeout=5)
-
-
-# --- the load generator process -----------------------------------------------------------------------
-
-
-def _load_main(conn: Any, job: dict[str, Any]) -> None:
-    conn.send(asyncio.run(_drive(**job)))
-    conn.close()
-
-
-class _RawConnection:
-    """The lean client: one HTTP/1.1 keep-alive connection, each request written in one piece
-    (prebuilt bytes), the response read by its Content-Length and not parsed further."""
-
-    def __init__(self, host: str, port: int) -> None:
-        self.host, self.port = host, port
-        self.reader: asyncio.StreamReader | None = None
-        self.writer: asyncio.StreamWriter | None = None
-
-    async def post(self, request: bytes) -> str:
-        try:
-            if self.reader is None or self.writer is None:
-                self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
-                self.writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self.writer.write(request)
-            head = await self.reader.readuntil(b"\r\n\r\n")
-            status = head[9:12].decode()
-            lower = head.lower()
-            at = lower.find(b"\r\ncontent-length:")
-            if at < 0:
-                raise ValueError("response without Content-Length")
-            await self.reader.readexactly(int(lower[at + 17 : lower.index(b"\r\n", at + 2)]))
-            if b"\r\nconnection: close" in lower:
-                self.close()
-            return status
-        except (OSError, ValueError, asyncio.IncompleteReadError, asyncio.LimitOverrunError) as err:
-            self.close()
-            return type(err).__name__
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-        self.reader = self.writer = None
-
-
-async def _drive(
-    base: str, path: str, bodies: list[bytes], concurrency: int, warmup_s: float, measure_s: float, server_pid: int, client: str
-) -> dict[str, Any]:
-    """Closed loop: ``concurrency`` keep-alive connections, one request in flight on each, with
-    ``client`` "httpx" (httpx.AsyncClient) or "raw" (:class:`_RawConnection`)."""
-    import httpx
-
-    host, port = base.removeprefix("http://").rsplit(":", 1)
-    latencies: list[float] = []
-    statuses: Counter[str] = Counter()
-    marks: dict[str, tuple[float, float, float, float]] = {}
-
-    def mark(name: str) -> None:
-        marks[name] = (time.perf_counter(), _own_cpu_s(), _proc_cpu_s(server_pid), _machine_cpu_s())
-
-    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
-    nodelay = [(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)]  # as curl and browsers: no Nagle wait between headers and body
-    transport = httpx.AsyncHTTPTransport(limits=limits, socket_options=nodelay)
-    headers = {"content-type": "application/json"}
-    head = f"POST {path} HTTP/1.1\r\nhost: {host}:{port}\r\ncontent-type: application/json\r\ncontent-length: "
-    requests = [head.encode() + str(len(b)).encode() + b"\r\n\r\n" + b for b in bodies] if client == "raw" else []
-    async with httpx.AsyncClient(base_url=base, transport=transport, timeout=httpx.Timeout(120.0)) as pool:
-
-        async def post_httpx(k: int) -> str:
-            try:
-                return str((await pool.post(path, content=bodies[k], headers=headers)).status_code)
-            except httpx.HTTPError as err:
-                return type(err).__name__
-
-        loop = asyncio.get_running_loop()
-        start = time.perf_counter()
-        t0, t1 = start + warmup_s, start + warmup_s + measure_s
-        loop.call_later(warmup_s, mark, "start")
-        loop.call_later(warmup_s + measure_s, mark, "end")
-
-        async def worker(k: int) -> None:
-            raw = _RawConnection(host, int(port)) if client == "raw" else None
-            i = k
-            while time.perf_counter() < t1:
-                j = i % len(bodies)
-                i += concurrency
-                a = time.perf_counter()
-                status = await (raw.post(requests[j]) if raw is not None else post_httpx(j))
-                b = time.perf_counter()
-                if t0 <= b <= t1:
-                    statuses[status] += 1
-                    if status == "200":
-                        latencies.append(b - a)
-            if raw is not None:
-                raw.close()
-
-        await asyncio.gather(*(worker(k) for k in range(concurrency)))
-    (w0, c0, s0, m0), (w1, c1, s1, m1) = marks["start"], marks["end"]
-    wall = w1 - w0
-    client_pct, server_pct, machine_pct = (100.0 * (b - a) / wall for a, b in ((c0, c1), (s0, s1), (m0, m1)))
-    return {
-        "window_s": measure_s,
-        "ok": statuses.get("200", 0),
-        "statuses": dict(statuses),
-        "latencies": latencies,
-        "client_cpu_pct": client_pct,
-        "server_cpu_pct": server_pct,
-        "other_cpu_pct": machine_pct - client_pct - server_pct,
-    }
-
-
 def _http_row(
-    server: _Server, endpoint: str, bodies: list[bytes], per_request: int, concurrency: int, client: str, cfg: BenchConfig, model: str
+    server: Server, endpoint: str, bodies: list[bytes], per_request: int, concurrency: int, client: str, cfg: BenchConfig, model: str
 ) -> dict[str, Any]:
-    ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe()
-    job = {
-        "base": server.base,
-        "path": endpoint,
-        "bodies": bodies,
-        "concurrency": concurrency,
-        "warmup_s": cfg.warmup_s,
-        "measure_s": cfg.measure_s,
-        "server_pid": server.pid,
-        "client": client,
-    }
-    proc = ctx.Process(target=_load_main, args=(child, job), daemon=True)
-    proc.start()
-    child.close()
-    try:
-        if not parent.poll(START_TIMEOUT_S + cfg.warmup_s + cfg.measure_s + 120.0):
-            raise RuntimeError("the load generator did not report")
-        res = parent.recv()
-    finally:
-        proc.join(timeout=30)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(timeout=5)
+    res = drive_load(server, endpoint, bodies, concurrency, client, cfg.warmup_s, cfg.measure_s)
     window = res["window_s"]
     errors = {k: v for k, v in res["statuses"].items() if k != "200"}
     n_req = sum(res["statuses"].values())
@@ -459,7 +127,7 @@ def _http_row(
         "seconds": window,
         "requests_per_s": n_req / window,
         "forecasts_per_s": res["ok"] * per_request / window,
-        **_percentiles_ms(res["latencies"]),
+        **percentiles_ms(res["latencies"]),
         "errors": sum(errors.values()),
         "error_kinds": errors,
         "server_cpu_pct": res["server_cpu_pct"],
@@ -473,14 +141,14 @@ def _http_row(
     return row
 
 
-def _check_http(server: _Server, body: dict[str, Any], engine: Any, spec: str) -> float:
+def _check_http(server: Server, body: dict[str, Any], engine: Any, spec: str) -> float:
     """Largest difference (m) between the service's forecast and the engine's on the same input."""
     import httpx
 
-    r = httpx.post(f"{server.base}/v1/forecasts", content=_encode(body), headers={"content-type": "application/json"}, timeout=60.0)
+    r = httpx.post(f"{server.base}/v1/forecasts", content=encode(body), headers={"content-type": "application/json"}, timeout=60.0)
     r.raise_for_status()
     got = np.asarray(r.json()["positions_m"])
-    want = engine.forecast_many(spec, _inputs([body]))[0].pos_m
+    want = engine.forecast_many(spec, request_inputs([body]))[0].pos_m
     return float(np.max(np.abs(got - want)))
 
 
@@ -492,7 +160,7 @@ def _engine_row(engine: Any, spec: str, inputs: Sequence[Any], b: int, seconds: 
     engine.forecast_many(spec, [inputs[j % n] for j in range(b)])  # warm-up
     lat: list[float] = []
     done = 0
-    cpu0, machine0, t_start = _own_cpu_s(), _machine_cpu_s(), time.perf_counter()
+    cpu0, machine0, t_start = own_cpu_s(), machine_cpu_s(), time.perf_counter()
     k = 0
     while time.perf_counter() - t_start < seconds or len(lat) < 2:
         batch = [inputs[(k * b + j) % n] for j in range(b)]
@@ -502,7 +170,7 @@ def _engine_row(engine: Any, spec: str, inputs: Sequence[Any], b: int, seconds: 
         done += b
         k += 1
     wall = time.perf_counter() - t_start
-    own_pct = 100.0 * (_own_cpu_s() - cpu0) / wall
+    own_pct = 100.0 * (own_cpu_s() - cpu0) / wall
     return {
         "case": "in-process",
         "endpoint": "ForecastEngine.forecast_many",
@@ -512,10 +180,10 @@ def _engine_row(engine: Any, spec: str, inputs: Sequence[Any], b: int, seconds: 
         "seconds": wall,
         "requests_per_s": len(lat) / wall,
         "forecasts_per_s": done / wall,
-        **_percentiles_ms(lat),
+        **percentiles_ms(lat),
         "errors": 0,
         "server_cpu_pct": own_pct,
-        "other_cpu_pct": 100.0 * (_machine_cpu_s() - machine0) / wall - own_pct,
+        "other_cpu_pct": 100.0 * (machine_cpu_s() - machine0) / wall - own_pct,
     }
 
 
@@ -525,10 +193,10 @@ def _timed(fn: Callable[[], Any], seconds: float) -> tuple[float, float]:
     walls, cpus = [], []
     t_end = time.perf_counter() + seconds
     while time.perf_counter() < t_end or len(walls) < 3:
-        c, a = _own_cpu_s(), time.perf_counter()
+        c, a = own_cpu_s(), time.perf_counter()
         fn()
         walls.append(time.perf_counter() - a)
-        cpus.append(_own_cpu_s() - c)
+        cpus.append(own_cpu_s() - c)
     return statistics.median(walls), statistics.median(cpus)
 
 
@@ -545,7 +213,7 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     from service.settings import ServiceSettings
 
     single = len(bodies) == 1
-    raw = _encode(bodies[0] if single else {"vehicles": list(bodies)})
+    raw = encode(bodies[0] if single else {"vehicles": list(bodies)})
     req_type: TypeAdapter[Any] = TypeAdapter(ForecastRequest if single else BatchForecastRequest)
     parsed = req_type.validate_python(json.loads(raw))
     reqs = [parsed] if single else list(parsed.vehicles)
@@ -680,7 +348,7 @@ def _live_row(engine: Any, n_vehicles: int, repeats: int, model: str) -> dict[st
 
 
 def _accuracy_row(engine: Any, spec: str, traffic: Traffic, plan: str, model: str) -> dict[str, Any]:
-    fcs = engine.forecast_many(spec, _inputs(traffic.bodies))
+    fcs = engine.forecast_many(spec, request_inputs(traffic.bodies))
     pred = np.stack([fc.pos_m for fc in fcs])
     base = np.stack([fc.setpoint_m for fc in fcs])
     err = np.linalg.norm(pred - traffic.truth_m, axis=2)  # (N, M)
@@ -722,14 +390,14 @@ def bench_forecast_http(
         n_batch_bodies = max(4, -(-cfg.live_vehicles // cfg.batch_vehicles))
         n = max(cfg.live_vehicles, cfg.batch_vehicles * n_batch_bodies)
         traffic = fleet_traffic(n, seed, vehicle_type=vehicle_type)
-        inputs = _inputs(traffic.bodies)
-        single = [_encode(b) for b in traffic.bodies]
-        batches = [_encode({"vehicles": traffic.bodies[k : k + cfg.batch_vehicles]}) for k in range(0, cfg.batch_vehicles * n_batch_bodies, cfg.batch_vehicles)]
+        inputs = request_inputs(traffic.bodies)
+        single = [encode(b) for b in traffic.bodies]
+        batches = [encode({"vehicles": traffic.bodies[k : k + cfg.batch_vehicles]}) for k in range(0, cfg.batch_vehicles * n_batch_bodies, cfg.batch_vehicles)]
         most_in_flight = max([*cfg.concurrency, *(c * cfg.batch_vehicles for c in cfg.batch_concurrency), 64])
         settings = {"auth": False, "registry": str(reg_path), "port": 0, "default_vehicle_type": vehicle_type, "max_concurrent_forecasts": most_in_flight}
 
         rows: list[dict[str, Any]] = []
-        server = _Server(settings)
+        server = Server(settings)
         try:
             diff = _check_http(server, traffic.bodies[0], engine, spec)
             for client in cfg.clients:
