@@ -7,4 +7,6 @@
 - :mod:`~service.conflicts.reference`: the all-pairs references the engine is tested against;
 - :mod:`~service.conflicts.alerts`: times to loss turned into alert levels that do not flicker;
 - :mod:`~service.conflicts.live`: the live vehicles' conflicts.
+
+``trajcast bench conflicts`` is :mod:`trajcast.bench.conflicts`.
 """

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import os
 import socket
 import threading
 import time
@@ -30,6 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge, BridgeSettings
 from service.bridge.decode import META_DATAGRAM, FrameDecoder
+from trajcast.bench.common import print_table
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 log = logging.getLogger(__name__)
@@ -68,12 +68,12 @@ def capture_traffic(n_vehicles: int = CAPTURE_VEHICLES) -> Capture:
         while fleet.t_s < 25.0:  # airborne, streams in phase
             fleet.step()
             link.send_due()
-            _drain(rx)
+            drain(rx)
         periods: list[list[tuple[int, bytes, int]]] = []
         for _ in range(PERIODS):
             fleet.step()
             link.send_due()
-            got = _drain(rx)
+            got = drain(rx)
             batch = decoder.decode_datagrams([d for d, _ in got])
             frames = np.bincount(batch.meta[:, META_DATAGRAM], minlength=len(got)) if got else np.zeros(0, int)
             frames = frames + _undecoded_frames(got, batch.meta[:, META_DATAGRAM])
@@ -95,7 +95,7 @@ def _undecoded_frames(got: list[tuple[bytes, Any]], decoded_datagram: np.ndarray
     return out
 
 
-def _drain(sock: socket.socket) -> list[tuple[bytes, Any]]:
+def drain(sock: socket.socket) -> list[tuple[bytes, Any]]:
     out = []
     while True:
         try:
@@ -271,5 +271,22 @@ def bench_ingest(sizes: list[int], seconds: float, receivers: int = 4) -> list[d
     return rows
 
 
-def cpu_count() -> int:
-    return os.cpu_count() or 1
+COLUMNS = (  # header, format spec, row key
+    ("implementation", "<", "implementation"),
+    ("vehicles", ">", "vehicles"),
+    ("offered msg/s", ">,.0f", "offered_msg_per_s"),
+    ("sent msg/s", ">,.0f", "sent_msg_per_s"),
+    ("received msg/s", ">,.0f", "received_msg_per_s"),
+    ("applied msg/s", ">,.0f", "applied_msg_per_s"),
+    ("loss %", ">.2f", "loss_pct"),
+    ("kernel drops", ">", "kernel_drops"),
+    ("tracked", ">", "vehicles_tracked"),
+    ("rx CPU %", ">.0f", "receiver_cpu_pct"),
+    ("tx CPU %", ">.0f", "sender_cpu_pct"),
+    ("datagrams/s", ">,.0f", "datagrams_per_s"),
+)
+
+
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    """The table of :func:`bench_ingest` (CLI output)."""
+    print_table([c[0] for c in COLUMNS], [[r[c[2]] for c in COLUMNS] for r in rows], [c[1] for c in COLUMNS])

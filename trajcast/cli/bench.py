@@ -1,0 +1,180 @@
+"""``trajcast bench``: the table of benchmark subcommands (name, help, arguments, run function).
+
+Each run function imports its benchmark when it runs, so that building the parser stays cheap, and
+prints the benchmark's table (or ``--json``). ``needs_torch`` and ``passive_omp`` tell
+:func:`trajcast.cli.main` what to set up before the run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
+from trajcast.errors import FleetError
+
+
+@dataclass(frozen=True)
+class BenchCommand:
+    """One ``trajcast bench NAME``: its help line, its arguments and what runs it."""
+
+    name: str
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    needs_torch: bool = False  # configure torch's threads first, as the model commands do
+    passive_omp: bool = False  # idle OpenMP threads sleep instead of spinning (see trajcast.cli)
+
+
+def _json_and_quick(quick_help: str) -> Callable[[argparse.ArgumentParser], None]:
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+        p.add_argument("--quick", action="store_true", help=quick_help)
+
+    return add
+
+
+def _fleet_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=int, nargs="+", default=[10, 50, 100, 150], help="fleet sizes to run (default: 10 50 100 150)")
+    p.add_argument("--seconds", type=float, default=10.0, help="wall-clock seconds per size (default: 10)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def _ingest_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=int, nargs="+", default=[250, 500, 1000], help="simulated vehicles per run (default: 250 500 1000)")
+    p.add_argument("--seconds", type=float, default=5.0, help="seconds of traffic per run (default: 5)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def _forecast_http_arguments(p: argparse.ArgumentParser) -> None:
+    _json_and_quick("small sizes and short runs (a smoke run)")(p)
+    p.add_argument("--registry", type=Path, default=None, help="model registry (default: a temporary one with the built-in models only)")
+    p.add_argument("--vehicle-type", default=DEFAULT_VEHICLE_TYPE, help="the vehicle type whose model serves (default: %(default)s)")
+
+
+def _print_json(report: object) -> None:
+    print(json.dumps(report, indent=2))
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    from trajcast.bench.sim import peak_rss_mib, print_rows, rows_as_dicts, run_bench
+
+    rows = run_bench(quick=args.quick)
+    if args.json:
+        _print_json({"rows": rows_as_dicts(rows), "peak_rss_mib": peak_rss_mib()})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from trajcast.bench.models import bench_train, print_rows
+
+    rows = bench_train(quick=args.quick)
+    if args.json:
+        _print_json({"rows": [r.to_json() for r in rows]})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_rollout(args: argparse.Namespace) -> int:
+    from trajcast.bench.models import bench_rollout, print_rows
+
+    rows = bench_rollout(quick=args.quick)
+    if args.json:
+        _print_json({"rows": [r.to_json() for r in rows]})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    from trajcast.bench.fleet import bench_fleet, print_rows
+
+    if any(not (1 <= n <= 255) for n in args.vehicles):
+        raise FleetError("--vehicles: each size must be in 1..255")
+    if not (args.seconds > 0 and math.isfinite(args.seconds)):
+        raise FleetError(f"--seconds must be positive, got {args.seconds}")
+    rows = bench_fleet(args.vehicles, args.seconds)
+    if args.json:
+        _print_json({"rows": rows})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_ingest(args: argparse.Namespace) -> int:
+    from trajcast.bench.ingest import bench_ingest, print_rows
+
+    if any(not (1 <= n <= 2000) for n in args.vehicles):
+        raise FleetError("--vehicles: each size must be in 1..2000")
+    if not (0 < args.seconds <= 600):
+        raise FleetError(f"--seconds must be in (0, 600], got {args.seconds}")
+    rows = bench_ingest(args.vehicles, args.seconds)
+    if args.json:
+        _print_json({"rows": rows})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_conflicts(args: argparse.Namespace) -> int:
+    from trajcast.bench.conflicts import bench_conflicts, print_rows
+
+    rows = bench_conflicts(quick=args.quick)
+    if args.json:
+        _print_json({"rows": rows})
+    else:
+        print_rows(rows)
+    return 0
+
+
+def run_forecast_http(args: argparse.Namespace) -> int:
+    from trajcast.bench.forecast_http import bench_forecast_http, print_rows, targets
+
+    rows = bench_forecast_http(quick=args.quick, registry=args.registry, vehicle_type=args.vehicle_type)
+    if args.json:
+        clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()} for r in rows]
+        _print_json({"rows": clean, "targets": targets(rows)})
+    else:
+        print_rows(rows)
+    return 0
+
+
+BENCHES: tuple[BenchCommand, ...] = (
+    BenchCommand("sim", "simulator throughput, batched vs per-vehicle reference", _json_and_quick("fewer steps (a smoke run)"), run_sim),
+    BenchCommand(
+        "train", "training and fine-tuning time per model family and preset", _json_and_quick("small sizes (a smoke run)"), run_train, needs_torch=True
+    ),
+    BenchCommand("rollout", "open-loop rollout and one-step speed per family", _json_and_quick("small sizes (a smoke run)"), run_rollout, needs_torch=True),
+    BenchCommand("fleet", "simulated vehicles in one process: can they keep real time at PX4's default rates?", _fleet_arguments, run_fleet),
+    BenchCommand("ingest", "sustained MAVLink ingest on loopback: the bridge vs plain pymavlink, loss and CPU", _ingest_arguments, run_ingest),
+    BenchCommand(
+        "conflicts",
+        "conflict detection: forecast-based and state-based vs all-pairs references",
+        _json_and_quick("small sizes (a smoke run)"),
+        run_conflicts,
+    ),
+    BenchCommand(
+        "forecast-http",
+        "the REST service under HTTP load on loopback beside the in-process engine, and the live cycle",
+        _forecast_http_arguments,
+        run_forecast_http,
+        # as `trajcast serve`, so that the in-process rows run the engine as the service does
+        needs_torch=True,
+        passive_omp=True,
+    ),
+)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    bench = sub.add_parser("bench", help="benchmarks")
+    bench_sub = bench.add_subparsers(dest="what", required=True)
+    for b in BENCHES:
+        p = bench_sub.add_parser(b.name, help=b.help)
+        b.add_arguments(p)
+        p.set_defaults(func=b.run, needs_torch=b.needs_torch, passive_omp=b.passive_omp)
