@@ -27,7 +27,8 @@ from service.errors_text import client_text
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
 from service.jobs import JOBS_DB_NAME, JobManager, open_job_store
-from service.live import LiveCycle, PlanStore
+from service.live.cycle import CycleResult, LiveCycle
+from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
 from service.routers import conflicts, forecasts, health, jobs, models, stream, vehicles, web
@@ -168,7 +169,16 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             kwargs = {"clock": clock} if clock is not None else {}
             services.bridge = Bridge(bridge_settings(settings), **kwargs)
             await asyncio.to_thread(services.bridge.start)
-            services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s, limits=settings.live_limits())
+            services.live = LiveCycle(
+                services.bridge,
+                engine,
+                services.plans,
+                settings.live_horizon_s,
+                settings.live_step_s,
+                limits=settings.live_limits(),
+                minima=settings.minima(),
+                max_conflicts=settings.max_conflicts,
+            )
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
         else:  # no live cycle: the stream ticks on its own, with empty lists
             tasks.append(asyncio.create_task(services.stream.run_idle(settings.live_period_s, settings.reference), name="stream-idle"))
@@ -243,25 +253,33 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
 
 
 async def _live_loop(services: Services) -> None:
-    """Every live_period_s: re-forecast the live vehicles (in a worker thread) and check conflicts."""
-    assert services.live is not None
+    """Every live_period_s: one live cycle in a worker thread, its result published (to the routes,
+    then to the stream) and counted in the metrics; a cycle that fails is logged and the loop goes on.
+    Cancelled on shutdown (the lifespan's ``finally``)."""
+    live = services.live
+    assert live is not None
     period = services.settings.live_period_s
     loop = asyncio.get_running_loop()
     while True:
         started = loop.time()
         try:
-            snap = await asyncio.to_thread(services.live.run_once)
-            s = services.settings
-            found = await asyncio.to_thread(services.alerts.update, snap, s.live_horizon_s, s.minima(), s.max_conflicts)
-            services.metrics.live_cycle.observe(snap.duration_s)
-            for level in ("none", "advisory", "caution", "warning"):
-                n = sum(1 for p, lv in services.alerts.levels.items() if lv.name.lower() == level and p)
-                services.metrics.conflicts.labels(level).set(n)
-            log.debug("live cycle: %d forecasts, %d conflicts in %.3f s", len(snap.forecasts), len(found), snap.duration_s)
-            if services.stream is not None and services.bridge is not None:
-                await services.stream.publish_cycle(snap, found, services.alerts, services.plans, services.bridge.frame)
+            result = await asyncio.to_thread(live.run_once)
+            services.last_cycle = result
+            _count_cycle(services.metrics, result)
+            if services.stream is not None:
+                await services.stream.publish_cycle(result, services.plans, live.bridge.frame)
         except asyncio.CancelledError:
             raise
         except Exception:  # a cycle that fails must not end the loop; the traceback is for the log
             log.exception("live cycle failed")
         await asyncio.sleep(max(0.0, period - (loop.time() - started)))
+
+
+def _count_cycle(metrics: Metrics, result: CycleResult) -> None:
+    """A live cycle in the metrics: its forecasts' duration, its tracked pairs by alert level."""
+    snap = result.snapshot
+    metrics.live_cycle.observe(snap.duration_s)
+    for level in ("none", "advisory", "caution", "warning"):
+        n = sum(1 for p, lv in result.levels.items() if lv.name.lower() == level and p)
+        metrics.conflicts.labels(level).set(n)
+    log.debug("live cycle: %d forecasts, %d conflicts in %.3f s", len(snap.forecasts), len(result.conflicts.conflicts), snap.duration_s)

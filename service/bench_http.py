@@ -37,9 +37,9 @@ Rows, one after the other on the same machine:
 - ``live cycle``: ``live_vehicles`` simulated vehicles (a smooth-turn fleet, its MAVLink telemetry
   ingested by a real :class:`Bridge`, :func:`live_bridge`) re-forecast (60 s at 1 s, the live
   defaults) and checked for conflicts as the service's live loop does it:
-  :meth:`LiveCycle.run_once` (histories from the bridge, forecast inputs, one forecast_many) and
-  :class:`service.conflicts.live.LiveAlerts` (common grid, :func:`detect`, alert levels), against
-  the 1 s budget of one cycle a second.
+  :meth:`service.live.cycle.LiveCycle.run_once`, its forecasts (histories from the bridge, forecast
+  inputs, one forecast_many) and its conflicts (common grid, :func:`detect`, alert levels) timed
+  apart, against the 1 s budget of one cycle a second.
 - ``accuracy``: the model's 60 s forecasts against the flown truth: RMSE over the 60 points and the
   mean error at 60 s, with the bench's six-waypoint plan and with a dense plan (a waypoint every
   0.5 s), beside the plain-tracking baseline (prediction = the planned setpoint).
@@ -643,23 +643,22 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
 
 
 def _live_row(engine: Any, n_vehicles: int, repeats: int, model: str) -> dict[str, Any]:
-    """The service's live cycle as its loop runs it: LiveCycle.run_once (every live vehicle's history
-    from the bridge, its forecast input, one forecast_many per model) then LiveAlerts.update."""
-    from service.conflicts.live import LiveAlerts, Minima
-    from service.live import LiveCycle, PlanStore
+    """The service's live cycle as its loop runs it: LiveCycle.run_once, its forecasts (every live
+    vehicle's history from the bridge, its forecast input, one forecast_many per model) then its
+    conflicts and alert levels, each stage timed by the cycle."""
+    from service.live.conflicts import Minima
+    from service.live.cycle import LiveCycle
+    from service.live.plans import PlanStore
 
     bridge, fleet = live_bridge(n_vehicles)
-    cycle = LiveCycle(bridge, engine, PlanStore(), HORIZON_S, STEP_S, clock=lambda: fleet.t_s)
-    alerts = LiveAlerts()
+    cycle = LiveCycle(bridge, engine, PlanStore(), HORIZON_S, STEP_S, clock=lambda: fleet.t_s, minima=Minima(H_SEP_M, V_SEP_M))
     fc_s, cf_s, pairs, forecasts = [], [], 0, 0
     for _ in range(repeats):
-        a = time.perf_counter()
-        snap = cycle.run_once()
-        b = time.perf_counter()
-        pairs = len(alerts.update(snap, HORIZON_S, Minima(H_SEP_M, V_SEP_M)))
-        fc_s.append(b - a)
-        cf_s.append(time.perf_counter() - b)
-        forecasts = len(snap.forecasts)
+        result = cycle.run_once()
+        pairs = len(result.conflicts.conflicts)
+        fc_s.append(result.snapshot.duration_s)
+        cf_s.append(result.conflicts_s)
+        forecasts = len(result.snapshot.forecasts)
     total = [f + c for f, c in zip(fc_s, cf_s, strict=True)]
     k = int(np.argsort(total)[len(total) // 2])  # the median cycle
     return {

@@ -15,8 +15,8 @@ from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 if TYPE_CHECKING:
     from service.bridge.signing import SigningSettings
-    from service.conflicts.live import Minima
-    from service.live import LiveLimits
+    from service.live.checks import LiveLimits
+    from service.live.conflicts import Minima
 
 
 class SeparationMinima(BaseModel):
@@ -217,12 +217,12 @@ class ServiceSettings(BaseSettings):
 
     def minima(self) -> Minima:
         """The live conflict minima these settings declare."""
-        from service.conflicts.live import Minima
+        from service.live.conflicts import Minima
 
         return Minima(self.h_sep_m, self.v_sep_m, {t: (m.h_sep_m, m.v_sep_m) for t, m in self.separation_by_type.items()})
 
     def live_limits(self) -> LiveLimits:
         """The plausible values of live vehicles these settings declare."""
-        from service.live import LiveLimits
+        from service.live.checks import LiveLimits
 
         return LiveLimits(self.live_max_range_m, self.live_min_z_m, self.live_max_z_m, self.live_max_speed_m_s)

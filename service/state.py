@@ -1,15 +1,15 @@
-"""What the running service holds: settings, the bridge, engines, the live cycle, metrics."""
+"""What the running service holds: settings, the bridge, engines, the live cycle and its latest result, metrics."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 from service.bridge.bridge import Bridge
-from service.conflicts.live import LiveAlerts
 from service.forecast import ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
 from service.jobs import JobManager
-from service.live import LiveCycle, PlanStore
+from service.live.cycle import CycleResult, LiveCycle
+from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.settings import ServiceSettings
 from service.stream import StreamHub
@@ -24,8 +24,8 @@ class Services:
     metrics: Metrics
     jobs: JobManager
     bridge: Bridge | None = None
-    live: LiveCycle | None = None
-    alerts: LiveAlerts = field(default_factory=LiveAlerts)
+    live: LiveCycle | None = None  # the live cycle (None without a bridge)
+    last_cycle: CycleResult = field(default_factory=CycleResult)  # the live cycle's latest result, published by the app's loop
     stream: StreamHub | None = None  # the WebSocket stream's clients (GET /v1/stream)
     ready: bool = False
     notes: list[str] = field(default_factory=list)

@@ -1,7 +1,7 @@
 """The live stream behind ``GET /v1/stream`` (WebSocket): one message per live cycle with the vehicles'
 states, recent tracks, declared plans, forecasts and the tracked conflict alerts, filtered per client.
 
-Once per cycle :meth:`StreamHub.build` turns the cycle's :class:`~service.live.LiveSnapshot` into a
+Once per cycle :meth:`StreamHub.build` turns the cycle's :class:`~service.live.forecasts.LiveSnapshot` into a
 :class:`StreamFrame`: every vehicle and every alert serialised to JSON once (numbers rounded, NaN and
 infinities as null), and the points the area filter looks at gathered in one array. A client's message
 is then the frame's pieces that pass its :class:`StreamFilter`, joined (:meth:`StreamFrame.render`,
@@ -48,9 +48,12 @@ from numpy.typing import NDArray
 
 from service.bridge.bridge import VehicleInfo
 from service.conflicts.alerts import AlertLevel
-from service.conflicts.live import LiveAlerts, LiveConflict
 from service.forecast import Forecast
-from service.live import DeclaredPlan, LiveSnapshot, PlanStore, VehicleState
+from service.live.checks import VehicleState
+from service.live.conflicts import LiveConflict
+from service.live.cycle import CycleResult
+from service.live.forecasts import LiveSnapshot
+from service.live.plans import DeclaredPlan, PlanStore
 from sim.frames import LocalFrame
 from trajcast.errors import TrajcastError
 
@@ -314,17 +317,6 @@ def alert_dict(c: LiveConflict, level: AlertLevel) -> dict[str, Any]:
         "h_sep_m": _num(k.h_sep_m, WIDTH_DECIMALS),
         "v_sep_m": _num(k.v_sep_m, WIDTH_DECIMALS),
     }
-
-
-def tracked_alerts(found: Iterable[LiveConflict], alerts: LiveAlerts | None) -> list[tuple[LiveConflict, AlertLevel]]:
-    """A cycle's conflicts with the level GET /v1/conflicts reports at the configured minima: the tracked
-    one (M of N, hysteresis), the raw one while the pair is not yet tracked; NONE is left out."""
-    out = []
-    for c in found:
-        level = (alerts.reported(c.a, c.b) if alerts is not None else None) or c.alert
-        if level > AlertLevel.NONE:
-            out.append((c, level))
-    return out
 
 
 # -------------------------------------------------------------------------------------------- frames
@@ -633,17 +625,10 @@ class StreamHub:
         for client in self._clients.values():
             client.offer(frame)
 
-    async def publish_cycle(
-        self,
-        snap: LiveSnapshot,
-        found: Iterable[LiveConflict],
-        alerts: LiveAlerts | None,
-        plans: PlanStore | None,
-        reference: LocalFrame | tuple[float, float, float] | None,
-    ) -> None:
-        """After a live cycle: build its frame in a worker thread, then publish it."""
-        levels = tracked_alerts(found, alerts)
-        self.publish(await asyncio.to_thread(self.build, snap, levels, plans, reference))
+    async def publish_cycle(self, result: CycleResult, plans: PlanStore | None, reference: LocalFrame | tuple[float, float, float] | None) -> None:
+        """After a live cycle: build its frame (its forecasts, its alerts at their reported level) in a
+        worker thread, then publish it."""
+        self.publish(await asyncio.to_thread(self.build, result.snapshot, result.alerts(), plans, reference))
 
     async def run_idle(self, period_s: float, reference: tuple[float, float, float] | None = None) -> None:
         """Without a bridge: an empty frame every period_s, so that clients see the stream is alive."""

@@ -19,9 +19,9 @@ from fastapi import APIRouter, HTTPException, Query
 
 from service.conflicts.alerts import AlertLevel, level_for
 from service.conflicts.engine import Conflict, detect_worst
-from service.conflicts.live import ConflictMode, LiveConflictSet, Minima, find_live_conflicts
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.heavy import BusyError, WorkTimeoutError
+from service.live.conflicts import ConflictMode, LiveConflictSet, Minima, find_live_conflicts
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
 from service.settings import ServiceSettings
@@ -101,13 +101,13 @@ async def get_conflicts(
         return ConflictList(t_now_s=0.0, horizon_s=horizon_s, mode=mode.value, conflicts=[])
     if horizon_s > s.live_horizon_s:
         raise HTTPException(422, detail=f"horizon_s: live forecasts reach {s.live_horizon_s:g} s")
-    snap = services.live.snapshot
+    cycle = services.last_cycle  # the live loop's latest result: one cycle's forecasts, conflicts and levels
+    snap = cycle.snapshot
     configured = s.minima()
     # minima given in the query apply to every vehicle; otherwise the configured ones, per vehicle type
     minima = configured if h_sep_m is None and v_sep_m is None else Minima(h_sep_m or s.h_sep_m, v_sep_m or s.v_sep_m)
     tracked = mode is ConflictMode.FORECAST and minima is configured  # the live loop's alert levels are for these
     k = _cap(services, limit)
-    alerts = services.alerts
 
     involving = None
     if wanted is not None:
@@ -119,13 +119,13 @@ async def get_conflicts(
     def answer(found: LiveConflictSet) -> ConflictList:
         out = []
         for c in found.conflicts:
-            level = (alerts.reported(c.a, c.b) if tracked else None) or c.alert
+            level = (cycle.reported(c.a, c.b) if tracked else None) or c.alert
             out.append(_out(c.a, c.b, c.conflict, c.time_to_loss_s, level))
         t_now = snap.t_s if math.isfinite(snap.t_s) else 0.0
         return ConflictList(t_now_s=t_now, horizon_s=horizon_s, mode=mode.value, conflicts=out, truncated=found.truncated, total_at_least=found.total_at_least)
 
     # the live loop's own answer (forecast mode, its horizon and minima, this cycle): no work again
-    cached = alerts.cached(snap, horizon_s, minima, k) if mode is ConflictMode.FORECAST and wanted is None else None
+    cached = cycle.cached(horizon_s, minima, k) if mode is ConflictMode.FORECAST and wanted is None else None
     if cached is not None:
         return answer(cached)
 

@@ -1,7 +1,7 @@
 """Live vehicles from the MAVLink bridge: list, one, declared plan, live forecast.
 
 Every vehicle has a ``state``: ``invalid`` (with ``invalid_reason``) when its data cannot be
-forecast (:func:`service.live.check_vehicle`, or the last live cycle said so); its live forecast is
+forecast (:func:`service.live.checks.check_vehicle`, or the last live cycle said so); its live forecast is
 then 409 with the reason, as is a forecast whose input or output is not plausible."""
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from service.bridge.bridge import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
-from service.live import DeclaredPlan, VehicleState, check_forecast, check_input, check_vehicle, forecast_input
+from service.live.checks import VehicleState, check_forecast, check_input, check_vehicle
+from service.live.forecasts import forecast_input
+from service.live.plans import DeclaredPlan
 from service.schemas.requests import PlanRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, PlanOut, VehicleList, VehicleOut, error_responses
 from trajcast.errors import BridgeError
@@ -29,7 +31,7 @@ def invalid_reason(services: ServicesDep, v: VehicleInfo) -> str | None:
     """Why a vehicle cannot be forecast (its current state, or the last live cycle's verdict), or None."""
     why = check_vehicle(v, services.settings.live_limits())
     if why is None and services.live is not None:
-        why = services.live.snapshot.errors.get(v.uid)
+        why = services.last_cycle.snapshot.errors.get(v.uid)
     return why
 
 

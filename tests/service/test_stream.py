@@ -26,9 +26,11 @@ from websockets.sync.client import ClientConnection, connect
 from service.bridge.bridge import LinkState, VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.conflicts.engine import Conflict
-from service.conflicts.live import LiveConflict
 from service.forecast import Forecast
-from service.live import DeclaredPlan, LiveSnapshot, PlanStore
+from service.live.conflicts import LiveConflict
+from service.live.cycle import tracked_alerts
+from service.live.forecasts import LiveSnapshot
+from service.live.plans import DeclaredPlan, PlanStore
 from service.stream import (
     CONTROL_QUEUE,
     TRACK_MAX_POINTS,
@@ -41,7 +43,6 @@ from service.stream import (
     SubscribeMessage,
     filter_from_query,
     parse_client_message,
-    tracked_alerts,
 )
 from sim.fleet.px4 import LandedState
 from sim.frames import LocalFrame
@@ -217,7 +218,7 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     plans.put(b, DeclaredPlan(np.array([110.0, 120.0]), np.array([[900.0, 0.0, 10.0], [800.0, 0.0, 20.0]]), None))
     found = [conflict(a, b, 12.0, AlertLevel.WARNING), conflict(a, c, 70.0, AlertLevel.NONE)]
     hub = StreamHub()
-    frame = hub.build(snap, tracked_alerts(found, None), plans, LocalFrame(47.397742, 8.545594, 488.0), force=True)
+    frame = hub.build(snap, tracked_alerts(found, {}), plans, LocalFrame(47.397742, 8.545594, 488.0), force=True)
     assert frame is not None
     msg = strict_json(frame.render(StreamFilter(), skipped=3))
     assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped")} == {"type": "snapshot", "seq": 1, "t_s": 100.0, "skipped": 3}
@@ -280,12 +281,9 @@ def test_an_invalid_vehicle_is_shown_with_its_reason_and_no_forecast() -> None:
 
 
 def test_tracked_level_wins_over_the_raw_one() -> None:
-    class Levels:
-        def reported(self, a: str, b: str) -> AlertLevel | None:
-            return {("x", "y"): AlertLevel.CAUTION, ("x", "z"): AlertLevel.NONE}.get((a, b))
-
+    levels = {("x", "y"): AlertLevel.CAUTION, ("x", "z"): AlertLevel.NONE}
     found = [conflict("x", "y", 5.0, AlertLevel.WARNING), conflict("x", "z", 20.0, AlertLevel.CAUTION), conflict("y", "z", 90.0, AlertLevel.NONE)]
-    got = [(c.a, c.b, level) for c, level in tracked_alerts(found, Levels())]  # type: ignore[arg-type]
+    got = [(c.a, c.b, level) for c, level in tracked_alerts(found, levels)]
     assert got == [("x", "y", AlertLevel.CAUTION), ("x", "z", AlertLevel.CAUTION)]  # not tracked yet: the raw level
 
 

@@ -20,9 +20,12 @@ import pytest
 
 from models.registry import open_registry
 from service.bridge.bridge import Bridge, BridgeSettings, LinkState, VehicleInfo
-from service.conflicts.live import ConflictMode, Minima, find_live_conflicts, live_conflicts
 from service.forecast import ActiveVersions, Forecast, ForecastEngine, ForecastInput
-from service.live import LiveCycle, LiveLimits, LiveSnapshot, PlanStore, VehicleState, check_forecast, check_input, check_vehicle
+from service.live.checks import LiveLimits, VehicleState, check_forecast, check_input, check_vehicle
+from service.live.conflicts import ConflictMode, Minima, find_live_conflicts, live_conflicts
+from service.live.cycle import LiveCycle
+from service.live.forecasts import LiveSnapshot
+from service.live.plans import PlanStore
 from sim.fleet.px4 import LandedState
 from tests.service.bridge.test_bridge import REF, FakeClock, Vehicle, e7
 
@@ -66,10 +69,12 @@ def hostile(tmp_path: Path) -> tuple[Bridge, FakeClock, ForecastEngine]:
 
 def test_a_hostile_vehicle_is_marked_and_the_pair_beside_it_still_conflicts(hostile: tuple[Bridge, FakeClock, ForecastEngine]) -> None:
     bridge, clock, eng = hostile
-    cycle = LiveCycle(bridge, eng, PlanStore(), 60.0, 1.0, clock=clock)
-    snap = cycle.run_once()
+    cycle = LiveCycle(bridge, eng, PlanStore(), 60.0, 1.0, clock=clock, minima=MINIMA)
+    result = cycle.run_once()
+    snap = result.snapshot
     a, b = uid_of(bridge, 1), uid_of(bridge, 2)
     assert set(snap.forecasts) == {a, b}, snap.errors
+    assert [(c.a, c.b) for c in result.conflicts.conflicts] == [tuple(sorted((a, b)))]  # the cycle's own conflicts
     assert snap.state(a) is snap.state(b) is VehicleState.OK
     for sysid in (3, 4, 5):
         info = [v for v in bridge.vehicles() if v.sysid == sysid]
@@ -109,7 +114,7 @@ def test_a_failing_rollout_loses_only_its_vehicle(tmp_path: Path) -> None:
     fly(bridge, clock, {1: (0.0, 0.0, -30.0), 2: (20.0, 0.0, -30.0), 3: (0.0, 5000.0, -30.0)})  # 3: 5 km east (NED y)
     registry = open_registry(tmp_path / "registry")
     cycle = LiveCycle(bridge, _GroupFails(registry, ActiveVersions(None)), PlanStore(), 60.0, 1.0, clock=clock)
-    snap = cycle.run_once()
+    snap = cycle.run_once().snapshot
     a, b, c = (uid_of(bridge, k) for k in (1, 2, 3))
     assert set(snap.forecasts) == {a, b}
     assert snap.state(c) is VehicleState.INVALID and "rollout blew up" in snap.errors[c]
@@ -127,7 +132,7 @@ def test_the_bridges_verdict_is_taken(tmp_path: Path) -> None:
     clock = FakeClock(1000.0)
     bridge = _BridgeSaysInvalid(BridgeSettings(reference=REF), clock=clock)
     fly(bridge, clock, {1: (0.0, 0.0, -30.0), 2: (20.0, 0.0, -30.0)})
-    snap = LiveCycle(bridge, engine(tmp_path), PlanStore(), 60.0, 1.0, clock=clock).run_once()
+    snap = LiveCycle(bridge, engine(tmp_path), PlanStore(), 60.0, 1.0, clock=clock).run_once().snapshot
     uid2 = uid_of(bridge, 2)
     assert list(snap.forecasts) == [uid_of(bridge, 1)]
     assert snap.errors[uid2] == "LOCAL_POSITION_NED.x: not finite"

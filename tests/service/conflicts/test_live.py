@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from service.bridge.bridge import LinkState, VehicleInfo
-from service.conflicts.live import ConflictMode, Minima, live_conflicts
+from service.conflicts.alerts import AlertTracker
 from service.forecast import Forecast
-from service.live import LiveSnapshot
+from service.live.conflicts import ConflictMode, Minima, find_live_conflicts, live_conflicts
+from service.live.cycle import CycleResult, assess
+from service.live.forecasts import LiveSnapshot
 from service.settings import ServiceSettings
 from sim.fleet.px4 import LandedState
 
@@ -63,21 +65,17 @@ def test_settings_declare_minima_per_type() -> None:
 
 
 def test_the_cycles_own_conflicts_answer_the_same_query_only(snap: LiveSnapshot) -> None:
-    """GET /v1/conflicts reuses what the live loop found for this cycle (same horizon, minima, at most
-    as many), value for value; any other query, or another cycle, is computed anew."""
-    from service.conflicts.live import LiveAlerts, find_live_conflicts
-
+    """GET /v1/conflicts reuses what the live cycle found (same horizon, minima, at most as many),
+    value for value; any other query is computed anew. The cycle's pairs are tracked."""
     minima = Minima(50.0, 15.0)
-    alerts = LiveAlerts()
-    assert alerts.cached(snap, 60.0, minima, 10) is None  # no cycle yet
-    alerts.update(snap, 60.0, minima, 10)
+    assert CycleResult().cached(60.0, minima, 10) is None  # no cycle yet
+    result = assess(snap, AlertTracker(), 60.0, minima, 10)
     fresh = find_live_conflicts(snap, ConflictMode.FORECAST, 60.0, Minima(50.0, 15.0), 10)
     assert len(fresh.conflicts) == 2  # a-b at 30 m and b-c at 40 m
-    assert alerts.cached(snap, 60.0, Minima(50.0, 15.0), 10) == fresh  # equal minima, a new object
-    one = alerts.cached(snap, 60.0, minima, 1)
+    assert result.conflicts == fresh and set(result.levels) == {("a", "b"), ("b", "c")}
+    assert result.cached(60.0, Minima(50.0, 15.0), 10) == fresh  # equal minima, a new object
+    one = result.cached(60.0, minima, 1)
     assert one is not None and one.conflicts == fresh.conflicts[:1] and one.truncated and one.total_at_least == 2
-    assert alerts.cached(snap, 30.0, minima, 10) is None  # another horizon
-    assert alerts.cached(snap, 60.0, Minima(80.0, 15.0), 10) is None  # other minima
-    assert alerts.cached(snap, 60.0, minima, 11) is None  # more than the cycle kept
-    later = LiveSnapshot(NOW_S + 1.0, snap.forecasts, snap.vehicles)
-    assert alerts.cached(later, 60.0, minima, 10) is None  # another cycle
+    assert result.cached(30.0, minima, 10) is None  # another horizon
+    assert result.cached(60.0, Minima(80.0, 15.0), 10) is None  # other minima
+    assert result.cached(60.0, minima, 11) is None  # more than the cycle kept

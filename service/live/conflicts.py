@@ -1,6 +1,8 @@
-"""Conflicts among the live vehicles: detection on one live cycle's forecasts (the worst ``limit``
-pairs, in bounded memory), and the alert levels with M-of-N and hysteresis
-(:mod:`service.conflicts.alerts`), updated once per cycle."""
+"""Conflicts among the live vehicles of one cycle: along their forecasts (on a common grid from the
+cycle's time, minima optionally widened by the forecasts' intervals) or from their current states,
+the worst ``limit`` pairs in bounded memory (:mod:`service.conflicts.engine`), each with its raw alert
+level by time to loss. The live cycle runs it at the configured minima; GET /v1/conflicts for any
+other query."""
 
 from __future__ import annotations
 
@@ -12,9 +14,9 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from service.conflicts.alerts import AlertLevel, AlertTracker, level_for, pair_key
+from service.conflicts.alerts import AlertLevel, level_for
 from service.conflicts.engine import Conflict, detect_state_based_worst, detect_worst
-from service.live import LiveSnapshot
+from service.live.forecasts import LiveSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -134,41 +136,3 @@ def find_live_conflicts(
 def live_conflicts(snap: LiveSnapshot, mode: ConflictMode, horizon_s: float, minima: Minima, limit: int | None = None) -> list[LiveConflict]:
     """:func:`find_live_conflicts`'s conflicts, worst first."""
     return find_live_conflicts(snap, mode, horizon_s, minima, limit).conflicts
-
-
-class LiveAlerts:
-    """The reported alert level of every pair, updated once per live cycle at the configured minima.
-
-    Only the worst ``limit`` pairs of a cycle are tracked (max_conflicts: those GET /v1/conflicts
-    answers with); a pair beyond them counts as having no conflict in that cycle."""
-
-    def __init__(self, tracker: AlertTracker[tuple[str, str]] | None = None) -> None:
-        self.tracker: AlertTracker[tuple[str, str]] = tracker or AlertTracker()
-        self.levels: dict[tuple[str, str], AlertLevel] = {}
-        self.last = LiveConflictSet([], 0, False)
-        self._last_query: tuple[float, float, Minima, int | None] | None = None  # (cycle t_s, horizon_s, minima, limit) of last
-
-    def update(self, snap: LiveSnapshot, horizon_s: float, minima: Minima, limit: int | None = None) -> list[LiveConflict]:
-        self.last = find_live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima, limit)
-        self._last_query = (snap.t_s, horizon_s, minima, limit)
-        found = self.last.conflicts
-        raw = {pair_key(c.a, c.b): c.alert for c in found}
-        self.levels = self.tracker.update(raw, snap.t_s)
-        return found
-
-    def cached(self, snap: LiveSnapshot, horizon_s: float, minima: Minima, limit: int) -> LiveConflictSet | None:
-        """The cycle's own forecast-mode conflicts when they answer this query (the same cycle, horizon
-        and minima, and no more than the cycle kept), cut to ``limit``; None when they do not."""
-        query = self._last_query
-        if query is None:
-            return None
-        t_s, horizon, kept_minima, kept_limit = query
-        if t_s != snap.t_s or horizon != horizon_s or kept_minima != minima or (kept_limit is not None and limit > kept_limit):
-            return None
-        last = self.last
-        if len(last.conflicts) <= limit:
-            return last
-        return LiveConflictSet(last.conflicts[:limit], max(last.total_at_least, len(last.conflicts)), True)
-
-    def reported(self, a: str, b: str) -> AlertLevel | None:
-        return self.levels.get(pair_key(a, b))
