@@ -35,7 +35,7 @@ from service.routers import conflicts, forecasts, health, jobs, models, stream, 
 from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
-from service.stream import StreamHub
+from service.stream.hub import StreamHub
 from trajcast import __version__
 from trajcast.errors import TrajcastError
 

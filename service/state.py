@@ -12,7 +12,7 @@ from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.settings import ServiceSettings
-from service.stream import StreamHub
+from service.stream.hub import StreamHub
 
 
 @dataclass

@@ -43,8 +43,10 @@ from service.auth import (
     authenticator_from_state,
 )
 from service.request_guards import OriginPolicy
+from service.schemas.stream import AuthMessage, StreamInputError, filter_from_query, parse_client_message
 from service.state import Services
-from service.stream import TRACK_S, AuthMessage, HubFullError, StreamClient, StreamHub, StreamInputError, filter_from_query, parse_client_message
+from service.stream.frames import TRACK_S
+from service.stream.hub import HubFullError, StreamClient, StreamHub
 from trajcast import __version__
 from trajcast.errors import AuthError, ForbiddenError
 

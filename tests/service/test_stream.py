@@ -31,19 +31,9 @@ from service.live.conflicts import LiveConflict
 from service.live.cycle import tracked_alerts
 from service.live.forecasts import LiveSnapshot
 from service.live.plans import DeclaredPlan, PlanStore
-from service.stream import (
-    CONTROL_QUEUE,
-    TRACK_MAX_POINTS,
-    TRACK_S,
-    AuthMessage,
-    HubFullError,
-    StreamFilter,
-    StreamHub,
-    StreamInputError,
-    SubscribeMessage,
-    filter_from_query,
-    parse_client_message,
-)
+from service.schemas.stream import AuthMessage, StreamFilter, StreamInputError, SubscribeMessage, filter_from_query, parse_client_message
+from service.stream.frames import TRACK_MAX_POINTS, TRACK_S
+from service.stream.hub import CONTROL_QUEUE, HubFullError, StreamHub
 from sim.fleet.px4 import LandedState
 from sim.frames import LocalFrame
 from tests.conftest import free_udp_port
