@@ -6,7 +6,7 @@
 - :mod:`~service.conflicts.broadphase`: the candidate pairs, from boxes on a grid or a k-d tree;
 - :mod:`~service.conflicts.reference`: the all-pairs references the engine is tested against;
 - :mod:`~service.conflicts.alerts`: times to loss turned into alert levels that do not flicker;
-- :mod:`~service.conflicts.live`: the live vehicles' conflicts.
+The live vehicles' conflicts are found by :mod:`service.live.conflicts`, in the live cycle.
 
 ``trajcast bench conflicts`` is :mod:`trajcast.bench.conflicts`.
 """
