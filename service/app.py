@@ -19,8 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.registry import open_registry
-from service.auth import AuthConfig, Authenticator, AuthMode
-from service.auth import Scope as AuthScope
+from service.auth import Authenticator
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.bridge.tracks import Limits
 from service.errors_text import client_text
@@ -41,20 +40,6 @@ from trajcast.errors import TrajcastError
 log = logging.getLogger(__name__)
 
 AUTH_OFF_NOTICE = "AUTH IS OFF: every request is allowed. Use this only for a local demo."
-
-
-def auth_config(settings: ServiceSettings) -> AuthConfig:
-    if not settings.auth:
-        return AuthConfig(mode=AuthMode.OFF)
-    keys = {key: frozenset(AuthScope(s) for s in scopes.split()) for key, scopes in settings.api_keys.items()}
-    return AuthConfig(
-        mode=AuthMode.JWT,
-        jwks_file=settings.jwks_file,
-        jwks_url=settings.jwks_url,
-        audience=settings.jwt_audience,
-        issuer=settings.jwt_issuer,
-        api_keys=keys,
-    )
 
 
 def _field(loc: tuple[Any, ...]) -> str:
@@ -141,7 +126,7 @@ def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
 
 def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = None) -> FastAPI:
     """The application; nothing starts until its lifespan does (uvicorn, or a test client)."""
-    authenticator = Authenticator(auth_config(settings))  # fails fast on a bad JWKS file
+    authenticator = Authenticator(settings.auth_config())  # fails fast on a bad JWKS file
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -1,11 +1,13 @@
 """The service's settings: one pydantic-settings class, from the environment (``TRAJCAST_*``) or a
 ``.env``-style file, validated at start-up so that a bad value stops the service with a message
-naming it instead of failing on the first request."""
+naming it instead of failing on the first request. The objects built from them (authentication,
+signing, minima, live limits) come from its methods, checked when the settings are;
+:func:`load_settings` is how the command line builds them."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -14,6 +16,7 @@ from service.bridge.signing import SigningMode
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 if TYPE_CHECKING:
+    from service.auth import AuthConfig
     from service.bridge.signing import SigningSettings
     from service.conflicts.live import Minima
     from service.live import LiveLimits
@@ -183,12 +186,18 @@ class ServiceSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _auth_sources(self) -> ServiceSettings:
-        if self.auth:
+        if self.auth:  # the two rules of AuthConfig that a setting's name says better; auth_config() checks them all
             jwt_source = self.jwks_file is not None or self.jwks_url is not None
             if not jwt_source and not self.api_keys:
                 raise ValueError("auth is on but no JWKS (jwks_file / jwks_url) and no api_keys are set; set one, or turn auth off explicitly")
             if jwt_source and not self.jwt_audience:
                 raise ValueError("jwt_audience is required with a JWKS")
+        from trajcast.errors import ConfigError
+
+        try:
+            self.auth_config()  # API keys and their scopes, the JWKS URL: found with the other settings, not when the app is built
+        except ConfigError as err:
+            raise ValueError(str(err)) from err
         if self.live_min_z_m >= self.live_max_z_m:
             raise ValueError("live_min_z_m must be below live_max_z_m")
         if self.live_step_s > self.live_horizon_s:
@@ -209,6 +218,21 @@ class ServiceSettings(BaseSettings):
             raise ValueError("mavlink_max_vehicles_per_source must not exceed mavlink_max_vehicles")
         return self
 
+    def auth_config(self) -> AuthConfig:
+        """The authentication settings these settings declare (mode off when auth is)."""
+        from service.auth import AuthConfig, AuthMode
+
+        if not self.auth:
+            return AuthConfig(mode=AuthMode.OFF)
+        return AuthConfig(
+            mode=AuthMode.JWT,
+            jwks_file=self.jwks_file,
+            jwks_url=self.jwks_url,
+            audience=self.jwt_audience,
+            issuer=self.jwt_issuer,
+            api_keys={key: scopes.split() for key, scopes in self.api_keys.items()},
+        )
+
     def signing(self) -> SigningSettings:
         """The bridge's signing settings these settings declare."""
         from service.bridge.signing import SigningSettings
@@ -226,3 +250,19 @@ class ServiceSettings(BaseSettings):
         from service.live import LiveLimits
 
         return LiveLimits(self.live_max_range_m, self.live_min_z_m, self.live_max_z_m, self.live_max_speed_m_s)
+
+
+def load_settings(env_file: Path | None = None, *, hint: str = "", **values: Any) -> ServiceSettings:
+    """The settings from the environment (and ``env_file``, ``TRAJCAST_*=VALUE`` lines) with ``values``
+    over them; ConfigError naming the first invalid setting (``hint`` follows its name) instead of
+    pydantic's ValidationError: the way the command line builds them."""
+    from pydantic import ValidationError
+
+    from trajcast.errors import ConfigError
+
+    try:
+        return ServiceSettings(_env_file=env_file, **values)  # type: ignore[call-arg]
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(p) for p in first.get("loc", ())) or "settings"
+        raise ConfigError(f"invalid setting {field}{hint}: {first.get('msg')}") from err

@@ -236,8 +236,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace, stop_requested: threading.Event) -> int:
-    from pydantic import ValidationError
-
     from sim.fleet.scenario import load_scenario
 
     demo_dir: Path = (args.dir or default_demo_dir()).expanduser()
@@ -260,24 +258,20 @@ def _demo(args: argparse.Namespace, stop_requested: threading.Event) -> int:
         raise
     code = 0
     try:
-        from service.settings import ServiceSettings
+        from service.settings import load_settings
         from trajcast.cli_models import configure_torch
 
         configure_torch()
-        try:
-            settings = ServiceSettings(
-                host=HOST,
-                port=port,
-                mavlink=[f"udpin:{HOST}:{mavlink_port}"],
-                reference=scenario.reference,  # the API's ENU frame is the scenario's
-                registry=demo_dir / "registry",
-                flights_db=demo_dir / "flights.sqlite",
-                auth=False,
-            )
-        except ValidationError as err:
-            first = err.errors()[0]
-            field = ".".join(str(p) for p in first.get("loc", ())) or "settings"
-            raise ConfigError(f"invalid setting {field} (from the environment?): {first.get('msg')}") from err
+        settings = load_settings(
+            hint=" (from the environment?)",
+            host=HOST,
+            port=port,
+            mavlink=[f"udpin:{HOST}:{mavlink_port}"],
+            reference=scenario.reference,  # the API's ENU frame is the scenario's
+            registry=demo_dir / "registry",
+            flights_db=demo_dir / "flights.sqlite",
+            auth=False,
+        )
         banner = _banner(f"http://{HOST}:{port}", f"udpin:{HOST}:{mavlink_port}", demo_dir, fleet, args.vehicles, args.skip, loss_t_s)
         code = _serve(settings, http_sock, fleet, banner, stop_requested)
     finally:

@@ -67,9 +67,7 @@ def cmd_bench_forecast_http(args: argparse.Namespace) -> int:
 
 def load_settings(args: argparse.Namespace) -> Any:
     """ServiceSettings from the environment / env file, then the command line; one error line if invalid."""
-    from pydantic import ValidationError
-
-    from service.settings import ServiceSettings
+    from service.settings import load_settings
 
     overrides: dict[str, Any] = {}
     for name in ("host", "port", "mavlink", "registry"):
@@ -80,12 +78,7 @@ def load_settings(args: argparse.Namespace) -> Any:
         overrides["auth"] = False
     if args.env_file is not None and not args.env_file.is_file():
         raise ConfigError(f"--env-file: no such file: {args.env_file}")
-    try:
-        return ServiceSettings(_env_file=args.env_file, **overrides)  # type: ignore[call-arg]
-    except ValidationError as err:
-        first = err.errors()[0]
-        field = ".".join(str(p) for p in first.get("loc", ())) or "settings"
-        raise ConfigError(f"invalid setting {field}: {first.get('msg')}") from err
+    return load_settings(args.env_file, **overrides)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
