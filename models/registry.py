@@ -75,7 +75,7 @@ from safetensors.torch import save as safetensors_bytes
 
 import trajcast
 from trajcast.defaults import data_dir
-from trajcast.errors import RegistryError
+from trajcast.errors import RegistryError, RegistryStorageError
 
 log = logging.getLogger(__name__)
 
@@ -257,7 +257,7 @@ def _version_dirs(type_dir: Path) -> dict[int, Path]:
     except (FileNotFoundError, NotADirectoryError):
         return {}
     except OSError as e:
-        raise RegistryError(f"cannot read registry directory {type_dir}: {e.strerror or e}") from e
+        raise RegistryStorageError(f"cannot read registry directory {type_dir}: {e.strerror or e}") from e
     found: dict[int, Path] = {}
     for entry in entries:
         if _VERSION_DIR_RE.fullmatch(entry.name) and entry.is_dir():
@@ -351,7 +351,7 @@ class Registry:
             except (FileNotFoundError, NotADirectoryError):
                 continue
             except OSError as e:
-                raise RegistryError(f"cannot read registry directory {base}: {e.strerror or e}") from e
+                raise RegistryStorageError(f"cannot read registry directory {base}: {e.strerror or e}") from e
             for entry in entries:
                 if _NAME_RE.fullmatch(entry.name) and entry.is_dir():
                     if _version_dirs(entry):

@@ -11,18 +11,14 @@ import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
-from fastapi import FastAPI, Request
-from fastapi.exception_handlers import http_exception_handler
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
-from starlette.exceptions import HTTPException as StarletteHTTPException
+from fastapi import FastAPI
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from models.registry import open_registry
 from service.auth import Authenticator
 from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.bridge.tracks import Limits
-from service.errors_text import client_text
+from service.errors_http import add_error_handlers
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
 from service.jobs import JOBS_DB_NAME, JobManager, open_job_store
@@ -40,11 +36,6 @@ from trajcast.errors import TrajcastError
 log = logging.getLogger(__name__)
 
 AUTH_OFF_NOTICE = "AUTH IS OFF: every request is allowed. Use this only for a local demo."
-
-
-def _field(loc: tuple[Any, ...]) -> str:
-    parts = [str(p) for p in loc if p not in ("body", "query", "path")]
-    return ".".join(parts) if parts else "body"
 
 
 class BodySizeLimit:
@@ -189,25 +180,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     app.state.authenticator = authenticator
     app.state.settings = settings
 
-    @app.exception_handler(RequestValidationError)
-    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = exc.errors()
-        text = "; ".join(f"{_field(tuple(e.get('loc', ())))}: {e.get('msg', 'invalid')}" for e in errors[:5])
-        fields = [{"field": _field(tuple(e.get("loc", ()))), "message": e.get("msg")} for e in errors[:20]]
-        return JSONResponse(status_code=422, content={"detail": text, "errors": fields})
-
-    @app.exception_handler(TrajcastError)
-    async def _domain(request: Request, exc: TrajcastError) -> JSONResponse:
-        log.info("%s %s: %s", request.method, request.url.path, exc)
-        return JSONResponse(status_code=400, content={"detail": client_text(str(exc))})
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
-        if isinstance(exc.detail, str) and client_text(exc.detail) != exc.detail:  # a message naming a server path: logged, not sent
-            log.info("%s %s: %d %s", request.method, request.url.path, exc.status_code, exc.detail)
-            exc = StarletteHTTPException(exc.status_code, client_text(exc.detail), exc.headers)
-        return await http_exception_handler(request, exc)
-
+    add_error_handlers(app)  # domain errors by kind (service.errors_http), HTTPException, request validation
     for r in (health.router, forecasts.router, vehicles.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
         app.include_router(r)
 

@@ -21,9 +21,11 @@ Scopes are hierarchical: ``trajcast.admin`` ⊇ ``trajcast.write`` ⊇ ``trajcas
 :meth:`Authenticator.describe` (for ``/healthz``) says so.
 
 FastAPI: ``Annotated[Principal, Depends(require(Scope.WRITE))]``. The dependency is synchronous (it runs in
-the thread pool, so a JWKS fetch never blocks the event loop) and answers 401 (credentials missing or
-invalid, with ``WWW-Authenticate``), 403 (scope missing, ``error="insufficient_scope"``) or 503 (the JWKS
-URL cannot be fetched, so no token can be checked).
+the thread pool, so a JWKS fetch never blocks the event loop) and raises :class:`AuthError` (401,
+credentials missing or invalid), :class:`ForbiddenError` (403, scope missing) or
+:class:`JwksUnavailableError` (503, the JWKS URL cannot be fetched, so no token can be checked); the
+app's error handlers (:mod:`service.errors_http`) answer them, with the ``WWW-Authenticate`` of
+:func:`www_authenticate`.
 """
 
 import enum
@@ -42,12 +44,12 @@ from typing import Annotated, Any
 from urllib.parse import urlparse
 
 import jwt
-from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi import Depends, Request, WebSocket
 from fastapi.security import APIKeyHeader, APIKeyQuery, HTTPBearer
 from fastapi.security.utils import get_authorization_scheme_param
 from starlette.requests import HTTPConnection
 
-from trajcast.errors import AuthError, ConfigError, ForbiddenError
+from trajcast.errors import AuthError, ConfigError, ForbiddenError, UnavailableError
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +119,12 @@ class AuthFailure(enum.StrEnum):
     TOKENS_NOT_ACCEPTED = "tokens_not_accepted"
     BAD_API_KEY = "bad_api_key"
     JWKS_UNAVAILABLE = "jwks_unavailable"
+
+
+class JwksUnavailableError(UnavailableError, AuthError):
+    """The JWKS URL cannot be fetched, so no token can be checked now (HTTP 503, Retry-After)."""
+
+    retry_after_s = JWKS_RETRY_AFTER_S
 
 
 @dataclass(frozen=True)
@@ -415,9 +423,9 @@ class Authenticator:
                 return key
         raise AuthError(f"unknown signing key (kid {kid!r})", reason=AuthFailure.UNKNOWN_KEY)
 
-    def _jwks_unavailable(self, err: Exception) -> AuthError:
+    def _jwks_unavailable(self, err: Exception) -> JwksUnavailableError:
         logger.warning("cannot fetch JWKS from %s: %s: %s", self.config.jwks_url, type(err).__name__, err)
-        return AuthError("cannot fetch JWKS: the token cannot be checked now, retry later", reason=AuthFailure.JWKS_UNAVAILABLE)
+        return JwksUnavailableError("cannot fetch JWKS: the token cannot be checked now, retry later", reason=AuthFailure.JWKS_UNAVAILABLE)
 
     def _url_key(self, kid: str | None) -> jwt.PyJWK:
         client = self._client
@@ -494,25 +502,20 @@ def authenticate_connection(authenticator: Authenticator, conn: HTTPConnection, 
     return authenticator.authenticate(token, api_key)
 
 
-def auth_http_exception(err: AuthError | ForbiddenError) -> HTTPException:
-    """401 / 403 / 503 with the ``WWW-Authenticate`` header of RFC 6750."""
+def www_authenticate(err: AuthError | ForbiddenError) -> str:
+    """The ``WWW-Authenticate`` challenge of RFC 6750 for a 401 or 403."""
     if isinstance(err, ForbiddenError):
-        challenge = f'Bearer realm="{REALM}", error="insufficient_scope", scope="{err.scope or ""}"'
-        return HTTPException(status_code=403, detail=str(err), headers={"WWW-Authenticate": challenge})
-    if err.reason == AuthFailure.JWKS_UNAVAILABLE:
-        return HTTPException(status_code=503, detail=str(err), headers={"Retry-After": str(JWKS_RETRY_AFTER_S)})
+        return f'Bearer realm="{REALM}", error="insufficient_scope", scope="{err.scope or ""}"'
     if err.reason == AuthFailure.MISSING:
-        challenge = f'Bearer realm="{REALM}"'
-    elif err.reason == AuthFailure.AMBIGUOUS:
-        challenge = f'Bearer realm="{REALM}", error="invalid_request"'
-    else:
-        challenge = f'Bearer realm="{REALM}", error="invalid_token"'
-    return HTTPException(status_code=401, detail=str(err), headers={"WWW-Authenticate": challenge})
+        return f'Bearer realm="{REALM}"'
+    if err.reason == AuthFailure.AMBIGUOUS:
+        return f'Bearer realm="{REALM}", error="invalid_request"'
+    return f'Bearer realm="{REALM}", error="invalid_token"'
 
 
 @functools.cache
 def require(scope: Scope, get_authenticator: AuthenticatorGetter | None = None) -> Callable[..., Principal]:
-    """A FastAPI dependency giving the :class:`Principal` if it holds ``scope`` (401 / 403 / 503 otherwise).
+    """A FastAPI dependency giving the :class:`Principal` if it holds ``scope`` (AuthError, ForbiddenError otherwise).
 
     The same arguments give the same dependency, so FastAPI runs it once per request however often it is used.
     """
@@ -520,11 +523,8 @@ def require(scope: Scope, get_authenticator: AuthenticatorGetter | None = None) 
     getter = get_authenticator or authenticator_from_state
 
     def dependency(request: Request, _schemes: Annotated[None, Depends(_openapi_schemes)]) -> Principal:
-        try:
-            principal = authenticate_connection(getter(request), request)
-            principal.require(scope)
-        except (AuthError, ForbiddenError) as err:
-            raise auth_http_exception(err) from err
+        principal = authenticate_connection(getter(request), request)
+        principal.require(scope)
         return principal
 
     dependency.__name__ = dependency.__qualname__ = f"require_{scope.name.lower()}"

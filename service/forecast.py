@@ -32,8 +32,8 @@ from numpy.typing import NDArray
 
 from models.base import Mode, predict_open_loop
 from models.pipeline import TrainedModel, load
-from models.registry import Registry, parse_spec, validate_vehicle_type, write_atomic
-from trajcast.errors import RegistryError, TrajcastError
+from models.registry import ArtifactInfo, Registry, parse_spec, validate_vehicle_type, write_atomic
+from trajcast.errors import NotFoundError, RegistryError, RegistryStorageError, TrajcastError, UnavailableError
 
 log = logging.getLogger(__name__)
 
@@ -42,12 +42,12 @@ class ForecastError(TrajcastError):
     """A forecast request is inconsistent (times, lengths, horizon)."""
 
 
-class UnknownModelError(TrajcastError):
-    """The vehicle type or version has no model (HTTP 404)."""
+class UnknownModelError(NotFoundError):
+    """The vehicle type or version has no model, or its model cannot be loaded (HTTP 404)."""
 
 
-class OverloadedError(TrajcastError):
-    """Too many forecasts in flight (HTTP 503)."""
+class OverloadedError(UnavailableError):
+    """Too many forecasts in flight (HTTP 503, Retry-After)."""
 
 
 @dataclass
@@ -169,7 +169,7 @@ class ActiveVersions:
             try:
                 write_atomic(self.path, text)
             except OSError as err:
-                raise RegistryError(f"cannot write active versions {self.path}: {err.strerror or err}") from err
+                raise RegistryStorageError(f"cannot write active versions {self.path}: {err.strerror or err}") from err
             backup = self.backup_path
             assert backup is not None
             try:
@@ -236,6 +236,17 @@ class ForecastEngine:
         if v not in versions:
             raise UnknownModelError(f"vehicle type {name!r} has no version {v} (versions: {', '.join(map(str, versions))})")
         return f"{name}@{v}"
+
+    def artifacts(self, vehicle_type: str) -> list[ArtifactInfo]:
+        """Every version of one vehicle type in the registry (UnknownModelError for an invalid name or a type with none)."""
+        try:
+            validate_vehicle_type(vehicle_type)
+        except RegistryError as err:
+            raise UnknownModelError(str(err)) from err
+        infos = self.registry.list(vehicle_type)
+        if not infos:
+            raise UnknownModelError(f"no model for vehicle type {vehicle_type!r}")
+        return infos
 
     def model(self, spec: str) -> _Loaded:
         with self._lock:

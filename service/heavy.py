@@ -2,7 +2,7 @@
 
 :meth:`HeavyWork.run` runs a function in one of ``max_concurrent`` worker threads of its own (not the
 default executor, which the live cycle uses). A request waits at most ``timeout_s`` for it:
-then :class:`WorkTimeoutError` (the route answers 503 with Retry-After) while the thread finishes in the
+then :class:`WorkTimeoutError` (HTTP 503 with Retry-After) while the thread finishes in the
 background, still holding its slot, so that timed-out work cannot pile threads up; with every slot
 taken, :class:`BusyError` at once (503 too).
 """
@@ -16,18 +16,18 @@ import threading
 from collections.abc import Callable
 from typing import TypeVar
 
-from trajcast.errors import TrajcastError
+from trajcast.errors import UnavailableError
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
 
-class BusyError(TrajcastError):
+class BusyError(UnavailableError):
     """Every slot for heavy work is taken (HTTP 503, Retry-After)."""
 
 
-class WorkTimeoutError(TrajcastError):
+class WorkTimeoutError(UnavailableError):
     """The work did not finish within the timeout (HTTP 503, Retry-After); it finishes in the background."""
 
 

@@ -42,7 +42,7 @@ from models.train import get_preset
 from service.errors_text import client_text
 from service.forecast import ForecastEngine, UnknownModelError
 from sim.flight import Flight
-from trajcast.errors import TrajcastError
+from trajcast.errors import StorageError, TrajcastError
 
 try:  # POSIX; without it (Windows) the single-owner lock is skipped
     import fcntl
@@ -58,8 +58,8 @@ JOBS_DB_NAME = "jobs.sqlite"
 INTERRUPTED = "interrupted by restart"
 
 
-class JobStoreError(TrajcastError):
-    """The job database cannot be opened, read or written."""
+class JobStoreError(StorageError):
+    """The job database cannot be opened, read or written (HTTP 500)."""
 
 
 class JobState(enum.StrEnum):

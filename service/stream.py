@@ -52,7 +52,7 @@ from service.conflicts.live import LiveAlerts, LiveConflict
 from service.forecast import Forecast
 from service.live import DeclaredPlan, LiveSnapshot, PlanStore, VehicleState
 from sim.frames import LocalFrame
-from trajcast.errors import TrajcastError
+from trajcast.errors import TrajcastError, UnavailableError
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ class StreamInputError(TrajcastError):
     """A stream query parameter or client message is invalid; the message names the field."""
 
 
-class HubFullError(TrajcastError):
+class HubFullError(UnavailableError):
     """The hub has as many clients as it may have (the route closes with 1013, try again later)."""
 
 

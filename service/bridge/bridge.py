@@ -51,7 +51,7 @@ from service.bridge.signing import SignatureScreen, SigningCounters, SigningSett
 from sim.fleet.px4 import FlightMode, LandedState, split_custom_mode
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
-from trajcast.errors import BridgeError
+from trajcast.errors import BridgeError, UnknownVehicleError, VehicleDataError
 
 log = logging.getLogger(__name__)
 
@@ -1132,7 +1132,7 @@ class Bridge:
     def _track(self, uid: str) -> _Track:
         track = self._by_uid.get(uid)
         if track is None:
-            raise BridgeError(f"unknown vehicle {uid!r}")
+            raise UnknownVehicleError(f"unknown vehicle {uid!r}")
         return track
 
     def vehicle(self, uid: str) -> VehicleInfo:
@@ -1154,9 +1154,9 @@ class Bridge:
                     w_t, wind = self._winds(track)
             except Exception as err:  # its state cannot be read: a domain error for this vehicle only
                 self.counters.read_errors += 1
-                raise BridgeError(f"vehicle {uid!r} cannot be read: {type(err).__name__}: {err}") from err
+                raise VehicleDataError(f"vehicle {uid!r} cannot be read: {type(err).__name__}: {err}") from err
             if pos is None:
-                raise BridgeError(f"vehicle {uid!r} has sent no position yet")
+                raise VehicleDataError(f"vehicle {uid!r} has sent no position yet")
         n = max(1, math.floor(min(duration_s, t[-1] - t[0]) / step_s + 1e-9) + 1)
         grid = t[-1] - step_s * np.arange(n)[::-1]
         out_pos = _interp_rows(grid, t, p)

@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.flight import CSV_COLUMNS, Flight
-from trajcast.errors import RecorderError
+from trajcast.errors import FlightDatabaseError, RecorderError
 
 try:  # POSIX; without it (Windows) the single-writer lock is skipped
     import fcntl
@@ -117,15 +117,15 @@ def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
     Raises :class:`RecorderError` naming ``path`` when the file is missing (and not ``create``), is
     not an SQLite database, is another application's database, or has a newer schema."""
     if path.is_dir():
-        raise RecorderError(f"flight database {path} is a directory")
+        raise FlightDatabaseError(f"flight database {path} is a directory")
     if not create and not path.is_file():
-        raise RecorderError(f"flight database not found: {path}")
+        raise FlightDatabaseError(f"flight database not found: {path}")
     # mode=rw for readers: never create a file; the recorder may (mode=rwc).
     uri = f"{path.resolve().as_uri()}?mode={'rwc' if create else 'rw'}"
     try:
         conn = sqlite3.connect(uri, uri=True, timeout=10.0, isolation_level=None, check_same_thread=False)
     except sqlite3.Error as err:
-        raise RecorderError(f"cannot open flight database {path}: {err}") from err
+        raise FlightDatabaseError(f"cannot open flight database {path}: {err}") from err
     try:
         app_id = conn.execute("PRAGMA application_id").fetchone()[0]  # reads the header: garbage fails here
         version = conn.execute("PRAGMA user_version").fetchone()[0]
@@ -133,16 +133,16 @@ def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
             n_objects = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
             if n_objects or not create:
                 what = "another application's SQLite database" if n_objects else "an empty SQLite database"
-                raise RecorderError(f"{path} is not a trajcast flight database ({what})")
+                raise FlightDatabaseError(f"{path} is not a trajcast flight database ({what})")
         elif app_id != APPLICATION_ID:
-            raise RecorderError(f"{path} is not a trajcast flight database (application_id {app_id:#x})")
+            raise FlightDatabaseError(f"{path} is not a trajcast flight database (application_id {app_id:#x})")
         elif version > SCHEMA_VERSION:
-            raise RecorderError(f"{path} has flight database schema {version}, newer than this trajcast's {SCHEMA_VERSION}")
+            raise FlightDatabaseError(f"{path} has flight database schema {version}, newer than this trajcast's {SCHEMA_VERSION}")
         elif version < 1:
-            raise RecorderError(f"{path} has an unknown flight database schema version {version}")
+            raise FlightDatabaseError(f"{path} has an unknown flight database schema version {version}")
     except sqlite3.Error as err:
         conn.close()
-        raise RecorderError(f"{path} is not a readable SQLite database: {err}") from err
+        raise FlightDatabaseError(f"{path} is not a readable SQLite database: {err}") from err
     except RecorderError:
         conn.close()
         raise
@@ -660,7 +660,7 @@ def list_flights(path: Path | str) -> list[FlightInfo]:
     try:
         rows = conn.execute(f"SELECT {_FLIGHT_FIELDS} FROM flights ORDER BY flight_id").fetchall()
     except sqlite3.Error as err:
-        raise RecorderError(f"cannot read flight database {path}: {err}") from err
+        raise FlightDatabaseError(f"cannot read flight database {path}: {err}") from err
     finally:
         conn.close()
     return [FlightInfo(*r) for r in rows]

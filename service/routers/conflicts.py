@@ -7,7 +7,8 @@ Both answer the worst ``limit`` conflicts (capped at max_conflicts and by max_re
 first: the earliest first loss, then the smallest horizontal distance at the closest approach, then
 by (a, b) in input order; ``truncated`` and ``total_at_least`` tell what was left out. The detection runs
 in a bounded pool of worker threads with a timeout (:mod:`service.heavy`): 503 with Retry-After when
-it times out or the pool is busy. A check beyond max_check_trajectories or the point limits is 413."""
+it times out or the pool is busy. A check beyond max_check_trajectories or the point limits is 413
+(TooLargeError)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from service.heavy import BusyError, WorkTimeoutError
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
 from service.settings import ServiceSettings
-from trajcast.errors import TrajcastError
+from trajcast.errors import TooLargeError
 
 router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"], responses=error_responses(*AUTH_ERRORS, 422))
 
@@ -77,11 +78,9 @@ def _cap(services: ServicesDep, limit: int | None) -> int:
 async def _heavy(services: ServicesDep, fn: Callable[[], ConflictList], what: str) -> ConflictList:
     try:
         return await services.heavy.run(fn, what)
-    except (BusyError, WorkTimeoutError) as err:
+    except (BusyError, WorkTimeoutError):  # 503 with Retry-After
         services.metrics.rejected.labels("overload").inc()
-        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
-    except TrajcastError as err:
-        raise HTTPException(422, detail=str(err)) from err
+        raise
 
 
 @router.get("", response_model=ConflictList, responses=error_responses(503), summary="pairs of live vehicles whose forecasts lose separation")
@@ -136,14 +135,14 @@ async def get_conflicts(
 
 
 def check_limits(req: ConflictCheckRequest, settings: ServiceSettings) -> None:
-    """413 naming the field when a check asks for more than the settings allow."""
+    """TooLargeError naming the field when a check asks for more than the settings allow."""
     n, t = len(req.trajectories), len(req.t_s)
     if n > settings.max_check_trajectories:
-        raise HTTPException(413, detail=f"trajectories: at most {settings.max_check_trajectories} per request (got {n})")
+        raise TooLargeError(f"trajectories: at most {settings.max_check_trajectories} per request (got {n})")
     if t > settings.max_check_points_per_trajectory:
-        raise HTTPException(413, detail=f"t_s: at most {settings.max_check_points_per_trajectory} points per trajectory (got {t})")
+        raise TooLargeError(f"t_s: at most {settings.max_check_points_per_trajectory} points per trajectory (got {t})")
     if n * t > settings.max_check_points:
-        raise HTTPException(413, detail=f"trajectories: {n} x {t} = {n * t} points, at most {settings.max_check_points} per request")
+        raise TooLargeError(f"trajectories: {n} x {t} = {n * t} points, at most {settings.max_check_points} per request")
 
 
 @router.post(

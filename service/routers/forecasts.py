@@ -1,6 +1,6 @@
 """POST /v1/forecasts (one vehicle) and /v1/forecasts/batch (many), stateless.
 
-A batch is bounded (413 naming the field): max_vehicles_per_request vehicles, max_batch_history_points
+A batch is bounded (TooLargeError, 413, naming the field): max_vehicles_per_request vehicles, max_batch_history_points
 history points and max_batch_output_points forecast points in all; every answer's size is estimated
 from its points (FORECAST_POINT_BYTES each) and refused beyond max_response_bytes before it is built.
 The rollouts run in worker threads (:class:`service.forecast.MicroBatcher`), off the event loop."""
@@ -13,13 +13,14 @@ from typing import Any
 
 import numpy as np
 import orjson
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, Response
 
 from service.deps import ReadPrincipal, ServicesDep
-from service.forecast import Forecast, ForecastError, ForecastInput, OverloadedError, UnknownModelError, validate_input
+from service.forecast import Forecast, ForecastInput, OverloadedError, validate_input
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
 from service.settings import ServiceSettings
+from trajcast.errors import TooLargeError, TrajcastError
 
 router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"], responses=error_responses(*AUTH_ERRORS, *JSON_BODY_ERRORS, 404, 422))
 
@@ -83,22 +84,19 @@ FORECAST_POINT_BYTES = 280  # one output point of a forecast in JSON: its time, 
 
 
 def forecast_limits(reqs: list[ForecastRequest], settings: ServiceSettings, kind: str) -> None:
-    """413 naming the field when forecasts ask for more points (in or out) than the settings allow;
-    the answer's size is estimated from its points before anything is computed."""
+    """TooLargeError naming the field when forecasts ask for more points (in or out) than the settings
+    allow; the answer's size is estimated from its points before anything is computed."""
     if kind == "batch":
         history = sum(len(r.history.t_s) for r in reqs)
         if history > settings.max_batch_history_points:
-            raise HTTPException(413, detail=f"vehicles: {history} history points in all, at most {settings.max_batch_history_points} per request")
+            raise TooLargeError(f"vehicles: {history} history points in all, at most {settings.max_batch_history_points} per request")
     points = sum(min(math.floor(r.horizon_s / r.step_s + 1e-9), 10**9) for r in reqs)
     if kind == "batch" and points > settings.max_batch_output_points:
-        raise HTTPException(
-            413, detail=f"vehicles: {points} forecast points (horizon_s / step_s) in all, at most {settings.max_batch_output_points} per request"
-        )
+        raise TooLargeError(f"vehicles: {points} forecast points (horizon_s / step_s) in all, at most {settings.max_batch_output_points} per request")
     if points * FORECAST_POINT_BYTES > settings.max_response_bytes:
         where = "vehicles" if kind == "batch" else "horizon_s"
-        raise HTTPException(
-            413,
-            detail=f"{where}: the answer would be about {points * FORECAST_POINT_BYTES:,} bytes, over max_response_bytes ({settings.max_response_bytes:,})",
+        raise TooLargeError(
+            f"{where}: the answer would be about {points * FORECAST_POINT_BYTES:,} bytes, over max_response_bytes ({settings.max_response_bytes:,})"
         )
 
 
@@ -109,16 +107,15 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     prepared = []
     specs: dict[tuple[str, int | None], str] = {}  # resolved once per request and type (it lists the registry)
     for k, req in enumerate(reqs):
-        where = f"vehicles[{k}]." if kind == "batch" else ""
         try:
             inp = to_input(req)
             validate_input(inp, settings.max_horizon_s)
             key = (req.vehicle_type, req.version)
             spec = specs.get(key) or specs.setdefault(key, services.engine.resolve_spec(req.vehicle_type, req.version))
-        except ForecastError as err:
-            raise HTTPException(422, detail=f"{where}{err}") from err
-        except UnknownModelError as err:
-            raise HTTPException(404, detail=f"{where}{err}") from err
+        except TrajcastError as err:  # ForecastError 422, UnknownModelError 404: in a batch, naming the vehicle
+            if kind == "batch":
+                err.in_field(f"vehicles[{k}]")
+            raise
         prepared.append((spec, inp))
     by_spec: dict[str, list[int]] = {}
     for k, (spec, _) in enumerate(prepared):
@@ -129,9 +126,9 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
             got = await services.batcher.submit(spec, [prepared[k][1] for k in members])
             for k, fc in zip(members, got, strict=True):
                 results[k] = fc
-    except OverloadedError as err:
+    except OverloadedError:  # 503 with Retry-After
         services.metrics.rejected.labels("overload").inc()
-        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+        raise
     latency_ms = (time.perf_counter() - t0) * 1000.0
     services.metrics.forecast_latency.labels(kind).observe(latency_ms / 1000.0)
     services.metrics.forecasts.labels(kind).inc(len(reqs))
@@ -146,5 +143,5 @@ async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal
 @router.post("/batch", response_model=BatchForecastOut, summary="forecast many vehicles in one call")
 async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
     if len(req.vehicles) > services.settings.max_vehicles_per_request:
-        raise HTTPException(413, detail=f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
+        raise TooLargeError(f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
     return json_response({"forecasts": await run_forecasts(services, req.vehicles, "batch")})

@@ -54,12 +54,7 @@ def _warnings(services: ServicesDep) -> list[str]:
 
 @router.get("/{vehicle_type}", response_model=ModelList, responses=error_responses(404, 422), summary="the versions of one vehicle type")
 async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) -> ModelList:
-    try:
-        infos = services.engine.registry.list(vehicle_type)
-    except RegistryError as err:
-        raise HTTPException(404, detail=str(err)) from err
-    if not infos:
-        raise HTTPException(404, detail=f"no model for vehicle type {vehicle_type!r}")
+    infos = services.engine.artifacts(vehicle_type)  # UnknownModelError: 404
     active = _active(services, vehicle_type)
     return ModelList(models=[version_out(i, active) for i in infos], warnings=_warnings(services))
 
@@ -71,16 +66,10 @@ async def get_model(vehicle_type: str, services: ServicesDep, _: ReadPrincipal) 
     summary="serve forecasts of this type with this version",
 )
 async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDep, _: AdminPrincipal) -> ModelVersionOut:
-    try:
-        spec = services.engine.resolve_spec(vehicle_type, req.version)
-        services.engine.model(spec)  # it must load before it serves
-        info = services.engine.registry.resolve(spec)
-    except (UnknownModelError, RegistryError) as err:
-        raise HTTPException(404, detail=str(err)) from err
-    try:
-        services.engine.active.set(info.vehicle_type, info.version)
-    except RegistryError as err:  # the disk, not the request: nothing changed
-        raise HTTPException(500, detail=str(err)) from err
+    spec = services.engine.resolve_spec(vehicle_type, req.version)  # UnknownModelError: 404
+    info = services.engine.model(spec).tm.info  # it must load before it serves (UnknownModelError: 404)
+    assert info is not None  # loaded from the registry
+    services.engine.active.set(info.vehicle_type, info.version)  # RegistryStorageError, 500: the disk, not the request; nothing changed
     return version_out(info, info.spec)
 
 
@@ -108,20 +97,23 @@ async def finetune(
 ) -> JobOut:
     try:
         validate_vehicle_type(vehicle_type)
-    except RegistryError as err:
-        raise HTTPException(422, detail=f"vehicle_type: {err}") from err
+    except RegistryError as err:  # 422
+        err.in_field("vehicle_type")
+        raise
     try:
         base_spec = services.engine.resolve_spec(*_split(base)) if base else _default_base(services, vehicle_type)
-    except UnknownModelError as err:
-        raise HTTPException(404, detail=f"base: {err}") from err
+    except TrajcastError as err:  # UnknownModelError: 404
+        err.in_field("base")
+        raise
     if flight_id:
         db = services.settings.flights_db
         if db is None:
             raise HTTPException(409, detail="flight_id: this service records no flights (set flights_db)")
         try:
             known = {f.flight_id for f in list_flights(db)}
-        except TrajcastError as err:
-            raise HTTPException(409, detail=f"flight_id: {err}") from err
+        except TrajcastError as err:  # FlightDatabaseError: 500
+            err.in_field("flight_id")
+            raise
         missing = [i for i in flight_id if i not in known]
         if missing:
             raise HTTPException(404, detail=f"flight_id: unknown recorded flight {missing[0]}")

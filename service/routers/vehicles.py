@@ -13,11 +13,11 @@ from fastapi import APIRouter, HTTPException, Query, Response
 
 from service.bridge.bridge import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
-from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
+from service.forecast import OverloadedError, validate_input
 from service.live import DeclaredPlan, VehicleState, check_forecast, check_input, check_vehicle, forecast_input
 from service.schemas.requests import PlanRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, PlanOut, VehicleList, VehicleOut, error_responses
-from trajcast.errors import BridgeError
+from trajcast.errors import UnknownVehicleError
 
 log = logging.getLogger(__name__)
 
@@ -66,15 +66,15 @@ def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
         raise HTTPException(404, detail=f"vehicle {vehicle_id!r}: no MAVLink bridge is running")
     try:
         return services.bridge.vehicle(vehicle_id)
-    except BridgeError:
-        pass
-    if vehicle_id.isdigit():
-        matches = [v for v in services.bridge.vehicles() if v.sysid == int(vehicle_id)]
-        if len(matches) == 1:
-            return matches[0]
-        if len(matches) > 1:
-            raise HTTPException(409, detail=f"system id {vehicle_id} names {len(matches)} vehicles; use the full id")
-    raise HTTPException(404, detail=f"unknown vehicle {vehicle_id!r}")
+    except UnknownVehicleError:
+        if not vehicle_id.isdigit():
+            raise
+    matches = [v for v in services.bridge.vehicles() if v.sysid == int(vehicle_id)]
+    if len(matches) > 1:
+        raise HTTPException(409, detail=f"system id {vehicle_id} names {len(matches)} vehicles; use the full id")
+    if not matches:
+        raise UnknownVehicleError(f"unknown vehicle {vehicle_id!r}")
+    return matches[0]
 
 
 @router.get("", response_model=VehicleList, summary="live vehicles from the bridge")
@@ -129,24 +129,17 @@ async def vehicle_forecast(
     why = invalid_reason(services, v)
     if why is not None:
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
-    try:
-        spec = services.engine.resolve_spec(v.vehicle_type)
-        dt = services.engine.model(spec).tm.dt_s
-        inp = forecast_input(services.bridge, v, services.plans.get(v.uid), horizon_s, step_s, dt)
-        validate_input(inp, services.settings.max_horizon_s)
-    except UnknownModelError as err:
-        raise HTTPException(404, detail=str(err)) from err
-    except ForecastError as err:
-        raise HTTPException(422, detail=str(err)) from err
-    except BridgeError as err:
-        raise HTTPException(409, detail=str(err)) from err
+    spec = services.engine.resolve_spec(v.vehicle_type)  # UnknownModelError: 404
+    dt = services.engine.model(spec).tm.dt_s
+    inp = forecast_input(services.bridge, v, services.plans.get(v.uid), horizon_s, step_s, dt)  # VehicleDataError: 409
+    validate_input(inp, services.settings.max_horizon_s)  # ForecastError: 422
     why = check_input(inp, limits)
     if why is not None:
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
     try:
         [fc] = await services.batcher.submit(spec, [inp])
-    except OverloadedError as err:
-        raise HTTPException(503, detail=str(err), headers={"Retry-After": "1"}) from err
+    except OverloadedError:  # 503 with Retry-After
+        raise
     except Exception as err:  # one vehicle's data that breaks the model is that vehicle's problem: 409, never 500
         log.warning("vehicle %s: forecast failed: %r", v.uid, err)
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {type(err).__name__}: {err}") from err

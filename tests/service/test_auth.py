@@ -40,6 +40,7 @@ from service.auth import (
     authenticate_websocket,
     require,
 )
+from service.errors_http import add_error_handlers
 from trajcast.errors import AuthError, ConfigError, ForbiddenError
 
 AUDIENCE = "trajcast-api"
@@ -508,6 +509,7 @@ def test_jwks_url_timeout(key_a: KeyPair) -> None:
 
 def make_app(authenticator: Authenticator, others: dict[str, Authenticator]) -> FastAPI:
     app = FastAPI()
+    add_error_handlers(app)  # the service's: AuthError 401, ForbiddenError 403, JwksUnavailableError 503
     app.state.authenticator = authenticator
     ReadPrincipal = Annotated[Principal, Depends(require(Scope.READ))]
     WritePrincipal = Annotated[Principal, Depends(require(Scope.WRITE))]
