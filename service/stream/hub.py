@@ -25,12 +25,12 @@ from service.live.plans import PlanStore
 from service.schemas.stream import StreamFilter
 from service.stream.frames import FrameBuilder, StreamFrame, dumps
 from sim.frames import LocalFrame
-from trajcast.errors import TrajcastError
+from trajcast.errors import UnavailableError
 
 CONTROL_QUEUE = 16  # control messages (hello, errors, acknowledgements) a client may have unsent
 
 
-class HubFullError(TrajcastError):
+class HubFullError(UnavailableError):
     """The hub has as many clients as it may have (the route closes with 1013, try again later)."""
 
 

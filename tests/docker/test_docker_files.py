@@ -268,11 +268,11 @@ def trajcast_args(argv: list[str]) -> Any:
 
 def settings_from(env: dict[str, str], argv: list[str], monkeypatch: pytest.MonkeyPatch) -> Any:
     """What ``trajcast serve`` would run with: the environment, then its command line."""
-    from trajcast.cli.serve import load_settings
+    from trajcast.cli.serve import settings_from_args
 
     for key, value in env.items():
         monkeypatch.setenv(key, value)
-    return load_settings(trajcast_args(argv))
+    return settings_from_args(trajcast_args(argv))
 
 
 def service_env(final: list[Instruction], compose: dict[str, Any]) -> dict[str, str]:

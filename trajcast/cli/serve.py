@@ -27,11 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sv.set_defaults(func=cmd_serve, needs_torch=True, passive_omp=True)
 
 
-def load_settings(args: argparse.Namespace) -> Any:
+def settings_from_args(args: argparse.Namespace) -> Any:
     """ServiceSettings from the environment / env file, then the command line; one error line if invalid."""
-    from pydantic import ValidationError
-
-    from service.settings import ServiceSettings
+    from service.settings import load_settings
 
     overrides: dict[str, Any] = {}
     for name in ("host", "port", "mavlink", "registry"):
@@ -42,12 +40,7 @@ def load_settings(args: argparse.Namespace) -> Any:
         overrides["auth"] = False
     if args.env_file is not None and not args.env_file.is_file():
         raise ConfigError(f"--env-file: no such file: {args.env_file}")
-    try:
-        return ServiceSettings(_env_file=args.env_file, **overrides)  # type: ignore[call-arg]
-    except ValidationError as err:
-        first = err.errors()[0]
-        field = ".".join(str(p) for p in first.get("loc", ())) or "settings"
-        raise ConfigError(f"invalid setting {field}: {first.get('msg')}") from err
+    return load_settings(args.env_file, **overrides)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -56,7 +49,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     _Server = server_class()
     from service.app import AUTH_OFF_NOTICE, create_app
 
-    settings = load_settings(args)
+    settings = settings_from_args(args)
     app = create_app(settings)
     if not settings.auth:
         print(f"trajcast serve: {AUTH_OFF_NOTICE}", flush=True)
