@@ -18,7 +18,8 @@ import service.auth
 import service.forecast
 import service.heavy
 import service.jobs
-import service.stream
+import service.schemas.stream
+import service.stream.hub
 import trajcast.errors
 from service.app import create_app
 from service.errors_http import STATUS_BY_KIND, error_kind, http_status
@@ -73,7 +74,7 @@ EXPECTED = {
     "HubFullError": 503,
     "JwksUnavailableError": 503,
 }
-ERROR_MODULES = (trajcast.errors, service.forecast, service.heavy, service.jobs, service.stream, service.auth)
+ERROR_MODULES = (trajcast.errors, service.forecast, service.heavy, service.jobs, service.stream.hub, service.schemas.stream, service.auth)
 
 
 def domain_errors() -> dict[str, type[TrajcastError]]:
