@@ -48,6 +48,7 @@ from service.bridge import tracks as T  # noqa: N812 - the track layout constant
 from service.bridge.decode import META_DATAGRAM, META_SOURCE, FrameDecoder
 from service.bridge.recorder import FlightRecorder
 from service.bridge.signing import SignatureScreen, SigningCounters, SigningSettings
+from service.bridge.tracks import Ring
 from sim.fleet.px4 import FlightMode, LandedState, split_custom_mode
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
@@ -935,7 +936,7 @@ class Bridge:
             if self._frame is not None:
                 break
         if self._frame is None and s is not None:
-            gp = self.store.ring(s, 1)
+            gp = self.store.ring(s, Ring.GLOBAL_POSITION)
             if gp.shape[0]:
                 self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
         if self._frame is not None:
@@ -958,7 +959,7 @@ class Bridge:
             origin = home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
             self._origins[s] = (key, origin)
             return origin.copy()
-        gp, lp = self.store.ring(s, 1), self.store.ring(s, 0)
+        gp, lp = self.store.ring(s, Ring.GLOBAL_POSITION), self.store.ring(s, Ring.LOCAL_POSITION)
         if not (gp.shape[0] and lp.shape[0]):
             return None
         k = int(np.argmin(np.abs(lp[:, T.LP_TB] - gp[-1, T.GP_TB])))  # the same moment on the vehicle's own clock
@@ -966,11 +967,11 @@ class Bridge:
 
     def _positions(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str] | None:
         s = track.slot
-        lp = self.store.ring(s, 0)
+        lp = self.store.ring(s, Ring.LOCAL_POSITION)
         origin = self._origin_enu(s)
         if lp.shape[0] and origin is not None:
             return lp[:, T.LP_T], origin + ned_to_enu(lp[:, T.LP_X : T.LP_Z + 1]), ned_to_enu(lp[:, T.LP_VX : T.LP_VZ + 1]), "local"
-        gp = self.store.ring(s, 1)
+        gp = self.store.ring(s, Ring.GLOBAL_POSITION)
         frame = self._ensure_frame(s)
         if gp.shape[0] and frame is not None:
             pos = frame.to_enu_m(gp[:, T.GP_LAT], gp[:, T.GP_LON], gp[:, T.GP_ALT])
@@ -980,7 +981,7 @@ class Bridge:
     def _setpoints(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Setpoint times, positions and velocities (shared ENU; NaN for ignored axes) and ENU yaw."""
         s = track.slot
-        sp = self.store.ring(s, 2)
+        sp = self.store.ring(s, Ring.SETPOINT)
         origin = self._origin_enu(s)
         sp = sp[sp[:, T.SP_FRAME] == mavlink.MAV_FRAME_LOCAL_NED] if sp.shape[0] else sp
         if not sp.shape[0] or origin is None:
@@ -996,7 +997,7 @@ class Bridge:
         return sp[:, T.SP_T], origin + ned_to_enu(ned), ned_to_enu(vel), yaw
 
     def _winds(self, track: _Track) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        wd = self.store.ring(track.slot, 3)
+        wd = self.store.ring(track.slot, Ring.WIND)
         if not wd.shape[0]:
             return np.empty(0), np.empty((0, 3))
         return wd[:, T.W_T], ned_to_enu(wd[:, T.W_X : T.W_Z + 1])

@@ -59,6 +59,17 @@ RING_POS = 512  # about 17 s of LOCAL_POSITION_NED at 30 Hz, 10 s of GLOBAL_POSI
 RING_SP = 256
 RING_WIND = 256
 
+
+class Ring(enum.IntEnum):
+    """A vehicle's rings (:meth:`TrackStore.ring`), by what they hold; the value is its column of
+    :attr:`TrackStore.heads` and :attr:`TrackStore.counts`."""
+
+    LOCAL_POSITION = 0  # LOCAL_POSITION_NED, columns LP_*
+    GLOBAL_POSITION = 1  # GLOBAL_POSITION_INT, columns GP_*
+    SETPOINT = 2  # POSITION_TARGET_LOCAL_NED, columns SP_*
+    WIND = 3  # WIND_COV or WIND, columns W_*
+
+
 # --- latest values per vehicle (columns of `latest`) ------------------------------------------------
 (
     L_FIRST_SEEN,
@@ -616,8 +627,8 @@ class TrackStore:
         self.gp = np.empty((0, RING_POS, N_GP))
         self.sp = np.empty((0, RING_SP, N_SP))
         self.wd = np.empty((0, RING_WIND, N_W))
-        self.heads = np.empty((0, 4), dtype=np.int64)  # lp, gp, sp, wind
-        self.counts = np.empty((0, 4), dtype=np.int64)
+        self.heads = np.empty((0, len(Ring)), dtype=np.int64)  # per Ring
+        self.counts = np.empty((0, len(Ring)), dtype=np.int64)
         self.rejected = np.empty((0, N_REJECT), dtype=np.int64)  # per vehicle and RejectReason
         self.rejected_logged = np.empty((0, N_REJECT), dtype=np.int64)  # what the bridge's log has reported of them
         self.counters = np.zeros(N_APPLY_COUNTERS, dtype=np.int64)
@@ -668,8 +679,8 @@ class TrackStore:
         if meta.shape[0] == 0:
             return
         h, c = self.heads, self.counts
-        lp_h, gp_h, sp_h, wd_h = (np.ascontiguousarray(h[:, k]) for k in range(4))
-        lp_c, gp_c, sp_c, wd_c = (np.ascontiguousarray(c[:, k]) for k in range(4))
+        lp_h, gp_h, sp_h, wd_h = (np.ascontiguousarray(h[:, r]) for r in Ring)
+        lp_c, gp_c, sp_c, wd_c = (np.ascontiguousarray(c[:, r]) for r in Ring)
         _apply(
             meta,
             values,
@@ -700,8 +711,8 @@ class TrackStore:
         """Vehicle s's rejected messages by reason (only the reasons that occurred)."""
         return {REJECT_REASONS[r].value: int(n) for r, n in enumerate(self.rejected[s].tolist()) if n}
 
-    def ring(self, s: int, which: int) -> NDArray[np.float64]:
-        """A copy of vehicle s's ring ``which`` (0 lp, 1 gp, 2 sp, 3 wind), oldest first."""
+    def ring(self, s: int, which: Ring) -> NDArray[np.float64]:
+        """A copy of vehicle s's ring ``which``, oldest first."""
         arr = (self.lp, self.gp, self.sp, self.wd)[which][s]
         n, head = int(self.counts[s, which]), int(self.heads[s, which])
         size = arr.shape[0]
