@@ -21,8 +21,8 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from models.registry import open_registry
 from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
-from service.bridge.bridge import Bridge, BridgeSettings, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
-from service.bridge.tracks import Limits
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings, Limits, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.errors_text import client_text
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork

@@ -603,7 +603,8 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     fleet (sim) flown for ``fleet_s``, its MAVLink datagrams of the last ``telemetry_s`` sent over
     loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
     from service.bridge.bench_ingest import _drain
-    from service.bridge.bridge import Bridge, BridgeSettings
+    from service.bridge.bridge import Bridge
+    from service.bridge.config import BridgeSettings
     from sim.fleet.link import FleetLink
     from sim.fleet.scenario import load_scenario
     from sim.fleet.stack import Fleet

@@ -9,7 +9,7 @@ out-of-range value in its state or history, a declared plan out of range, a fore
 non-finite or absurd, or any exception while forecasting it) is marked :attr:`VehicleState.INVALID`
 with the reason (:attr:`LiveSnapshot.errors`) and left out of the cycle's forecasts; the others are
 forecast and checked for conflicts as usual. The bridge's own verdict
-(:attr:`~service.bridge.bridge.VehicleInfo.invalid_reason`) is taken as it is; the checks here do
+(:attr:`~service.bridge.view.VehicleInfo.invalid_reason`) is taken as it is; the checks here do
 not trust the bridge to have checked (:class:`LiveLimits`).
 """
 
@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from service.bridge.bridge import Bridge, LinkState, VehicleInfo
+from service.bridge.bridge import Bridge
+from service.bridge.view import LinkState, VehicleInfo
 from service.forecast import Forecast, ForecastEngine, ForecastInput, UnknownModelError
 from trajcast.errors import BridgeError
 

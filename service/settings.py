@@ -119,7 +119,7 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _bridge_strings(cls, value: list[str], info: ValidationInfo) -> list[str]:
         """Listen addresses and vehicle type rules, parsed as the bridge will parse them."""
-        from service.bridge.bridge import parse_listen, parse_type_rule
+        from service.bridge.config import parse_listen, parse_type_rule
         from trajcast.errors import BridgeError
 
         parse = parse_listen if info.field_name == "mavlink" else parse_type_rule
@@ -196,7 +196,7 @@ class ServiceSettings(BaseSettings):
         if self.mavlink_signing_mode is not SigningMode.OFF and not self.mavlink_signing_keys:
             raise ValueError(f"mavlink_signing_mode {self.mavlink_signing_mode.value} needs at least one key in mavlink_signing_keys")
         if self.mavlink_signing_keys:
-            from service.bridge.bridge import parse_listen
+            from service.bridge.config import parse_listen
             from trajcast.errors import BridgeError
 
             try:

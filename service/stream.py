@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.bridge.bridge import VehicleInfo
+from service.bridge.view import VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.conflicts.live import LiveAlerts, LiveConflict
 from service.forecast import Forecast

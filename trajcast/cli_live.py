@@ -147,7 +147,7 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
 
 def bridge_settings_from_args(args: argparse.Namespace) -> Any:
     """BridgeSettings from the ``trajcast bridge`` options (shared with ``trajcast serve`` later)."""
-    from service.bridge.bridge import BridgeSettings, VehicleTypeMap, parse_listen, parse_type_rule
+    from service.bridge.config import BridgeSettings, VehicleTypeMap, parse_listen, parse_type_rule
     from service.bridge.recorder import default_db_path
     from trajcast.errors import BridgeError
 

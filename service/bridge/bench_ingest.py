@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.bridge import Bridge, BridgeSettings
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings
 from service.bridge.decode import META_DATAGRAM, FrameDecoder
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 

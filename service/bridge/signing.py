@@ -97,7 +97,7 @@ def parse_key(text: str) -> bytes:
 def parse_scope(text: str) -> int | tuple[str, int] | None:
     """What a key applies to: ``"7"`` (a system id) -> 7, ``"*"`` -> None (every system),
     ``"udpin:HOST:PORT"`` (a listen address) -> (host, port)."""
-    from service.bridge.bridge import parse_listen
+    from service.bridge.config import parse_listen
 
     text = text.strip()
     if text == ANY_SYSTEM:

@@ -4,7 +4,7 @@ Ingest must keep up with 200,000 messages/s, so nothing here runs Python per mes
 (:mod:`service.bridge.decode`) turns datagrams into a table, :func:`_apply` (numba) walks the table
 once and writes every vehicle's rings and latest values. Everything is stored as the vehicle sent it
 (NED, its local frame, degrees), plus the service-clock time of each sample; frame conversions to the
-shared ENU frame happen when someone reads (:mod:`service.bridge.bridge`), which is rare next to
+shared ENU frame happen when someone reads (:mod:`service.bridge.view`), which is rare next to
 ingest.
 
 Clock alignment: a sample's service time is its ``time_boot_ms`` (or ``time_usec``) plus the
@@ -14,10 +14,10 @@ vehicle rebooted: the offset is re-estimated and the reboot counted. A sample no
 last one in its ring is out of order: dropped and counted.
 
 Validation: every value a message carries into a track is checked in the same compiled pass before
-anything of the vehicle changes (:func:`_reject_reason`, bounds in :class:`Limits`): finite, in
-range (WGS-84 degrees, not 0/0 as a position, altitudes AMSL in a band, local coordinates within a
-box, speeds, accelerations and winds physically plausible; setpoints only on the axes their
-type_mask uses), and a time stamp that does not claim the sample was sent more than
+anything of the vehicle changes (:func:`_reject_reason`, bounds in :class:`~service.bridge.config.Limits`):
+finite, in range (WGS-84 degrees, not 0/0 as a position, altitudes AMSL in a band, local
+coordinates within a box, speeds, accelerations and winds physically plausible; setpoints only on
+the axes their type_mask uses), and a time stamp that does not claim the sample was sent more than
 ``Limits.time_ahead_max_s`` after it was received (a clock that jumped forward for good is accepted
 as a reboot after :data:`AHEAD_RESYNC_S`). A rejected message changes nothing a reader sees (not even
 the vehicle's last-message time or message count); it is counted per vehicle and per
@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from service.bridge.config import Limits
 from service.bridge.decode import FIELDS, MAX_FIELDS, META_COMPID, META_MSGID, META_SOURCE, META_SYSID
-from trajcast.errors import BridgeError
 
 REBOOT_BACKSTEP_S = 2.0
 OFFSET_RELAX = 0.01  # how fast the boot offset follows a clock that runs slow (per message)
@@ -138,35 +137,13 @@ HDG_UNKNOWN = 65535.0  # GLOBAL_POSITION_INT.hdg
 HDG_MAX_CDEG = 36000.0
 
 
-@dataclass(frozen=True)
-class Limits:
-    """The plausibility bounds of :func:`_apply` (settings ``TRAJCAST_MAVLINK_*``)."""
-
-    alt_min_m: float = -500.0  # AMSL, GLOBAL_POSITION_INT.alt, HOME_POSITION.altitude, WIND_COV.wind_alt
-    alt_max_m: float = 10_000.0
-    local_max_m: float = 100_000.0  # |x|, |y| of local positions and setpoints (|z| <= alt_max_m - alt_min_m)
-    speed_max_m_s: float = 100.0  # |velocity| of positions and setpoints
-    wind_max_m_s: float = 60.0  # horizontal wind and |vertical wind|
-    time_ahead_max_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        values = (self.alt_min_m, self.alt_max_m, self.local_max_m, self.speed_max_m_s, self.wind_max_m_s, self.time_ahead_max_s)
-        if not all(math.isfinite(v) for v in values):
-            raise BridgeError(f"MAVLink limits must be finite, got {self}")
-        if not self.alt_min_m < self.alt_max_m:
-            raise BridgeError(f"need alt_min_m < alt_max_m, got {self.alt_min_m}, {self.alt_max_m}")
-        for name in ("local_max_m", "speed_max_m_s", "wind_max_m_s", "time_ahead_max_s"):
-            if not getattr(self, name) > 0:
-                raise BridgeError(f"{name} must be > 0, got {getattr(self, name)}")
-
-    def array(self) -> NDArray[np.float64]:
-        """The kernel's view: columns LIM_*."""
-        return np.array(
-            [self.alt_min_m, self.alt_max_m, self.local_max_m, self.alt_max_m - self.alt_min_m, self.speed_max_m_s, self.wind_max_m_s, self.time_ahead_max_s]
-        )
+LIM_ALT_MIN, LIM_ALT_MAX, LIM_LOCAL_XY, LIM_LOCAL_Z, LIM_SPEED, LIM_WIND, LIM_AHEAD = range(7)  # columns of limits_array
 
 
-LIM_ALT_MIN, LIM_ALT_MAX, LIM_LOCAL_XY, LIM_LOCAL_Z, LIM_SPEED, LIM_WIND, LIM_AHEAD = range(7)
+def limits_array(limits: Limits) -> NDArray[np.float64]:
+    """The kernel's view of the limits: columns LIM_*."""
+    lim = limits
+    return np.array([lim.alt_min_m, lim.alt_max_m, lim.local_max_m, lim.alt_max_m - lim.alt_min_m, lim.speed_max_m_s, lim.wind_max_m_s, lim.time_ahead_max_s])
 
 
 def _cols(msgid: int, names: tuple[str, ...]) -> NDArray[np.int64]:
@@ -621,7 +598,7 @@ class TrackStore:
     def __init__(self, capacity: int = 64, limits: Limits | None = None) -> None:
         self.capacity = 0
         self.limits = limits or Limits()
-        self._lim = self.limits.array()
+        self._lim = limits_array(self.limits)
         self.latest = np.empty((0, N_LATEST))
         self.lp = np.empty((0, RING_POS, N_LP))
         self.gp = np.empty((0, RING_POS, N_GP))

@@ -11,7 +11,7 @@ import logging
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
 
-from service.bridge.bridge import VehicleInfo
+from service.bridge.view import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import ForecastError, OverloadedError, UnknownModelError, validate_input
 from service.live import DeclaredPlan, VehicleState, check_forecast, check_input, check_vehicle, forecast_input

@@ -373,7 +373,7 @@ def test_the_volume_holds_the_registry_the_database_and_is_the_users(final: list
 
 
 def test_exposed_ports_are_the_service_defaults_and_composes(final: list[Instruction], compose: dict[str, Any]) -> None:
-    from service.bridge.bridge import parse_listen
+    from service.bridge.config import parse_listen
     from service.settings import ServiceSettings
 
     exposed = set(one(final, "EXPOSE").args.split())
@@ -516,7 +516,7 @@ def test_compose_builds_the_image_from_the_repository_root(compose: dict[str, An
 
 
 def test_the_fleet_flies_converging_to_the_services_mavlink_listener(final: list[Instruction], compose: dict[str, Any]) -> None:
-    from service.bridge.bridge import parse_listen
+    from service.bridge.config import parse_listen
     from sim.fleet.scenario import list_scenarios
 
     fleet = compose["services"]["fleet"]

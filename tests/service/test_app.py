@@ -324,7 +324,7 @@ def test_overload_sheds_with_503_instead_of_queueing(serve: Callable[..., Runnin
 def test_vehicle_type_settings_become_bridge_rules_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
     """TRAJCAST_VEHICLE_TYPES (by sysid) first, then TRAJCAST_VEHICLE_TYPE_RULES, as the bridge resolves them."""
     from service.app import bridge_settings
-    from service.bridge.bridge import TypeRule
+    from service.bridge.config import TypeRule
     from service.settings import ServiceSettings
 
     monkeypatch.setenv("TRAJCAST_VEHICLE_TYPES", '{"7": "bebop-like"}')

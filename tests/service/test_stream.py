@@ -23,7 +23,7 @@ from cryptography.hazmat.primitives.asymmetric import rsa
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from service.bridge.bridge import LinkState, VehicleInfo
+from service.bridge.view import LinkState, VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.conflicts.engine import Conflict
 from service.conflicts.live import LiveConflict

@@ -23,8 +23,10 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings, TypeRule, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.recorder import list_flights, load_flight
+from service.bridge.view import LinkState, VehicleInfo
 from sim.fleet.link import STREAMS, FleetLink, Stream
 from sim.fleet.px4 import FlightMode, LandedState
 from sim.fleet.scenario import home_offsets_enu_m, load_scenario

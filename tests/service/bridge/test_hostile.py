@@ -22,7 +22,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from service.app import bridge_settings
 from service.bridge import tracks as T  # noqa: N812
-from service.bridge.bridge import MIN_STORE_SLOTS, Bridge, BridgeSettings, LinkState, VehicleInfo
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings, Limits
+from service.bridge.vehicles import MIN_STORE_SLOTS
+from service.bridge.view import LinkState, VehicleInfo
 from service.metrics import Metrics
 from service.settings import ServiceSettings
 from tests.service.bridge.test_bridge import FakeClock
@@ -142,7 +145,7 @@ def test_a_home_the_frame_refuses_is_passed_over_not_adopted(clock: FakeClock) -
     bad, good = Vehicle(1), Vehicle(2)
     bridge.ingest([bad.heartbeat(), bad.home(*HOME)], [("10.0.0.1", 1)] * 2)
     bridge.ingest([good.heartbeat(), good.home(*HOME), good.local(1000, (1.0, 2.0, -3.0))], [("10.0.0.2", 1)] * 3)
-    slot = next(t.slot for t in bridge._tracks.values() if t.sysid == 1)
+    slot = next(t.slot for t in bridge.tracks.by_key.values() if t.sysid == 1)
     bridge.store.latest[slot, T.L_HOME_LAT] = 214.7483647  # what the int32 maximum would have been
     infos = by_sysid(bridge)
     assert bridge.frame is not None and bridge.frame.lat_deg == pytest.approx(REF[0], abs=1e-7)
@@ -280,7 +283,7 @@ def test_a_failing_upkeep_step_does_not_skip_the_others(clock: FakeClock, monkey
     def broken(s: int | None) -> None:
         raise RuntimeError("injected")
 
-    monkeypatch.setattr(bridge, "_ensure_frame", broken)
+    monkeypatch.setattr(bridge.view, "ensure_frame", broken)
     with caplog.at_level(logging.ERROR, logger="service.bridge.bridge"):
         for k in range(5):
             clock.t_s = 1000.0 + 3.0 * k
@@ -294,15 +297,15 @@ def test_one_vehicle_that_cannot_be_read_does_not_fail_the_list(bridge: Bridge, 
     a, b = Vehicle(1), Vehicle(2)
     bridge.ingest([a.heartbeat(), a.home(*HOME), a.local(1000, (1.0, 0.0, -2.0))], [("10.0.0.1", 1)] * 3, now_s=1000.0)
     bridge.ingest([b.heartbeat(), b.home(*HOME), b.local(1000, (2.0, 0.0, -2.0))], [("10.0.0.2", 1)] * 3, now_s=1000.0)
-    broken_slot = next(t.slot for t in bridge._tracks.values() if t.sysid == 2)
-    real = bridge._positions
+    broken_slot = next(t.slot for t in bridge.tracks.by_key.values() if t.sysid == 2)
+    real = bridge.view.positions
 
     def positions(track: Any) -> Any:  # fault injection for one vehicle
         if track.slot == broken_slot:
             raise FloatingPointError("injected")
         return real(track)
 
-    monkeypatch.setattr(bridge, "_positions", positions)
+    monkeypatch.setattr(bridge.view, "positions", positions)
     infos = by_sysid(bridge)
     assert infos[1].invalid_reason is None and infos[1].position_enu_m is not None
     assert infos[2].invalid_reason == "FloatingPointError: injected" and infos[2].position_enu_m is None
@@ -382,7 +385,7 @@ def test_settings_carry_the_limits_to_the_bridge() -> None:
     with pytest.raises(BridgeError, match="max_vehicles_per_source"):
         BridgeSettings(max_vehicles=10, max_vehicles_per_source=11)
     with pytest.raises(BridgeError, match="alt_min_m"):
-        T.Limits(alt_min_m=10.0, alt_max_m=0.0)
+        Limits(alt_min_m=10.0, alt_max_m=0.0)
 
 
 def test_metrics_expose_rejections_and_refusals_by_reason(bridge: Bridge) -> None:
@@ -432,7 +435,7 @@ def test_memory_of_dropped_vehicles_is_released_after_10000_ids_come_and_go(cloc
         assert bridge.vehicles() == [] and bridge.stats()["sources"] == 0
     after = rss_mb()
     assert bridge.counters.vehicles_seen == 10_001 and bridge.store.capacity == MIN_STORE_SLOTS
-    assert len(bridge._origins) == 0 and len(bridge._systems) == 0
+    assert len(bridge.view._origins) == 0 and len(bridge.tracks._systems) == 0
     assert peak_store > 100 * 2**20
     assert after - before < 60.0, (before, after)
     assert after - before < peak_store / 2**20 / 2, (before, after, peak_store)
@@ -452,7 +455,7 @@ def test_compaction_keeps_live_vehicles_intact(clock: FakeClock) -> None:
     before = {v.sysid: v for v in bridge.vehicles() if v.sysid > 150}
     clock.t_s = 1012.0
     bridge.upkeep()
-    assert bridge.store.capacity == MIN_STORE_SLOTS and sorted(t.slot for t in bridge._tracks.values()) == list(range(50))
+    assert bridge.store.capacity == MIN_STORE_SLOTS and sorted(t.slot for t in bridge.tracks.by_key.values()) == list(range(50))
     after = by_sysid(bridge)
     assert sorted(after) == sorted(before)
     for sysid, info in after.items():

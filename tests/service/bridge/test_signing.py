@@ -17,9 +17,11 @@ import pytest
 from pydantic import ValidationError
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from service.bridge.bridge import Bridge, BridgeSettings, VehicleInfo
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings
 from service.bridge.decode import HEADER_LEN_V2
 from service.bridge.signing import SigningMode, SigningSettings, parse_key, passphrase_key, wall_timestamp
+from service.bridge.view import VehicleInfo
 from service.settings import ServiceSettings
 from tests.conftest import free_udp_port
 from tests.service.conftest import READ_KEY, Running

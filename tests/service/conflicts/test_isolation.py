@@ -19,7 +19,9 @@ import numpy as np
 import pytest
 
 from models.registry import open_registry
-from service.bridge.bridge import Bridge, BridgeSettings, LinkState, VehicleInfo
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings
+from service.bridge.view import LinkState, VehicleInfo
 from service.conflicts.live import ConflictMode, Minima, find_live_conflicts, live_conflicts
 from service.forecast import ActiveVersions, Forecast, ForecastEngine, ForecastInput
 from service.live import LiveCycle, LiveLimits, LiveSnapshot, PlanStore, VehicleState, check_forecast, check_input, check_vehicle

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.bridge.bridge import LinkState, VehicleInfo
+from service.bridge.view import LinkState, VehicleInfo
 from service.conflicts.live import ConflictMode, Minima, live_conflicts
 from service.forecast import Forecast
 from service.live import LiveSnapshot

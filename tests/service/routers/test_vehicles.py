@@ -5,7 +5,7 @@ from __future__ import annotations
 import typing
 
 from service.app import create_app
-from service.bridge.bridge import LinkState
+from service.bridge.view import LinkState
 from service.schemas.responses import VehicleOut
 from service.settings import ServiceSettings
 from sim.fleet.px4 import LandedState

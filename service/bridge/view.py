@@ -1,0 +1,409 @@
+"""The read side of the bridge: its tracks in the shared frame, as the service reads them.
+
+The track store (:mod:`service.bridge.tracks`) keeps what vehicles sent: NED, each in its own local
+frame, degrees. :class:`TrackView` converts on reading (rare next to ingest): into the shared local
+ENU frame around the bridge's reference point (metres, z up), on the service clock. A vehicle's
+LOCAL_POSITION_NED and setpoints are placed in that frame through its local origin: HOME_POSITION's
+geodetic point minus its local x, y, z, or, before a HOME_POSITION arrives, the latest
+GLOBAL_POSITION_INT minus the LOCAL_POSITION_NED of the same moment. Without LOCAL_POSITION_NED,
+GLOBAL_POSITION_INT is used. Altitudes are AMSL throughout (the frame treats them as heights, which
+is exact enough locally). With no configured reference the frame is chosen on first need
+(:meth:`TrackView.ensure_frame`).
+
+What it gives: :class:`VehicleInfo` (one vehicle now), :class:`TrackSeries` (its positions,
+setpoints and winds) and, resampled on a uniform grid, :class:`VehicleHistory` (what the forecasts
+read), and the rows the flight recorder writes.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink
+
+from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
+from service.bridge.config import BridgeSettings, mode_name
+from service.bridge.tracks import Ring, TrackStore
+from sim.fleet.px4 import LandedState
+from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
+
+log = logging.getLogger(__name__)
+
+
+class LinkState(enum.Enum):
+    LIVE = "live"  # a HEARTBEAT within stale_after_s
+    STALE = "stale"  # heard from, but no HEARTBEAT for stale_after_s (dropped after drop_after_s)
+    NO_HEARTBEAT = "no_heartbeat"  # other messages but never a HEARTBEAT
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    """One tracked vehicle as the service shows it; positions in the shared ENU frame."""
+
+    uid: str
+    sysid: int
+    compid: int
+    address: str
+    vehicle_type: str
+    link_state: LinkState
+    armed: bool
+    mode: str  # see mode_name: PX4 or ArduPilot mode name, "custom:<n>", or "unknown"
+    landed_state: LandedState
+    mav_type: int | None
+    autopilot: int | None
+    position_enu_m: tuple[float, float, float] | None
+    velocity_enu_m_s: tuple[float, float, float] | None
+    position_t_s: float | None
+    setpoint_enu_m: tuple[float, float, float] | None
+    setpoint_velocity_enu_m_s: tuple[float, float, float] | None
+    setpoint_yaw_rad: float | None
+    wind_enu_m_s: tuple[float, float, float] | None
+    last_heartbeat_age_s: float | None
+    data_age_s: float
+    messages: int
+    reboots: int
+    out_of_order: int
+    position_source: str  # "local", "global" or "none"
+    rejected: dict[str, int] = field(default_factory=dict)  # messages rejected by RejectReason value (those that occurred)
+    invalid_reason: str | None = None  # set when the vehicle's state could not be read (then no position is given)
+
+
+@dataclass(frozen=True)
+class VehicleHistory:
+    """A vehicle's recent past on a uniform grid (service clock), shared ENU frame."""
+
+    uid: str
+    t_s: NDArray[np.float64]  # (N,)
+    pos_enu_m: NDArray[np.float64]  # (N, 3)
+    setpoint_enu_m: NDArray[np.float64]  # (N, 3); NaN where no setpoint was known
+    setpoint_vel_enu_m_s: NDArray[np.float64]  # (N, 3)
+    yaw_sp_rad: NDArray[np.float64]  # (N,) ENU yaw
+    wind_enu_m_s: NDArray[np.float64]  # (N, 3); zeros where unknown (see wind_known)
+    wind_known: bool
+
+
+@dataclass(frozen=True)
+class TrackSeries:
+    """A vehicle's samples as the store holds them (oldest first), converted to the shared ENU frame."""
+
+    t_s: NDArray[np.float64]  # (N,) position samples
+    pos_enu_m: NDArray[np.float64]  # (N, 3)
+    sp_t_s: NDArray[np.float64]  # (M,) setpoints in the local NED frame
+    sp_pos_enu_m: NDArray[np.float64]  # (M, 3); NaN on the axes a setpoint leaves free
+    sp_vel_enu_m_s: NDArray[np.float64]  # (M, 3); 0 on those axes
+    sp_yaw_rad: NDArray[np.float64]  # (M,) ENU yaw; NaN when free
+    wind_t_s: NDArray[np.float64]  # (K,)
+    wind_enu_m_s: NDArray[np.float64]  # (K, 3)
+
+
+class TrackRef(Protocol):
+    """What the read side needs of a tracked vehicle (the bridge's track)."""
+
+    @property
+    def slot(self) -> int: ...
+    @property
+    def sysid(self) -> int: ...
+    @property
+    def compid(self) -> int: ...
+    @property
+    def address(self) -> tuple[str, int]: ...
+    @property
+    def uid(self) -> str: ...
+
+
+class TrackView:
+    """The tracks in the shared frame: the frame itself, each vehicle's origin in it (cached by
+    slot), and the conversions of its rings. Reads the bridge's store and its live map of tracks;
+    not thread-safe: the bridge holds its lock around every call."""
+
+    def __init__(self, store: TrackStore, settings: BridgeSettings, tracks: Mapping[int, TrackRef]) -> None:
+        self.store = store
+        self.settings = settings
+        self._tracks = tracks
+        self._frame: LocalFrame | None = LocalFrame(*settings.reference) if settings.reference else None
+        self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): origin_enu
+
+    # --- the frame and the origins -----------------------------------------------------------------
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        """The shared ENU frame (None until a reference point is known)."""
+        return self._frame
+
+    def ensure_frame(self, s: int | None) -> LocalFrame | None:
+        """The shared frame, chosen on first need when no reference is configured: the home of the
+        vehicle with the lowest system id that has sent HOME_POSITION; while none has, vehicle s's
+        current fix at its home's altitude (GLOBAL_POSITION_INT alt - relative_alt)."""
+        if self._frame is not None:
+            return self._frame
+        latest = self.store.latest
+        homes = sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, T.L_HOME_T]))
+        # Only validated values reach the store (tracks._apply); a point LocalFrame still refuses is
+        # passed over, never adopted, and the next candidate tried.
+        for _sysid, _compid, slot in homes:
+            lt = latest[slot]
+            self._frame = _frame_or_none(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+            if self._frame is not None:
+                break
+        if self._frame is None and s is not None:
+            gp = self.store.ring(s, Ring.GLOBAL_POSITION)
+            if gp.shape[0]:
+                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
+        if self._frame is not None:
+            log.info("shared ENU frame: %r", self._frame)
+        return self._frame
+
+    def forget(self, slot: int) -> None:
+        """Slot's vehicle is gone: its cached origin goes."""
+        self._origins.pop(slot, None)
+
+    def move(self, src: int, dst: int) -> None:
+        """Slot src's vehicle moved to slot dst (the store's move): so does its cached origin."""
+        cached = self._origins.pop(src, None)
+        if cached is not None:
+            self._origins[dst] = cached
+
+    def origin_enu(self, s: int) -> NDArray[np.float64] | None:
+        """Vehicle s's local NED origin in the shared ENU frame."""
+        frame = self.ensure_frame(s)
+        if frame is None:
+            return None
+        lt = self.store.latest[s]
+        if not np.isnan(lt[T.L_HOME_T]):
+            # the same home gives the same origin: cached by slot, keyed by the home and the frame
+            key = (id(frame), lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT], lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z])
+            hit = self._origins.get(s)
+            if hit is not None and hit[0] == key:
+                return hit[1].copy()
+            home = frame.to_enu_m(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+            origin = home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
+            self._origins[s] = (key, origin)
+            return origin.copy()
+        gp, lp = self.store.ring(s, Ring.GLOBAL_POSITION), self.store.ring(s, Ring.LOCAL_POSITION)
+        if not (gp.shape[0] and lp.shape[0]):
+            return None
+        k = int(np.argmin(np.abs(lp[:, T.LP_TB] - gp[-1, T.GP_TB])))  # the same moment on the vehicle's own clock
+        return frame.to_enu_m(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT]) - ned_to_enu(lp[k, T.LP_X : T.LP_Z + 1])
+
+    # --- conversions of the rings ------------------------------------------------------------------
+
+    def positions(self, track: TrackRef) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], str] | None:
+        """Times, ENU positions and velocities, and the source ("local" or "global"); None: none placeable yet."""
+        s = track.slot
+        lp = self.store.ring(s, Ring.LOCAL_POSITION)
+        origin = self.origin_enu(s)
+        if lp.shape[0] and origin is not None:
+            return lp[:, T.LP_T], origin + ned_to_enu(lp[:, T.LP_X : T.LP_Z + 1]), ned_to_enu(lp[:, T.LP_VX : T.LP_VZ + 1]), "local"
+        gp = self.store.ring(s, Ring.GLOBAL_POSITION)
+        frame = self.ensure_frame(s)
+        if gp.shape[0] and frame is not None:
+            pos = frame.to_enu_m(gp[:, T.GP_LAT], gp[:, T.GP_LON], gp[:, T.GP_ALT])
+            return gp[:, T.GP_T], np.atleast_2d(pos), ned_to_enu(gp[:, T.GP_VX : T.GP_VZ + 1]), "global"
+        return None
+
+    def setpoints(self, track: TrackRef) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Setpoint times, positions and velocities (shared ENU; NaN for ignored axes) and ENU yaw."""
+        s = track.slot
+        sp = self.store.ring(s, Ring.SETPOINT)
+        origin = self.origin_enu(s)
+        sp = sp[sp[:, T.SP_FRAME] == mavlink.MAV_FRAME_LOCAL_NED] if sp.shape[0] else sp
+        if not sp.shape[0] or origin is None:
+            empty = np.empty((0, 3))
+            return np.empty(0), empty, empty, np.empty(0)
+        mask = sp[:, T.SP_MASK].astype(np.int64)
+        ned = sp[:, T.SP_X : T.SP_Z + 1].copy()
+        vel = sp[:, T.SP_VX : T.SP_VZ + 1].copy()
+        for axis in range(3):
+            ned[(mask & (1 << axis)) != 0, axis] = np.nan
+            vel[(mask & (8 << axis)) != 0, axis] = 0.0
+        yaw = np.where((mask & 1024) != 0, np.nan, yaw_ned_to_enu_rad(sp[:, T.SP_YAW]))
+        return sp[:, T.SP_T], origin + ned_to_enu(ned), ned_to_enu(vel), yaw
+
+    def winds(self, track: TrackRef) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        wd = self.store.ring(track.slot, Ring.WIND)
+        if not wd.shape[0]:
+            return np.empty(0), np.empty((0, 3))
+        return wd[:, T.W_T], ned_to_enu(wd[:, T.W_X : T.W_Z + 1])
+
+    def series(self, track: TrackRef) -> TrackSeries | None:
+        """Everything of a vehicle the forecasts read, in the shared frame; None: no position yet."""
+        pos = self.positions(track)
+        if pos is None:
+            return None
+        t, p, _v, _src = pos
+        sp_t, sp_pos, sp_vel, sp_yaw = self.setpoints(track)
+        w_t, wind = self.winds(track)
+        return TrackSeries(t, p, sp_t, sp_pos, sp_vel, sp_yaw, w_t, wind)
+
+    def recording_rows(self, track: TrackRef, after_t_s: float) -> NDArray[np.float64] | None:
+        """(N, 11) flight-CSV rows (t, x_d, y_d, z_d, psi_d, x, y, z, w_x, w_y, w_z) of the position
+        samples newer than ``after_t_s``; None: no position yet. A sample without a known position
+        setpoint keeps NaN there, and the recorder drops it: a flight is only worth recording with
+        its setpoints."""
+        series = self.positions(track)
+        if series is None:
+            return None
+        t, pos, _vel, _src = series
+        new = t > after_t_s
+        if not np.any(new):
+            return np.empty((0, 11))
+        t, pos = t[new], pos[new]
+        sp_t, sp_pos, _sp_vel, sp_yaw = self.setpoints(track)
+        rows = np.full((t.size, 11), np.nan)
+        rows[:, 0] = t
+        rows[:, 5:8] = pos
+        if sp_t.size:
+            k = np.searchsorted(sp_t, t, side="right") - 1  # the setpoint in force at each sample
+            ok = k >= 0
+            rows[ok, 1:4] = sp_pos[k[ok]]
+            rows[ok, 4] = sp_yaw[k[ok]]
+        w_t, wind = self.winds(track)
+        rows[:, 8:11] = _interp_rows(t, w_t, wind) if w_t.size else 0.0
+        # a yaw setpoint the vehicle leaves free: its own heading (ATTITUDE), else 0
+        heading = self.store.latest[track.slot, T.L_YAW]
+        rows[np.isnan(rows[:, 4]), 4] = 0.0 if np.isnan(heading) else float(yaw_ned_to_enu_rad(heading))
+        return rows
+
+    # --- state -------------------------------------------------------------------------------------
+
+    def armed(self, s: int) -> bool:
+        bm = self.store.latest[s, T.L_BASE_MODE]
+        return bool(not np.isnan(bm) and int(bm) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def vehicle_type(self, track: TrackRef) -> str:
+        lt = self.store.latest[track.slot]
+        return self.settings.type_map.resolve(track.sysid, lt[T.L_TYPE], lt[T.L_AUTOPILOT], lt[T.L_VENDOR], lt[T.L_PRODUCT])
+
+    def link_state(self, s: int, now: float) -> LinkState:
+        hb = self.store.latest[s, T.L_LAST_HB]
+        if np.isnan(hb):
+            return LinkState.NO_HEARTBEAT
+        return LinkState.LIVE if now - hb < self.settings.stale_after_s else LinkState.STALE
+
+    def link_state_counts(self, now: float) -> dict[LinkState, int]:
+        """Tracked vehicles by link state, from their last HEARTBEAT times in one pass (cheap)."""
+        slots = np.fromiter((t.slot for t in self._tracks.values()), np.int64, len(self._tracks))
+        hb = self.store.latest[slots, T.L_LAST_HB]
+        heard = ~np.isnan(hb)
+        live = heard & (now - np.where(heard, hb, 0.0) < self.settings.stale_after_s)
+        return {LinkState.LIVE: int(live.sum()), LinkState.STALE: int((heard & ~live).sum()), LinkState.NO_HEARTBEAT: int((~heard).sum())}
+
+    def info(self, track: TrackRef, now: float) -> VehicleInfo:
+        s = track.slot
+        lt = self.store.latest[s]
+        pos = self.positions(track)
+        sp_t, sp_pos, sp_vel, sp_yaw = self.setpoints(track)
+        w_t, wind = self.winds(track)
+        mode = mode_name(lt[T.L_AUTOPILOT], lt[T.L_TYPE], lt[T.L_CUSTOM_MODE])
+        landed_code = -1 if np.isnan(lt[T.L_LANDED]) else int(lt[T.L_LANDED])
+        landed = LandedState(landed_code) if landed_code in LandedState._value2member_map_ else LandedState.UNDEFINED
+
+        def tup(v: NDArray[np.float64]) -> tuple[float, float, float]:
+            return (float(v[0]), float(v[1]), float(v[2]))
+
+        hb = lt[T.L_LAST_HB]
+        return VehicleInfo(
+            uid=track.uid,
+            sysid=track.sysid,
+            compid=track.compid,
+            address=f"{track.address[0]}:{track.address[1]}",
+            vehicle_type=self.vehicle_type(track),
+            link_state=self.link_state(s, now),
+            armed=self.armed(s),
+            mode=mode,
+            landed_state=landed,
+            mav_type=None if np.isnan(lt[T.L_TYPE]) else int(lt[T.L_TYPE]),
+            autopilot=None if np.isnan(lt[T.L_AUTOPILOT]) else int(lt[T.L_AUTOPILOT]),
+            position_enu_m=tup(pos[1][-1]) if pos else None,
+            velocity_enu_m_s=tup(pos[2][-1]) if pos else None,
+            position_t_s=float(pos[0][-1]) if pos else None,
+            setpoint_enu_m=tup(sp_pos[-1]) if sp_t.size else None,
+            setpoint_velocity_enu_m_s=tup(sp_vel[-1]) if sp_t.size else None,
+            setpoint_yaw_rad=float(sp_yaw[-1]) if sp_t.size and np.isfinite(sp_yaw[-1]) else None,
+            wind_enu_m_s=tup(wind[-1]) if w_t.size else None,
+            last_heartbeat_age_s=None if np.isnan(hb) else now - hb,
+            data_age_s=now - lt[T.L_LAST_MSG],
+            messages=int(lt[T.L_MESSAGES]),
+            reboots=int(lt[T.L_REBOOTS]),
+            out_of_order=int(lt[T.L_OUT_OF_ORDER]),
+            position_source=pos[3] if pos else "none",
+            rejected=self.store.rejected_of(s),
+        )
+
+    def invalid_info(self, track: TrackRef, now: float, reason: str) -> VehicleInfo:
+        """What is known of a vehicle whose state cannot be read, and why (no position)."""
+        lt = self.store.latest[track.slot]
+
+        def safe(fn: Callable[[], Any], default: Any) -> Any:
+            try:
+                return fn()
+            except Exception:
+                return default
+
+        return VehicleInfo(
+            uid=track.uid,
+            sysid=track.sysid,
+            compid=track.compid,
+            address=f"{track.address[0]}:{track.address[1]}",
+            vehicle_type=safe(lambda: self.vehicle_type(track), self.settings.type_map.default),
+            link_state=safe(lambda: self.link_state(track.slot, now), LinkState.NO_HEARTBEAT),
+            armed=safe(lambda: self.armed(track.slot), False),
+            mode="unknown",
+            landed_state=LandedState.UNDEFINED,
+            mav_type=None,
+            autopilot=None,
+            position_enu_m=None,
+            velocity_enu_m_s=None,
+            position_t_s=None,
+            setpoint_enu_m=None,
+            setpoint_velocity_enu_m_s=None,
+            setpoint_yaw_rad=None,
+            wind_enu_m_s=None,
+            last_heartbeat_age_s=safe(lambda: None if np.isnan(lt[T.L_LAST_HB]) else float(now - lt[T.L_LAST_HB]), None),
+            data_age_s=safe(lambda: float(now - lt[T.L_LAST_MSG]), math.nan),
+            messages=safe(lambda: int(lt[T.L_MESSAGES]), 0),
+            reboots=safe(lambda: int(lt[T.L_REBOOTS]), 0),
+            out_of_order=safe(lambda: int(lt[T.L_OUT_OF_ORDER]), 0),
+            position_source="none",
+            rejected=safe(lambda: self.store.rejected_of(track.slot), {}),
+            invalid_reason=reason,
+        )
+
+
+def resample(uid: str, series: TrackSeries, duration_s: float, step_s: float) -> VehicleHistory:
+    """The last ``duration_s`` of a series every ``step_s`` (linear for position and wind, the
+    setpoint in force for setpoints), ending at its newest position sample."""
+    t = series.t_s
+    n = max(1, math.floor(min(duration_s, t[-1] - t[0]) / step_s + 1e-9) + 1)
+    grid = t[-1] - step_s * np.arange(n)[::-1]
+    out_pos = _interp_rows(grid, t, series.pos_enu_m)
+    sp = np.full((n, 3), np.nan)
+    spv = np.zeros((n, 3))
+    yaw = np.full(n, np.nan)
+    if series.sp_t_s.size:
+        k = np.searchsorted(series.sp_t_s, grid, side="right") - 1
+        ok = k >= 0
+        sp[ok], spv[ok], yaw[ok] = series.sp_pos_enu_m[k[ok]], series.sp_vel_enu_m_s[k[ok]], series.sp_yaw_rad[k[ok]]
+    w_t = series.wind_t_s
+    wnd = _interp_rows(grid, w_t, series.wind_enu_m_s) if w_t.size else np.zeros((n, 3))
+    return VehicleHistory(uid, grid, out_pos, sp, spv, yaw, wnd, bool(w_t.size))
+
+
+def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame | None:
+    try:
+        return LocalFrame(float(lat_deg), float(lon_deg), float(alt_m))
+    except ValueError as err:
+        log.warning("not a frame reference: %s", err)
+        return None
+
+
+def _interp_rows(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:
+    """np.interp per column: (N,) times, samples (M,), (M, K) -> (N, K); held at the ends."""
+    return np.column_stack([np.interp(t, tp, fp[:, k]) for k in range(fp.shape[1])])
