@@ -22,7 +22,6 @@ from models.registry import open_registry
 from service.auth import AuthConfig, Authenticator, AuthMode
 from service.auth import Scope as AuthScope
 from service.bridge.bridge import Bridge
-from service.bridge.config import BridgeSettings, Limits, TypeRule, VehicleTypeMap, parse_listen, parse_type_rule
 from service.errors_text import client_text
 from service.forecast import ActiveVersions, ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
@@ -114,31 +113,6 @@ class BodySizeLimit:
             log.debug("%s %s: body over %d bytes, answered 413", scope.get("method"), scope.get("path"), self.limit, exc_info=True)
 
 
-def bridge_settings(settings: ServiceSettings) -> BridgeSettings:
-    rules = (*(TypeRule(t, sysid=s) for s, t in settings.vehicle_types.items()), *(parse_type_rule(r) for r in settings.vehicle_type_rules))
-    return BridgeSettings(
-        listen=[parse_listen(x) for x in settings.mavlink],
-        reference=settings.reference,
-        type_map=VehicleTypeMap(rules, settings.default_vehicle_type),
-        request_streams=settings.request_streams,
-        drop_after_s=settings.vehicle_drop_after_s,
-        record_db=str(settings.flights_db) if settings.flights_db else None,
-        signing=settings.signing(),
-        limits=Limits(
-            alt_min_m=settings.mavlink_alt_min_m,
-            alt_max_m=settings.mavlink_alt_max_m,
-            local_max_m=settings.mavlink_local_max_m,
-            speed_max_m_s=settings.mavlink_speed_max_m_s,
-            wind_max_m_s=settings.mavlink_wind_max_m_s,
-        ),
-        max_vehicles=settings.mavlink_max_vehicles,
-        max_vehicles_per_source=settings.mavlink_max_vehicles_per_source,
-        max_sources=settings.mavlink_max_sources,
-        rate_per_source_msg_s=settings.mavlink_rate_per_source_msg_s,
-        burst_per_source_msgs=settings.mavlink_burst_per_source_msgs,
-    )
-
-
 def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = None) -> FastAPI:
     """The application; nothing starts until its lifespan does (uvicorn, or a test client)."""
     authenticator = Authenticator(auth_config(settings))  # fails fast on a bad JWKS file
@@ -166,7 +140,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
         tasks: list[asyncio.Task[None]] = []
         if settings.mavlink:
             kwargs = {"clock": clock} if clock is not None else {}
-            services.bridge = Bridge(bridge_settings(settings), **kwargs)
+            services.bridge = Bridge(settings.bridge_settings(), **kwargs)
             await asyncio.to_thread(services.bridge.start)
             services.live = LiveCycle(services.bridge, engine, services.plans, settings.live_horizon_s, settings.live_step_s, limits=settings.live_limits())
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))

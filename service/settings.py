@@ -8,15 +8,43 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.bridge.signing import SigningMode
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 if TYPE_CHECKING:
-    from service.bridge.signing import SigningSettings
+    from service.bridge.config import BridgeSettings
     from service.conflicts.live import Minima
     from service.live import LiveLimits
+
+
+# The setting behind each value of BridgeSettings.from_values: what a bridge error names.
+BRIDGE_SETTING_NAMES = {
+    "listen": "mavlink",
+    "reference": "reference",
+    "vehicle_types": "vehicle_types",
+    "type_rules": "vehicle_type_rules",
+    "drop_after_s": "vehicle_drop_after_s",
+    **{
+        name: f"mavlink_{name}"
+        for name in (
+            "signing_mode",
+            "signing_keys",
+            "alt_min_m",
+            "alt_max_m",
+            "local_max_m",
+            "speed_max_m_s",
+            "wind_max_m_s",
+            "max_vehicles",
+            "max_vehicles_per_source",
+            "max_sources",
+            "rate_per_source_msg_s",
+            "burst_per_source_msgs",
+        )
+    },
+}
 
 
 class SeparationMinima(BaseModel):
@@ -62,11 +90,12 @@ class ServiceSettings(BaseSettings):
     mavlink_local_max_m: float = Field(100_000.0, gt=0.0, le=1e7, allow_inf_nan=False, description="largest |x|, |y| of local positions and setpoints")
     mavlink_speed_max_m_s: float = Field(100.0, gt=0.0, le=10_000.0, allow_inf_nan=False, description="largest plausible speed")
     mavlink_wind_max_m_s: float = Field(60.0, gt=0.0, le=1000.0, allow_inf_nan=False, description="largest plausible wind")
-    mavlink_max_vehicles: int = Field(2000, ge=1, le=100_000, description="vehicles tracked at once; more new ones are refused and counted")
-    mavlink_max_vehicles_per_source: int = Field(256, ge=1, le=100_000, description="vehicles per source address (ip, port)")
-    mavlink_max_sources: int = Field(8192, ge=1, le=1_000_000, description="source addresses known at once")
-    mavlink_rate_per_source_msg_s: float = Field(20_000.0, gt=0.0, allow_inf_nan=False, description="messages per second per source address; more are dropped")
-    mavlink_burst_per_source_msgs: float = Field(20_000.0, ge=1.0, allow_inf_nan=False, description="what a source may send at once beyond its rate")
+    # limits per source: bounded by the bridge's own checks (bridge_settings)
+    mavlink_max_vehicles: int = Field(2000, description="vehicles tracked at once (1..100000); more new ones are refused and counted")
+    mavlink_max_vehicles_per_source: int = Field(256, description="vehicles per source address (ip, port), 1..mavlink_max_vehicles")
+    mavlink_max_sources: int = Field(8192, description="source addresses known at once (1..1000000)")
+    mavlink_rate_per_source_msg_s: float = Field(20_000.0, description="messages per second per source address (> 0); more are dropped")
+    mavlink_burst_per_source_msgs: float = Field(20_000.0, description="what a source may send at once beyond its rate (>= 1)")
 
     auth: bool = True  # False only explicitly (the local demo): every request is then allowed
     jwks_file: Path | None = None
@@ -115,21 +144,6 @@ class ServiceSettings(BaseSettings):
     live_max_z_m: float = Field(20_000.0, gt=0.0, description="a live vehicle higher than this is invalid")
     live_max_speed_m_s: float = Field(150.0, gt=0.0, description="a live vehicle, setpoint velocity, wind or forecast faster than this is invalid")
 
-    @field_validator("mavlink", "vehicle_type_rules")
-    @classmethod
-    def _bridge_strings(cls, value: list[str], info: ValidationInfo) -> list[str]:
-        """Listen addresses and vehicle type rules, parsed as the bridge will parse them."""
-        from service.bridge.config import parse_listen, parse_type_rule
-        from trajcast.errors import BridgeError
-
-        parse = parse_listen if info.field_name == "mavlink" else parse_type_rule
-        for item in value:
-            try:
-                parse(item)
-            except BridgeError as err:
-                raise ValueError(str(err)) from err
-        return value
-
     @field_validator("allowed_hosts", "allowed_origins")
     @classmethod
     def _web_names(cls, value: list[str], info: ValidationInfo) -> list[str]:
@@ -146,41 +160,6 @@ class ServiceSettings(BaseSettings):
                 raise ValueError(f"{item!r}: give an origin, scheme://host[:port] (http or https), or *")
         return value
 
-    @field_validator("mavlink_signing_keys")
-    @classmethod
-    def _signing_keys(cls, value: dict[str, str]) -> dict[str, str]:
-        """Every scope and key parsed as the bridge will parse them (the key itself is never echoed)."""
-        from service.bridge.signing import SigningSettings
-        from trajcast.errors import BridgeError
-
-        try:
-            SigningSettings.from_text(value)
-        except BridgeError as err:
-            raise ValueError(str(err)) from err
-        return value
-
-    @field_validator("vehicle_types")
-    @classmethod
-    def _vehicle_types(cls, value: dict[int, str]) -> dict[int, str]:
-        from models.registry import validate_vehicle_type
-        from trajcast.errors import RegistryError
-
-        for sysid, vehicle_type in value.items():
-            if not 1 <= sysid <= 255:
-                raise ValueError(f"system id must be in 1..255, got {sysid}")
-            try:
-                validate_vehicle_type(vehicle_type)
-            except RegistryError as err:
-                raise ValueError(str(err)) from err
-        return value
-
-    @field_validator("reference")
-    @classmethod
-    def _reference(cls, value: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
-        if value is not None and not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180):
-            raise ValueError(f"latitude/longitude out of range: {value}")
-        return value
-
     @model_validator(mode="after")
     def _auth_sources(self) -> ServiceSettings:
         if self.auth:
@@ -193,27 +172,47 @@ class ServiceSettings(BaseSettings):
             raise ValueError("live_min_z_m must be below live_max_z_m")
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
-        if self.mavlink_signing_mode is not SigningMode.OFF and not self.mavlink_signing_keys:
-            raise ValueError(f"mavlink_signing_mode {self.mavlink_signing_mode.value} needs at least one key in mavlink_signing_keys")
-        if self.mavlink_signing_keys:
-            from service.bridge.config import parse_listen
-            from trajcast.errors import BridgeError
-
-            try:
-                self.signing().check_listen([parse_listen(x) for x in self.mavlink])
-            except BridgeError as err:
-                raise ValueError(f"mavlink_signing_keys: {err}") from err
-        if self.mavlink_alt_min_m >= self.mavlink_alt_max_m:
-            raise ValueError("mavlink_alt_min_m must be below mavlink_alt_max_m")
-        if self.mavlink_max_vehicles_per_source > self.mavlink_max_vehicles:
-            raise ValueError("mavlink_max_vehicles_per_source must not exceed mavlink_max_vehicles")
         return self
 
-    def signing(self) -> SigningSettings:
-        """The bridge's signing settings these settings declare."""
-        from service.bridge.signing import SigningSettings
+    @model_validator(mode="after")
+    def _bridge(self) -> ServiceSettings:
+        """The bridge's values, checked by building the bridge's settings from them (also without
+        ``mavlink``: no bridge then, but a bad value is still refused at start-up). The error is the
+        setting's own, as a field validator's would be."""
+        from service.bridge.config import SettingError
 
-        return SigningSettings.from_text(self.mavlink_signing_keys, self.mavlink_signing_mode)
+        try:
+            self.bridge_settings()
+        except SettingError as err:
+            reason = PydanticCustomError("value_error", "Value error, {reason}", {"reason": err.reason})
+            line = InitErrorDetails(type=reason, loc=(err.name,), input=getattr(self, err.name, None))
+            raise ValidationError.from_exception_data(type(self).__name__, [line], hide_input=True) from err
+        return self
+
+    def bridge_settings(self) -> BridgeSettings:
+        """The bridge's settings these settings declare, built as ``trajcast bridge`` builds its own
+        (BridgeSettings.from_values; a bad value named by its setting here)."""
+        from service.bridge.config import BridgeSettings
+
+        return BridgeSettings.from_values(
+            listen=self.mavlink,
+            reference=self.reference,
+            vehicle_types=self.vehicle_types,
+            type_rules=self.vehicle_type_rules,
+            default_vehicle_type=self.default_vehicle_type,
+            drop_after_s=self.vehicle_drop_after_s,
+            request_streams=self.request_streams,
+            record_db=str(self.flights_db) if self.flights_db else None,
+            signing_mode=self.mavlink_signing_mode,
+            signing_keys=self.mavlink_signing_keys,
+            limits={name: getattr(self, f"mavlink_{name}") for name in ("alt_min_m", "alt_max_m", "local_max_m", "speed_max_m_s", "wind_max_m_s")},
+            max_vehicles=self.mavlink_max_vehicles,
+            max_vehicles_per_source=self.mavlink_max_vehicles_per_source,
+            max_sources=self.mavlink_max_sources,
+            rate_per_source_msg_s=self.mavlink_rate_per_source_msg_s,
+            burst_per_source_msgs=self.mavlink_burst_per_source_msgs,
+            names=BRIDGE_SETTING_NAMES,
+        )
 
     def minima(self) -> Minima:
         """The live conflict minima these settings declare."""

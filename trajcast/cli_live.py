@@ -145,49 +145,55 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
     return 0
 
 
+# The option behind each value of BridgeSettings.from_values: what a bridge error names.
+BRIDGE_OPTION_NAMES = {
+    "listen": "--listen",
+    "reference": "--reference",
+    "type_rules": "--vehicle-type",
+    "drop_after_s": "--drop-after",
+    "signing_mode": "--signing",
+    "signing_keys": f"--signing-key / ${SIGNING_KEYS_ENV}",
+    "max_vehicles": "--max-vehicles",
+    "max_vehicles_per_source": "--max-vehicles-per-source",
+    "rate_per_source_msg_s": "--rate-per-source",
+    "burst_per_source_msgs": "--rate-per-source",
+}
+
+
 def bridge_settings_from_args(args: argparse.Namespace) -> Any:
-    """BridgeSettings from the ``trajcast bridge`` options (shared with ``trajcast serve`` later)."""
-    from service.bridge.config import BridgeSettings, VehicleTypeMap, parse_listen, parse_type_rule
+    """BridgeSettings from the ``trajcast bridge`` options, built and checked as ``trajcast serve``
+    builds its own (BridgeSettings.from_values; a bad value named by its option)."""
+    from service.bridge.config import DEFAULT_LISTEN, BridgeSettings
     from service.bridge.recorder import default_db_path
     from trajcast.errors import BridgeError
 
-    try:
-        listen = [parse_listen(x) for x in (args.listen or ["udpin:0.0.0.0:14550"])]
-    except BridgeError as err:
-        raise BridgeError(f"--listen: {err}") from err
     reference = None
     if args.reference is not None:
         try:
             lat, lon, alt = (float(x) for x in args.reference.split(","))
         except ValueError as err:
             raise BridgeError(f"--reference must be LAT,LON,ALT, got {args.reference!r}") from err
-        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
-            raise BridgeError(f"--reference out of range: {args.reference}")
         reference = (lat, lon, alt)
-    try:
-        rules = [parse_type_rule(item) for item in args.vehicle_type]
-    except BridgeError as err:
-        raise BridgeError(f"--vehicle-type: {err}") from err
-    db = None if args.no_record else str(args.db or default_db_path())
-    signing = _signing_from_args(args)
-    return BridgeSettings(
-        listen=listen,
+    return BridgeSettings.from_values(
+        listen=args.listen or [DEFAULT_LISTEN],
         reference=reference,
-        type_map=VehicleTypeMap(tuple(rules), args.default_vehicle_type),
-        request_streams=args.request_streams,
+        type_rules=args.vehicle_type,
+        default_vehicle_type=args.default_vehicle_type,
         drop_after_s=args.drop_after,
-        record_db=db,
-        signing=signing,
+        request_streams=args.request_streams,
+        record_db=None if args.no_record else str(args.db or default_db_path()),
+        signing_mode=args.signing,
+        signing_keys=_signing_keys_from_args(args),
         max_vehicles=args.max_vehicles,
         max_vehicles_per_source=min(args.max_vehicles_per_source, args.max_vehicles),
         rate_per_source_msg_s=args.rate_per_source,
         burst_per_source_msgs=args.rate_per_source,
+        names=BRIDGE_OPTION_NAMES,
     )
 
 
-def _signing_from_args(args: argparse.Namespace) -> Any:
-    """SigningSettings from --signing and --signing-key SCOPE=KEY (BridgeError naming the option)."""
-    from service.bridge.signing import SigningSettings
+def _signing_keys_from_args(args: argparse.Namespace) -> dict[str, str]:
+    """{scope: key text} from $TRAJCAST_MAVLINK_SIGNING_KEYS, then --signing-key SCOPE=KEY (BridgeError naming the option)."""
     from trajcast.errors import BridgeError
 
     keys: dict[str, str] = {}
@@ -205,10 +211,7 @@ def _signing_from_args(args: argparse.Namespace) -> Any:
         if not sep or not scope.strip():
             raise BridgeError("--signing-key must be SCOPE=KEY, e.g. 7=passphrase:... or *=hex:...")
         keys[scope.strip()] = key
-    try:
-        return SigningSettings.from_text(keys, args.signing)
-    except BridgeError as err:
-        raise BridgeError(f"--signing-key / ${SIGNING_KEYS_ENV}: {err}" if keys else f"--signing: {err}") from err
+    return keys
 
 
 def cmd_bridge(args: argparse.Namespace) -> int:

@@ -116,6 +116,8 @@ class Bridge:
 
     def start(self) -> None:
         """Bind every listener (BridgeError if one cannot), start the receive and upkeep threads."""
+        if not self.settings.listen:
+            raise BridgeError("at least one listen address is needed")
         self._warm_up()
         try:
             self._udp.open()

@@ -1,26 +1,54 @@
 """The bridge's settings and the rules it reads vehicles by.
 
-:class:`BridgeSettings` is what a :class:`~service.bridge.bridge.Bridge` runs with; here too: listen
-addresses (:func:`parse_listen`), the rules that give a vehicle its registry type
-(:class:`TypeRule`, :class:`VehicleTypeMap`), flight-mode names (:func:`mode_name`) and the
-plausibility bounds of decoded values (:class:`Limits`).
+:class:`BridgeSettings` is what a :class:`~service.bridge.bridge.Bridge` runs with; both front ends
+(``trajcast bridge``'s options and the service's ``TRAJCAST_*`` settings) build it with
+:meth:`BridgeSettings.from_values` from the values as given, so that a bad value is refused by the
+same check with the same text, named as the front end names it (``--listen: ...``,
+``mavlink: ...``). Here too: listen addresses (:func:`parse_listen`), the rules that give a vehicle
+its registry type (:class:`TypeRule`, :class:`VehicleTypeMap`), flight-mode names
+(:func:`mode_name`) and the plausibility bounds of decoded values (:class:`Limits`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.signing import SigningSettings
+from service.bridge.signing import SigningMode, SigningSettings
 from sim.fleet.px4 import FlightMode, split_custom_mode
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import BridgeError
 
 DEFAULT_LISTEN = "udpin:0.0.0.0:14550"
 DEFAULT_RCVBUF_BYTES = 8 << 20
+
+
+class SettingError(BridgeError):
+    """A bridge setting that is not valid: ``name`` says which (a field, or from
+    :meth:`BridgeSettings.from_values` the front end's name for the value), ``reason`` what is
+    wrong; the message is ``"NAME: REASON"``."""
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"{name}: {reason}")
+        self.name = name
+        self.reason = reason
+
+
+@contextlib.contextmanager
+def _about(name: str) -> Iterator[None]:
+    """A BridgeError raised inside becomes a SettingError of ``name``."""
+    try:
+        yield
+    except SettingError:
+        raise
+    except BridgeError as err:
+        raise SettingError(name, str(err)) from err
 
 
 def parse_listen(text: str) -> tuple[str, int]:
@@ -114,6 +142,14 @@ def parse_type_rule(text: str) -> TypeRule:
     return TypeRule(vehicle_type.strip(), **fields)
 
 
+def sysid_rule(sysid: int, vehicle_type: str) -> TypeRule:
+    """The rule of one system id -> vehicle type entry (BridgeError if either is not valid)."""
+    if not 1 <= sysid <= 255:
+        raise BridgeError(f"system id must be in 1..255, got {sysid}")
+    _valid_vehicle_type(vehicle_type)
+    return TypeRule(vehicle_type, sysid=sysid)
+
+
 @dataclass(frozen=True)
 class VehicleTypeMap:
     """The first rule that matches names a vehicle's type; with none, ``default``. A rule on
@@ -171,21 +207,22 @@ class Limits:
     time_ahead_max_s: float = 5.0
 
     def __post_init__(self) -> None:
-        values = (self.alt_min_m, self.alt_max_m, self.local_max_m, self.speed_max_m_s, self.wind_max_m_s, self.time_ahead_max_s)
-        if not all(math.isfinite(v) for v in values):
-            raise BridgeError(f"MAVLink limits must be finite, got {self}")
+        for name in ("alt_min_m", "alt_max_m", "local_max_m", "speed_max_m_s", "wind_max_m_s", "time_ahead_max_s"):
+            if not math.isfinite(getattr(self, name)):
+                raise SettingError(name, f"must be finite, got {getattr(self, name)}")
         if not self.alt_min_m < self.alt_max_m:
-            raise BridgeError(f"need alt_min_m < alt_max_m, got {self.alt_min_m}, {self.alt_max_m}")
+            raise SettingError("alt_min_m", f"need alt_min_m < alt_max_m, got {self.alt_min_m}, {self.alt_max_m}")
         for name in ("local_max_m", "speed_max_m_s", "wind_max_m_s", "time_ahead_max_s"):
             if not getattr(self, name) > 0:
-                raise BridgeError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise SettingError(name, f"must be > 0, got {getattr(self, name)}")
 
 
 @dataclass
 class BridgeSettings:
-    """Everything a bridge runs with, checked on construction (BridgeError)."""
+    """Everything a bridge runs with, checked on construction (SettingError naming the field); a
+    front end builds it with :meth:`from_values`."""
 
-    listen: list[tuple[str, int]] = field(default_factory=lambda: [parse_listen(DEFAULT_LISTEN)])
+    listen: list[tuple[str, int]] = field(default_factory=lambda: [parse_listen(DEFAULT_LISTEN)])  # []: ingest() only, start() refuses
     stale_after_s: float = 3.0
     drop_after_s: float = 60.0
     reference: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m; None: the first vehicle's home
@@ -207,19 +244,83 @@ class BridgeSettings:
 
     def __post_init__(self) -> None:
         if not (0 < self.stale_after_s < self.drop_after_s):
-            raise BridgeError(f"need 0 < stale_after_s < drop_after_s, got {self.stale_after_s}, {self.drop_after_s}")
-        if not self.listen:
-            raise BridgeError("at least one listen address is needed")
+            raise SettingError("drop_after_s", f"need 0 < stale_after_s < drop_after_s, got {self.stale_after_s}, {self.drop_after_s}")
+        if self.reference is not None:
+            lat, lon, alt = self.reference
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
+                point = ",".join(f"{v:g}" for v in self.reference)
+                raise SettingError("reference", f"out of range (latitude -90..90, longitude -180..180, a finite altitude): {point}")
         if not 1 <= self.receivers <= 16:
-            raise BridgeError(f"receivers must be in 1..16, got {self.receivers}")
-        self.signing.check_listen(self.listen)
+            raise SettingError("receivers", f"must be in 1..16, got {self.receivers}")
+        with _about("signing_keys"):
+            self.signing.check_listen(self.listen)
         if not 1 <= self.max_vehicles <= 100_000:
-            raise BridgeError(f"max_vehicles must be in 1..100000, got {self.max_vehicles}")
+            raise SettingError("max_vehicles", f"must be in 1..100000, got {self.max_vehicles}")
         if not 1 <= self.max_vehicles_per_source <= self.max_vehicles:
-            raise BridgeError(f"max_vehicles_per_source must be in 1..max_vehicles ({self.max_vehicles}), got {self.max_vehicles_per_source}")
+            raise SettingError("max_vehicles_per_source", f"must be in 1..max_vehicles ({self.max_vehicles}), got {self.max_vehicles_per_source}")
         if not 1 <= self.max_sources <= 1_000_000:
-            raise BridgeError(f"max_sources must be in 1..1000000, got {self.max_sources}")
+            raise SettingError("max_sources", f"must be in 1..1000000, got {self.max_sources}")
         if not (self.rate_per_source_msg_s > 0 and math.isfinite(self.rate_per_source_msg_s)):
-            raise BridgeError(f"rate_per_source_msg_s must be a positive number, got {self.rate_per_source_msg_s}")
+            raise SettingError("rate_per_source_msg_s", f"must be a positive number, got {self.rate_per_source_msg_s}")
         if not (self.burst_per_source_msgs >= 1 and math.isfinite(self.burst_per_source_msgs)):
-            raise BridgeError(f"burst_per_source_msgs must be at least 1, got {self.burst_per_source_msgs}")
+            raise SettingError("burst_per_source_msgs", f"must be at least 1, got {self.burst_per_source_msgs}")
+
+    @classmethod
+    def from_values(
+        cls,
+        *,
+        listen: Sequence[str],
+        reference: tuple[float, float, float] | None,
+        type_rules: Sequence[str],
+        default_vehicle_type: str,
+        drop_after_s: float,
+        request_streams: bool,
+        record_db: str | None,
+        signing_mode: SigningMode | str,
+        signing_keys: Mapping[str, str],
+        max_vehicles: int,
+        max_vehicles_per_source: int,
+        rate_per_source_msg_s: float,
+        burst_per_source_msgs: float,
+        vehicle_types: Mapping[int, str] | None = None,
+        limits: Mapping[str, float] | None = None,
+        max_sources: int | None = None,
+        names: Mapping[str, str] | None = None,
+    ) -> BridgeSettings:
+        """The settings from a front end's values as given: listen addresses and type rules as
+        text, ``vehicle_types`` as system id -> type (these rules first), signing keys as
+        ``{scope: key text}``, ``limits`` as :class:`Limits` fields (None: the defaults, as for
+        ``max_sources``). A value that is not valid raises SettingError ``"NAME: what is wrong"``,
+        NAME the front end's name for the parameter in ``names`` (else the parameter's own; the
+        limits by their Limits field names)."""
+        label = names or {}
+        try:
+            with _about("listen"):
+                addresses = [parse_listen(x) for x in listen]
+            with _about("vehicle_types"):
+                by_sysid = [sysid_rule(s, t) for s, t in (vehicle_types or {}).items()]
+            with _about("type_rules"):
+                rules = [parse_type_rule(x) for x in type_rules]
+            with _about("signing_keys" if signing_keys else "signing_mode"):
+                signing = SigningSettings.from_text(signing_keys, signing_mode)
+            optional: dict[str, Any] = {}  # None: the field's default
+            if limits is not None:
+                optional["limits"] = Limits(**limits)
+            if max_sources is not None:
+                optional["max_sources"] = max_sources
+            return cls(
+                listen=addresses,
+                reference=reference,
+                type_map=VehicleTypeMap((*by_sysid, *rules), default_vehicle_type),
+                drop_after_s=drop_after_s,
+                request_streams=request_streams,
+                record_db=record_db,
+                signing=signing,
+                max_vehicles=max_vehicles,
+                max_vehicles_per_source=max_vehicles_per_source,
+                rate_per_source_msg_s=rate_per_source_msg_s,
+                burst_per_source_msgs=burst_per_source_msgs,
+                **optional,
+            )
+        except SettingError as err:
+            raise SettingError(label.get(err.name, err.name), err.reason) from err

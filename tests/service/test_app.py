@@ -16,6 +16,7 @@ import pytest
 
 from tests.conftest import free_udp_port
 from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, start_converging_fleet
+from trajcast.errors import BridgeError
 
 TIMEOUT = httpx.Timeout(30.0)
 
@@ -323,7 +324,6 @@ def test_overload_sheds_with_503_instead_of_queueing(serve: Callable[..., Runnin
 # --- bridge settings from the service's settings ---------------------------------------------------------------
 def test_vehicle_type_settings_become_bridge_rules_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
     """TRAJCAST_VEHICLE_TYPES (by sysid) first, then TRAJCAST_VEHICLE_TYPE_RULES, as the bridge resolves them."""
-    from service.app import bridge_settings
     from service.bridge.config import TypeRule
     from service.settings import ServiceSettings
 
@@ -331,7 +331,7 @@ def test_vehicle_type_settings_become_bridge_rules_in_order(monkeypatch: pytest.
     monkeypatch.setenv("TRAJCAST_VEHICLE_TYPE_RULES", '["autopilot:ardupilotmega=arducopter", "vendor_id:0x26ac=px4-x500"]')
     monkeypatch.setenv("TRAJCAST_VEHICLE_DROP_AFTER_S", "120")
     monkeypatch.setenv("TRAJCAST_MAVLINK", '["udpin:127.0.0.1:14550"]')
-    bs = bridge_settings(ServiceSettings(auth=False))
+    bs = ServiceSettings(auth=False).bridge_settings()
     assert bs.type_map.rules == (TypeRule("bebop-like", sysid=7), TypeRule("arducopter", autopilot=3), TypeRule("px4-x500", vendor_id=0x26AC))
     assert bs.type_map.needs_autopilot_version
     assert bs.drop_after_s == 120.0
@@ -358,3 +358,42 @@ def test_bad_vehicle_settings_name_the_field(field: str, value: object, says: st
         ServiceSettings(auth=False, **{field: value})  # type: ignore[arg-type]
     text = str(info.value)
     assert field in text and says in text
+
+
+@pytest.mark.parametrize(
+    ("options", "settings", "option", "setting"),
+    [
+        (["--listen", "tcp:1.2.3.4:5"], {"mavlink": ["tcp:1.2.3.4:5"]}, "--listen", "mavlink"),
+        (["--vehicle-type", "autopilot:nonsense=x"], {"vehicle_type_rules": ["autopilot:nonsense=x"]}, "--vehicle-type", "vehicle_type_rules"),
+        (["--reference", "91,0,0"], {"reference": (91.0, 0.0, 0.0)}, "--reference", "reference"),
+        (["--signing", "require"], {"mavlink_signing_mode": "require"}, "--signing", "mavlink_signing_mode"),
+        (
+            ["--signing", "verify", "--signing-key", "7=hex:abcd"],
+            {"mavlink_signing_mode": "verify", "mavlink_signing_keys": {"7": "hex:abcd"}},
+            "--signing-key",
+            "mavlink_signing_keys",
+        ),
+        (
+            ["--signing", "verify", "--signing-key", "udpin:127.0.0.1:9=passphrase:x"],
+            {"mavlink_signing_mode": "verify", "mavlink_signing_keys": {"udpin:127.0.0.1:9": "passphrase:x"}},
+            "--signing-key",
+            "mavlink_signing_keys",
+        ),
+    ],
+)
+def test_trajcast_bridge_and_the_service_refuse_a_bridge_value_alike(options: list[str], settings: dict[str, object], option: str, setting: str) -> None:
+    """One constructor, BridgeSettings.from_values, behind both: the same check and text, each naming
+    the value as it is given (the option, the setting)."""
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+    from trajcast.cli import build_parser
+    from trajcast.cli_live import bridge_settings_from_args
+
+    with pytest.raises(BridgeError) as cli:
+        bridge_settings_from_args(build_parser().parse_args(["bridge", "--no-record", *options]))
+    with pytest.raises(ValidationError) as service:
+        ServiceSettings(auth=False, **settings)  # type: ignore[arg-type]
+    (error,) = service.value.errors()
+    name, _, reason = str(cli.value).partition(": ")
+    assert name.startswith(option) and error["loc"] == (setting,) and error["msg"] == f"Value error, {reason}"

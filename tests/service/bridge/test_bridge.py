@@ -717,7 +717,7 @@ def test_settings_reject_stale_not_below_drop(stale: float, drop: float) -> None
 
 def test_settings_need_a_listen_address() -> None:
     with pytest.raises(BridgeError, match="listen"):
-        BridgeSettings(listen=[])
+        Bridge(BridgeSettings(listen=[])).start()  # ingest() alone needs none
     for receivers in (0, 17):
         with pytest.raises(BridgeError, match="receivers"):
             BridgeSettings(receivers=receivers)

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from service.app import bridge_settings
 from service.bridge import tracks as T  # noqa: N812
 from service.bridge.bridge import Bridge
 from service.bridge.config import BridgeSettings, Limits
@@ -375,7 +374,7 @@ def test_settings_carry_the_limits_to_the_bridge() -> None:
         mavlink_alt_max_m=3000.0,
         mavlink_wind_max_m_s=30.0,
     )
-    b = bridge_settings(s)
+    b = s.bridge_settings()
     assert (b.max_vehicles, b.max_vehicles_per_source, b.rate_per_source_msg_s, b.burst_per_source_msgs) == (50, 5, 300.0, 20_000.0)
     assert (b.limits.alt_min_m, b.limits.alt_max_m, b.limits.wind_max_m_s, b.limits.speed_max_m_s) == (-100.0, 3000.0, 30.0, 100.0)
     with pytest.raises(ValueError, match="mavlink_alt_min_m"):

@@ -323,14 +323,15 @@ def test_service_settings_validate_signing_at_start_up(monkeypatch: pytest.Monke
     text = _settings_error(mavlink_signing_mode="verify", mavlink_signing_keys={"7": f"hex:{secret}", "8": "hex:00"})
     assert "mavlink_signing_keys" in text and "keys[8]: hex: the key must be 32 bytes, got 1" in text
     assert secret not in text  # the good key is not echoed in the error
-    assert "mavlink_signing_mode require needs at least one key in mavlink_signing_keys" in _settings_error(mavlink_signing_mode="require")
+    text = _settings_error(mavlink_signing_mode="require")
+    assert "mavlink_signing_mode" in text and "signing mode require needs at least one key" in text
     assert "mavlink_signing_mode" in _settings_error(mavlink_signing_mode="sometimes")
     text = _settings_error(mavlink=["udpin:127.0.0.1:14550"], mavlink_signing_keys={"udpin:127.0.0.1:14999": f"hex:{secret}"})
     assert "udpin:127.0.0.1:14999: not one of the listen addresses" in text
     monkeypatch.setenv("TRAJCAST_MAVLINK_SIGNING_MODE", "require")
     monkeypatch.setenv("TRAJCAST_MAVLINK_SIGNING_KEYS", '{"*": "passphrase:fleet"}')
     s = ServiceSettings(auth=False)
-    assert s.mavlink_signing_mode is SigningMode.REQUIRE and s.signing().any_system == passphrase_key("fleet")
+    assert s.mavlink_signing_mode is SigningMode.REQUIRE and s.bridge_settings().signing.any_system == passphrase_key("fleet")
     assert "fleet" not in repr(s)
 
 
