@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from service.bridge.bridge import VehicleInfo
+from service.bridge.view import VehicleInfo
 from service.forecast import Forecast, ForecastInput
 
 

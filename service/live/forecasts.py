@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.bridge.bridge import Bridge, LinkState, VehicleInfo
+from service.bridge.bridge import Bridge
+from service.bridge.view import LinkState, VehicleInfo
 from service.forecast import Forecast, ForecastEngine, ForecastInput, UnknownModelError
 from service.live.checks import LiveLimits, VehicleState, check_forecast, check_input, check_vehicle
 from service.live.plans import DeclaredPlan, PlanStore

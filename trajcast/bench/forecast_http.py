@@ -271,7 +271,8 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     """A bridge holding ``n_vehicles`` simulated vehicles as the live loop finds it: a smooth-turn
     fleet (sim) flown for ``fleet_s``, its MAVLink datagrams of the last ``telemetry_s`` sent over
     loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
-    from service.bridge.bridge import Bridge, BridgeSettings
+    from service.bridge.bridge import Bridge
+    from service.bridge.config import BridgeSettings
     from sim.fleet.link import FleetLink
     from sim.fleet.scenario import load_scenario
     from sim.fleet.stack import Fleet

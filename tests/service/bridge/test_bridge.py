@@ -23,8 +23,10 @@ from numpy.typing import NDArray
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
-from service.bridge.bridge import Bridge, BridgeSettings, LinkState, TypeRule, VehicleInfo, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
+from service.bridge.bridge import Bridge
+from service.bridge.config import BridgeSettings, TypeRule, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.flightdb import list_flights, load_flight
+from service.bridge.view import LinkState, VehicleInfo
 from sim.fleet.link import FleetLink
 from sim.fleet.px4 import FlightMode, LandedState
 from sim.fleet.scenario import home_offsets_enu_m, load_scenario
@@ -716,7 +718,7 @@ def test_settings_reject_stale_not_below_drop(stale: float, drop: float) -> None
 
 def test_settings_need_a_listen_address() -> None:
     with pytest.raises(BridgeError, match="listen"):
-        BridgeSettings(listen=[])
+        Bridge(BridgeSettings(listen=[])).start()  # ingest() alone needs none
     for receivers in (0, 17):
         with pytest.raises(BridgeError, match="receivers"):
             BridgeSettings(receivers=receivers)

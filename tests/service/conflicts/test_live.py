@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.bridge.bridge import LinkState, VehicleInfo
+from service.bridge.view import LinkState, VehicleInfo
 from service.conflicts.alerts import AlertTracker
 from service.forecast import Forecast
 from service.live.conflicts import ConflictMode, Minima, find_live_conflicts, live_conflicts
