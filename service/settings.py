@@ -132,7 +132,7 @@ class ServiceSettings(BaseSettings):
     separation_by_type: dict[str, SeparationMinima] = Field(
         default_factory=dict, description='vehicle type -> minima, e.g. {"bebop-like": {"h_sep_m": 30, "v_sep_m": 10}}'
     )
-    # bounds on what one vehicle or one request may cost (issue 13)
+    # bounds on what one vehicle or one request may cost
     max_conflicts: int = Field(1000, ge=1, le=1_000_000, description="conflicts per answer, the worst first; the live alerts track these")
     max_check_trajectories: int = Field(1000, ge=2, le=10_000, description="trajectories per POST /v1/conflicts/check")
     max_check_points_per_trajectory: int = Field(20_000, ge=2, le=20_000, description="points per trajectory of POST /v1/conflicts/check")

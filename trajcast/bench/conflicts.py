@@ -27,8 +27,8 @@ about 50-75 ms, 19 MiB; state-based N = 5,000 about 17-26 ms against 4.6 s and 3
 all-pairs reference (~180-270x).
 
 Dense rows (:func:`bench_dense`, ``python -m trajcast.bench.conflicts --dense``): N vehicles hovering
-within a few metres of one spot, every pair in conflict (issue 13: spoofed vehicles, a hostile
-POST /v1/conflicts/check). ``unbounded`` is the service before the fix: every pair through
+within a few metres of one spot, every pair in conflict (what spoofed vehicles or a hostile
+POST /v1/conflicts/check can cause). ``unbounded`` is the unbounded engine: every pair through
 :func:`detect` and into the answer; ``bounded`` is :func:`detect_worst` with the service's default
 limit (1,000). Each row runs in a fresh interpreter: seconds (engine and JSON), peak RSS above
 what the interpreter held before the call, pairs in the answer, total pairs, the answer's bytes.

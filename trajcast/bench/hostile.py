@@ -2,7 +2,7 @@
 what the service does under each of them.
 
 The MAVLink senders build real frames with pymavlink and send them over UDP, as a spoofer or a
-broken autopilot would; the HTTP cases are the heavy or malformed requests of issue 13. The
+broken autopilot would; the HTTP cases are heavy or malformed requests. The
 benchmark starts ``trajcast serve`` (auth off, a fresh registry) and ``trajcast fleet --scenario
 converging`` (whose pair loses separation at fleet time 60.1 s) for every case, runs the case, and
 measures: /healthz latency while it runs, /v1/vehicles and /v1/conflicts (status, time, size,

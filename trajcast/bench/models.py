@@ -1,7 +1,7 @@
 """Model benchmarks: ``trajcast bench train`` and ``trajcast bench rollout``.
 
 Each prints a table of measured figures with the paper's models and ours side by side in the same
-run. Targets (issue 3): pretraining on the paper dataset <= 60 s, fine-tuning on a 100 s flight
+run. Targets: pretraining on the paper dataset <= 60 s, fine-tuning on a 100 s flight
 <= 10 s, open-loop rollout of 1,000 vehicles x 60 s <= 1 s. Wall-clock figures on a shared 2-core
 machine vary by tens of percent between runs; the rollout rows are best of ``repeats``.
 """
