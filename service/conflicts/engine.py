@@ -1,4 +1,4 @@
-"""Conflict detection along sampled forecasts, and from current states, with all-pairs references.
+"""Conflict detection along sampled forecasts, and from current states: the definitions, the engine and its bounded form.
 
 Frame and units: local ENU (x east, y north, z up), metres, seconds (see :mod:`sim.frames`).
 

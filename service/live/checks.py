@@ -2,7 +2,7 @@
 forecast input (:func:`check_input`) and its forecast (:func:`check_forecast`), each against
 :class:`LiveLimits`. A check answers why a vehicle cannot be forecast, or None; a vehicle with a
 reason is :attr:`VehicleState.INVALID`. The bridge's own verdict
-(:attr:`~service.bridge.bridge.VehicleInfo.invalid_reason`) is taken as it is; these checks do not
+(:attr:`~service.bridge.view.VehicleInfo.invalid_reason`) is taken as it is; these checks do not
 trust the bridge to have checked."""
 
 from __future__ import annotations
