@@ -118,9 +118,10 @@ class SigningSettings:
     """Keys and mode; :meth:`from_text` builds them from ``{scope: key text}``."""
 
     mode: SigningMode = SigningMode.OFF
-    by_sysid: Mapping[int, bytes] = field(default_factory=dict)
-    by_listen: Mapping[tuple[str, int], bytes] = field(default_factory=dict)
-    any_system: bytes | None = None
+    # the keys are secrets: never in a repr (a logged BridgeSettings shows the mode only)
+    by_sysid: Mapping[int, bytes] = field(default_factory=dict, repr=False)
+    by_listen: Mapping[tuple[str, int], bytes] = field(default_factory=dict, repr=False)
+    any_system: bytes | None = field(default=None, repr=False)
 
     @classmethod
     def from_text(cls, keys: Mapping[str, str], mode: SigningMode | str = SigningMode.OFF) -> SigningSettings:

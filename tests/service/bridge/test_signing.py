@@ -138,6 +138,14 @@ def test_hex_and_base64_keys_are_the_bytes() -> None:
     assert parse_key("base64:" + base64.b64encode(KEY_OTHER).decode()) == KEY_OTHER
 
 
+def test_keys_are_not_in_the_settings_repr() -> None:
+    """A logged BridgeSettings (or SigningSettings) shows the mode, never a key's bytes."""
+    signing = SigningSettings.from_text({"7": hexkey(KEY_OTHER), "*": hexkey(KEY_OTHER)}, SigningMode.REQUIRE)
+    text = repr(BridgeSettings(listen=[], signing=signing))
+    assert "require" in text.lower()
+    assert repr(KEY_OTHER) not in text and KEY_OTHER.hex() not in text
+
+
 # --- verify mode -----------------------------------------------------------------------------------
 def test_correctly_signed_frames_are_applied(start: Callable[..., Link]) -> None:
     link = start({"7": "passphrase:seven's secret"}, "verify")
