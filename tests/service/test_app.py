@@ -385,10 +385,10 @@ def test_trajcast_bridge_and_the_service_refuse_a_bridge_value_alike(options: li
     """One constructor, BridgeSettings.from_values, behind both: the same check and text, each naming
     the value as it is given (the option, the setting)."""
     from pydantic import ValidationError
-    from trajcast.cli_live import bridge_settings_from_args
 
     from service.settings import ServiceSettings
     from trajcast.cli import build_parser
+    from trajcast.cli.live import bridge_settings_from_args
 
     with pytest.raises(BridgeError) as cli:
         bridge_settings_from_args(build_parser().parse_args(["bridge", "--no-record", *options]))
