@@ -69,15 +69,20 @@ def cli():
 # --- models: a tiny dataset and small models, built once per session ------------------------------
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(autouse=True)
 def _torch_one_thread() -> None:
-    """One intra-op thread for torch in the test process (when a collected module imported it).
+    """torch configured as every entry point configures it (one intra-op thread), before each test.
 
-    The models are tiny, so a second thread buys little; on a 2-core machine that is busy with
-    something else, torch's spinning worker threads made a 0.2 s LSTM training take 13 s."""
+    Before each test, not once: numba's OpenMP threading layer sets the OpenMP thread count of the
+    thread that launches a parallel kernel (measured: torch.get_num_threads() 1 -> 2 after one
+    numba prange kernel), so a test that flies the fleet or runs the bridge in process left torch on
+    two threads, and an LSTM trained twice with the same seed on two threads differed; on a busy
+    2-core machine torch's spinning worker threads also made a 0.2 s training take 13 s."""
     torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_num_threads(1)
+    if torch is not None and torch.get_num_threads() != 1:
+        from models.runtime import configure_torch
+
+        configure_torch()
 
 
 @pytest.fixture(scope="session")
