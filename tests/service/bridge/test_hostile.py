@@ -425,7 +425,8 @@ def test_memory_of_dropped_vehicles_is_released_after_10000_ids_come_and_go(cloc
         datagrams = [Vehicle(s, 1 + wave).heartbeat() for _ in range(4) for s in range(1, 251)]
         addresses = [("127.0.0.1", 41_000 + 10 * wave + p) for p in range(4) for _ in range(250)]
         bridge.ingest(datagrams, addresses)
-        assert len(bridge.vehicles()) == 1000
+        # read in full once (wave 0), then counted: reading 1,000 vehicles with no shared frame takes ~4 s a time
+        assert (len(bridge.vehicles()) if wave == 0 else bridge.vehicle_count()) == 1000
         peak_store = max(peak_store, bridge.store.nbytes)
         clock.t_s += 20.0
         bridge.upkeep()
