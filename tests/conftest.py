@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +21,13 @@ import pytest
 from sim.params import VehicleParams, load_profile
 
 REPO = Path(__file__).resolve().parents[1]
+
+# numba's OpenMP worker threads wait for work by sleeping, not spinning, as the service's commands
+# run them (trajcast.cli sets this for serve, demo, bridge): read when libgomp loads, at the first
+# parallel kernel call, in this process and in the CLI processes the tests start. Spinning, they took
+# the other core from the tests and processes running beside them (measured: a 6-vehicle fleet step
+# 2.5-7 ms instead of 0.4 ms); results are the same either way.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 SHARED_FLIGHTS = REPO.parent / "shared" / "flights"
 
 
@@ -137,54 +148,115 @@ def start_cli(*args: str, stdout: Path, stderr: Path, cwd: Path | None = None) -
 # --- `trajcast reproduce --quick`, started as soon as the tests are collected -----------------------
 #
 # It takes about a minute (tests/test_cli_models.py checks what it writes). Started right after
-# collection, and only when a selected test uses the ``reproduce_quick`` fixture, it runs on the
-# second core beside the other tests instead of after them.
+# collection, and only when a selected test uses the ``reproduce_quick`` fixture, it runs beside the
+# other tests instead of after them. Under pytest-xdist every worker collects every test, so the
+# first worker to claim the run's folder (one folder per test run, shared by its workers) starts it,
+# the worker that runs the test waits for it through the exit code the run leaves in that folder,
+# and the last worker to finish stops what is left and removes the folder.
+
+
+class ReproduceProcess:
+    """The reproduce run as a process of any worker: its exit code is read from the file its shell
+    wrapper writes when it ends, so a worker that did not start it can wait for it too."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def returncode(self) -> int | None:
+        rc = self.root / "rc"
+        return int(rc.read_text()) if rc.is_file() else None
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while (code := self.returncode()) is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired("trajcast reproduce --quick", timeout or 0.0)
+            time.sleep(0.2)
+        return code
 
 
 @dataclass
 class ReproduceRun:
-    proc: subprocess.Popen[bytes]
+    proc: ReproduceProcess
     root: Path
     out: Path  # --out
     stdout: Path
     stderr: Path
 
 
-_REPRODUCE_RUNS: list[ReproduceRun] = []
+_RUN_ID = uuid.uuid4().hex  # this process's, when it is not an xdist worker
 
 
-def _start_reproduce() -> ReproduceRun:
-    """``--real-flights`` names an empty folder: the real-data stage is skipped with a note, here as
-    on any machine without ../shared/flights (with them it adds about 25 s)."""
-    root = Path(tempfile.mkdtemp(prefix="trajcast-reproduce-"))
-    out, no_real = root / "out", root / "no-real-flights"
+def _reproduce_root() -> Path:
+    """The run's folder: one per test run (xdist's run id is shared by its workers)."""
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or _RUN_ID
+    return Path(tempfile.gettempdir()) / f"trajcast-reproduce-{run_id}"
+
+
+def _reproduce_run(root: Path) -> ReproduceRun:
+    return ReproduceRun(ReproduceProcess(root), root, root / "out", root / "stdout", root / "stderr")
+
+
+_STARTED: list[subprocess.Popen[bytes]] = []  # the wrapper, in the process that started it
+
+
+def _start_reproduce(root: Path) -> ReproduceRun:
+    """Starts the run unless another worker of this test run claimed it first. ``--real-flights``
+    names an empty folder: the real-data stage is skipped with a note, here as on any machine
+    without ../shared/flights (with them it adds about 25 s)."""
+    run = _reproduce_run(root)
+    try:
+        root.mkdir()  # the claim: atomic, so exactly one worker starts the run
+    except FileExistsError:
+        return run
+    no_real = root / "no-real-flights"
     no_real.mkdir()
-    args = ("reproduce", "--out", str(out), "--quick", "--real-flights", str(no_real), "--no-progress")
-    run = ReproduceRun(start_cli(*args, stdout=root / "stdout", stderr=root / "stderr"), root, out, root / "stdout", root / "stderr")
-    _REPRODUCE_RUNS.append(run)
+    args = ("reproduce", "--out", str(run.out), "--quick", "--real-flights", str(no_real), "--no-progress")
+    # sh writes the exit code atomically once the run ends; its own session, so a stop kills the group
+    wrapper = ["sh", "-c", '"$@"; echo $? > "$0.tmp" && mv "$0.tmp" "$0"', str(root / "rc"), sys.executable, "-m", "trajcast.cli", *args]
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    with run.stdout.open("wb") as out, run.stderr.open("wb") as err:
+        proc = subprocess.Popen(wrapper, stdout=out, stderr=err, cwd=REPO, env=env, start_new_session=True)
+    (root / "pgid").write_text(str(proc.pid))
+    _STARTED.append(proc)
     return run
 
 
-def _stop_reproduce(run: ReproduceRun) -> None:
-    if run.proc.poll() is None:  # not waited for: a test failed first, or the session was cut short
-        run.proc.kill()
-        run.proc.wait()
-    shutil.rmtree(run.root, ignore_errors=True)
+def _stop_reproduce(root: Path) -> None:
+    """Kills the run if it is still going (a test failed first, or the session was cut short) and
+    removes its folder."""
+    pgid = root / "pgid"
+    if pgid.is_file() and not (root / "rc").is_file():
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(int(pgid.read_text()), signal.SIGKILL)
+    shutil.rmtree(root, ignore_errors=True)
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
     if session.config.option.collectonly:
         return
     if any("reproduce_quick" in getattr(item, "fixturenames", ()) for item in session.items):
-        _start_reproduce()
+        _start_reproduce(_reproduce_root())
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    while _REPRODUCE_RUNS:
-        _stop_reproduce(_REPRODUCE_RUNS.pop())
+    for proc in _STARTED:
+        proc.poll()  # reaped if it has ended; left running if a test of another worker still waits for it
+    root = _reproduce_root()
+    if not root.is_dir():
+        return
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is not None:  # the last worker to finish cleans up
+        (root / f"done-{worker}").touch()
+        if len(list(root.glob("done-*"))) < int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")):
+            return
+    _stop_reproduce(root)
+    for proc in _STARTED:
+        proc.wait()
 
 
 @pytest.fixture(scope="session")
 def reproduce_quick() -> ReproduceRun:
     """The ``trajcast reproduce --out DIR --quick`` run of this session, started at collection."""
-    return _REPRODUCE_RUNS[0] if _REPRODUCE_RUNS else _start_reproduce()
+    root = _reproduce_root()
+    return _reproduce_run(root) if root.is_dir() else _start_reproduce(root)
