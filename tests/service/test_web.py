@@ -200,14 +200,20 @@ def test_live_view_of_the_converging_pair(serve: Callable[..., Running], browser
         pair_css = "#alerts li[data-pair]"
         wait_for(browser, lambda d: d.find_elements("css selector", pair_css), "the converging pair's alert", timeout_s=LOSS_S - SKIP_S + 5.0)
         seen_at = time.monotonic()
-        alert = browser.find_element("css selector", pair_css)
-        pair = alert.get_attribute("data-pair")
-        time_to_loss_s = float(alert.get_attribute("data-time-to-loss-s"))
+        # the alert read in one call: the page rebuilds its alert list at every snapshot, so an
+        # element found in one call may be gone by the next (a stale element reference)
+        alert = browser.execute_script(
+            "const e = document.querySelector(arguments[0]); "
+            "return {pair: e.dataset.pair, ttl: e.dataset.timeToLossS, level: e.dataset.level, text: e.innerText}",
+            pair_css,
+        )
+        pair = alert["pair"]
+        time_to_loss_s = float(alert["ttl"])
         true_remaining = LOSS_S - SKIP_S - (seen_at - fleet_t0)
         assert true_remaining > 0, "the page showed the alert only after the loss of separation"
         assert pair in (f"{ids[0]}-{ids[1]}", f"{ids[1]}-{ids[0]}"), (pair, ids)
-        assert alert.get_attribute("data-level") in ("advisory", "caution", "warning")
-        assert time_to_loss_s > 0 and f"loss in {time_to_loss_s:.1f} s" in alert.text, alert.text
+        assert alert["level"] in ("advisory", "caution", "warning")
+        assert time_to_loss_s > 0 and f"loss in {time_to_loss_s:.1f} s" in alert["text"], alert["text"]
         # the page shows what the stream said at its last snapshot (up to a period, plus the
         # stream's own period, behind this moment), so its time to loss may run a little long
         assert abs(time_to_loss_s - true_remaining) < 4.0, (time_to_loss_s, true_remaining)
