@@ -145,6 +145,42 @@ def start_cli(*args: str, stdout: Path, stderr: Path, cwd: Path | None = None) -
         return subprocess.Popen(cmd, stdout=out, stderr=err, cwd=cwd or REPO, env=env)
 
 
+# --- the order in which pytest-xdist hands out the test files ---------------------------------------
+#
+# `make test` runs the files on parallel workers (--dist loadfile --no-loadscope-reorder): each file
+# goes whole to the next free worker, in collection order. The longest files (measured: each over
+# 25 s of wall time) are collected first, longest first, so that the last files to finish are short
+# ones and the workers end together; the others keep their usual order. By basename, unique in tests/.
+
+LONGEST_FILES_FIRST = (
+    "test_cli_bridge.py",
+    "test_cli_models.py",
+    "test_app.py",
+    "test_cli.py",
+    "test_fleet_stack.py",
+    "test_cli_fleet.py",
+    "test_pipeline.py",
+    "test_models_jobs.py",
+    "test_readme.py",
+    "test_web.py",
+    "test_openapi_fuzz.py",
+    "test_cli_demo.py",
+    "test_stream.py",
+    "test_engine.py",
+    "test_interop_mavutil.py",
+    "test_cli_serve.py",
+    "test_models.py",
+    "test_interop_mavsdk.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return  # one process: the usual order
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
+
+
 # --- `trajcast reproduce --quick`, started as soon as the tests are collected -----------------------
 #
 # It takes about a minute (tests/test_cli_models.py checks what it writes). Started right after
