@@ -30,10 +30,13 @@ figure4: setup
 	$(BIN)/trajcast simulate --profile paper-quadrotor --scenario paper-fig4 --flights 1 --seed 4 --format csv --out $(OUT)/paper-fig4
 	$(BIN)/trajcast plot flight $(OUT)/paper-fig4/flight_0000.csv --out $(OUT)/figure4.png
 
+# pytest on 3 workers (pytest-xdist) although there are 2 cores: many end-to-end tests wait on real
+# time (fleets flying in real time, uvicorn, UDP), so a third worker fills the waits. Each file goes
+# whole to one worker (module fixtures are built once), longest first (tests/conftest.py).
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 3 --dist loadfile --no-loadscope-reorder
 
 bench: setup
 	$(BIN)/trajcast bench sim
