@@ -26,7 +26,7 @@ from sim.flight import CSV_COLUMNS, Flight
 from tests.conftest import free_udp_port, start_cli
 
 Run = subprocess.CompletedProcess[str]
-START_TIMEOUT_S = 60.0  # an interpreter's start, imports and numba's cached kernels, on a busy 2-core machine
+START_TIMEOUT_S = 120.0  # an interpreter's start, imports and numba's cached kernels, on a busy 2-core machine
 STOP_TIMEOUT_S = 15.0  # the fleet after SIGTERM
 BRIDGE_S = 4  # the bridge's --duration in the tests that run it
 BENCH_TIMEOUT_S = 600.0  # bench ingest first captures 26 s of fleet traffic (of the largest size asked, 250 at most)

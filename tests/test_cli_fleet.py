@@ -24,7 +24,7 @@ from sim.fleet.telemetry import DEFAULT_RATES_HZ
 
 REPO = Path(__file__).resolve().parents[1]
 Run = subprocess.CompletedProcess[str]
-START_TIMEOUT_S = 60.0  # interpreter start, imports and numba's cached kernels, on a busy machine
+START_TIMEOUT_S = 120.0  # interpreter start, imports and numba's cached kernels, on a busy machine
 STOP_TIMEOUT_S = 5.0
 
 

@@ -20,7 +20,8 @@ READ_KEY = "read-key-0123456789"
 WRITE_KEY = "write-key-0123456789"
 ADMIN_KEY = "admin-key-0123456789"
 KEYS = {READ_KEY: "trajcast.read", WRITE_KEY: "trajcast.write", ADMIN_KEY: "trajcast.admin"}
-START_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 90.0  # the service in a thread: imports, the models, numba's cached kernels, on a busy 2-core machine
+FLEET_START_S = 120.0  # `trajcast fleet` started until the service has its vehicles: an interpreter, imports, take-off; a wait, not what is tested
 
 
 @dataclass

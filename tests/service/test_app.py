@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import free_udp_port
-from tests.service.conftest import ADMIN_KEY, READ_KEY, WRITE_KEY, Running, start_converging_fleet
+from tests.service.conftest import ADMIN_KEY, FLEET_START_S, READ_KEY, WRITE_KEY, Running, start_converging_fleet
 from trajcast.errors import BridgeError
 
 TIMEOUT = httpx.Timeout(30.0)
@@ -164,7 +164,7 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
     skip_s, loss_s = 40.0, 60.1
     fleet = start_converging_fleet(port, skip_s)
     try:
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + FLEET_START_S
         vehicles: list[dict[str, object]] = []
         while time.monotonic() < deadline:
             vehicles = httpx.get(f"{s.base}/v1/vehicles", headers=s.headers(READ_KEY)).json()["vehicles"]

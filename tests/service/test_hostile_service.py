@@ -18,7 +18,7 @@ import pytest
 from websockets.sync.client import connect
 
 from tests.conftest import free_udp_port
-from tests.service.conftest import READ_KEY, Running, start_converging_fleet
+from tests.service.conftest import FLEET_START_S, READ_KEY, Running, start_converging_fleet
 from trajcast.bench import hostile as H  # noqa: N812
 
 TIMEOUT = httpx.Timeout(10.0)
@@ -55,7 +55,7 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         time.sleep(1.0)
         assert _get(s, "/v1/vehicles").status_code == 200  # the first read: no frame from either
         fleet = start_converging_fleet(port, 45.0)
-        _wait("the real pair", lambda: len(_real(_get(s, "/v1/vehicles").json()["vehicles"])) == 2, 60.0)
+        _wait("the real pair", lambda: len(_real(_get(s, "/v1/vehicles").json()["vehicles"])) == 2, FLEET_START_S)
         late = (H.nan_position, H.nan_wind, H.huge_position, H.deep_altitude, H.time_backwards, H.id_flood, H.crowd)
         by_attack = {make.__name__: H.Sender(target, make()).start() for make in late}
         senders += by_attack.values()

@@ -37,7 +37,7 @@ from service.stream.hub import CONTROL_QUEUE, HubFullError, StreamHub
 from sim.fleet.px4 import LandedState
 from sim.frames import LocalFrame
 from tests.conftest import free_udp_port
-from tests.service.conftest import READ_KEY, WRITE_KEY, Running, start_converging_fleet
+from tests.service.conftest import FLEET_START_S, READ_KEY, WRITE_KEY, Running, start_converging_fleet
 
 RECV_S = 10.0  # every receive waits at most this long
 AUDIENCE = "trajcast-api"
@@ -471,7 +471,7 @@ def test_live_fleet_in_the_stream(serve: Callable[..., Running]) -> None:
         assert recv(only_1)["vehicles"] == ["1"]
         assert recv(far)["area_enu_m"] == [100000.0, 100000.0, 100100.0, 100100.0]
         stack.enter_context(converging_fleet(port))
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + FLEET_START_S
         msg: dict[str, Any] = {}
         while time.monotonic() < deadline:
             msg = next_of(everything, "snapshot")

@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from tests.conftest import free_udp_port
-from tests.service.conftest import READ_KEY, Running, start_converging_fleet
+from tests.service.conftest import FLEET_START_S, READ_KEY, Running, start_converging_fleet
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
@@ -186,7 +186,7 @@ def test_live_view_of_the_converging_pair(serve: Callable[..., Running], browser
     fleet = start_converging_fleet(port, SKIP_S)
     try:
         # when the fleet's clock passed SKIP_S: when the service first has both vehicles (as in test_app)
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + FLEET_START_S
         ids: list[str] = []
         while time.monotonic() < deadline and fleet.poll() is None:
             vehicles = httpx.get(f"{s.base}/v1/vehicles", headers=s.headers(READ_KEY)).json()["vehicles"]

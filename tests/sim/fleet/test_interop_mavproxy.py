@@ -24,7 +24,7 @@ import pytest
 from pymavlink import mavutil
 
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
-START_TIMEOUT_S = 60.0  # the fleet's start-up included
+START_TIMEOUT_S = 120.0  # the fleet's start-up included
 PX4_MODE_NAMES = set(mavutil.px4_map)  # what MAVProxy can show (and set) for a PX4 vehicle
 
 FIELD = re.compile(r"(\w+) : ([^,}]+)")
