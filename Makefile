@@ -30,13 +30,14 @@ figure4: setup
 	$(BIN)/trajcast simulate --profile paper-quadrotor --scenario paper-fig4 --flights 1 --seed 4 --format csv --out $(OUT)/paper-fig4
 	$(BIN)/trajcast plot flight $(OUT)/paper-fig4/flight_0000.csv --out $(OUT)/figure4.png
 
-# pytest on 3 workers (pytest-xdist) although there are 2 cores: many end-to-end tests wait on real
-# time (fleets flying in real time, uvicorn, UDP), so a third worker fills the waits. Each file goes
-# whole to one worker (module fixtures are built once), longest first (tests/conftest.py).
+# pytest in one process. `pytest -n 3 --dist loadfile --no-loadscope-reorder` (pytest-xdist, longest
+# files first: tests/conftest.py) takes about 8.5 instead of 13 minutes here, but on 2 cores its load
+# (about 7) made end-to-end tests whose vehicles fly in real time miss their moment (measured: one
+# failure in 1,057 tests), so CI stays serial.
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q -n 3 --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -q
 
 bench: setup
 	$(BIN)/trajcast bench sim
