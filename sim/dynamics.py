@@ -67,7 +67,8 @@ class PaperPDController:
         for i in range(3):
             pos_meas = state[i] + pos_noise_m[i]
             vel_fb = state[3 + i] + (wind_m_s[i] if params.velocity_feedback is VelocityFeedback.GROUND else 0.0)
-            acc[i] = params.kp_pos_1_s2[i] * (ref[i] - pos_meas) + params.kd_pos_1_s[i] * (ref[3 + i] - vel_fb)
+            vel_ref = params.velocity_feedforward_gain * ref[3 + i]
+            acc[i] = params.kp_pos_1_s2[i] * (ref[i] - pos_meas) + params.kd_pos_1_s[i] * (vel_ref - vel_fb)
             if params.accel_feedforward:
                 acc[i] += ref[6 + i]
 

@@ -33,7 +33,8 @@ P_KPA, P_KDA = 11, 14  # 3 each
 P_GROUND, P_FF, P_TILT, P_TMAX = 17, 18, 19, 20
 P_DRAG = 21  # 3 columns
 P_LAG_T, P_LAG_Q = 24, 25
-N_PARAMS = 26
+P_FFV = 26  # velocity feed-forward gain
+N_PARAMS = 27
 
 
 def pack_params(params: list[VehicleParams], dt_s: float) -> NDArray[np.float64]:
@@ -50,6 +51,7 @@ def pack_params(params: list[VehicleParams], dt_s: float) -> NDArray[np.float64]
         out[i, P_DRAG : P_DRAG + 3] = p.drag_coeff_n_s_m
         out[i, P_LAG_T] = lag_gain(p.thrust_time_constant_s, dt_s)
         out[i, P_LAG_Q] = lag_gain(p.torque_time_constant_s, dt_s)
+        out[i, P_FFV] = p.velocity_feedforward_gain
     return out
 
 
@@ -183,7 +185,7 @@ def run_steps(state, refs, noise, t0_s, dt_s, substeps, params, omega, d_omega, 
             for i in range(3):
                 pos_meas = s[i] + (noise[b, k, i] if has_noise else 0.0)
                 vel_fb = s[3 + i] + p[P_GROUND] * w[i]
-                acc[i] = p[P_KP + i] * (r[i] - pos_meas) + p[P_KD + i] * (r[3 + i] - vel_fb) + p[P_FF] * r[6 + i]
+                acc[i] = p[P_KP + i] * (r[i] - pos_meas) + p[P_KD + i] * (p[P_FFV] * r[3 + i] - vel_fb) + p[P_FF] * r[6 + i]
             phi, theta, psi = s[6], s[7], s[8]
             # One set of trigonometric values serves the controller and the plant's first substep.
             sphi, cphi = _sincos(phi)

@@ -51,6 +51,7 @@ class VehicleParams:
     kd_att_1_s: Vec3
     velocity_feedback: VelocityFeedback
     accel_feedforward: bool  # add the desired acceleration to the position PD output
+    velocity_feedforward_gain: float  # the position PD's velocity reference is this times the setpoint's velocity
     max_tilt_rad: float  # bound on the desired roll and pitch
     max_thrust_to_weight: float  # bound on U1 / (m g): the motors saturate
     drag_coeff_n_s_m: Vec3  # linear drag on the air-relative velocity
@@ -84,7 +85,11 @@ _NON_NEGATIVE = {
     "torque_time_constant_s",
     "position_noise_std_m",
     "setpoint_latency_s",
+    "velocity_feedforward_gain",
 }
+#: Fields added after the first profiles were written, with the value that keeps their behaviour:
+#: a profile file without them loads as before.
+_OPTIONAL_DEFAULTS: dict[str, Any] = {"velocity_feedforward_gain": 1.0}
 
 
 def _number(value: Any, field: str, profile: str) -> float:
@@ -99,6 +104,8 @@ def _number(value: Any, field: str, profile: str) -> float:
 def _validate(data: dict[str, Any], *, name: str) -> VehicleParams:
     fields = {f.name for f in dataclasses.fields(VehicleParams)} - {"name"}
     data.pop("name", None)
+    for key, value in _OPTIONAL_DEFAULTS.items():
+        data.setdefault(key, value)
     missing = sorted(fields - data.keys())
     if missing:
         raise ProfileError(f"profile {name!r}: missing field {missing[0]!r}")
@@ -135,6 +142,8 @@ def _validate(data: dict[str, Any], *, name: str) -> VehicleParams:
             raise ProfileError(f"profile {name!r}: field {field!r} must be >= 0, got {raw!r}")
     if values["max_tilt_rad"] >= math.pi / 2:
         raise ProfileError(f"profile {name!r}: field 'max_tilt_rad' must be < pi/2, got {values['max_tilt_rad']!r}")
+    if values["velocity_feedforward_gain"] > 2.0:
+        raise ProfileError(f"profile {name!r}: field 'velocity_feedforward_gain' must be <= 2, got {values['velocity_feedforward_gain']!r}")
     if values["max_thrust_to_weight"] <= 1.0:
         raise ProfileError(f"profile {name!r}: field 'max_thrust_to_weight' must be > 1 to hover, got {values['max_thrust_to_weight']!r}")
     return VehicleParams(**values)

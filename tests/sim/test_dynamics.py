@@ -1,6 +1,7 @@
 """The plant and the PD cascade: equilibrium, settling, batched kernel against the reference."""
 
 import copy
+import dataclasses
 import math
 
 import numba
@@ -72,7 +73,8 @@ def _reference_fly(traj: DesiredTrajectory, wind: DrydenWind, params: list[Vehic
 
 @pytest.mark.parametrize("substeps", [1, 3])
 def test_batched_kernel_equals_the_reference(quad: VehicleParams, bebop: VehicleParams, table1: VehicleParams, substeps: int) -> None:
-    params = [quad, bebop, table1, quad, bebop, quad]
+    slow = dataclasses.replace(quad, velocity_feedforward_gain=0.4, setpoint_latency_s=0.13)  # a calibrated-looking profile
+    params = [quad, bebop, table1, quad, bebop, slow]
     b, n = len(params), 300
     rngs = flight_rngs(7, b)
     traj = smooth_turn(SmoothTurnConfig(), n * DT_S, DT_S, rngs)

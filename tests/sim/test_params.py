@@ -59,11 +59,17 @@ def test_adding_a_profile_is_a_file(tmp_path: Path) -> None:
         (lambda t: t + "\nmass_lb = 3\n", "unknown field 'mass_lb'"),
         (lambda t: t.replace("max_thrust_to_weight = 2.0", "max_thrust_to_weight = 0.9"), "must be > 1 to hover"),
         (lambda t: t + "\n[[[", "not valid TOML"),
+        (lambda t: t.replace("velocity_feedforward_gain = 1.0", "velocity_feedforward_gain = 3.0"), "'velocity_feedforward_gain' must be <= 2"),
     ],
 )
 def test_bad_profiles_name_the_field(tmp_path: Path, edit, needle: str) -> None:
     with pytest.raises(ProfileError, match=needle.replace("[", r"\[").replace("(", r"\(")):
         load_profile(_write(tmp_path, edit(BASE.read_text())))
+
+
+def test_a_profile_written_before_the_feedforward_gain_loads_as_before(tmp_path: Path) -> None:
+    p = load_profile(_write(tmp_path, BASE.read_text().replace("velocity_feedforward_gain = 1.0\n", "")))
+    assert p.velocity_feedforward_gain == 1.0
 
 
 def test_unknown_profile_lists_the_known_ones() -> None:
