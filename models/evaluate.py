@@ -9,6 +9,12 @@ Baselines, always reported beside a model:
 - ``persistence``: one-step Y_hat(t+1) = Y(t); open-loop Y_hat(t) = Y(0);
 - ``constant-velocity``: one-step Y(t) + (Y(t) - Y(t-1)); open-loop Y(0) + t (Y(1) - Y(0)) / dt,
   which uses one more true sample than the models get.
+- ``delayed-setpoint``: Y_hat(t) = Y_d(t - d), one number d fitted on the model's training flights
+  (recorded in its artifact as ``delay_baseline_s``; for older artifacts, fitted on the evaluated
+  flights themselves, which flatters the baseline). What a user could compute in one line, and the
+  yardstick a model must beat on real flights (../shared/flights/README.md).
+
+All of them are computed on the flights as the model sees them, at the model's own step.
 
 Prediction intervals are split-conformal: on held-out flights the per-axis absolute error is
 collected by horizon (time since the last true position), and its ``level`` quantile per horizon bin,
@@ -32,7 +38,7 @@ from models.base import POS, POS_D, FlightBatch, Mode, TrajectoryModel, predict
 from sim.flight import Flight
 from trajcast.errors import ModelError
 
-BASELINES = ("tracking", "persistence", "constant-velocity")
+BASELINES = ("tracking", "persistence", "constant-velocity", "delayed-setpoint")
 DEFAULT_LEVEL = 0.9
 BIN_S = 0.25  # horizon bin of the open-loop interval table
 
@@ -59,11 +65,19 @@ def error_stats(pred: torch.Tensor | NDArray, true: torch.Tensor | NDArray) -> E
     return ErrorStats(float(torch.sqrt((e**2).mean())), float(e.mean()), float(e.max()), float((e**2).mean()), int(e.numel()))
 
 
-def baseline(name: str, x: torch.Tensor, mode: Mode) -> torch.Tensor:
-    """x (B, N, 10) raw rows -> (B, N, 3) the baseline's prediction."""
+def baseline(name: str, x: torch.Tensor, mode: Mode, *, delay_steps: float = 0.0) -> torch.Tensor:
+    """x (B, N, 10) raw rows -> (B, N, 3) the baseline's prediction; ``delay_steps`` (rows, may be
+    fractional) for ``delayed-setpoint``."""
     pos = x[..., POS]
     if name == "tracking":
         return x[..., POS_D].clone()
+    if name == "delayed-setpoint":
+        n = x.shape[1]
+        rows = torch.clamp(torch.arange(n, dtype=torch.float64) - delay_steps, 0.0, n - 1)
+        i0 = torch.clamp(torch.floor(rows).long(), max=max(n - 2, 0))
+        w = (rows - i0).to(x.dtype)[None, :, None]
+        sp = x[..., POS_D]
+        return sp[:, i0] * (1 - w) + sp[:, torch.clamp(i0 + 1, max=n - 1)] * w
     out = pos.clone()
     if name == "persistence":
         if mode is Mode.ONE_STEP:
@@ -90,10 +104,10 @@ def _groups(flights: Sequence[Flight]) -> list[FlightBatch]:
     return [FlightBatch.from_flights(g) for g in by_len.values()]
 
 
-def _pooled(model: TrajectoryModel | None, flights: Sequence[Flight], mode: Mode, which: str | None = None) -> ErrorStats:
+def _pooled(model: TrajectoryModel | None, flights: Sequence[Flight], mode: Mode, which: str | None = None, delay_steps: float = 0.0) -> ErrorStats:
     sq, ab, mx, n = 0.0, 0.0, 0.0, 0
     for batch in _groups(flights):
-        pred = predict(model, batch.x, mode) if which is None else baseline(which, batch.x, mode)
+        pred = predict(model, batch.x, mode) if which is None else baseline(which, batch.x, mode, delay_steps=delay_steps)
         s = error_stats(pred, batch.x[..., POS])
         sq += s.mse_m2 * s.n
         ab += s.mean_m * s.n
@@ -117,15 +131,28 @@ def on_model_step(model: TrajectoryModel, flights: Sequence[Flight]) -> list[Fli
     return out
 
 
-def evaluate(model: TrajectoryModel, flights: Sequence[Flight], calibration: Calibration | None = None) -> dict[str, Any]:
-    """Errors of the model in both modes, and of the baselines, pooled over ``flights``."""
+def evaluate(model: TrajectoryModel, flights: Sequence[Flight], calibration: Calibration | None = None, delay_s: float | None = None) -> dict[str, Any]:
+    """Errors of the model in both modes, and of the baselines, pooled over ``flights``, all at the
+    model's step. ``delay_s``: the delayed-setpoint baseline's delay (from the model's training
+    flights); None fits it on ``flights``."""
+    from models.sysid import fit_setpoint_delay
+
     if not flights:
         raise ModelError("no flights to evaluate on")
     flights = on_model_step(model, flights)
-    out: dict[str, Any] = {"n_flights": len(flights), "duration_s": float(sum(f.duration_s for f in flights))}
+    fitted_on = "the model's training flights"
+    if delay_s is None:
+        delay_s, fitted_on = fit_setpoint_delay(flights), "the evaluated flights (the model records none)"
+    out: dict[str, Any] = {
+        "n_flights": len(flights),
+        "duration_s": float(sum(f.duration_s for f in flights)),
+        "step_s": float(model.dt_s),
+        "delayed_setpoint": {"delay_s": float(delay_s), "fitted_on": fitted_on},
+    }
+    steps = float(delay_s) / float(model.dt_s)
     for mode in Mode:
         entry: dict[str, Any] = {"model": _pooled(model, flights, mode).to_json()}
-        entry["baselines"] = {b: _pooled(None, flights, mode, b).to_json() for b in BASELINES}
+        entry["baselines"] = {b: _pooled(None, flights, mode, b, steps).to_json() for b in BASELINES}
         if calibration is not None:
             entry["interval_coverage"] = coverage(model, flights, mode, calibration)
         out[mode.value] = entry

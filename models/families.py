@@ -10,15 +10,18 @@ from torch import nn
 from models.delta import DeltaConfig, DeltaMLP
 from models.paper_lstm import PaperLSTM, PaperLSTMConfig
 from models.paper_mlp import PaperMLP, PaperMLPConfig
+from models.physics import PhysicsConfig, PhysicsModel
 from trajcast.errors import ModelError
 
 FAMILIES: dict[str, tuple[type[nn.Module], type]] = {
     PaperMLP.family: (PaperMLP, PaperMLPConfig),
     PaperLSTM.family: (PaperLSTM, PaperLSTMConfig),
     DeltaMLP.family: (DeltaMLP, DeltaConfig),
+    PhysicsModel.family: (PhysicsModel, PhysicsConfig),  # identified by models.sysid, not trained
 }
 # short names accepted by the CLI's --arch
 ARCH_ALIASES = {"mlp": PaperMLP.family, "lstm": PaperLSTM.family, "delta": DeltaMLP.family}
+TRAINABLE = (PaperMLP.family, PaperLSTM.family, DeltaMLP.family)
 DEFAULT_FAMILY = DeltaMLP.family
 
 

@@ -73,3 +73,20 @@ def trajectories(flight: Flight, preds: Mapping[str, NDArray[np.float64]], title
     axes[3].grid(alpha=0.3)
     fig.suptitle(title)
     return _save(fig, out)
+
+
+def calibration_figure(flight: Flight, simulated_m: NDArray[np.float64], delayed_m: NDArray[np.float64], delay_s: float, title: str, out: Path) -> Path:
+    """One calibration flight per axis: setpoint, measured, the calibrated simulation and the delayed setpoint."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True, constrained_layout=True)
+    for i, (ax, axis) in enumerate(zip(axes, ("x (east)", "y (north)", "z (up)"), strict=True)):
+        ax.plot(flight.t_s, flight.pos_d_m[:, i], color="0.6", lw=1, label="setpoint")
+        ax.plot(flight.t_s, delayed_m[:, i], color="tab:orange", lw=1, ls="--", label=f"setpoint delayed {delay_s:.2f} s")
+        ax.plot(flight.t_s, flight.pos_m[:, i], color="k", lw=1.2, label="measured")
+        ax.plot(flight.t_s, simulated_m[:, i], color="tab:blue", lw=1.2, label="calibrated simulation")
+        ax.set_ylabel(f"{axis} [m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[0].legend(loc="upper right", fontsize=8, ncol=4)
+    axes[-1].set_xlabel("t [s]")
+    return _save(fig, out)

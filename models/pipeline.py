@@ -21,18 +21,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from models import families
+from models import families, sysid
 from models.base import flight_inputs
 from models.evaluate import Calibration, calibrate
 from models.logs import read_flights, resample
+from models.physics import PhysicsModel
 from models.registry import ArtifactInfo, Registry
-from models.train import Preset, TrainReport, finetune_preset, split_flights, train
+from models.train import Preset, TrainReport, finetune_preset, split_flights, train, validation_mse
 from sim.flight import Flight
+from sim.params import VehicleParams
 from trajcast.errors import ModelError, RegistryError
 
 log = logging.getLogger(__name__)
 
 MAX_LISTED_SOURCES = 20
+PHYSICS_DT_S = 0.1  # the step of calibrated physics models: the shipped models' step, what the service forecasts at
 
 
 @dataclass
@@ -124,6 +127,8 @@ def fit(
     extra: dict[str, Any] | None = None,
 ) -> TrainedModel:
     """Train a new model of ``family`` on ``flights`` at their own step."""
+    if families.resolve_family(family) not in families.TRAINABLE:
+        raise ModelError(f"{family} models are identified, not trained: use 'trajcast calibrate'")
     dt_s = flights_step_s(flights)
     hp = dict(hparams or {})
     hp.setdefault("dt_s", round(dt_s, 9))
@@ -136,6 +141,48 @@ def fit(
     return TrainedModel(model, meta, cal)
 
 
+def fit_physics(
+    flights: Sequence[Flight],
+    base_profile: VehicleParams,
+    *,
+    name: str,
+    dt_s: float = PHYSICS_DT_S,
+    seed: int = 0,
+    extra: dict[str, Any] | None = None,
+) -> tuple[TrainedModel, sysid.Calibration]:
+    """Identify ``base_profile``'s dynamics from ``flights`` (on the simulator's step) and wrap the
+    calibrated profile as a ``physics`` model stepping at ``dt_s``, its intervals calibrated on the
+    same flights (in-sample: the physics has 7 parameters, not thousands)."""
+    cal = sysid.calibrate(flights, base_profile, name=name, seed=seed)
+    model = PhysicsModel.from_profile(cal.profile, dt_s)
+    data = at_step(flights, dt_s)
+    intervals = calibrate(model, data)
+    meta = _finite_or_none(
+        {
+            "family": model.family,
+            "hparams": model.hparams(),
+            "dt_s": float(model.dt_s),
+            "history": int(model.history),
+            "frame": "ENU, metres, z up; seconds",
+            "preset": "calibrate",
+            "training": {"seconds": cal.seconds, "evaluations": cal.evaluations, "stopped": "finished"},
+            "training_data": describe_data(data),
+            "parent": None,
+            "metrics": {
+                "val_one_step_mse_m2": validation_mse(model, data, open_loop=False),
+                "val_open_loop_mse_m2": validation_mse(model, data, open_loop=True),
+                "validated_on": "the calibration flights (in-sample)",
+            },
+            "calibration": intervals.to_json(),
+            "calibrated_on": "the calibration flights (in-sample)",
+            "delay_baseline_s": cal.delay_baseline_s,
+            "system_identification": cal.to_json(),
+            **(extra or {}),
+        }
+    )
+    return TrainedModel(model, meta, intervals), cal
+
+
 def finetune(
     base: TrainedModel,
     flights: Sequence[Flight],
@@ -146,6 +193,8 @@ def finetune(
     extra: dict[str, Any] | None = None,
 ) -> TrainedModel:
     """The hybrid framework: start from ``base``, keep its scaling, train on a little real data."""
+    if base.family not in families.TRAINABLE:
+        raise ModelError(f"{base.spec or 'the base'} is a {base.family} model: it is identified, not fine-tuned; calibrate it again ('trajcast calibrate')")
     model = copy.deepcopy(base.model)
     data = at_step(flights, model.dt_s)
     ft = finetune_preset(preset)
@@ -181,6 +230,7 @@ def _metadata(
             "metrics": {"val_one_step_mse_m2": report.val_one_step_mse_m2, "val_open_loop_mse_m2": report.val_open_loop_mse_m2},
             "calibration": cal.to_json(),
             "calibrated_on": cal_on,
+            "delay_baseline_s": sysid.fit_setpoint_delay(data),
             **(extra or {}),
         }
     )

@@ -139,10 +139,10 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
     if config.with_paper_preset:
         extra_models["paper-mlp (paper preset)"] = pipeline.fit("paper-mlp", train_flights, get_preset("paper"), seed=config.seed)
 
-    sim_eval = {fam: evaluate(tm.model, [test], tm.calibration) for fam, tm in sim_models.items()}
+    sim_eval = {fam: evaluate(tm.model, [test], tm.calibration, tm.metadata.get("delay_baseline_s")) for fam, tm in sim_models.items()}
     rows = [_row(f"{FAMILY_LABEL[f]}, {preset.name} preset", sim_eval[f], train_s=sim_models[f].metadata["training"]["seconds"]) for f in families]
     for label, tm in extra_models.items():
-        rows.append(_row(label, evaluate(tm.model, [test]), train_s=tm.metadata["training"]["seconds"]))
+        rows.append(_row(label, evaluate(tm.model, [test], None, tm.metadata.get("delay_baseline_s")), train_s=tm.metadata["training"]["seconds"]))
     rows += _baseline_rows(sim_eval["delta-mlp"])
     coverage = {FAMILY_LABEL[f]: {m.value: sim_eval[f][m.value].get("interval_coverage") for m in Mode} for f in families}
     results["simulation"] = {
@@ -160,7 +160,7 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
                 tm = sim_models["paper-lstm"]
             else:
                 tm = pipeline.fit("paper-lstm", train_flights, replace(preset, max_seconds=config.sweep_max_seconds), hparams={"window": T}, seed=config.seed)
-            r = evaluate(tm.model, [test])
+            r = evaluate(tm.model, [test], None, tm.metadata.get("delay_baseline_s"))
             for mode, values in lstm_mse.items():
                 values.append(r[mode]["model"]["mse_m2"])
         mlp = {m: sim_eval["paper-mlp"][m]["model"]["mse_m2"] for m in ("one-step", "open-loop")}
@@ -187,7 +187,7 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
         rows, base_eval = [], None
         for variant, by_fam in variants.items():
             for fam, tm in by_fam.items():
-                r = evaluate(tm.model, tests, tm.calibration)
+                r = evaluate(tm.model, tests, tm.calibration, tm.metadata.get("delay_baseline_s"))
                 base_eval = r
                 train_s = tm.metadata["training"]["seconds"] if variant != "sim-only" else None
                 rows.append(_row(f"{FAMILY_LABEL[fam]}, {variant}", r, variant=variant, family=fam, train_s=train_s))

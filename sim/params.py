@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from trajcast.errors import ProfileError
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
@@ -71,6 +73,13 @@ class VehicleParams:
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, name: str) -> VehicleParams:
         return _validate(dict(data), name=name)
+
+    def to_toml(self, header: str = "") -> str:
+        """The profile as a TOML file that :func:`load_profile` reads back to an equal profile;
+        ``header`` lines become comments at the top."""
+        body = {k: v for k, v in self.to_dict().items() if k != "name"}
+        comments = "".join(f"# {line}\n".replace("# \n", "#\n") for line in header.splitlines())
+        return comments + tomli_w.dumps(body)
 
 
 _VEC_FIELDS = {"inertia_kg_m2", "kp_pos_1_s2", "kd_pos_1_s", "kp_att_1_s2", "kd_att_1_s", "drag_coeff_n_s_m"}

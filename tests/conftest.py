@@ -116,13 +116,18 @@ def tiny_preset():
 
 @pytest.fixture(scope="session")
 def trained(tiny_flights: list, tiny_preset) -> dict:
-    """One small model of every family fitted on ``tiny_flights``: {family: TrainedModel}.
+    """One small model of every family fitted on ``tiny_flights``: {family: TrainedModel}; the
+    ``physics`` one calibrated on them (from paper-table1's plant: the flights were flown by
+    paper-quadrotor, whose gains it must find).
 
     Shared by many tests: never modify these models in place (copy them first)."""
     from models import pipeline
-    from models.families import FAMILIES
+    from models.families import TRAINABLE
+    from sim.params import load_profile
 
-    return {family: pipeline.fit(family, tiny_flights, tiny_preset, seed=0) for family in FAMILIES}
+    out = {family: pipeline.fit(family, tiny_flights, tiny_preset, seed=0) for family in TRAINABLE}
+    out["physics"] = pipeline.fit_physics(tiny_flights, load_profile("paper-table1"), name="sim-quad", dt_s=0.01)[0]
+    return out
 
 
 @pytest.fixture(scope="session")

@@ -25,7 +25,7 @@ from sim.flight import Flight
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PRED_HEADER = "t,x,y,z,x_lo,x_hi,y_lo,y_hi,z_lo,z_hi"
 MODE_KEYS = ("one-step", "open-loop")
-BASELINE_KEYS = ("tracking", "persistence", "constant-velocity")
+BASELINE_KEYS = ("tracking", "persistence", "constant-velocity", "delayed-setpoint")
 STAT_KEYS = ("rmse_m", "mean_m", "max_m", "mse_m2", "n")
 REPRODUCE_TIMEOUT_S = 900.0
 

@@ -115,6 +115,10 @@ class ModelError(TrajcastError):
     """A model configuration or training/prediction request is invalid."""
 
 
+class CalibrationError(ModelError):
+    """Flights that cannot identify a vehicle's dynamics, or a fit that identified nothing."""
+
+
 class FleetError(TrajcastError):
     """A fleet scenario, vehicle declaration or network target is invalid."""
 

@@ -16,7 +16,7 @@ from models import families
 from models.base import POS, POS_D, FlightBatch, GenericLoop, Mode, flight_inputs, predict_one_step, predict_open_loop, windows
 from models.delta import DeltaMLP
 from models.evaluate import BASELINES, baseline, calibrate, coverage, error_stats, evaluate
-from models.families import FAMILIES
+from models.families import FAMILIES, TRAINABLE
 from models.scaling import MinMaxScaler, Standardizer
 from models.train import PRESETS, Preset, split_flights, train, validation_mse
 from sim.flight import Flight
@@ -55,7 +55,7 @@ def overfit_preset() -> Preset:
     )
 
 
-@pytest.mark.parametrize("family", FAMILY_NAMES)
+@pytest.mark.parametrize("family", TRAINABLE)
 def test_training_loss_falls_on_a_tiny_dataset(family: str, tiny_flights: list[Flight], overfit_preset: Preset) -> None:
     flights = tiny_flights[:2]  # 2 x 3 s
     torch.manual_seed(0)
@@ -150,7 +150,7 @@ def outlier_fits(tiny_flights: list[Flight], tiny_preset: Preset) -> tuple[dict[
     ]
     train_split, val_split = split_flights(flights, tiny_preset.val_fraction, seed=0)
     assert all(float(f.pos_m.min()) > 900.0 for f in val_split)
-    return {family: pipeline.fit(family, flights, tiny_preset, seed=0) for family in FAMILY_NAMES}, train_split, val_split
+    return {family: pipeline.fit(family, flights, tiny_preset, seed=0) for family in TRAINABLE}, train_split, val_split
 
 
 @pytest.mark.parametrize("family", ["paper-mlp", "paper-lstm"])
@@ -198,8 +198,10 @@ def test_open_loop_and_one_step_agree_at_the_first_step_then_differ(family: str,
     assert one.shape == ol.shape == (2, x.shape[1], 3)
     true = x[..., POS]
     assert torch.equal(one[:, 0], true[:, 0]) and torch.equal(ol[:, 0], true[:, 0])
-    # the first prediction sees the same (true) initial position in both modes
-    torch.testing.assert_close(ol[:, 1], one[:, 1], rtol=0, atol=1e-4)
+    # the first prediction sees the same (true) initial position in both modes; the physics model
+    # also interpolates the setpoint toward the next row, which only the open loop has (a mm here)
+    atol = 2e-3 if family == "physics" else 1e-4
+    torch.testing.assert_close(ol[:, 1], one[:, 1], rtol=0, atol=atol)
     assert float((ol[:, 2:] - one[:, 2:]).abs().max()) > 1e-3
 
 
@@ -406,7 +408,8 @@ def test_evaluate_reports_the_model_and_every_baseline_in_both_modes(trained: di
         entry = result[mode.value]
         assert set(entry["baselines"]) == set(BASELINES)
         for name in BASELINES:
-            expected = error_stats(baseline(name, x, mode), x[..., POS])
+            steps = result["delayed_setpoint"]["delay_s"] / tm.dt_s
+            expected = error_stats(baseline(name, x, mode, delay_steps=steps), x[..., POS])
             assert entry["baselines"][name]["rmse_m"] == pytest.approx(expected.rmse_m)
             assert entry["baselines"][name]["n"] == expected.n
         pred = predict_one_step(tm.model, x) if mode is Mode.ONE_STEP else predict_open_loop(tm.model, x)

@@ -18,7 +18,7 @@ import torch
 from models import pipeline
 from models.base import FlightBatch, Mode, flight_inputs, predict_one_step, predict_open_loop
 from models.evaluate import Calibration, evaluate
-from models.families import FAMILIES
+from models.families import FAMILIES, TRAINABLE
 from models.predict import predict_flights, write_prediction_csv
 from models.registry import METADATA_FILE, WEIGHTS_FILE, Registry
 from models.reproduce import quick_config
@@ -77,7 +77,7 @@ def test_saved_then_loaded_model_predicts_identically(family: str, trained: dict
     assert loaded.metadata["vehicle_type"] == "sim-quad" and loaded.metadata["version"] == 1
 
 
-@pytest.mark.parametrize("family", FAMILY_NAMES)
+@pytest.mark.parametrize("family", TRAINABLE)
 def test_metadata_records_family_hparams_step_scaling_and_data(family: str, trained: dict, tiny_flights: list[Flight], tiny_preset: Preset) -> None:
     tm = trained[family]
     meta = tm.metadata
@@ -114,7 +114,7 @@ def test_training_data_hash_changes_with_any_sample(tiny_flights: list[Flight]) 
     assert pipeline.describe_data(tiny_flights[::-1])["inputs_sha256"] != base["inputs_sha256"]
 
 
-@pytest.mark.parametrize("family", FAMILY_NAMES)
+@pytest.mark.parametrize("family", TRAINABLE)
 def test_same_data_and_seed_give_the_same_model(family: str, tiny_flights: list[Flight], tiny_preset: Preset) -> None:
     a = pipeline.fit(family, tiny_flights, tiny_preset, seed=3)
     b = pipeline.fit(family, tiny_flights, tiny_preset, seed=3)
@@ -148,7 +148,7 @@ def test_a_model_with_unbounded_intervals_saves_and_loads(
 # --- fine-tuning ------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("family", FAMILY_NAMES)
+@pytest.mark.parametrize("family", TRAINABLE)
 def test_finetuned_model_records_its_parent_and_keeps_its_scaling(
     family: str, trained: dict, heldout_flights: list[Flight], tiny_preset: Preset, registry: Registry
 ) -> None:

@@ -15,12 +15,12 @@ import sys
 from collections.abc import Sequence
 
 from trajcast import __version__
-from trajcast.cli import bench, demo, flights, live, models, serve, simulate
+from trajcast.cli import bench, calibrate, demo, flights, live, models, serve, simulate
 from trajcast.errors import TrajcastError
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-COMMAND_GROUPS = (simulate, bench, models, flights, live, serve, demo)  # in the order of `trajcast --help`
+COMMAND_GROUPS = (simulate, bench, calibrate, models, flights, live, serve, demo)  # in the order of `trajcast --help`
 
 
 class _Parser(argparse.ArgumentParser):

@@ -179,12 +179,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     tm = pipeline.load(_registry(args), args.vehicle_type)
     flights = pipeline.read_for_model(args.flight, tm.dt_s)
-    result = evaluate(tm.model, flights, tm.calibration)
+    result = evaluate(tm.model, flights, tm.calibration, tm.metadata.get("delay_baseline_s"))
     result["model"] = tm.spec
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     print(f"{tm.spec} ({tm.family}) on {len(flights)} segment(s), {result['duration_s']:.1f} s at {tm.dt_s:g} s")
+    ds = result["delayed_setpoint"]
+    print(f"delayed-setpoint baseline: {ds['delay_s']:.2f} s, fitted on {ds['fitted_on']}")
     print(f"{'mode':<10} {'predictor':<20} {'RMSE m':>9} {'mean m':>9} {'max m':>9}")
     for mode in MODES:
         entry = result[mode]
