@@ -145,12 +145,37 @@ def run_forecast_http(args: argparse.Namespace) -> int:
     return 0
 
 
+def _real_flights_arguments(p: argparse.ArgumentParser) -> None:
+    default = Path(__file__).resolve().parents[3] / "shared" / "flights" / "nanobench"
+    p.add_argument("--flights", type=Path, default=default, help="folder of real flight CSVs (default: ../shared/flights/nanobench beside the checkout)")
+    p.add_argument("--train", action="append", default=None, help="flight name(s) to fit on, repeatable (default: B2_circle_medium_rep1)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def run_real_flights(args: argparse.Namespace) -> int:
+    from trajcast.bench.real_flights import bench_real_flights, print_report
+
+    report = bench_real_flights(args.flights, args.train or ["B2_circle_medium_rep1"])
+    if args.json:
+        _print_json(report)
+    else:
+        print_report(report)
+    return 0
+
+
 BENCHES: tuple[BenchCommand, ...] = (
     BenchCommand("sim", "simulator throughput, batched vs per-vehicle reference", _json_and_quick("fewer steps (a smoke run)"), run_sim),
     BenchCommand(
         "train", "training and fine-tuning time per model family and preset", _json_and_quick("small sizes (a smoke run)"), run_train, needs_torch=True
     ),
     BenchCommand("rollout", "open-loop rollout and one-step speed per family", _json_and_quick("small sizes (a smoke run)"), run_rollout, needs_torch=True),
+    BenchCommand(
+        "real-flights",
+        "calibrated physics, fine-tuned, sim-only and real-only models against the baselines on held-out real flights",
+        _real_flights_arguments,
+        run_real_flights,
+        needs_torch=True,
+    ),
     BenchCommand("fleet", "simulated vehicles in one process: can they keep real time at PX4's default rates?", _fleet_arguments, run_fleet),
     BenchCommand("ingest", "sustained MAVLink ingest on loopback: the bridge vs plain pymavlink, loss and CPU", _ingest_arguments, run_ingest),
     BenchCommand(
