@@ -8,9 +8,11 @@ from typing import Any
 from torch import nn
 
 from models.delta import DeltaConfig, DeltaMLP
+from models.hybrid import HybridConfig, HybridModel
 from models.paper_lstm import PaperLSTM, PaperLSTMConfig
 from models.paper_mlp import PaperMLP, PaperMLPConfig
 from models.physics import PhysicsConfig, PhysicsModel
+from models.setpoint import SetpointConfig, SetpointModel
 from trajcast.errors import ModelError
 
 FAMILIES: dict[str, tuple[type[nn.Module], type]] = {
@@ -18,6 +20,8 @@ FAMILIES: dict[str, tuple[type[nn.Module], type]] = {
     PaperLSTM.family: (PaperLSTM, PaperLSTMConfig),
     DeltaMLP.family: (DeltaMLP, DeltaConfig),
     PhysicsModel.family: (PhysicsModel, PhysicsConfig),  # identified by models.sysid, not trained
+    HybridModel.family: (HybridModel, HybridConfig),  # calibrated physics + learned correction (models.finetune)
+    SetpointModel.family: (SetpointModel, SetpointConfig),  # the delayed-setpoint baseline, when the gate picks it
 }
 # short names accepted by the CLI's --arch
 ARCH_ALIASES = {"mlp": PaperMLP.family, "lstm": PaperLSTM.family, "delta": DeltaMLP.family}

@@ -23,6 +23,7 @@ from torch import nn
 
 from models import families, sysid
 from models.base import flight_inputs
+from models.envelope import Envelope
 from models.evaluate import Calibration, calibrate
 from models.logs import read_flights, resample
 from models.physics import PhysicsModel
@@ -56,6 +57,11 @@ class TrainedModel:
     @property
     def spec(self) -> str | None:
         return self.info.spec if self.info else None
+
+    @property
+    def envelope(self) -> Envelope | None:
+        """What the training flights spanned (models/envelope.py); None for artifacts from before it was recorded."""
+        return Envelope.from_json(self.metadata.get("training_envelope"))
 
 
 # --- training data ------------------------------------------------------------------------------
@@ -157,7 +163,7 @@ def fit_physics(
     model = PhysicsModel.from_profile(cal.profile, dt_s)
     data = at_step(flights, dt_s)
     intervals = calibrate(model, data)
-    meta = _finite_or_none(
+    meta = finite_or_none(
         {
             "family": model.family,
             "hparams": model.hparams(),
@@ -176,6 +182,7 @@ def fit_physics(
             "calibration": intervals.to_json(),
             "calibrated_on": "the calibration flights (in-sample)",
             "delay_baseline_s": cal.delay_baseline_s,
+            "training_envelope": Envelope.from_flights(data, cal.delay_baseline_s).to_json(),
             "system_identification": cal.to_json(),
             **(extra or {}),
         }
@@ -215,7 +222,7 @@ def _metadata(
     extra: dict[str, Any] | None,
 ) -> dict[str, Any]:
     scalers = {name: m.to_json() for name, m in model.named_modules() if hasattr(m, "to_json") and name}
-    return _finite_or_none(
+    return finite_or_none(
         {
             "family": model.family,
             "hparams": model.hparams(),
@@ -230,20 +237,21 @@ def _metadata(
             "metrics": {"val_one_step_mse_m2": report.val_one_step_mse_m2, "val_open_loop_mse_m2": report.val_open_loop_mse_m2},
             "calibration": cal.to_json(),
             "calibrated_on": cal_on,
-            "delay_baseline_s": sysid.fit_setpoint_delay(data),
+            "delay_baseline_s": (delay := sysid.fit_setpoint_delay(data)),
+            "training_envelope": Envelope.from_flights(data, delay).to_json(),
             **(extra or {}),
         }
     )
 
 
-def _finite_or_none(value: Any) -> Any:
+def finite_or_none(value: Any) -> Any:
     """JSON has no inf or NaN (an unstable validation rollout gives them): they are stored as null."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
+        return {k: finite_or_none(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite_or_none(v) for v in value]
+        return [finite_or_none(v) for v in value]
     return value
 
 

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.base import FlightBatch, Mode, predict
+from models.envelope import guard
 from models.pipeline import TrainedModel
 from sim.flight import Flight
 from trajcast.errors import ModelError
@@ -26,14 +27,22 @@ class FlightPrediction:
     flight: Flight
     pos_m: NDArray[np.float64]  # (N, 3)
     half_width_m: NDArray[np.float64] | None  # (N, 3)
+    outside_envelope: bool = False  # open loop: inputs beyond the training envelope, interval widened
+    fallback: bool = False  # open loop: the model diverged, the rest is the delayed setpoint
 
 
 def predict_flights(tm: TrainedModel, flights: Sequence[Flight], mode: Mode) -> list[FlightPrediction]:
+    """Each flight predicted whole; open loop through the envelope guard (models/envelope.py)."""
     out = []
     for f in flights:
-        pred = predict(tm.model, FlightBatch.from_flights([f]).x, mode)[0].double().numpy()
+        x = FlightBatch.from_flights([f]).x
+        pred = predict(tm.model, x, mode)[0].double().numpy()
         hw = tm.calibration.half_width_m(mode, f.n_samples) if tm.calibration is not None else None
-        out.append(FlightPrediction(f, pred, hw))
+        if mode is Mode.OPEN_LOOP:
+            g = guard(tm.envelope, x.double().numpy(), pred[None], hw, 1, tm.dt_s)
+            out.append(FlightPrediction(f, g.pos_m[0], None if g.half_width_m is None else g.half_width_m[0], bool(g.outside[0]), bool(g.fallback[0])))
+        else:
+            out.append(FlightPrediction(f, pred, hw))
     return out
 
 

@@ -61,6 +61,7 @@ MIN_DURATION_S = 5.0
 MIN_SETPOINT_RANGE_M = 0.2  # the setpoint must travel at least this far (5th to 95th percentile) on some axis
 MAX_DELAY_BASELINE_S = 1.5
 SPIKE_SAMPLES = 5  # running median of the setpoint velocity (see setpoint_refs)
+INITIAL_VELOCITY_SPAN_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -183,20 +184,35 @@ def pack(base: VehicleParams, thetas: NDArray[np.float64]) -> NDArray[np.float64
     return out
 
 
-def initial_state(pos_m: NDArray[np.float64], psi_rad: float, gravity_m_s2: float) -> NDArray[np.float64]:
-    """(16,) level and at rest at ``pos_m``, thrust balancing gravity."""
+def initial_state(pos_m: NDArray[np.float64], psi_rad: float, gravity_m_s2: float, vel_m_s: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """(16,) level at ``pos_m``, at rest or moving with ``vel_m_s`` (relative to the air), thrust balancing gravity."""
     s = np.zeros(16)
     s[0:3], s[8], s[12] = pos_m, psi_rad, gravity_m_s2
+    if vel_m_s is not None:
+        s[3:6] = vel_m_s
     return s
+
+
+def initial_velocity(flight: Flight, span_s: float = INITIAL_VELOCITY_SPAN_S) -> NDArray[np.float64]:
+    """The measured velocity at the flight's start, over its first ``span_s`` (a flight cut from the
+    middle of another starts moving), relative to its mean wind."""
+    k = max(1, round(span_s / SIM_DT_S))
+    if flight.n_samples > 2 * k:  # one-sided second-order difference: exact for a constant acceleration (a start from rest gives 0)
+        p0, p1, p2 = flight.pos_m[0], flight.pos_m[k], flight.pos_m[2 * k]
+        v = (-3.0 * p0 + 4.0 * p1 - p2) / (2.0 * (flight.t_s[k] - flight.t_s[0]))
+    else:
+        v = np.zeros(3)
+    return v - flight.wind_m_s.mean(axis=0)
 
 
 def simulate_packed(packed: NDArray[np.float64], latency_s: NDArray[np.float64], refs: NDArray[np.float64], flight: Flight) -> NDArray[np.float64]:
     """Open-loop flights of S packed candidates along one flight's references: (S, N, 3) positions.
 
-    The flight is on :data:`SIM_DT_S`, starts level and at rest at its first measured position, in
-    its mean wind, held."""
+    The flight is on :data:`SIM_DT_S`, starts level at its first measured position with its measured
+    initial velocity (:func:`initial_velocity`), in its mean wind, held."""
     s = packed.shape[0]
-    state = np.repeat(initial_state(flight.pos_m[0], float(refs[0, 9]), float(packed[0, kernel.P_G]))[None], s, axis=0)
+    state0 = initial_state(flight.pos_m[0], float(refs[0, 9]), float(packed[0, kernel.P_G]), initial_velocity(flight))
+    state = np.repeat(state0[None], s, axis=0)
     wind = DrydenWind.constant(np.repeat(flight.wind_m_s.mean(axis=0)[None], s, axis=0))
     pos, _ = kernel.run(state, delay_refs(refs, latency_s, SIM_DT_S), packed, wind, float(flight.t_s[0]), SIM_DT_S)
     return pos

@@ -17,6 +17,7 @@ event loop for a bounded time so that one model call serves many of them.
 from __future__ import annotations
 
 import asyncio
+import enum
 import json
 import logging
 import math
@@ -30,6 +31,7 @@ import torch
 from numpy.typing import NDArray
 
 from models.base import Mode, predict_open_loop
+from models.envelope import guard
 from models.pipeline import TrainedModel, load
 from models.registry import ArtifactInfo, Registry, parse_spec, validate_vehicle_type, write_atomic
 from trajcast.errors import NotFoundError, RegistryError, RegistryStorageError, TrajcastError, UnavailableError
@@ -66,6 +68,15 @@ class ForecastInput:
     step_s: float = 1.0
 
 
+class ForecastStatus(enum.StrEnum):
+    """What a forecast is (models/envelope.py): the model's own, the model's with its interval widened
+    because the inputs lie outside its training envelope, or the delayed setpoint where the model diverged."""
+
+    MODEL = "model"
+    OUTSIDE_ENVELOPE = "outside_envelope"
+    FALLBACK = "fallback"
+
+
 @dataclass
 class Forecast:
     t_s: NDArray[np.float64]  # (M,) from now (exclusive) to now + horizon, every step_s
@@ -74,12 +85,16 @@ class Forecast:
     setpoint_m: NDArray[np.float64]  # (M, 3) the setpoints assumed: the plain-tracking baseline
     model: str  # vehicle_type@version
     level: float | None  # interval level (0.9) or None
+    status: ForecastStatus = field(default_factory=lambda: ForecastStatus.MODEL)
 
 
 @dataclass
 class _Loaded:
     tm: TrainedModel
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.envelope = self.tm.envelope  # parsed once, not per forecast
 
 
 class ActiveVersions:
@@ -279,8 +294,11 @@ class ForecastEngine:
             with loaded.lock, torch.inference_mode():  # torch modules are not re-entrant
                 pred = predict_open_loop(tm.model, x, n_known).double().numpy()  # (B, n, 3)
             hw = tm.calibration.half_width_m(Mode.OPEN_LOOP, x.shape[1], n_known) if tm.calibration is not None else None
+            g = guard(loaded.envelope, x.double().numpy(), pred, hw, n_known, dt)
             for b, k in enumerate(members):
-                out[k] = _output(inputs[k], rows[k], pred[b], hw, spec, tm)
+                status = ForecastStatus.FALLBACK if g.fallback[b] else ForecastStatus.OUTSIDE_ENVELOPE if g.outside[b] else ForecastStatus.MODEL
+                half = None if g.half_width_m is None else g.half_width_m[b]
+                out[k] = _output(inputs[k], rows[k], g.pos_m[b], half, spec, tm, status)
         return [f for f in out if f is not None]
 
     def forecast(self, vehicle_type: str, inp: ForecastInput, version: int | None = None) -> Forecast:
@@ -330,7 +348,9 @@ def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArra
 GridRows = tuple[NDArray[np.float32], int, NDArray[np.float64]]  # model input rows, known rows, grid times
 
 
-def _output(inp: ForecastInput, rows: GridRows, pred: NDArray[np.float64], hw: NDArray[np.float64] | None, spec: str, tm: TrainedModel) -> Forecast:
+def _output(
+    inp: ForecastInput, rows: GridRows, pred: NDArray[np.float64], hw: NDArray[np.float64] | None, spec: str, tm: TrainedModel, status: ForecastStatus
+) -> Forecast:
     x, _, grid = rows
     now = float(inp.t_s[-1])
     m = math.floor(inp.horizon_s / inp.step_s + 1e-9)
@@ -339,7 +359,7 @@ def _output(inp: ForecastInput, rows: GridRows, pred: NDArray[np.float64], hw: N
     sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64))
     half = _interp(t_out, grid, hw) if hw is not None else None
     level = tm.calibration.level if tm.calibration is not None else None
-    return Forecast(t_out, pos, half, sp, spec, level)
+    return Forecast(t_out, pos, half, sp, spec, level, status)
 
 
 def _interp(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:

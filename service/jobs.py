@@ -17,13 +17,23 @@ Schema (``PRAGMA application_id`` = :data:`APPLICATION_ID`, ``PRAGMA user_versio
 
     jobs(job_id TEXT PRIMARY KEY, vehicle_type TEXT, base TEXT, activate INTEGER, state TEXT,
          stage TEXT, progress REAL, message TEXT NULL, result TEXT NULL, created_s REAL,
-         started_s REAL NULL, finished_s REAL NULL)     -- index jobs_by_created (created_s)
+         started_s REAL NULL, finished_s REAL NULL,
+         method TEXT, gate TEXT NULL)                   -- index jobs_by_created (created_s)
+
+``method`` is the fine-tune method (models/finetune.py: ``calibrated`` or ``paper``), ``gate`` the
+JSON of the gate's verdict: every candidate's held-out error and which one was saved. A schema 1
+database (before both) is migrated in place: its jobs read as ``paper``, without a gate.
+
+The gate decides what is saved: the new model when it beats the calibrated physics and the
+delayed-setpoint and tracking baselines on held-out real data, else the best of those (the job's
+``message`` says why). ``activate`` then activates what was saved.
 """
 
 from __future__ import annotations
 
 import contextlib
 import enum
+import json
 import logging
 import os
 import sqlite3
@@ -37,7 +47,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from models import pipeline
+from models.finetune import Method, base_profile_of, finetune_gated
 from models.registry import Registry, parse_spec
+from models.sysid import SIM_DT_S
 from models.train import get_preset
 from service.errors_text import client_text
 from service.forecast import ForecastEngine, UnknownModelError
@@ -53,7 +65,7 @@ log = logging.getLogger(__name__)
 
 MAX_JOBS_KEPT = 1000  # finished jobs kept in the store; older ones are forgotten
 APPLICATION_ID = 0x544A434A  # "TJCJ": marks a trajcast job database
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 JOBS_DB_NAME = "jobs.sqlite"
 INTERRUPTED = "interrupted by restart"
 
@@ -86,9 +98,26 @@ class Job:
     created_s: float = field(default_factory=time.time)
     started_s: float | None = None
     finished_s: float | None = None
+    method: str = Method.CALIBRATED.value
+    gate: str | None = None  # JSON: the gate's verdict (models.gate.GateResult.to_json)
 
 
-_COLUMNS = ("job_id", "vehicle_type", "base", "activate", "state", "stage", "progress", "message", "result", "created_s", "started_s", "finished_s")
+_COLUMNS = (
+    "job_id",
+    "vehicle_type",
+    "base",
+    "activate",
+    "state",
+    "stage",
+    "progress",
+    "message",
+    "result",
+    "created_s",
+    "started_s",
+    "finished_s",
+    "method",
+    "gate",
+)
 assert len(_COLUMNS) == len(fields(Job))
 _SCHEMA = (
     """CREATE TABLE IF NOT EXISTS jobs (
@@ -103,7 +132,9 @@ _SCHEMA = (
         result TEXT,
         created_s REAL NOT NULL,
         started_s REAL,
-        finished_s REAL)""",
+        finished_s REAL,
+        method TEXT NOT NULL DEFAULT 'paper',
+        gate TEXT)""",
     "CREATE INDEX IF NOT EXISTS jobs_by_created ON jobs (created_s)",
     f"PRAGMA application_id = {APPLICATION_ID}",
     f"PRAGMA user_version = {SCHEMA_VERSION}",
@@ -115,14 +146,42 @@ _PRUNE = "DELETE FROM jobs WHERE job_id IN (SELECT job_id FROM jobs WHERE state 
 
 def _row(job: Job) -> tuple[object, ...]:
     activate, state = int(job.activate), job.state.value
-    return (job.id, job.vehicle_type, job.base, activate, state, job.stage, job.progress, job.message, job.result, job.created_s, job.started_s, job.finished_s)
+    return (
+        job.id,
+        job.vehicle_type,
+        job.base,
+        activate,
+        state,
+        job.stage,
+        job.progress,
+        job.message,
+        job.result,
+        job.created_s,
+        job.started_s,
+        job.finished_s,
+        job.method,
+        job.gate,
+    )
 
 
 def _job(row: tuple[object, ...]) -> Job:
-    jid, vt, base, activate, state, stage, progress, message, result, created, started, finished = row
+    jid, vt, base, activate, state, stage, progress, message, result, created, started, finished, method, gate = row
     return Job(
-        str(jid), str(vt), str(base), bool(activate), JobState(str(state)), float(progress), str(stage), message, result, float(created), started, finished
-    )  # type: ignore[arg-type]
+        str(jid),
+        str(vt),
+        str(base),
+        bool(activate),
+        JobState(str(state)),
+        float(progress),  # type: ignore[arg-type]
+        str(stage),
+        message,  # type: ignore[arg-type]
+        result,  # type: ignore[arg-type]
+        float(created),  # type: ignore[arg-type]
+        started,  # type: ignore[arg-type]
+        finished,  # type: ignore[arg-type]
+        str(method),
+        gate,  # type: ignore[arg-type]
+    )
 
 
 class JobStore:
@@ -170,6 +229,18 @@ class JobStore:
                 raise JobStoreError(f"{path} is not a trajcast job database (another application's SQLite database)")
         elif app_id != APPLICATION_ID:
             raise JobStoreError(f"{path} is not a trajcast job database (application_id {app_id:#x})")
+        elif version == 1:  # before fine-tune methods and the gate: add their columns
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                conn.execute("ALTER TABLE jobs ADD COLUMN method TEXT NOT NULL DEFAULT 'paper'")
+                conn.execute("ALTER TABLE jobs ADD COLUMN gate TEXT")
+                conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                conn.execute("COMMIT")
+            except BaseException:
+                with contextlib.suppress(sqlite3.Error):
+                    conn.execute("ROLLBACK")
+                raise
+            log.info("%s: job database migrated from schema 1 to %d", path, SCHEMA_VERSION)
         elif version != SCHEMA_VERSION:
             raise JobStoreError(f"{path} has job database schema {version}; this trajcast reads {SCHEMA_VERSION}")
         if path is not None:
@@ -283,7 +354,7 @@ class JobManager:
     def warnings(self) -> list[str]:
         return list(self.store.warnings)
 
-    def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False) -> Job:
+    def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
         """A job on an uploaded flight file (.csv, .ulg or .tlog), kept in a temporary file."""
         tmp = tempfile.NamedTemporaryFile(prefix="trajcast-upload-", suffix=suffix, delete=False)  # noqa: SIM115 - removed after the job
         with tmp:
@@ -296,14 +367,14 @@ class JobManager:
             finally:
                 path.unlink(missing_ok=True)
 
-        return self._submit(vehicle_type, base, flights, activate)
+        return self._submit(vehicle_type, base, flights, activate, method)
 
-    def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False) -> Job:
-        """A job on flights given by a loader (recorded flights), resampled to the base's step."""
-        return self._submit(vehicle_type, base, lambda dt_s: pipeline.at_step(load(), dt_s), activate)
+    def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
+        """A job on flights given by a loader (recorded flights), resampled to the simulator's step."""
+        return self._submit(vehicle_type, base, lambda dt_s: pipeline.at_step(load(), dt_s), activate, method)
 
-    def _submit(self, vehicle_type: str, base: str, flights: Callable[[float], list[Flight]], activate: bool) -> Job:
-        job = Job(uuid.uuid4().hex[:12], vehicle_type, base, activate=activate)
+    def _submit(self, vehicle_type: str, base: str, flights: Callable[[float], list[Flight]], activate: bool, method: Method) -> Job:
+        job = Job(uuid.uuid4().hex[:12], vehicle_type, base, activate=activate, method=method.value)
         self.store.add(job)  # JobStoreError before anything runs: the route answers with it
         self._pool.submit(self._run, job, flights)
         return replace(job)
@@ -351,12 +422,15 @@ class JobManager:
         self._set(job, state=JobState.RUNNING, started_s=time.time(), stage="loading", progress=0.05)
         try:
             base = pipeline.load(self.registry, job.base)
-            data = flights(base.dt_s)
+            data = flights(SIM_DT_S)  # calibration needs the simulator's step; models resample from it
             if not data:
                 raise TrajcastError("no usable flight segment in the data")
             self._set(job, stage="training", progress=0.2)
-            tm = pipeline.finetune(base, data, get_preset(self.preset))
-            self._set(job, stage="saving", progress=0.95)
+            gated = finetune_gated(
+                data, name=job.vehicle_type, method=Method(job.method), base=base, base_profile=base_profile_of(base), preset=get_preset(self.preset)
+            )
+            tm = gated.served
+            self._set(job, stage="saving", progress=0.95, gate=json.dumps(gated.gate.to_json()), message=gated.gate.reason)
             self._pin_served(job.vehicle_type)
             info = pipeline.save(self.registry, job.vehicle_type, tm)
             if job.activate:

@@ -127,7 +127,29 @@ def trained(tiny_flights: list, tiny_preset) -> dict:
 
     out = {family: pipeline.fit(family, tiny_flights, tiny_preset, seed=0) for family in TRAINABLE}
     out["physics"] = pipeline.fit_physics(tiny_flights, load_profile("paper-table1"), name="sim-quad", dt_s=0.01)[0]
+    out["physics-residual"] = _hybrid_on(tiny_flights, out["physics"])
+    out["delayed-setpoint"] = _setpoint_on(tiny_flights)
     return out
+
+
+def _hybrid_on(flights: list, physics) -> object:
+    """A physics-residual model on ``flights``: the calibrated physics and a correction fitted to its
+    residuals (a few iterations), as models.finetune builds it."""
+    from models.hybrid import HybridConfig, HybridModel, fit_residual, residual_set
+    from models.pipeline import TrainedModel
+
+    model = HybridModel(HybridConfig(physics.model.profile.to_dict(), 0.01))
+    data = residual_set(model, flights[:4])
+    fit_residual(model, data, None, None, iterations=30)
+    model.eval()
+    meta = {**physics.metadata, "family": model.family, "hparams": model.hparams(), "history": model.history}
+    return TrainedModel(model, meta, physics.calibration)
+
+
+def _setpoint_on(flights: list) -> object:
+    from models.finetune import _setpoint_model
+
+    return _setpoint_model(0.05, 0.01, [], flights, "delayed-setpoint")
 
 
 @pytest.fixture(scope="session")

@@ -76,7 +76,7 @@ def ws(tmp_path_factory: pytest.TempPathFactory, cli: Callable[..., Run]) -> Wor
     quick = ("--preset", "quick", "--no-progress", *w.reg())
     w.runs["train dataset"] = cli("train", "--vehicle-type", "cli-quad", "--dataset", str(w.dataset), *quick)
     w.runs["train flight"] = cli("train", "--vehicle-type", "cli-csv", "--flight", str(w.flight), "--arch", "mlp", *quick)
-    w.runs["finetune"] = cli("finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--flight", str(w.field), *quick)
+    w.runs["finetune"] = cli("finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--method", "paper", "--flight", str(w.field), *quick)
     for name in ("train dataset", "train flight", "finetune"):
         _ok(w.runs[name])
     return w

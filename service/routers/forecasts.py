@@ -70,6 +70,7 @@ def forecast_body(vehicle_type: str, fc: Forecast, latency_ms: float) -> dict[st
         "lower_m": fc.pos_m - hw if with_interval else None,
         "upper_m": fc.pos_m + hw if with_interval else None,
         "baseline_tracking_m": fc.setpoint_m,
+        "status": fc.status.value,
         "latency_ms": latency_ms,
     }
 

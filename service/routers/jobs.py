@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from fastapi import APIRouter, HTTPException, Query
 
 from service.deps import ReadPrincipal, ServicesDep
@@ -26,6 +28,8 @@ def job_out(job: Job) -> JobOut:
         created_s=job.created_s,
         started_s=job.started_s,
         finished_s=job.finished_s,
+        method=job.method,
+        gate=json.loads(job.gate) if job.gate else None,
     )
 
 

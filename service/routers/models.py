@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, Request
 
+from models.finetune import Method
 from models.registry import ArtifactInfo, parse_spec, validate_vehicle_type
 from service.bridge.flightdb import list_flights, load_flight
 from service.deps import AdminPrincipal, ReadPrincipal, ServicesDep
@@ -94,6 +95,13 @@ async def finetune(
     format: str | None = Query(None, description="the uploaded body's format: csv, ulg or tlog"),
     flight_id: list[int] | None = Query(None, description="recorded flights to use instead of an upload (repeatable)"),
     activate: bool = Query(False, description="activate the new version once the job has succeeded (default: the served version stays)"),
+    method: Method = Query(
+        Method.CALIBRATED,
+        description=(
+            "calibrated (default): calibrate the physics on the flights and learn its correction; paper: fine-tune the base model. "
+            "Either way the gate saves the best on held-out data"
+        ),
+    ),
 ) -> JobOut:
     try:
         validate_vehicle_type(vehicle_type)
@@ -118,14 +126,14 @@ async def finetune(
         if missing:
             raise HTTPException(404, detail=f"flight_id: unknown recorded flight {missing[0]}")
         ids = list(flight_id)
-        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate)
+        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate, method=method)
         return job_out(job)
     if format not in FORMATS:
         raise HTTPException(422, detail="format: give csv, ulg or tlog for the uploaded body (or flight_id for recorded flights)")
     body = await request.body()
     if not body:
         raise HTTPException(422, detail="body: the flight file is empty")
-    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format], activate=activate)
+    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format], activate=activate, method=method)
     return job_out(job)
 
 

@@ -16,6 +16,10 @@ class ForecastOut(BaseModel):
     lower_m: list[list[float]] | None  # the interval's bounds, per time
     upper_m: list[list[float]] | None
     baseline_tracking_m: list[list[float]]  # the plain-tracking baseline: prediction = setpoint
+    status: Literal["model", "outside_envelope", "fallback"] = Field(
+        description="model: the model's forecast; outside_envelope: inputs beyond what it was trained on, interval widened; "
+        "fallback: the model diverged, the rest is the delayed setpoint"
+    )
     latency_ms: float
 
 
@@ -163,6 +167,13 @@ class JobOut(BaseModel):
     created_s: float
     started_s: float | None
     finished_s: float | None
+    method: Literal["calibrated", "paper"] = Field(
+        description="calibrated: physics calibrated on the flights plus a learned correction; paper: the base model fine-tuned"
+    )
+    gate: dict[str, Any] | None = Field(
+        None,
+        description="the gate's verdict once the job has trained: each candidate's open-loop RMSE on held-out real data and which one was saved (see message)",
+    )
 
 
 class JobList(BaseModel):

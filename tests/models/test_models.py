@@ -200,9 +200,12 @@ def test_open_loop_and_one_step_agree_at_the_first_step_then_differ(family: str,
     assert torch.equal(one[:, 0], true[:, 0]) and torch.equal(ol[:, 0], true[:, 0])
     # the first prediction sees the same (true) initial position in both modes; the physics model
     # also interpolates the setpoint toward the next row, which only the open loop has (a mm here)
-    atol = 2e-3 if family == "physics" else 1e-4
+    atol = 2e-3 if family in ("physics", "physics-residual") else 1e-4
     torch.testing.assert_close(ol[:, 1], one[:, 1], rtol=0, atol=atol)
-    assert float((ol[:, 2:] - one[:, 2:]).abs().max()) > 1e-3
+    if family == "delayed-setpoint":  # the baseline never looks at positions: both modes are the same
+        torch.testing.assert_close(ol, one)
+    else:
+        assert float((ol[:, 2:] - one[:, 2:]).abs().max()) > 1e-3
 
 
 @pytest.mark.parametrize("family", FAMILY_NAMES)
@@ -216,8 +219,9 @@ def test_open_loop_ignores_the_true_positions_after_the_known_ones(family: str, 
         a, b = predict_open_loop(model, x, n_known), predict_open_loop(model, moved, n_known)
         torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
         assert torch.equal(a[:, :n_known], x[:, :n_known, POS])
-    # one-step predictions follow the true positions
-    assert not torch.equal(predict_one_step(model, x)[:, 4:], predict_one_step(model, moved)[:, 4:])
+    # one-step predictions follow the true positions (the delayed-setpoint baseline looks at none)
+    if family != "delayed-setpoint":
+        assert not torch.equal(predict_one_step(model, x)[:, 4:], predict_one_step(model, moved)[:, 4:])
     with pytest.raises(ModelError, match="n_known"):
         predict_open_loop(model, x, 0)
 

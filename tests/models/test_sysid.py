@@ -138,7 +138,7 @@ def test_the_physics_family_flies_like_the_simulator(flown: list[Flight], truth:
     x = FlightBatch.from_flights(flown[:1]).x.double()
     pred = predict_open_loop(model, x)[0].numpy()
     direct = sysid.simulate([truth], flown[0])[0]
-    assert np.max(np.abs(pred - direct)) < 0.01  # the same rollout, its setpoint velocities taken at the rows
+    assert np.max(np.abs(pred - direct)) < 0.02  # the same rollout; the calibration also estimates the initial velocity from the first 0.1 s
     assert sysid.rmse_m(pred, flown[0].pos_m) < 0.01
 
 

@@ -15,6 +15,8 @@ from typing import Any
 from trajcast.cli.argtypes import hparam
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
+TRAINABLE_FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")
+
 MODES = ("open-loop", "one-step")
 
 
@@ -47,6 +49,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     ft.add_argument("--base", default=DEFAULT_VEHICLE_TYPE, help="base model TYPE[@VERSION] (default: %(default)s)")
     ft.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog); repeatable")
     ft.add_argument("--preset", default="fast", help="preset whose fine-tuning variant to use: fast (default), paper, quick")
+    ft.add_argument(
+        "--method",
+        choices=("calibrated", "paper"),
+        default="calibrated",
+        help="calibrated (default): calibrate the physics on the flights and learn its correction; paper: fine-tune --base (the earlier default)",
+    )
+    ft.add_argument("--base-profile", default=None, help="profile a calibration keeps mass and limits from (default: the base model's, else paper-quadrotor)")
     ft.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     ft.add_argument("--no-progress", action="store_true", help="no progress bar")
     registry_arg(ft)
@@ -144,19 +153,37 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
-    from models import pipeline
+    from models import pipeline, sysid
+    from models.finetune import Method, base_profile_of, finetune_gated
     from models.registry import validate_vehicle_type
     from models.train import get_preset
+    from sim.params import load_profile
 
     validate_vehicle_type(args.vehicle_type)
     preset = get_preset(args.preset)
     reg = _registry(args)
     base = pipeline.load(reg, args.base)
-    flights = pipeline.read_for_model(args.flight, base.dt_s)
-    tm = pipeline.finetune(base, flights, preset, seed=args.seed, progress=_progress(args))
+    profile = load_profile(args.base_profile) if args.base_profile else base_profile_of(base)
+    flights = pipeline.read_for_model(args.flight, sysid.SIM_DT_S)
+    method = Method(args.method)
+    gated = finetune_gated(
+        flights, name=args.vehicle_type, method=method, base=base, base_profile=profile, preset=preset, seed=args.seed, progress=_progress(args)
+    )
+    tm = gated.served
     pipeline.save(reg, args.vehicle_type, tm)
-    print(f"saved {_summary(tm)}, fine-tuned from {base.spec}")
+    origin = f"fine-tuned from {base.spec}" if tm.family in TRAINABLE_FAMILIES and method is Method.PAPER else f"{method.value} method"
+    print(f"saved {_summary(tm)}, {origin}")
+    _print_gate(gated.gate.to_json())
     return 0
+
+
+def _print_gate(gate: dict[str, Any]) -> None:
+    print(f"gate, open-loop RMSE on {gate['held_out']}:")
+    for name, rmse in gate["held_out_open_loop_rmse_m"].items():
+        mark = "  <- saved" if name == gate["chosen"] else ""
+        value = "diverged" if rmse is None else f"{rmse:.4f} m"
+        print(f"  {name:<20} {value:>10}{mark}")
+    print(f"  {gate['reason']}")
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
