@@ -41,8 +41,8 @@ DEFAULT_STRAY_M = 1.0  # for artifacts that record no envelope
 
 @dataclass(frozen=True)
 class Envelope:
-    speed_m_s: float  # p99 of the setpoint's speed
-    accel_m_s2: float  # p99 of the setpoint's acceleration
+    speed_m_s: float  # largest setpoint speed
+    accel_m_s2: float  # largest setpoint acceleration (a step of the climb rate counts: the guard's differences see it too)
     wind_m_s: float  # largest wind speed
     stray_m: float  # p99 distance of the true position from the delayed setpoint
     delay_s: float  # the delayed-setpoint baseline's delay
@@ -67,8 +67,8 @@ class Envelope:
                 continue
             v = np.gradient(f.pos_d_m, f.t_s, axis=0)
             a = np.gradient(v, f.t_s, axis=0)
-            speed.append(float(np.percentile(np.linalg.norm(v, axis=1), 99)))
-            accel.append(float(np.percentile(np.linalg.norm(a, axis=1), 99)))
+            speed.append(float(np.linalg.norm(v, axis=1).max()))
+            accel.append(float(np.linalg.norm(a, axis=1).max()))
             wind.append(float(np.linalg.norm(f.wind_m_s, axis=1).max()))
             d = np.column_stack([np.interp(f.t_s - delay_s, f.t_s, f.pos_d_m[:, i]) for i in range(3)])
             stray.append(float(np.percentile(np.linalg.norm(f.pos_m - d, axis=1), 99)))

@@ -24,6 +24,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import torch
+
 from models import gate, pipeline, sysid
 from models.envelope import Envelope
 from models.evaluate import calibrate
@@ -68,7 +70,10 @@ def _split(flights_sim: Sequence[Flight], dt_s: float) -> tuple[gate.Holdout, ga
 
 
 def _held_out_intervals(tm: TrainedModel, held: Sequence[Flight]) -> None:
-    """Prediction intervals calibrated on the held-out part (split-conformal, honest) when there is one."""
+    """Prediction intervals calibrated on the held-out part (split-conformal) when there is one.
+    Measured on the Crazyflie (docs/models.md): per-axis coverage of the other flights about 0.93;
+    calibrated on the whole flights as well (in-sample for the physics' 7 parameters) it was 0.99,
+    too wide: the calibration circle's landing is rougher than most flights'."""
     if held:
         tm.calibration = calibrate(tm.model, held)
         tm.metadata["calibration"] = tm.calibration.to_json()
@@ -140,7 +145,29 @@ def finetune_gated(
     seed: int = 0,
     progress: bool = False,
 ) -> GatedResult:
-    """Fine-tune on real flights (on the simulator's step, :data:`models.sysid.SIM_DT_S`), gated."""
+    """Fine-tune on real flights (on the simulator's step, :data:`models.sysid.SIM_DT_S`), gated.
+    What is returned records ``base`` as its parent (the calibrated method keeps its profile's
+    unidentifiable fields, the paper method its weights)."""
+    result = _finetune_gated(
+        flights_sim, name=name, method=method, base=base, base_profile=base_profile, preset=preset, dt_s=dt_s, seed=seed, progress=progress
+    )
+    if base is not None and result.served.metadata.get("parent") is None:
+        result.served.metadata["parent"] = base.spec or base.metadata.get("name")
+    return result
+
+
+def _finetune_gated(
+    flights_sim: Sequence[Flight],
+    *,
+    name: str,
+    method: Method,
+    base: TrainedModel | None,
+    base_profile: VehicleParams,
+    preset: Preset,
+    dt_s: float,
+    seed: int,
+    progress: bool,
+) -> GatedResult:
     t0 = time.perf_counter()
     if method is Method.PAPER:
         if base is None:
@@ -162,9 +189,13 @@ def finetune_gated(
         _held_out_intervals(new, hold.held_out)
         return _finish("fine-tuned", new, extra, hold, delay, t0, note)
     if physics_tm is None or cal is None:
-        raise CalibrationError(f"the calibrated method needs the physics calibrated on the flights: {note}")
+        raise CalibrationError(f"the calibrated method needs the physics calibrated on the flights ({note}); --method paper fine-tunes the base model instead")
     new = _hybrid(cal, hold, dt_s, seed)
     new.metadata["delay_baseline_s"] = delay
+    if not bool(torch.any(new.model.out.weight != 0)):  # validation kept no correction: the hybrid is the physics
+        why = "the learned correction did not lower the held-out error, so it is removed: the calibrated physics serves"
+        physics_tm.metadata["residual"] = new.metadata["training"]["residual"]
+        return _finish("physics", physics_tm, {}, hold, delay, t0, "; ".join(x for x in (note, why) if x))
     _held_out_intervals(new, hold.held_out)
     return _finish("physics-residual", new, extra, hold, delay, t0, note)
 

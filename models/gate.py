@@ -13,7 +13,10 @@ from rest):
 - the setpoint delayed by the delay fitted on the training part, and the setpoint itself (tracking).
 
 The best one is what gets registered and served: when the new model loses, the job result and the
-artifact's ``gate`` record say by how much and what serves instead.
+artifact's ``gate`` record say by how much and what serves instead. Within :data:`TIE_FRACTION` of
+the best is a tie, and a tie goes to the new model: a difference that small is below what a few
+seconds of held-out flight can resolve (measured: a 3 s bebop-like flight's fine-tune, 4.9 mm,
+against the delayed setpoint's 4.9 mm).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ HOLDOUT_FRACTION = 0.2
 CONTEXT_S = 1.0  # known history before each held-out part
 MIN_HOLDOUT_ROWS = 10
 WHOLE_FLIGHTS_FROM = 5
+TIE_FRACTION = 0.01
 
 
 @dataclass
@@ -121,10 +125,13 @@ def judge(new_name: str, candidates: Mapping[str, Any], holdout: Holdout, delay_
     scores = {name: _open_loop_rmse(m, holdout.held_out, holdout.n_known) for name, m in pool.items()}
     order = [new_name, *[k for k in pool if k != new_name]]
     chosen = min(order, key=lambda k: (scores[k] if np.isfinite(scores[k]) else math.inf, order.index(k)))
+    if chosen != new_name and np.isfinite(scores[new_name]) and scores[new_name] <= (1.0 + TIE_FRACTION) * scores[chosen]:
+        chosen = new_name
     if chosen == new_name:
         others = {k: v for k, v in scores.items() if k != new_name}
         runner = min(others, key=lambda k: others[k])
-        reason = f"{new_name} {scores[new_name]:.4f} m beats the best alternative, {runner} {scores[runner]:.4f} m, on held-out data"
+        verb = "beats" if scores[new_name] < scores[runner] else f"ties (within {TIE_FRACTION:.0%}) with"
+        reason = f"{new_name} {scores[new_name]:.4f} m {verb} the best alternative, {runner} {scores[runner]:.4f} m, on held-out data"
     else:
         reason = f"{new_name} {scores[new_name]:.4f} m loses to {chosen} {scores[chosen]:.4f} m on held-out data: {chosen} serves instead"
     return GateResult(scores, chosen, new_name, holdout.how, reason, delay_s)

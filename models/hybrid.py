@@ -225,24 +225,22 @@ def fit_residual(
     val: ResidualSet | None,
     *,
     seed: int = 0,
-    iterations: int = 600,
+    iterations: int = 400,
+    batch: int = 2048,
     lr: float = 3e-3,
     weight_decay: float = 1e-3,
     anchor_weight: float = 0.5,
 ) -> ResidualReport:
-    """Fit the correction in place: weighted MSE of ramp * correction against the residuals, real
-    and anchor samples each weighted to their share, the best state on ``val`` kept."""
+    """Fit the correction in place: the MSE of ramp * correction against the residuals on batches
+    of real samples, plus ``anchor_weight`` times the same on batches of anchor samples; the best
+    state on ``val`` kept (zero correction, the physics alone, is the first candidate)."""
     import copy
     import time
 
     t0 = time.perf_counter()
     torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     data = real if anchors is None else ResidualSet.cat([real, anchors])
-    w = torch.ones(data.n)
-    if anchors is not None and anchors.n:
-        w[: real.n] = 1.0 / real.n
-        w[real.n :] = anchor_weight / anchors.n
-        w = w / w.mean()
     with torch.no_grad():
         model.in_norm.fit(data.features)
         nn.init.kaiming_uniform_(model.first.weight, a=math.sqrt(5))
@@ -252,18 +250,23 @@ def fit_residual(
         model.pre_hi.fill_(math.inf)
         model.out_clip.copy_(OUT_CLIP_MARGIN * real.targets.abs().max(dim=0).values.clamp_min(1e-3))
 
-    def loss_on(s: ResidualSet, weights: torch.Tensor | None = None) -> torch.Tensor:
-        err = ((model.correction(s.features) * s.ramp[:, None] - s.targets) ** 2).sum(-1)
-        return (err * weights).mean() if weights is not None else err.mean()
+    def loss_on(s: ResidualSet, idx: torch.Tensor | None = None) -> torch.Tensor:
+        f, r, y = (s.features, s.ramp, s.targets) if idx is None else (s.features[idx], s.ramp[idx], s.targets[idx])
+        return ((model.correction(f) * r[:, None] - y) ** 2).sum(-1).mean()
+
+    def draw(s: ResidualSet) -> torch.Tensor | None:
+        return None if s.n <= batch else torch.randint(s.n, (batch,), generator=gen)
 
     opt = torch.optim.Adam(list(model.first.parameters()) + list(model.out.parameters()), lr=lr, weight_decay=weight_decay)
     best_val, best_state, stopped = math.inf, copy.deepcopy(model.state_dict()), "finished"
     if val is not None and val.n:
         with torch.no_grad():
-            best_val = float(loss_on(val))  # zero correction: the physics alone is a candidate
+            best_val = float(loss_on(val))
     for it in range(iterations):
         opt.zero_grad(set_to_none=True)
-        loss = loss_on(data, w)
+        loss = loss_on(real, draw(real))
+        if anchors is not None and anchors.n:
+            loss = loss + anchor_weight * loss_on(anchors, draw(anchors))
         loss.backward()
         opt.step()
         if val is not None and val.n and (it + 1) % 20 == 0:

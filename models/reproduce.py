@@ -29,6 +29,8 @@ import numpy as np
 from models import figures, pipeline
 from models.base import FlightBatch, Mode, predict
 from models.evaluate import BASELINES, evaluate
+from models.leave_out import KEYS as LEAVE_OUT_KEYS
+from models.leave_out import leave_shapes_out
 from models.logs import read_flights
 from models.train import get_preset
 from sim.dataset import generate
@@ -39,6 +41,7 @@ from trajcast.errors import ModelError
 
 log = logging.getLogger(__name__)
 
+LEAVE_OUT_TRAIN = (("B2_circle_medium_rep1",), ("B2_circle_medium_rep1", "B3_figure8_slow_rep1", "B6_linear_ramp_rep3"))
 REAL_FLIGHTS = ("B2_circle_medium_rep1.csv", "B3_figure8_slow_rep1.csv", "B6_linear_ramp_rep2.csv")
 FAMILY_LABEL = {"paper-mlp": "paper NN (10-10-3)", "paper-lstm": "paper LSTM (T=22)", "delta-mlp": "ours (delta ARX+MLP)"}
 
@@ -118,7 +121,9 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
         raise ModelError(f"cannot create output directory {out_dir}: {err}") from err
     preset = get_preset(config.preset)
     families = ("paper-mlp", "paper-lstm", "delta-mlp")
-    stages = _Stages(["data", *[f"train {f}" for f in families], "figure 5", "figure 6", "hybrid bebop-like", "hybrid real flights", "write"], progress)
+    stages = _Stages(
+        ["data", *[f"train {f}" for f in families], "figure 5", "figure 6", "hybrid bebop-like", "hybrid real flights", "leave shapes out", "write"], progress
+    )
     results: dict[str, Any] = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}}
     quad, bebop = load_profile(DEFAULT_VEHICLE_TYPE), load_profile("bebop-like")
 
@@ -219,6 +224,16 @@ def reproduce(out_dir: Path, config: ReproduceConfig, progress: bool = False) ->
                 f.meta["source"] = Path(f.meta.get("source", "")).name
         results["hybrid_real"] = stages.run("hybrid real flights", lambda: hybrid(fine, tests, "real Crazyflie flights", "real_figure"))
 
+    # 3. leave shapes out on every real flight: what `trajcast finetune` serves, fitted on one flight and on three
+    if real_dir is None or not all((real_dir / name).is_file() for name in LEAVE_OUT_TRAIN[1]):
+        results["leave_shapes_out"] = {"skipped": f"real flights not available in {real_dir}"}
+        stages.run("leave shapes out", lambda: None)
+    else:
+        folder = real_dir
+        results["leave_shapes_out"] = stages.run(
+            "leave shapes out", lambda: [leave_shapes_out(folder, list(names), seed=config.seed) for names in LEAVE_OUT_TRAIN]
+        )
+
     results["stage_seconds"] = stages.seconds
 
     def write() -> None:
@@ -250,6 +265,30 @@ def _table(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _leave_out_markdown(runs: Any) -> list[str]:
+    if not runs:
+        return []
+    if isinstance(runs, dict) and "skipped" in runs:
+        return ["## Leave shapes out on the real Crazyflie flights", "", f"Skipped: {runs['skipped']}", ""]
+    out: list[str] = []
+    cols = ("tracking", "delayed", "served", "physics", "paper hybrid", "sim-only", "real-only", "90 % coverage, axes", "positions")
+    for run in runs:
+        out += [f"## Leave shapes out: fitted on {', '.join(run['train'])}", ""]
+        out += [f"Served: {run['served']['spec_family']}. {run['served']['gate']['reason']}.", ""]
+        out += ["| held-out flight | " + " | ".join(cols) + " |", "|---" + "|---:" * len(cols) + "|"]
+        rows = [*run["rows"], {"flight": "median (same vehicle type)", **run["medians_same_type"]}]
+        for r in rows:
+            out.append(f"| {r['flight']} | " + " | ".join(f"{r[k]:.2f}" if k.startswith("served_coverage") else f"{r[k]:.3f}" for k in LEAVE_OUT_KEYS) + " |")
+        out += [
+            "",
+            f"Served / delayed {run['served_vs_delayed']:.2f}, served / tracking {run['served_vs_tracking']:.2f}; served beats the delayed setpoint on "
+            f"{run['served_beats_delayed_on']} of {run['n_same_type']}, sim-only and real-only on {run['served_beats_sim_and_real_only_on']}, "
+            f"worse than tracking by more than 10 % on {run['served_worse_than_tracking_by_10pct_on']}.",
+            "",
+        ]
+    return out
+
+
 def markdown(results: dict[str, Any]) -> str:
     cfg = results["config"]
     out = [f"# trajcast reproduce{' (--quick)' if cfg['quick'] else ''}", ""]
@@ -269,5 +308,6 @@ def markdown(results: dict[str, Any]) -> str:
             out += [f"## {title}", "", f"Skipped: {h['skipped']}", ""]
             continue
         out += [f"## {title}: fine-tune on {', '.join(map(str, h['fine_tune_on']))}; test on {', '.join(map(str, h['test_on']))}", "", *_table(h["rows"]), ""]
+    out += _leave_out_markdown(results.get("leave_shapes_out"))
     out += ["Stage times (s): " + ", ".join(f"{k} {v}" for k, v in results["stage_seconds"].items()), ""]
     return "\n".join(out)

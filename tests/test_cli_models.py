@@ -93,7 +93,9 @@ def test_simulate_train_and_finetune_register_models(ws: Workspace) -> None:
     out = ws.runs["train flight"].stdout
     assert out.startswith("saved cli-csv@1 (paper-mlp, preset quick, step 0.01 s)"), out
     out = ws.runs["finetune"].stdout
-    assert out.startswith("saved cli-bebop@1 (delta-mlp, preset quick-finetune, step 0.01 s)") and out.strip().endswith("fine-tuned from cli-quad@1"), out
+    first, *gate = out.strip().splitlines()
+    assert first.startswith("saved cli-bebop@1 (delta-mlp, preset quick-finetune, step 0.01 s)") and first.endswith("fine-tuned from cli-quad@1"), out
+    assert gate[0].startswith("gate, open-loop RMSE on the middle 20% of each flight") and "<- saved" in "\n".join(gate), out
     for spec in ("cli-quad/1", "cli-csv/1", "cli-bebop/1"):
         assert (ws.registry / spec / "weights.safetensors").is_file() and (ws.registry / spec / "metadata.json").is_file()
 
@@ -114,7 +116,9 @@ def test_models_show(ws: Workspace, cli: Callable[..., Run]) -> None:
     assert Path(shown["path"]) == ws.registry / "cli-bebop" / "1"
     meta = shown["metadata"]
     assert meta["family"] == "delta-mlp" and meta["parent"] == "cli-quad@1" and meta["dt_s"] == 0.01
-    assert meta["training_data"]["n_flights"] == 1 and meta["training_data"]["sources"] == [str(ws.field)]
+    # the gate held out the flight's middle: it trained on the two parts around it
+    assert meta["training_data"]["n_flights"] == 2 and meta["training_data"]["sources"] == [str(ws.field)]
+    assert meta["gate"]["chosen"] == "fine-tuned" and meta["gate"]["new_model_serves"]
     assert {"hparams", "scaler", "calibration", "weights_sha256", "metadata_sha256"} <= set(meta)
     base = json.loads((ws.registry / "cli-quad" / "1" / "metadata.json").read_text())
     assert base["parent"] is None

@@ -57,6 +57,7 @@ EXPECTED = {
     "RegistryError": 422,
     "RegistryStorageError": 500,
     "ModelError": 422,
+    "CalibrationError": 422,
     "FleetError": 422,
     "BridgeError": 422,
     "UnknownVehicleError": 404,

@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tr.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument("--no-gate", action="store_true", help="with --flight: save the trained model even if it loses on held-out data to the baselines")
+    tr.add_argument(
+        "--base-profile", default=DEFAULT_VEHICLE_TYPE, help="with --flight: the profile the gate's calibrated physics starts from (default: %(default)s)"
+    )
     registry_arg(tr)
     tr.set_defaults(func=cmd_train, needs_torch=True)
 
@@ -142,9 +146,22 @@ def cmd_train(args: argparse.Namespace) -> int:
             }
         }
     else:
+        from models import sysid
+        from models.finetune import train_gated
         from models.logs import read_log
+        from sim.params import load_profile
 
         flights = [read_log(p) for p in args.flight]
+        if not args.no_gate:  # real flight logs: the gate decides what is saved (models/gate.py)
+            hp = dict(args.hparam)
+            hp.setdefault("dt_s", round(pipeline.flights_step_s(flights), 9))
+            sim_flights = pipeline.read_for_model(args.flight, sysid.SIM_DT_S)
+            profile = load_profile(args.base_profile)
+            gated = train_gated(family, sim_flights, preset, base_profile=profile, hparams=hp, seed=args.seed, progress=_progress(args))
+            pipeline.save(_registry(args), args.vehicle_type, gated.served)
+            print(f"saved {_summary(gated.served)}")
+            _print_gate(gated.gate.to_json())
+            return 0
         extra = {}
     tm = pipeline.fit(family, flights, preset, hparams=dict(args.hparam), seed=args.seed, progress=_progress(args), extra=extra)
     pipeline.save(_registry(args), args.vehicle_type, tm)
