@@ -129,6 +129,13 @@ def predict_open_loop(model: TrajectoryModel, x: torch.Tensor, n_known: int = 1)
     return xp[:, h - 1 :, POS].clone()
 
 
+def next_by_rollout(model: Any, window: torch.Tensor) -> torch.Tensor:
+    """``next_position`` of a family whose open loop is primary (physics, hybrid, baselines): the
+    window, its last setpoint held one row more, rolled out from the window's rows. (B, L, 10) -> (B, 3)."""
+    x = torch.cat([window, window[:, -1:]], dim=1)
+    return model.rollout_fast(x, window.shape[1])[:, -1]
+
+
 class GenericLoop:
     """A model seen through the TrajectoryModel protocol only: without its ``rollout_fast``,
     :func:`predict_open_loop` runs the generic loop on it (for benchmarks and tests of a fast path)."""

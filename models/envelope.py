@@ -105,6 +105,7 @@ def guard(env: Envelope | None, x: NDArray[np.float64], pred: NDArray[np.float64
     known_stray = np.linalg.norm(x[:, :k, 3:6] - base[:, :k], axis=2).max(axis=1)  # (B,)
     limit = np.maximum.reduce([np.full(b, DIVERGE_STRAYS * stray), DIVERGE_KNOWN_STRAYS * known_stray, np.full(b, DIVERGE_FLOOR_M)])
     dev = np.linalg.norm(pred - base, axis=2)  # (B, N)
+    dev = np.where(np.isfinite(dev), dev, np.inf)  # a rollout that broke down (NaN, inf) has diverged
     dev[:, :k] = 0.0
     beyond = dev > limit[:, None]
     fallback = beyond.any(axis=1)

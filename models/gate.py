@@ -127,11 +127,15 @@ def judge(new_name: str, candidates: Mapping[str, Any], holdout: Holdout, delay_
     chosen = min(order, key=lambda k: (scores[k] if np.isfinite(scores[k]) else math.inf, order.index(k)))
     if chosen != new_name and np.isfinite(scores[new_name]) and scores[new_name] <= (1.0 + TIE_FRACTION) * scores[chosen]:
         chosen = new_name
+
+    def show(name: str) -> str:
+        return f"{name} {scores[name]:.4f} m" if np.isfinite(scores[name]) else f"{name} (diverged)"
+
     if chosen == new_name:
         others = {k: v for k, v in scores.items() if k != new_name}
         runner = min(others, key=lambda k: others[k])
         verb = "beats" if scores[new_name] < scores[runner] else f"ties (within {TIE_FRACTION:.0%}) with"
-        reason = f"{new_name} {scores[new_name]:.4f} m {verb} the best alternative, {runner} {scores[runner]:.4f} m, on held-out data"
+        reason = f"{show(new_name)} {verb} the best alternative, {show(runner)}, on held-out data"
     else:
-        reason = f"{new_name} {scores[new_name]:.4f} m loses to {chosen} {scores[chosen]:.4f} m on held-out data: {chosen} serves instead"
+        reason = f"{show(new_name)} loses to {show(chosen)} on held-out data: {chosen} serves instead"
     return GateResult(scores, chosen, new_name, holdout.how, reason, delay_s)

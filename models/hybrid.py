@@ -38,7 +38,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from models.base import POS, POS_D, FlightBatch
+from models.base import POS, POS_D, FlightBatch, next_by_rollout
 from models.physics import PhysicsConfig, PhysicsModel, _default_profile, simulate_rows
 from models.scaling import Standardizer
 from sim.flight import Flight
@@ -132,8 +132,8 @@ class HybridModel(nn.Module):
     # --- the TrajectoryModel protocol ------------------------------------------------------------
 
     def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([window, window[:, -1:]], dim=1)
-        return self.rollout_fast(x, window.shape[1])[:, -1]
+        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
+        return next_by_rollout(self, window)
 
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         return self.next_position(window)

@@ -33,6 +33,7 @@ import numpy as np
 STEP_S = 0.1
 OTHER_TYPE = "mell"  # the flight flown with another controller
 KEYS = ("tracking_m", "delayed_m", "served_m", "physics_m", "paper_hybrid_m", "sim_only_m", "real_only_m", "served_coverage", "served_coverage_xyz")
+ONE_STEP_KEYS = ("served_one_step_m", "persistence_one_step_m", "constant_velocity_one_step_m")
 
 
 @dataclass
@@ -47,6 +48,9 @@ class FlightRow:
     real_only_m: float
     served_coverage: float  # share of coordinates inside the 90 % interval (per axis, as the intervals are)
     served_coverage_xyz: float  # share of positions with all three inside
+    served_one_step_m: float  # one step ahead, at the served model's step, beside the two baselines at that step
+    persistence_one_step_m: float
+    constant_velocity_one_step_m: float
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -59,6 +63,7 @@ def _rmse(pred: np.ndarray, true: np.ndarray) -> float:
 def leave_shapes_out(folder: Path, train_names: list[str], seed: int = 0) -> dict[str, Any]:
     from models import pipeline, sysid
     from models.base import FlightBatch, Mode, predict_open_loop
+    from models.evaluate import evaluate
     from models.finetune import Method, finetune_gated
     from models.logs import read_flights
     from models.predict import predict_flights
@@ -107,6 +112,7 @@ def leave_shapes_out(folder: Path, train_names: list[str], seed: int = 0) -> dic
             inside, inside_xyz = float(hit.mean()), float(hit.all(axis=1).mean())
         else:
             inside = inside_xyz = float("nan")
+        one = evaluate(served.model, [sp.flight], None, delay)["one-step"]
         errs = {}
         for key, tm in (("physics", physics), ("paper", paper), ("sim", sim_only), ("real", real_only)):
             g = read_flights(path, tm.dt_s)[0]  # each model at its own step
@@ -123,10 +129,13 @@ def leave_shapes_out(folder: Path, train_names: list[str], seed: int = 0) -> dic
                 errs["real"],
                 inside,
                 inside_xyz,
+                one["model"]["rmse_m"],
+                one["baselines"]["persistence"]["rmse_m"],
+                one["baselines"]["constant-velocity"]["rmse_m"],
             )
         )
     same = [r for r in rows if OTHER_TYPE not in r.flight]
-    medians = {k: statistics.median(getattr(r, k) for r in same) for k in KEYS}
+    medians = {k: statistics.median(getattr(r, k) for r in same) for k in (*KEYS, *ONE_STEP_KEYS)}
     return {
         "train": train_names,
         "served": {"spec_family": served.family, "gate": gated.gate.to_json()},
@@ -140,5 +149,6 @@ def leave_shapes_out(folder: Path, train_names: list[str], seed: int = 0) -> dic
         "served_beats_sim_and_real_only_on": sum(r.served_m < min(r.sim_only_m, r.real_only_m) for r in same),
         "served_worse_than_tracking_by_10pct_on": sum(r.served_m > 1.1 * r.tracking_m for r in same),
         "n_same_type": len(same),
+        "served_step_s": served.dt_s,
         "seconds": seconds,
     }

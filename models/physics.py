@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 from torch import nn
 
-from models.base import POS, POS_D, PSI_D, WIND
+from models.base import POS, POS_D, PSI_D, WIND, next_by_rollout
 from models.sysid import FREE, SIM_DT_S, apply, pack, theta_of
 from sim import kernel
 from sim.params import VehicleParams, load_profile
@@ -98,9 +98,8 @@ class PhysicsModel(nn.Module):
     # --- prediction -----------------------------------------------------------------------------
 
     def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        # window (B, L, 10) raw -> (B, 3): the rollout of one step, the last setpoint held
-        x = torch.cat([window, window[:, -1:]], dim=1)
-        return self.rollout_fast(x, window.shape[1])[:, -1]
+        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
+        return next_by_rollout(self, window)
 
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         return self.next_position(window)

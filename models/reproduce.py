@@ -285,6 +285,10 @@ def _leave_out_markdown(runs: Any) -> list[str]:
             f"{run['served_beats_delayed_on']} of {run['n_same_type']}, sim-only and real-only on {run['served_beats_sim_and_real_only_on']}, "
             f"worse than tracking by more than 10 % on {run['served_worse_than_tracking_by_10pct_on']}.",
             "",
+            f"One step ahead at the served model's {run['served_step_s']:g} s (median): served {run['medians_same_type']['served_one_step_m']:.4f} m, "
+            f"persistence {run['medians_same_type']['persistence_one_step_m']:.4f} m, "
+            f"constant velocity {run['medians_same_type']['constant_velocity_one_step_m']:.4f} m.",
+            "",
         ]
     return out
 

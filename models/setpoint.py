@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from models.base import POS, POS_D
+from models.base import POS, POS_D, next_by_rollout
 from trajcast.errors import ModelError
 
 
@@ -59,8 +59,8 @@ class SetpointModel(nn.Module):
         return sp[:, i0] * (1 - w) + sp[:, torch.clamp(i0 + 1, max=n - 1)] * w
 
     def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([window, window[:, -1:]], dim=1)
-        return self._delayed(x)[:, -1]
+        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
+        return next_by_rollout(self, window)
 
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         return self.next_position(window)

@@ -60,6 +60,9 @@ ATTITUDE_DAMPING = 0.9  # damping ratio of the roll and pitch loops (paper-quadr
 MIN_DURATION_S = 5.0
 MIN_SETPOINT_RANGE_M = 0.2  # the setpoint must travel at least this far (5th to 95th percentile) on some axis
 MAX_DELAY_BASELINE_S = 1.5
+MAX_RESIDUAL_M = 1e3  # a candidate that flies away costs this much per sample, not infinity
+STRESS_FACTOR = 5.0  # the stress test's bound: this times the flight's largest tracking error, plus the floor
+STRESS_FLOOR_M = 1.0
 SPIKE_SAMPLES = 5  # running median of the setpoint velocity (see setpoint_refs)
 INITIAL_VELOCITY_SPAN_S = 0.05
 
@@ -81,7 +84,10 @@ FREE: tuple[FreeParameter, ...] = (
     FreeParameter("kp_z_1_s2", 0.1, 100.0, True, "vertical position loop, proportional gain"),
     FreeParameter("kd_z_1_s", 0.1, 100.0, True, "vertical position loop, derivative gain"),
     FreeParameter("setpoint_latency_s", 0.0, 1.0, False, "transport delay from setpoint to controller"),
-    FreeParameter("attitude_bandwidth_rad_s", 3.0, 120.0, True, "roll/pitch loop natural frequency"),
+    # at most 60 rad/s: the simulator's semi-implicit Euler at 0.01 s is stable for a damping of 0.9 only
+    # below about 87 rad/s (h^2 w^2 < 4 - 4 zeta w h); a fit above that flew its own flight and diverged
+    # from any other starting state (measured: bebop-like calibrated to 94.7 rad/s)
+    FreeParameter("attitude_bandwidth_rad_s", 3.0, 60.0, True, "roll/pitch loop natural frequency"),
     FreeParameter("velocity_feedforward_gain", 0.0, 1.5, False, "share of the setpoint's velocity fed forward"),
 )
 FIXED_FROM_BASE = (
@@ -338,6 +344,11 @@ class _Problem:
         self.base = base
         self.flights = list(flights)
         self.refs = [setpoint_refs(f.t_s, f.pos_d_m, f.psi_d_rad) for f in self.flights]
+        # the stress test: each flight's second half flown from rest at its midpoint (a forecast starts
+        # from an estimated state, not the true one); a candidate that does not fly it stably is refused
+        self.stress = [_second_half_from_rest(f) for f in self.flights]
+        self.stress_refs = [setpoint_refs(f.t_s, f.pos_d_m, f.psi_d_rad) for f in self.stress]
+        self.stress_limit = [STRESS_FACTOR * float(np.abs(f.pos_d_m - f.pos_m).max()) + STRESS_FLOOR_M for f in self.stress]
         self.truth = np.concatenate([f.pos_m.ravel() for f in self.flights])
         self.log_mask = np.array([p.log_scale for p in FREE])
         self.evaluations = 0
@@ -358,15 +369,21 @@ class _Problem:
         thetas = self.theta(np.atleast_2d(us))
         packed = pack(self.base, thetas)
         sims = [simulate_packed(packed, thetas[:, 4], r, f).reshape(len(thetas), -1) for f, r in zip(self.flights, self.refs, strict=True)]
-        self.evaluations += len(thetas) * len(self.flights)
+        self.evaluations += 2 * len(thetas) * len(self.flights)
+        unstable = np.zeros(len(thetas), dtype=bool)
         with np.errstate(invalid="ignore", over="ignore"):
+            for f, r, limit in zip(self.stress, self.stress_refs, self.stress_limit, strict=True):
+                stress = simulate_packed(packed, thetas[:, 4], r, f)
+                err = np.abs(stress - f.pos_d_m[None]).reshape(len(thetas), -1)
+                unstable |= ~np.all(np.isfinite(err), axis=1) | (np.nanmax(np.where(np.isfinite(err), err, np.inf), axis=1) > limit)
             out = np.concatenate(sims, axis=1) - self.truth[None]
-        return np.where(np.isfinite(out), out, 1e3)  # a diverging candidate is just a bad one
+        out[unstable] = MAX_RESIDUAL_M
+        # a diverging candidate is just a bad one: its residuals are bounded, so costs and Jacobians stay finite
+        return np.clip(np.where(np.isfinite(out), out, MAX_RESIDUAL_M), -MAX_RESIDUAL_M, MAX_RESIDUAL_M)
 
     def cost(self, us_t: NDArray[np.float64]) -> NDArray[np.float64]:
         """differential_evolution's vectorised form: (P, S) -> (S,) mean squared error."""
-        r = np.minimum(np.abs(self.residuals(np.atleast_2d(us_t.T))), 1e3)
-        return np.mean(r**2, axis=1)
+        return np.mean(self.residuals(np.atleast_2d(us_t.T)) ** 2, axis=1)
 
     def jacobian(self, u: NDArray[np.float64], step: float = 1e-4) -> NDArray[np.float64]:
         """Forward differences, all perturbed candidates in one batch: (M, P)."""
@@ -420,16 +437,21 @@ def calibrate(
         polish=False,
         init="sobol",
     )
-    # Local: Gauss-Newton on the residuals from the best candidate.
-    ls = least_squares(
-        lambda u: problem.residuals(u[None])[0],
-        np.clip(de.x, lo + 1e-9, hi - 1e-9),
-        jac=problem.jacobian,
-        bounds=(lo, hi),
-        x_scale="jac",
-        max_nfev=60,
-    )
-    u_best = ls.x if 2.0 * ls.cost <= np.sum(problem.residuals(de.x[None])[0] ** 2) else de.x
+    # Local: Gauss-Newton on the residuals from the best candidate (if it fails numerically, the global one stands).
+    u_best = de.x
+    try:
+        ls = least_squares(
+            lambda u: problem.residuals(u[None])[0],
+            np.clip(de.x, lo + 1e-9, hi - 1e-9),
+            jac=problem.jacobian,
+            bounds=(lo, hi),
+            x_scale="jac",
+            max_nfev=60,
+        )
+        if 2.0 * ls.cost <= np.sum(problem.residuals(de.x[None])[0] ** 2):
+            u_best = ls.x
+    except (ValueError, np.linalg.LinAlgError) as err:
+        log.warning("least-squares polish failed (%s); keeping the global search's optimum", err)
     theta = problem.theta(u_best)
     seconds = time.perf_counter() - t_start
 
@@ -509,6 +531,14 @@ def calibrate(
         autocorrelation_samples=tau,
         warnings=warnings,
     )
+
+
+def _second_half_from_rest(f: Flight) -> Flight:
+    """The flight's second half, its measured positions held at the midpoint's: flown from rest there."""
+    mid = f.n_samples // 2
+    sl = slice(mid, f.n_samples)
+    held = np.repeat(f.pos_m[mid][None], f.n_samples - mid, axis=0)
+    return Flight(f.t_s[sl], f.pos_d_m[sl], f.psi_d_rad[sl], held, f.wind_m_s[sl], {"source": f"{f.meta.get('source', 'flight')} (stress)"})
 
 
 def _per_axis_series(r: NDArray[np.float64], flights: Sequence[Flight]) -> list[NDArray[np.float64]]:

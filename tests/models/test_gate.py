@@ -114,3 +114,29 @@ def test_an_artifact_records_its_envelope(trained: dict) -> None:
     for family in ("delta-mlp", "physics"):
         env = Envelope.from_json(trained[family].metadata["training_envelope"])
         assert env is not None and env.stray_m >= 0 and env.delay_s >= 0
+
+
+def test_the_learned_correction_learns_what_the_physics_misses(quad: VehicleParams) -> None:
+    """Flights whose vehicle sits 0.3 s of setpoint velocity ahead of where the physics puts it:
+    the correction, fitted on some, is non-zero, bounded, and removes most of that on the others."""
+    from models.hybrid import HybridConfig, HybridModel, fit_residual, residual_set
+
+    ds = generate(quad, 8, duration_s=12.0, seed=9).flights()
+    shifted = []
+    for f in ds:
+        g = resample(f, 0.1)[0]
+        v = np.gradient(g.pos_d_m, g.t_s, axis=0)
+        shifted.append(dataclasses.replace(g, pos_m=g.pos_m + 0.3 * v))
+    model = HybridModel(HybridConfig(quad.to_dict(), 0.1))
+    train, val = residual_set(model, shifted[:5]), residual_set(model, shifted[5:])
+    report = fit_residual(model, train, None, val, iterations=300)
+    assert report.correction_rms_m > 0.01 and torch.count_nonzero(model.out.weight) > 0
+    assert report.val_rmse_m < 0.5 * report.physics_val_rmse_m, report
+    with torch.no_grad():
+        far = model.correction(1e3 * torch.randn(256, train.features.shape[1]))
+    assert bool((far.abs() <= model.out_clip + 1e-6).all())  # bounded far outside its data
+    x = FlightBatch.from_flights([shifted[6]]).x
+    hybrid = predict_open_loop(model, x)[0].double().numpy()
+    physics = predict_open_loop(model.physics, x)[0].double().numpy()
+    true = shifted[6].pos_m
+    assert np.sqrt(np.mean(np.sum((hybrid - true) ** 2, -1))) < 0.7 * np.sqrt(np.mean(np.sum((physics - true) ** 2, -1)))

@@ -32,5 +32,10 @@ def print_report(report: dict[str, Any]) -> None:
         f"served beats delayed on {report['served_beats_delayed_on']} of {n}, sim-only and real-only on {report['served_beats_sim_and_real_only_on']} of {n}, "
         f"worse than tracking by > 10 % on {report['served_worse_than_tracking_by_10pct_on']} of {n}"
     )
+    m = report["medians_same_type"]
+    print(
+        f"one step ahead at the served model's {report['served_step_s']:g} s (median): served {m['served_one_step_m']:.4f} m, "
+        f"persistence {m['persistence_one_step_m']:.4f} m, constant velocity {m['constant_velocity_one_step_m']:.4f} m"
+    )
     s = report["seconds"]
     print(f"calibrate + fine-tune {s['calibrate_and_finetune']:.1f} s, paper fine-tune {s['paper_finetune']:.1f} s, train {s['train']:.1f} s")
