@@ -207,7 +207,8 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     from pydantic import TypeAdapter
 
     from models.base import Mode, predict_open_loop
-    from service.forecast import _grid_rows, _output, validate_input
+    from models.envelope import guard
+    from service.forecast import ForecastStatus, _grid_rows, _output, validate_input
     from service.routers.forecasts import forecast_body, json_response, to_input
     from service.schemas.requests import BatchForecastRequest, ForecastRequest
     from service.settings import ServiceSettings
@@ -227,7 +228,21 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     with torch.inference_mode():
         pred = predict_open_loop(tm.model, x, n_known).double().numpy()
     hw = tm.calibration.half_width_m(Mode.OPEN_LOOP, x.shape[1], n_known) if tm.calibration is not None else None
-    fcs = [_output(inp, r, pred[k], hw, spec, tm) for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))]
+    xd = x.double().numpy()
+
+    def guarded() -> Any:
+        return guard(loaded.envelope, xd, pred, hw, n_known, tm.dt_s)
+
+    g = guarded()
+
+    def outputs() -> list[Any]:
+        half = g.half_width_m
+        return [
+            _output(inp, r, g.pos_m[k], None if half is None else half[k], spec, tm, ForecastStatus.MODEL)
+            for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))
+        ]
+
+    fcs = outputs()
     max_horizon_s = float(ServiceSettings.model_fields["max_horizon_s"].default)
 
     def convert() -> None:
@@ -247,7 +262,8 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
         ("to_input + validate_input", convert),
         ("model input grid", lambda: [_grid_rows(inp, tm.dt_s, history_rows) for inp in inputs]),
         ("model rollout", rollout),
-        ("outputs resampled", lambda: [_output(inp, r, pred[k], hw, spec, tm) for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))]),
+        ("envelope guard", guarded),
+        ("outputs resampled", outputs),
         ("response JSON", respond),
         ("forecast_many (grid + rollout + outputs)", lambda: engine.forecast_many(spec, inputs)),
     ]
