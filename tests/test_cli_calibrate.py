@@ -4,6 +4,7 @@ and ``fleet`` fly and a physics model that ``evaluate`` scores out; bad input as
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -69,18 +70,21 @@ def test_bad_input_is_one_line(cli, tmp_path: Path) -> None:
     sp = np.tile([1.0, 2.0, 10.0], (t.size, 1))
     hover = _csv(tmp_path / "hover.csv", t, sp, sp + 0.01)
     out = str(tmp_path / "p.toml")
-    _one_line_error(cli("calibrate", "--flight", str(hover), "--out", out), "a hover identifies nothing")
-
     moving = np.column_stack([np.sin(t), np.cos(t), 1 + 0 * t])
     no_sp = tmp_path / "nosp.csv"
     no_sp.write_text("t,x,y,z\n" + "\n".join(f"{a},{b},{c},{d}" for a, (b, c, d) in zip(t, moving, strict=True)))
-    _one_line_error(cli("calibrate", "--flight", str(no_sp), "--out", out), "missing column 'x_d'")
-
     nan = _csv(tmp_path / "nan.csv", t, moving, moving)
     lines = nan.read_text().splitlines()
     lines[100] = lines[100].replace(lines[100].split(",")[5], "nan", 1)
     nan.write_text("\n".join(lines) + "\n")
-    _one_line_error(cli("calibrate", "--flight", str(nan), "--out", out), "non-finite")
-
-    _one_line_error(cli("calibrate", "--flight", str(hover), "--out", str(tmp_path / "p.json")), "--out must name a .toml file")
+    cases = [
+        ((hover, out), "a hover identifies nothing"),
+        ((no_sp, out), "missing column 'x_d'"),
+        ((nan, out), "non-finite"),
+        ((hover, str(tmp_path / "p.json")), "--out must name a .toml file"),
+    ]
+    with ThreadPoolExecutor(len(cases)) as pool:  # four interpreters at once: each spends its time importing
+        procs = list(pool.map(lambda c: cli("calibrate", "--flight", str(c[0][0]), "--out", c[0][1]), cases))
+    for proc, (_, needle) in zip(procs, cases, strict=True):
+        _one_line_error(proc, needle)
     assert not (tmp_path / "p.toml").exists()
