@@ -177,6 +177,8 @@ def test_finetune_names_the_field_422_and_storage_500(serve: Callable[..., Runni
     admin = s.headers(ADMIN_KEY)
     r = httpx.post(f"{s.base}/v1/models/Bad Name/finetune?flight_id=1", headers=admin, timeout=TIMEOUT)
     assert r.status_code == 422 and r.json()["detail"].startswith("vehicle_type: invalid vehicle type name"), r.text  # RegistryError
+    r = httpx.post(f"{s.base}/v1/models/my-quad/finetune?method=bogus&flight_id=1", headers=admin, timeout=TIMEOUT)
+    assert r.status_code == 422 and "method" in r.json()["detail"] and "calibrated" in r.json()["detail"], r.text
     r = httpx.post(f"{s.base}/v1/models/my-quad/finetune?base=nope&flight_id=1", headers=admin, timeout=TIMEOUT)
     assert r.status_code == 404 and r.json()["detail"].startswith("base: no model for vehicle type 'nope'"), r.text  # UnknownModelError
     r = httpx.post(f"{s.base}/v1/models/my-quad/finetune?flight_id=1", headers=admin, timeout=TIMEOUT)

@@ -24,7 +24,7 @@ import pytest
 from models import pipeline
 from models.registry import REGISTRY_KEYS, TMP_PREFIX, open_registry
 from service.forecast import ActiveVersions
-from service.jobs import INTERRUPTED, Job, JobState, JobStore, JobStoreError, open_job_store
+from service.jobs import APPLICATION_ID, INTERRUPTED, Job, JobState, JobStore, JobStoreError, open_job_store
 from service.schemas.responses import JobOut
 from tests.service.conftest import ADMIN_KEY, READ_KEY, Running
 
@@ -288,6 +288,34 @@ def test_the_job_store_marks_what_a_dead_process_left_and_refuses_foreign_files(
     garbage.write_bytes(b"\x00" * 10 + b"not sqlite" * 100)
     fallback = open_job_store(garbage)  # the service starts, with jobs in memory and a warning
     assert fallback.path is None and len(fallback.warnings) == 1 and str(garbage) in fallback.warnings[0]
+
+
+def test_a_schema_1_job_database_is_migrated_in_place(tmp_path: Path) -> None:
+    """A jobs.sqlite from before fine-tune methods and the gate: its jobs read as the paper method,
+    without a gate, and new jobs store both."""
+    import sqlite3
+
+    path = tmp_path / "jobs.sqlite"
+    with sqlite3.connect(path) as conn:
+        conn.execute(
+            "CREATE TABLE jobs (job_id TEXT PRIMARY KEY, vehicle_type TEXT NOT NULL, base TEXT NOT NULL, activate INTEGER NOT NULL, "
+            "state TEXT NOT NULL, stage TEXT NOT NULL, progress REAL NOT NULL, message TEXT, result TEXT, created_s REAL NOT NULL, "
+            "started_s REAL, finished_s REAL)"
+        )
+        conn.execute("INSERT INTO jobs VALUES ('old', 't', 't@1', 0, 'succeeded', 'done', 1.0, NULL, 't@2', 1.0, 1.5, 2.0)")
+        conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+        conn.execute("PRAGMA user_version = 1")
+    store = JobStore(path)
+    old = store.get("old")
+    assert old is not None and old.method == "paper" and old.gate is None and old.result == "t@2"
+    store.add(Job("new", "t", "t@1", gate=json.dumps({"chosen": "physics"})))
+    store.close()
+    again = JobStore(path)
+    new = again.get("new")
+    assert new is not None and new.method == "calibrated" and json.loads(new.gate or "{}") == {"chosen": "physics"}
+    again.close()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
 
 
 def test_job_states_in_the_schema_are_the_enums() -> None:
