@@ -31,6 +31,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from torch import nn
 
 from sim.flight import Flight
 from trajcast.errors import ModelError
@@ -129,11 +130,20 @@ def predict_open_loop(model: TrajectoryModel, x: torch.Tensor, n_known: int = 1)
     return xp[:, h - 1 :, POS].clone()
 
 
-def next_by_rollout(model: Any, window: torch.Tensor) -> torch.Tensor:
-    """``next_position`` of a family whose open loop is primary (physics, hybrid, baselines): the
-    window, its last setpoint held one row more, rolled out from the window's rows. (B, L, 10) -> (B, 3)."""
-    x = torch.cat([window, window[:, -1:]], dim=1)
-    return model.rollout_fast(x, window.shape[1])[:, -1]
+class OpenLoopModel(nn.Module):
+    """A family whose open loop is primary (physics, hybrid, baselines): it implements
+    ``rollout_fast`` and gets ``next_position`` from it, the window's last setpoint held one row more."""
+
+    def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:  # (B, N, 10) -> (B, N, 3)
+        raise NotImplementedError
+
+    def next_position(self, window: torch.Tensor) -> torch.Tensor:
+        # window (B, L, 10) raw -> (B, 3): one row of the rollout
+        x = torch.cat([window, window[:, -1:]], dim=1)
+        return self.rollout_fast(x, window.shape[1])[:, -1]
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return self.next_position(window)
 
 
 class GenericLoop:

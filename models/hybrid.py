@@ -38,7 +38,7 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
-from models.base import POS, POS_D, FlightBatch, next_by_rollout
+from models.base import POS, POS_D, FlightBatch, OpenLoopModel
 from models.physics import PhysicsConfig, PhysicsModel, _default_profile, simulate_rows
 from models.scaling import Standardizer
 from sim.flight import Flight
@@ -72,7 +72,7 @@ class HybridConfig:
         return 3 * (self.history_points + FUTURE_POINTS) + 6
 
 
-class HybridModel(nn.Module):
+class HybridModel(OpenLoopModel):
     family: ClassVar[str] = "physics-residual"
 
     def __init__(self, config: HybridConfig = HybridConfig()) -> None:
@@ -130,13 +130,6 @@ class HybridModel(nn.Module):
         return out
 
     # --- the TrajectoryModel protocol ------------------------------------------------------------
-
-    def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
-        return next_by_rollout(self, window)
-
-    def forward(self, window: torch.Tensor) -> torch.Tensor:
-        return self.next_position(window)
 
     @torch.inference_mode()
     def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:

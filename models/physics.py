@@ -29,9 +29,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from scipy.ndimage import median_filter
-from torch import nn
 
-from models.base import POS, POS_D, PSI_D, WIND, next_by_rollout
+from models.base import POS, POS_D, PSI_D, WIND, OpenLoopModel
 from models.sysid import FREE, SIM_DT_S, apply, pack, theta_of
 from sim import kernel
 from sim.params import VehicleParams, load_profile
@@ -61,7 +60,7 @@ class PhysicsConfig:
             raise ModelError(f"history_rows must be >= 0, got {self.history_rows}")
 
 
-class PhysicsModel(nn.Module):
+class PhysicsModel(OpenLoopModel):
     family: ClassVar[str] = "physics"
 
     def __init__(self, config: PhysicsConfig) -> None:
@@ -96,13 +95,6 @@ class PhysicsModel(nn.Module):
         return {p.name: float(v) for p, v in zip(FREE, self.theta.tolist(), strict=True)}
 
     # --- prediction -----------------------------------------------------------------------------
-
-    def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
-        return next_by_rollout(self, window)
-
-    def forward(self, window: torch.Tensor) -> torch.Tensor:
-        return self.next_position(window)
 
     @torch.inference_mode()
     def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:

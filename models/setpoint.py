@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
-from torch import nn
 
-from models.base import POS, POS_D, next_by_rollout
+from models.base import POS, POS_D, OpenLoopModel
 from trajcast.errors import ModelError
 
 
@@ -36,7 +35,7 @@ class SetpointConfig:
             raise ModelError(f"delayed-setpoint: dt_s must be positive, got {self.dt_s}")
 
 
-class SetpointModel(nn.Module):
+class SetpointModel(OpenLoopModel):
     family: ClassVar[str] = "delayed-setpoint"
 
     def __init__(self, config: SetpointConfig = SetpointConfig()) -> None:
@@ -57,13 +56,6 @@ class SetpointModel(nn.Module):
         w = (rows - i0).to(x.dtype)[None, :, None]
         sp = x[..., POS_D]
         return sp[:, i0] * (1 - w) + sp[:, torch.clamp(i0 + 1, max=n - 1)] * w
-
-    def next_position(self, window: torch.Tensor) -> torch.Tensor:
-        # window (B, L, 10) raw -> (B, 3): one row of the rollout, the last setpoint held
-        return next_by_rollout(self, window)
-
-    def forward(self, window: torch.Tensor) -> torch.Tensor:
-        return self.next_position(window)
 
     @torch.inference_mode()
     def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:
