@@ -67,6 +67,17 @@ class TrajectoryModel(Protocol):
         ...
 
 
+def delayed_rows(x: NDArray[np.float64], delay_s: float, dt_s: float) -> NDArray[np.float64]:
+    """(B, N, 10) rows -> (B, N, 3) the setpoint ``delay_s`` earlier (the delayed-setpoint baseline):
+    interpolated between rows, the first row held before the start."""
+    n = x.shape[1]
+    rows = np.clip(np.arange(n) - delay_s / dt_s, 0.0, n - 1)
+    i0 = np.minimum(np.floor(rows).astype(np.intp), max(n - 2, 0))
+    w = (rows - i0)[None, :, None]
+    sp = x[..., POS_D]
+    return sp[:, i0] * (1.0 - w) + sp[:, np.minimum(i0 + 1, n - 1)] * w
+
+
 def flight_inputs(flight: Flight) -> NDArray[np.float64]:
     """A flight as the paper's input rows, (N, 10)."""
     return np.column_stack([flight.pos_d_m, flight.pos_m, flight.wind_m_s, flight.psi_d_rad])

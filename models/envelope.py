@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from models.base import delayed_rows
 from sim.flight import Flight
 
 MARGIN = 1.5
@@ -81,16 +82,6 @@ class Guarded:
     half_width_m: NDArray[np.float64] | None  # (B, N, 3)
     outside: NDArray[np.bool_]  # (B,) inputs outside the envelope: interval widened
     fallback: NDArray[np.bool_]  # (B,) diverged: fell back to the delayed setpoint
-
-
-def delayed_rows(x: NDArray[np.float64], delay_s: float, dt_s: float) -> NDArray[np.float64]:
-    """(B, N, 10) rows -> (B, N, 3) the setpoint ``delay_s`` earlier, interpolated, held before the start."""
-    n = x.shape[1]
-    rows = np.clip(np.arange(n) - delay_s / dt_s, 0.0, n - 1)
-    i0 = np.minimum(np.floor(rows).astype(np.intp), max(n - 2, 0))
-    w = (rows - i0)[None, :, None]
-    sp = x[..., 0:3]
-    return sp[:, i0] * (1.0 - w) + sp[:, np.minimum(i0 + 1, n - 1)] * w
 
 
 def guard(env: Envelope | None, x: NDArray[np.float64], pred: NDArray[np.float64], hw: NDArray[np.float64] | None, n_known: int, dt_s: float) -> Guarded:

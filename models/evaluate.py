@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from models.base import POS, POS_D, FlightBatch, Mode, TrajectoryModel, predict
+from models.base import POS, POS_D, FlightBatch, Mode, TrajectoryModel, delayed_rows, predict
 from sim.flight import Flight
 from trajcast.errors import ModelError
 
@@ -72,12 +72,7 @@ def baseline(name: str, x: torch.Tensor, mode: Mode, *, delay_steps: float = 0.0
     if name == "tracking":
         return x[..., POS_D].clone()
     if name == "delayed-setpoint":
-        n = x.shape[1]
-        rows = torch.clamp(torch.arange(n, dtype=torch.float64) - delay_steps, 0.0, n - 1)
-        i0 = torch.clamp(torch.floor(rows).long(), max=max(n - 2, 0))
-        w = (rows - i0).to(x.dtype)[None, :, None]
-        sp = x[..., POS_D]
-        return sp[:, i0] * (1 - w) + sp[:, torch.clamp(i0 + 1, max=n - 1)] * w
+        return torch.from_numpy(delayed_rows(x.double().numpy(), delay_steps, 1.0)).to(x.dtype)
     out = pos.clone()
     if name == "persistence":
         if mode is Mode.ONE_STEP:

@@ -55,9 +55,6 @@ class GatedResult:
     candidates: dict[str, TrainedModel]
     seconds: float
 
-    def summary(self) -> dict[str, Any]:
-        return {**self.gate.to_json(), "seconds": self.seconds}
-
 
 def _split(flights_sim: Sequence[Flight], dt_s: float) -> tuple[gate.Holdout, gate.Holdout]:
     """The same split at the simulator's step (calibration) and at the model's (training, scoring)."""
@@ -233,8 +230,7 @@ def _hybrid(cal: sysid.Calibration, hold: gate.Holdout, dt_s: float, seed: int) 
             "system_identification": cal.to_json(),
         }
     )
-    tm = TrainedModel(model, meta, None)
-    return tm
+    return TrainedModel(model, meta, None)
 
 
 def base_profile_of(tm: TrainedModel) -> VehicleParams:

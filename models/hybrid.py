@@ -35,7 +35,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import nn
 
 from models.base import POS, POS_D, FlightBatch, OpenLoopModel
@@ -353,8 +352,3 @@ def anchor_flights(profile: VehicleParams, env: dict[str, float], n_flights: int
         res = fly(traj, wind, [dataclasses.replace(profile, position_noise_std_m=0.0)], [rng])
         out.append(Flight(traj.t_s, traj.pos_m[0], traj.yaw_rad[0], res.pos_true_m[0], res.wind_m_s[0], {"source": f"anchor-{i}", "synthetic": True}))
     return out
-
-
-def residual_of_zero(model: HybridModel, data: ResidualSet) -> NDArray[np.float64]:
-    """The residual RMSE per axis of the physics alone on ``data`` (for reports)."""
-    return np.sqrt((data.targets.double() ** 2).mean(0).numpy())

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
 from models.base import POS, POS_D, PSI_D, WIND, OpenLoopModel
-from models.sysid import FREE, SIM_DT_S, apply, pack, theta_of
+from models.sysid import SIM_DT_S, apply, pack, theta_of
 from sim import kernel
 from sim.params import VehicleParams, load_profile
 from sim.wind import DrydenWind
@@ -90,9 +90,6 @@ class PhysicsModel(OpenLoopModel):
     def profile(self) -> VehicleParams:
         """The base profile with the free parameters of the weights."""
         return apply(self.base, self.theta.tolist())
-
-    def parameters_json(self) -> dict[str, float]:
-        return {p.name: float(v) for p, v in zip(FREE, self.theta.tolist(), strict=True)}
 
     # --- prediction -----------------------------------------------------------------------------
 

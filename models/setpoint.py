@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from models.base import POS, POS_D, OpenLoopModel
+from models.base import POS, OpenLoopModel, delayed_rows
 from trajcast.errors import ModelError
 
 
@@ -50,12 +50,7 @@ class SetpointModel(OpenLoopModel):
 
     def _delayed(self, x: torch.Tensor) -> torch.Tensor:
         # x (B, N, 10) -> (B, N, 3): the setpoint delay_s before each row
-        n = x.shape[1]
-        rows = torch.clamp(torch.arange(n, dtype=torch.float64) - float(self.delay_s) / self.dt_s, 0.0, n - 1)
-        i0 = torch.clamp(torch.floor(rows).long(), max=max(n - 2, 0))
-        w = (rows - i0).to(x.dtype)[None, :, None]
-        sp = x[..., POS_D]
-        return sp[:, i0] * (1 - w) + sp[:, torch.clamp(i0 + 1, max=n - 1)] * w
+        return torch.from_numpy(delayed_rows(x.detach().double().numpy(), float(self.delay_s), self.dt_s)).to(x.dtype)
 
     @torch.inference_mode()
     def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:

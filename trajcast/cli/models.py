@@ -15,8 +15,6 @@ from typing import Any
 from trajcast.cli.argtypes import hparam
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
-TRAINABLE_FAMILIES = ("paper-mlp", "paper-lstm", "delta-mlp")
-
 MODES = ("open-loop", "one-step")
 
 
@@ -171,6 +169,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_finetune(args: argparse.Namespace) -> int:
     from models import pipeline, sysid
+    from models.families import TRAINABLE
     from models.finetune import Method, base_profile_of, finetune_gated
     from models.registry import validate_vehicle_type
     from models.train import get_preset
@@ -188,7 +187,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     )
     tm = gated.served
     pipeline.save(reg, args.vehicle_type, tm)
-    origin = f"fine-tuned from {base.spec}" if tm.family in TRAINABLE_FAMILIES and method is Method.PAPER else f"{method.value} method"
+    origin = f"fine-tuned from {base.spec}" if tm.family in TRAINABLE and method is Method.PAPER else f"{method.value} method"
     print(f"saved {_summary(tm)}, {origin}")
     _print_gate(gated.gate.to_json())
     return 0
