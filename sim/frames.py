@@ -139,6 +139,24 @@ def enu_rotation(lat0_deg: float, lon0_deg: float) -> NDArray[np.float64]:
     return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
 
 
+# A latitude and longitude both within this of zero: what ArduPilot and PX4 send before a GPS fix.
+NULL_ISLAND_DEG = 1e-6
+
+
+def geodetic_problem(lat_deg: float, lon_deg: float, alt_m: float) -> str | None:
+    """Why a WGS-84 position cannot anchor a frame (not finite, out of range, or 0/0, the
+    "no fix yet" value autopilots send), or None when it can."""
+    if not (math.isfinite(lat_deg) and math.isfinite(lon_deg) and math.isfinite(alt_m)):
+        return f"not finite (lat {lat_deg}, lon {lon_deg}, alt {alt_m})"
+    if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+        return f"out of the WGS-84 range (lat {lat_deg:.7f}, lon {lon_deg:.7f})"
+    if abs(lat_deg) < NULL_ISLAND_DEG and abs(lon_deg) < NULL_ISLAND_DEG:
+        return "lat = lon = 0, what an autopilot sends before a GPS fix"
+    if not -1.0e4 <= alt_m <= 1.0e5:
+        return f"altitude {alt_m:.1f} m is not near the Earth's surface"
+    return None
+
+
 class LocalFrame:
     """A local ENU tangent frame at a WGS-84 reference point; exact both ways (through ECEF)."""
 

@@ -309,3 +309,24 @@ def test_local_frames_elsewhere_round_trip(rng: np.random.Generator) -> None:
 def test_local_frame_rejects_an_invalid_reference(ref: tuple[float, float, float]) -> None:
     with pytest.raises(ValueError, match="reference point"):
         fr.LocalFrame(*ref)
+
+
+@pytest.mark.parametrize(
+    ("lat", "lon", "alt", "why"),
+    [
+        (0.0, 0.0, 0.0, "before a GPS fix"),
+        (float("nan"), 8.5, 400.0, "not finite"),
+        (91.0, 8.5, 400.0, "out of the WGS-84 range"),
+        (47.4, 181.0, 400.0, "out of the WGS-84 range"),
+        (47.4, 8.5, -2.0e5, "not near the Earth's surface"),
+    ],
+)
+def test_geodetic_problem_names_what_cannot_anchor_a_frame(lat: float, lon: float, alt: float, why: str) -> None:
+    problem = fr.geodetic_problem(lat, lon, alt)
+    assert problem is not None and why in problem
+
+
+def test_geodetic_problem_accepts_real_positions_on_the_equator_and_meridian() -> None:
+    assert fr.geodetic_problem(47.397742, 8.545594, 488.0) is None
+    assert fr.geodetic_problem(0.0, 8.5, 0.0) is None  # on the equator, not 0/0
+    assert fr.geodetic_problem(51.4779, 0.0, 45.0) is None  # Greenwich
