@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 # 2.5-7 ms instead of 0.4 ms); results are the same either way.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 SHARED_FLIGHTS = REPO.parent / "shared" / "flights"
+SHARED_LOGS = REPO.parent / "shared" / "logs"
 
 
 @pytest.fixture(scope="session")
@@ -44,6 +45,14 @@ def table1() -> VehicleParams:
 @pytest.fixture(scope="session")
 def bebop() -> VehicleParams:
     return load_profile("bebop-like")
+
+
+@pytest.fixture(scope="session")
+def shared_logs() -> Path:
+    """The real PX4 and ArduPilot logs of ../shared/logs (never copied into the repository)."""
+    if not SHARED_LOGS.is_dir():
+        pytest.skip(f"real logs not available: {SHARED_LOGS} is absent")
+    return SHARED_LOGS
 
 
 @pytest.fixture

@@ -27,6 +27,7 @@ failure cannot stop the rest, and a vehicle that cannot be read is listed with i
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import math
@@ -42,8 +43,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.L_LAST_MSG
 from service.bridge.commands import REQUEST_RETRY_S, REQUEST_ROUNDS, VERSION_REQUESTS, RequestEncoder
+from service.bridge.components import ComponentInfo, ComponentKind, enum_name, kind_of, vehicle_mask
 from service.bridge.config import BridgeSettings
-from service.bridge.decode import META_DATAGRAM, FrameDecoder
+from service.bridge.decode import FIELDS, META_DATAGRAM, META_MSGID, FrameDecoder
+from service.bridge.missions import MISSION_MESSAGE_IDS, MissionDownloads, VehicleMission
 from service.bridge.recorder import FlightRecorder
 from service.bridge.signing import SignatureScreen, SigningCounters
 from service.bridge.sources import SourceTable
@@ -110,6 +113,8 @@ class Bridge:
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._requests = RequestEncoder()
+        self.missions = MissionDownloads()  # each vehicle's mission, downloaded as it is heard
+        self._mission_ids = np.array(MISSION_MESSAGE_IDS, dtype=np.int64)
         self.recorder: FlightRecorder | None = None
 
     # --- life cycle ------------------------------------------------------------------------------------
@@ -254,6 +259,44 @@ class Bridge:
                 ok = slots >= 0
                 meta, values, slots = meta[ok], values[ok], slots[ok]
             self.store.apply(meta, values, slots, np.full(slots.size, now_s))
+            mission_rows = np.flatnonzero(np.isin(meta[:, META_MSGID], self._mission_ids))  # rare: Python per message is fine
+            outgoing = self._on_mission_messages(meta, values, slots, mission_rows, now_s) if mission_rows.size else []
+        for track, datagram in outgoing:  # the next request of a download goes out at once, outside the lock
+            self._send_to(track, datagram)
+
+    def _on_mission_messages(
+        self, meta: NDArray[np.int64], values: NDArray[np.float64], slots: NDArray[np.int64], rows: NDArray[np.int64], now_s: float
+    ) -> list[tuple[Track, bytes]]:
+        """Feed the mission messages of a batch (only those the apply pass accepted) to the downloads."""
+        by_slot = {t.slot: t for t in self.tracks.by_key.values()}
+        out = []
+        for j in rows.tolist():
+            track = by_slot.get(int(slots[j]))
+            if track is None:
+                continue
+            msgid = int(meta[j, META_MSGID])
+            fields = {name: float(values[j, k]) for k, name in enumerate(FIELDS[msgid])}
+            try:
+                reply = self.missions.on_message(self._key_of(track), track.sysid, track.compid, msgid, fields, now_s)
+            except Exception:  # one vehicle's mission must not stop ingest
+                self._upkeep_failed(f"mission message of {track.uid}", now_s)
+                continue
+            if reply is not None:
+                out.append((track, reply))
+        return out
+
+    @staticmethod
+    def _key_of(track: Track) -> int:
+        return track.source << 16 | track.sysid << 8 | track.compid
+
+    def _send_to(self, track: Track, datagram: bytes) -> None:
+        """A datagram to a vehicle from the socket it is heard on (none for ingest()'s vehicles)."""
+        if not 0 <= track.sock_index < self._udp.sockets:
+            return
+        try:
+            self._udp.send(track.sock_index, datagram, track.address)
+        except OSError as err:
+            log.info("cannot send to %s: %s", track.uid, err)
 
     def _new_track(self, key: int, now_s: float) -> Track | None:
         """A track for a new vehicle, or None (counted) when the bridge or its source is full."""
@@ -308,6 +351,7 @@ class Bridge:
             ("drop", self._upkeep_drop),
             ("sources", self._upkeep_sources),
             ("requests", self._upkeep_requests),
+            ("missions", self._upkeep_missions),
             ("recording", self._upkeep_recording),
             ("rejections", self._upkeep_log_rejections),
         )
@@ -353,6 +397,7 @@ class Bridge:
                 self.tracks.remove(key)
                 self.sources.vehicles[track.source] -= 1
                 self.view.forget(track.slot)
+                self.missions.forget(key)
                 self.counters.vehicles_dropped += 1
                 dropped += 1
                 log.info("vehicle %s dropped: silent for %.0f s", track.uid, silent)
@@ -368,7 +413,7 @@ class Bridge:
     def _upkeep_requests(self, now: float) -> None:
         pending = []
         with self._lock:
-            for t in self.tracks.by_key.values():
+            for t in self._split_tracks()[0]:  # components are not asked for a vehicle's streams
                 try:
                     if t.sock_index >= 0 and now >= t.next_request_s:
                         streams = self.settings.request_streams and t.stream_requests < REQUEST_ROUNDS
@@ -383,11 +428,35 @@ class Bridge:
             except Exception:
                 self._upkeep_failed(f"requests of {track.uid}", now)
 
+    def _upkeep_missions(self, now: float) -> None:
+        """Ask new vehicles for their missions; resend unanswered requests; retry failed downloads."""
+        pending: list[tuple[Track, bytes]] = []
+        with self._lock:
+            for t in self._split_tracks()[0]:
+                if t.sock_index < 0:
+                    continue
+                first = self.missions.start_if_new(self._key_of(t), t.sysid, t.compid, now)
+                if first is not None:
+                    pending.append((t, first))
+            for key, datagram in self.missions.due(now):
+                track = self.tracks.by_key.get(key)
+                if track is not None:
+                    pending.append((track, datagram))
+        for track, datagram in pending:
+            self._send_to(track, datagram)
+
+    def mission(self, uid: str) -> VehicleMission:
+        """What the bridge knows of a vehicle's mission (a copy; state UNKNOWN before it was asked)."""
+        with self._lock:
+            track = self._track(uid)
+            m = self.missions.mission(self._key_of(track))
+            return dataclasses.replace(m, received=list(m.received)) if m is not None else VehicleMission()
+
     def _upkeep_recording(self, now: float) -> None:
         if self.recorder is None:
             return
         with self._lock:
-            tracks = list(self.tracks.by_key.values())
+            tracks = self._split_tracks()[0]
         for track in tracks:
             try:
                 self._record_track(track)
@@ -425,10 +494,7 @@ class Bridge:
         track.next_request_s = now + REQUEST_RETRY_S
         track.stream_requests += streams
         track.version_requests += version
-        try:
-            self._udp.send(track.sock_index, out, track.address)
-        except OSError as err:
-            log.info("cannot send requests to %s: %s", track.uid, err)
+        self._send_to(track, out)
 
     def record_now(self) -> int:
         """Hand every vehicle's position samples since the last call to the recorder; rows written."""
@@ -471,29 +537,75 @@ class Bridge:
                 log.exception("vehicle %s cannot be read", track.uid)
             return self.view.invalid_info(track, now, f"{type(err).__name__}: {err}")
 
+    def _split_tracks(self) -> tuple[list[Track], list[Track]]:
+        """The tracks that are vehicles and those that are other components (service.bridge.components),
+        from their HEARTBEATs in one array read. Hold the lock."""
+        tracks = list(self.tracks.by_key.values())
+        if not tracks:
+            return [], []
+        slots = np.fromiter((t.slot for t in tracks), np.int64, len(tracks))
+        latest = self.store.latest
+        is_vehicle = vehicle_mask(latest[slots, T.L_TYPE], latest[slots, T.L_AUTOPILOT]).tolist()
+        return [t for t, v in zip(tracks, is_vehicle, strict=True) if v], [t for t, v in zip(tracks, is_vehicle, strict=True) if not v]
+
     def vehicles(self) -> list[VehicleInfo]:
-        """Every tracked vehicle (not yet dropped), by sysid then address. A vehicle whose state
-        cannot be read is listed with ``invalid_reason`` and no position; the others as usual."""
+        """Every tracked vehicle (not yet dropped; not ground stations, companions or other
+        components: :meth:`components`), by sysid then address. A vehicle whose state cannot be read
+        is listed with ``invalid_reason`` and no position; the others as usual."""
         now = self.clock()
         with self._lock:
-            infos = [self._info_or_invalid(t, now) for t in self.tracks.by_key.values()]
+            infos = [self._info_or_invalid(t, now) for t in self._split_tracks()[0]]
         return sorted(infos, key=lambda v: (v.sysid, v.compid, v.address))
 
-    def vehicle_count(self) -> int:
-        """How many vehicles are tracked (cheap: no vehicle is read)."""
+    def components(self) -> list[ComponentInfo]:
+        """The MAVLink components heard that are not vehicles (by their HEARTBEAT), by sysid then compid."""
+        now = self.clock()
         with self._lock:
-            return len(self.tracks)
+            latest = self.store.latest
+            out = []
+            for t in self._split_tracks()[1]:
+                lt = latest[t.slot]
+                hb = lt[T.L_LAST_HB]
+                out.append(
+                    ComponentInfo(
+                        uid=t.uid,
+                        sysid=t.sysid,
+                        compid=t.compid,
+                        address=f"{t.address[0]}:{t.address[1]}",
+                        kind=kind_of(lt[T.L_TYPE], lt[T.L_AUTOPILOT]),
+                        mav_type=enum_name("MAV_TYPE", lt[T.L_TYPE]),
+                        autopilot=enum_name("MAV_AUTOPILOT", lt[T.L_AUTOPILOT]),
+                        last_heartbeat_age_s=None if math.isnan(hb) else float(now - hb),
+                        messages=int(lt[T.L_MESSAGES]),
+                    )
+                )
+        return sorted(out, key=lambda c: (c.sysid, c.compid, c.address))
+
+    def vehicle_count(self) -> int:
+        """How many vehicles are tracked, components not counted (cheap: no vehicle is read)."""
+        with self._lock:
+            return len(self._split_tracks()[0])
+
+    def component_count(self) -> int:
+        """How many components that are not vehicles are tracked (cheap)."""
+        with self._lock:
+            return len(self._split_tracks()[1])
 
     def link_state_counts(self) -> dict[LinkState, int]:
         """Tracked vehicles by link state, from their last HEARTBEAT times in one pass (cheap)."""
         now = self.clock()
         with self._lock:
-            return self.view.link_state_counts(now)
+            return self.view.link_state_counts(now, [t.slot for t in self._split_tracks()[0]])
 
     def _track(self, uid: str) -> Track:
+        """A vehicle's track (UnknownVehicleError for an unknown id, or a component's)."""
         track = self.tracks.find(uid)
         if track is None:
             raise UnknownVehicleError(f"unknown vehicle {uid!r}")
+        lt = self.store.latest[track.slot]
+        kind = kind_of(lt[T.L_TYPE], lt[T.L_AUTOPILOT])
+        if kind not in (ComponentKind.VEHICLE, ComponentKind.UNKNOWN):
+            raise UnknownVehicleError(f"{uid!r} is not a vehicle: its HEARTBEAT says {kind.value} (see /v1/components)")
         return track
 
     def vehicle(self, uid: str) -> VehicleInfo:
@@ -513,7 +625,7 @@ class Bridge:
                 self.counters.read_errors += 1
                 raise VehicleDataError(f"vehicle {uid!r} cannot be read: {type(err).__name__}: {err}") from err
             if series is None:
-                raise VehicleDataError(f"vehicle {uid!r} has sent no position yet")
+                raise VehicleDataError(f"vehicle {uid!r} has no position: {self.view.position_problem(track)}")
         return resample(uid, series, duration_s, step_s)
 
     def decoder_counters(self) -> dict[str, int]:
@@ -543,7 +655,8 @@ class Bridge:
                 "apply": dict(zip(("applied", "out_of_order", "reboots", "ignored"), self.store.counters.tolist(), strict=True)),
                 "bridge": bridge,
                 "rejected": self.rejected_totals(),
-                "vehicles": len(self.tracks),
+                "vehicles": len(self._split_tracks()[0]),
+                "components": len(self._split_tracks()[1]),
                 "sources": len(self.sources),
                 "store_slots": self.store.capacity,
                 "recorder": self.recorder.stats if self.recorder is not None else None,

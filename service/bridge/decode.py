@@ -62,6 +62,7 @@ MIN_FRAME_LEN = HEADER_LEN_V1 + CRC_LEN  # a MAVLink 1 frame with an empty paylo
 DECODED_MESSAGES: tuple[str, ...] = (
     "HEARTBEAT",
     "SYS_STATUS",
+    "GPS_RAW_INT",  # its fix_type: whether GLOBAL_POSITION_INT can be trusted
     "ATTITUDE",
     "LOCAL_POSITION_NED",
     "GLOBAL_POSITION_INT",
@@ -70,8 +71,14 @@ DECODED_MESSAGES: tuple[str, ...] = (
     "AUTOPILOT_VERSION",
     "WIND_COV",
     "HOME_POSITION",
+    "GPS_GLOBAL_ORIGIN",  # the geodetic origin of LOCAL_POSITION_NED (the EKF's)
     "EXTENDED_SYS_STATE",
     "WIND",  # ArduPilot's wind estimate (ardupilotmega dialect; PX4 sends WIND_COV)
+    # the mission protocol (service.bridge.missions): the vehicle's mission and where it is in it
+    "MISSION_CURRENT",
+    "MISSION_COUNT",
+    "MISSION_ITEM_INT",
+    "MISSION_ACK",
 )
 
 # --- layouts from pymavlink's metadata -----------------------------------------------------------

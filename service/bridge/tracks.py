@@ -40,7 +40,7 @@ REBOOT_BACKSTEP_S = 2.0
 OFFSET_RELAX = 0.01  # how fast the boot offset follows a clock that runs slow (per message)
 
 # message ids
-HEARTBEAT, SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT = 0, 1, 30, 32, 33
+HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN = 0, 1, 24, 30, 32, 33, 49
 COMMAND_ACK, POSITION_TARGET_LOCAL_NED, AUTOPILOT_VERSION, WIND_COV, HOME_POSITION, EXTENDED_SYS_STATE = 77, 85, 148, 231, 242, 245
 WIND = 168  # ArduPilot's (ardupilotmega dialect): direction the wind comes from, speed, vertical speed; no time stamp
 
@@ -48,8 +48,9 @@ WIND = 168  # ArduPilot's (ardupilotmega dialect): direction the wind comes from
 # The last column of every ring is the vehicle's own boot time of the sample (s): order is judged on it.
 LP_T, LP_X, LP_Y, LP_Z, LP_VX, LP_VY, LP_VZ, LP_TB = range(8)  # LOCAL_POSITION_NED: m, m/s, NED local
 N_LP = 8
-GP_T, GP_LAT, GP_LON, GP_ALT, GP_RELALT, GP_VX, GP_VY, GP_VZ, GP_HDG, GP_TB = range(10)  # deg, m AMSL, m, m/s NED, deg
-N_GP = 10
+# deg, m AMSL, m, m/s NED, deg; GP_FIX: 1 when taken while the vehicle's GPS said a 3-D fix, else 0
+GP_T, GP_LAT, GP_LON, GP_ALT, GP_RELALT, GP_VX, GP_VY, GP_VZ, GP_HDG, GP_FIX, GP_TB = range(11)
+N_GP = 11
 SP_T, SP_X, SP_Y, SP_Z, SP_VX, SP_VY, SP_VZ, SP_AX, SP_AY, SP_AZ, SP_YAW, SP_YAWRATE, SP_MASK, SP_FRAME, SP_TB = range(15)
 N_SP = 15
 W_T, W_X, W_Y, W_Z, W_ALT, W_TB = range(6)  # WIND_COV or WIND: m/s NED, m AMSL (NaN from WIND); boot time (NaN from WIND)
@@ -103,8 +104,15 @@ class Ring(enum.IntEnum):
     L_SENSORS_HEALTH,
     L_ATT_TB,  # ATTITUDE's boot time, s: attitudes are kept in order as the rings are
     L_AHEAD_SINCE,  # receive time of the first of the current run of samples rejected for a time ahead (NaN: none)
-) = range(32)
-N_LATEST = 32
+    L_FIX_TYPE,  # GPS_RAW_INT's latest fix_type (GPS_FIX_TYPE; NaN: none heard)
+    L_FIX_SINCE,  # receive time since which every GPS_RAW_INT said a 3-D fix or better (NaN: no fix now)
+    L_GPO_T,  # receive time of GPS_GLOBAL_ORIGIN (NaN: none since boot); the local NED frame's own origin
+    L_GPO_LAT,
+    L_GPO_LON,
+    L_GPO_ALT,  # m AMSL
+) = range(38)
+N_LATEST = 38
+GPS_FIX_3D = 3  # GPS_FIX_TYPE_3D_FIX: from here on (DGPS, RTK, ...) a position can anchor a frame
 
 
 class RejectReason(enum.Enum):
@@ -162,6 +170,8 @@ C_SP = _cols(
 )
 C_W = _cols(WIND_COV, ("time_usec", "wind_x", "wind_y", "wind_z", "wind_alt"))
 C_HOME = _cols(HOME_POSITION, ("latitude", "longitude", "altitude", "x", "y", "z"))
+C_GPS = _cols(GPS_RAW_INT, ("fix_type",))
+C_GPO = _cols(GPS_GLOBAL_ORIGIN, ("latitude", "longitude", "altitude"))
 C_AV = _cols(AUTOPILOT_VERSION, ("vendor_id", "product_id"))
 C_ESS = _cols(EXTENDED_SYS_STATE, ("landed_state",))
 C_WIND = _cols(WIND, ("direction", "speed", "speed_z"))
@@ -379,6 +389,8 @@ def _reject_reason(msgid: int, v: NDArray[np.float64], lim: NDArray[np.float64])
     if msgid == HOME_POSITION:
         r = _check_geodetic(v[C_HOME[0]], v[C_HOME[1]], v[C_HOME[2]] * 1e-3, lim)
         return r if r != R_OK else _check_local(v[C_HOME[3]], v[C_HOME[4]], v[C_HOME[5]], lim)
+    if msgid == GPS_GLOBAL_ORIGIN:
+        return _check_geodetic(v[C_GPO[0]], v[C_GPO[1]], v[C_GPO[2]] * 1e-3, lim)
     if msgid == SYS_STATUS:
         if not -1.0 <= v[C_SYS[1]] <= 100.0:  # battery_remaining: -1 unknown, else percent
             return R_OUT_OF_RANGE
@@ -422,6 +434,31 @@ def _time_ok(latest: NDArray[np.float64], s: int, t_boot: float, t_recv: float, 
     latest[s, L_REBOOTS] += 1.0
     counters[A_REBOOTS] += 1
     return True
+
+
+@numba.njit(cache=True, inline="always")
+def _keep_last_row(ring: NDArray[np.float64], head: NDArray[np.int64], count: NDArray[np.int64], s: int, keep: bool) -> None:
+    """Empty vehicle s's ring, or with ``keep`` leave only its newest row (as row 0)."""
+    if keep and count[s] > 0:
+        ring[s, 0] = ring[s, (head[s] - 1) % ring.shape[1]]
+        head[s], count[s] = 1, 1
+    else:
+        head[s], count[s] = 0, 0
+
+
+@numba.njit(cache=True)
+def _restart_local_frame(latest, lp, lp_head, lp_count, sp, sp_head, sp_count, s, msgid):  # pragma: no cover - compiled
+    """Vehicle s rebooted (its boot clock went back, or jumped ahead for good): its local NED frame
+    starts anew where it is now, so the samples in the old one and the points that placed it (home,
+    origin) no longer hold. What the vehicle sent after the reboot (the message that showed it) is
+    kept; global positions (WGS-84) stay valid across a reboot and are kept."""
+    _keep_last_row(lp, lp_head, lp_count, s, msgid == LOCAL_POSITION_NED)
+    _keep_last_row(sp, sp_head, sp_count, s, msgid == POSITION_TARGET_LOCAL_NED)
+    latest[s, L_HOME_T] = np.nan
+    latest[s, L_GPO_T] = np.nan
+    latest[s, L_FIX_SINCE] = np.nan  # until its GPS says again
+    if msgid == GPS_RAW_INT and latest[s, L_FIX_TYPE] >= GPS_FIX_3D:
+        latest[s, L_FIX_SINCE] = latest[s, L_LAST_MSG]
 
 
 @numba.njit(cache=True, nogil=True)  # other receivers read their sockets meanwhile
@@ -469,6 +506,9 @@ def _apply(
         latest[s, L_LAST_MSG] = tr
         latest[s, L_MESSAGES] += 1.0
         counters[A_APPLIED] += 1
+        # a reboot this message shows (its boot time went back) restarts the local frame, below; a clock
+        # that jumped ahead for good (_time_ok) is realigned but keeps it: the estimator did not restart
+        reboots = latest[s, L_REBOOTS]
         if msgid == HEARTBEAT:
             latest[s, L_LAST_HB] = tr
             for k in range(5):
@@ -491,6 +531,7 @@ def _apply(
             gp[s, k, GP_VY] = v[C_GP[6]] * 1e-2
             gp[s, k, GP_VZ] = v[C_GP[7]] * 1e-2
             gp[s, k, GP_HDG] = v[C_GP[8]] * 1e-2 if v[C_GP[8]] != HDG_UNKNOWN else np.nan
+            gp[s, k, GP_FIX] = 0.0 if np.isnan(latest[s, L_FIX_SINCE]) else 1.0
         elif msgid == POSITION_TARGET_LOCAL_NED:
             k = _ring_put(sp, sp_head, sp_count, latest, s, tb, tr, counters)
             if k < 0:
@@ -544,6 +585,20 @@ def _apply(
         elif msgid == AUTOPILOT_VERSION:
             latest[s, L_VENDOR] = v[C_AV[0]]
             latest[s, L_PRODUCT] = v[C_AV[1]]
+        elif msgid == GPS_RAW_INT:
+            fix = v[C_GPS[0]]
+            latest[s, L_FIX_TYPE] = fix
+            if fix < GPS_FIX_3D:
+                latest[s, L_FIX_SINCE] = np.nan
+            elif np.isnan(latest[s, L_FIX_SINCE]):
+                latest[s, L_FIX_SINCE] = tr
+        elif msgid == GPS_GLOBAL_ORIGIN:
+            latest[s, L_GPO_T] = tr
+            latest[s, L_GPO_LAT] = v[C_GPO[0]] * 1e-7
+            latest[s, L_GPO_LON] = v[C_GPO[1]] * 1e-7
+            latest[s, L_GPO_ALT] = v[C_GPO[2]] * 1e-3
+        if latest[s, L_REBOOTS] > reboots:
+            _restart_local_frame(latest, lp, lp_head, lp_count, sp, sp_head, sp_count, s, msgid)
 
 
 @numba.njit(cache=True)

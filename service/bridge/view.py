@@ -2,13 +2,20 @@
 
 The track store (:mod:`service.bridge.tracks`) keeps what vehicles sent: NED, each in its own local
 frame, degrees. :class:`TrackView` converts on reading (rare next to ingest): into the shared local
-ENU frame around the bridge's reference point (metres, z up), on the service clock. A vehicle's
-LOCAL_POSITION_NED and setpoints are placed in that frame through its local origin: HOME_POSITION's
-geodetic point minus its local x, y, z, or, before a HOME_POSITION arrives, the latest
-GLOBAL_POSITION_INT minus the LOCAL_POSITION_NED of the same moment. Without LOCAL_POSITION_NED,
-GLOBAL_POSITION_INT is used. Altitudes are AMSL throughout (the frame treats them as heights, which
-is exact enough locally). With no configured reference the frame is chosen on first need
-(:meth:`TrackView.ensure_frame`).
+ENU frame around the bridge's reference point (metres, z up, float64 throughout), on the service
+clock.
+
+Only trusted points place a vehicle (:meth:`TrackView.origin_enu`). Its LOCAL_POSITION_NED and
+setpoints are placed through its local origin: GPS_GLOBAL_ORIGIN (the local frame's own geodetic
+origin, the EKF's; ArduPilot's HOME_POSITION carries x = y = z = 0, not home's local position), else
+HOME_POSITION's geodetic point minus its local x, y, z, else the latest GLOBAL_POSITION_INT taken
+with a 3-D GPS fix (GPS_RAW_INT fix_type >= 3) minus the LOCAL_POSITION_NED of the same moment.
+Without LOCAL_POSITION_NED, GLOBAL_POSITION_INT is used, when taken with a 3-D fix or once the
+vehicle has an origin. Until then the vehicle has no position, and :meth:`TrackView.position_problem`
+says why. A reboot restarts the vehicle's local frame (:mod:`service.bridge.tracks`): its old local
+samples, home and origin go, so nothing is placed through a stale origin. Altitudes are AMSL
+throughout (the frame treats them as heights, which is exact enough locally). With no configured
+reference the frame is chosen on first need (:meth:`TrackView.ensure_frame`).
 
 What it gives: :class:`VehicleInfo` (one vehicle now), :class:`TrackSeries` (its positions,
 setpoints and winds) and, resampled on a uniform grid, :class:`VehicleHistory` (what the forecasts
@@ -71,6 +78,7 @@ class VehicleInfo:
     reboots: int
     out_of_order: int
     position_source: str  # "local", "global" or "none"
+    position_reason: str | None = None  # why there is no position (position_source "none"); None when there is one
     rejected: dict[str, int] = field(default_factory=dict)  # messages rejected by RejectReason value (those that occurred)
     invalid_reason: str | None = None  # set when the vehicle's state could not be read (then no position is given)
 
@@ -139,21 +147,23 @@ class TrackView:
 
     def ensure_frame(self, s: int | None) -> LocalFrame | None:
         """The shared frame, chosen on first need when no reference is configured: the home of the
-        vehicle with the lowest system id that has sent HOME_POSITION; while none has, vehicle s's
-        current fix at its home's altitude (GLOBAL_POSITION_INT alt - relative_alt)."""
+        vehicle with the lowest system id that has sent HOME_POSITION; else the GPS_GLOBAL_ORIGIN of
+        the lowest that has sent one; while none has, vehicle s's latest GLOBAL_POSITION_INT taken
+        with a 3-D fix, at its home's altitude (alt - relative_alt). Never a position without a fix."""
         if self._frame is not None:
             return self._frame
         latest = self.store.latest
-        homes = sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, T.L_HOME_T]))
         # Only validated values reach the store (tracks._apply); a point LocalFrame still refuses is
         # passed over, never adopted, and the next candidate tried.
-        for _sysid, _compid, slot in homes:
-            lt = latest[slot]
-            self._frame = _frame_or_none(lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT])
+        for t_col, lat, lon, alt in ((T.L_HOME_T, T.L_HOME_LAT, T.L_HOME_LON, T.L_HOME_ALT), (T.L_GPO_T, T.L_GPO_LAT, T.L_GPO_LON, T.L_GPO_ALT)):
+            for _sysid, _compid, slot in sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, t_col])):
+                self._frame = _frame_or_none(latest[slot, lat], latest[slot, lon], latest[slot, alt])
+                if self._frame is not None:
+                    break
             if self._frame is not None:
                 break
         if self._frame is None and s is not None:
-            gp = self.store.ring(s, Ring.GLOBAL_POSITION)
+            gp = self._fixed_global(s)
             if gp.shape[0]:
                 self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
         if self._frame is not None:
@@ -170,12 +180,24 @@ class TrackView:
         if cached is not None:
             self._origins[dst] = cached
 
+    def _fixed_global(self, s: int) -> NDArray[np.float64]:
+        """Vehicle s's GLOBAL_POSITION_INT rows that can be trusted: taken while its GPS said a 3-D
+        fix, or all once it has an origin (HOME_POSITION or GPS_GLOBAL_ORIGIN: its estimator is
+        anchored, and its global positions with it)."""
+        gp = self.store.ring(s, Ring.GLOBAL_POSITION)
+        lt = self.store.latest[s]
+        if not gp.shape[0] or not (np.isnan(lt[T.L_HOME_T]) and np.isnan(lt[T.L_GPO_T])):
+            return gp
+        return gp[gp[:, T.GP_FIX] > 0.0]
+
     def origin_enu(self, s: int) -> NDArray[np.float64] | None:
-        """Vehicle s's local NED origin in the shared ENU frame."""
+        """Vehicle s's local NED origin in the shared ENU frame (None: nothing trusted places it)."""
         frame = self.ensure_frame(s)
         if frame is None:
             return None
         lt = self.store.latest[s]
+        if not np.isnan(lt[T.L_GPO_T]):
+            return frame.to_enu_m(lt[T.L_GPO_LAT], lt[T.L_GPO_LON], lt[T.L_GPO_ALT])
         if not np.isnan(lt[T.L_HOME_T]):
             # the same home gives the same origin: cached by slot, keyed by the home and the frame
             key = (id(frame), lt[T.L_HOME_LAT], lt[T.L_HOME_LON], lt[T.L_HOME_ALT], lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z])
@@ -186,7 +208,7 @@ class TrackView:
             origin = home - ned_to_enu([lt[T.L_HOME_X], lt[T.L_HOME_Y], lt[T.L_HOME_Z]])
             self._origins[s] = (key, origin)
             return origin.copy()
-        gp, lp = self.store.ring(s, Ring.GLOBAL_POSITION), self.store.ring(s, Ring.LOCAL_POSITION)
+        gp, lp = self._fixed_global(s), self.store.ring(s, Ring.LOCAL_POSITION)
         if not (gp.shape[0] and lp.shape[0]):
             return None
         k = int(np.argmin(np.abs(lp[:, T.LP_TB] - gp[-1, T.GP_TB])))  # the same moment on the vehicle's own clock
@@ -201,12 +223,27 @@ class TrackView:
         origin = self.origin_enu(s)
         if lp.shape[0] and origin is not None:
             return lp[:, T.LP_T], origin + ned_to_enu(lp[:, T.LP_X : T.LP_Z + 1]), ned_to_enu(lp[:, T.LP_VX : T.LP_VZ + 1]), "local"
-        gp = self.store.ring(s, Ring.GLOBAL_POSITION)
+        gp = self._fixed_global(s)
         frame = self.ensure_frame(s)
         if gp.shape[0] and frame is not None:
             pos = frame.to_enu_m(gp[:, T.GP_LAT], gp[:, T.GP_LON], gp[:, T.GP_ALT])
             return gp[:, T.GP_T], np.atleast_2d(pos), ned_to_enu(gp[:, T.GP_VX : T.GP_VZ + 1]), "global"
         return None
+
+    def position_problem(self, track: TrackRef) -> str:
+        """Why :meth:`positions` has none for this vehicle (call it when it has none)."""
+        s = track.slot
+        lp, gp = self.store.ring(s, Ring.LOCAL_POSITION), self.store.ring(s, Ring.GLOBAL_POSITION)
+        rejected = self.store.rejected_of(s)
+        if not (lp.shape[0] or gp.shape[0]):
+            zero = rejected.get(T.RejectReason.ZERO_POSITION.value, 0)
+            if zero:
+                return f"no position yet: {zero} GLOBAL_POSITION_INT at lat = lon = 0 (no GPS fix) and no LOCAL_POSITION_NED"
+            return "no position yet: neither LOCAL_POSITION_NED nor GLOBAL_POSITION_INT received"
+        fix = self.store.latest[s, T.L_FIX_TYPE]
+        gps = "no GPS_RAW_INT received" if np.isnan(fix) else f"GPS_RAW_INT fix_type {int(fix)}, under the 3-D fix (3) needed"
+        what = "LOCAL_POSITION_NED" if lp.shape[0] else "GLOBAL_POSITION_INT"
+        return f"no geodetic anchor for its {what}: no HOME_POSITION or GPS_GLOBAL_ORIGIN, and no GLOBAL_POSITION_INT with a 3-D fix ({gps})"
 
     def setpoints(self, track: TrackRef) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Setpoint times, positions and velocities (shared ENU; NaN for ignored axes) and ENU yaw."""
@@ -287,9 +324,12 @@ class TrackView:
             return LinkState.NO_HEARTBEAT
         return LinkState.LIVE if now - hb < self.settings.stale_after_s else LinkState.STALE
 
-    def link_state_counts(self, now: float) -> dict[LinkState, int]:
-        """Tracked vehicles by link state, from their last HEARTBEAT times in one pass (cheap)."""
-        slots = np.fromiter((t.slot for t in self._tracks.values()), np.int64, len(self._tracks))
+    def link_state_counts(self, now: float, slots_in: list[int] | None = None) -> dict[LinkState, int]:
+        """Tracked vehicles (those in ``slots_in``, default all) by link state, from their last
+        HEARTBEAT times in one pass (cheap)."""
+        if slots_in is None:
+            slots_in = [t.slot for t in self._tracks.values()]
+        slots = np.array(slots_in, dtype=np.int64)
         hb = self.store.latest[slots, T.L_LAST_HB]
         heard = ~np.isnan(hb)
         live = heard & (now - np.where(heard, hb, 0.0) < self.settings.stale_after_s)
@@ -334,6 +374,7 @@ class TrackView:
             reboots=int(lt[T.L_REBOOTS]),
             out_of_order=int(lt[T.L_OUT_OF_ORDER]),
             position_source=pos[3] if pos else "none",
+            position_reason=None if pos else self.position_problem(track),
             rejected=self.store.rejected_of(s),
         )
 

@@ -23,6 +23,7 @@ class VehicleState(enum.Enum):
 
     OK = "ok"
     INVALID = "invalid"  # its data cannot be forecast: see the reason
+    NO_POSITION = "no_position"  # nothing trusted places it yet (no GPS fix, no origin): see VehicleInfo.position_reason
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ router = APIRouter(tags=["health"])
 async def healthz(services: ServicesDep) -> HealthOut:
     auth = "on" if services.settings.auth else "OFF: every request is allowed (local demo only)"
     n = services.bridge.vehicle_count() if services.bridge is not None else 0  # a count, not every vehicle read
-    return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n)
+    m = services.bridge.component_count() if services.bridge is not None else 0
+    return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n, components=m)
 
 
 @router.get("/readyz", response_model=HealthOut, responses=error_responses(503), summary="ready to serve forecasts")

@@ -56,8 +56,9 @@ def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> Ve
         data_age_s=v.data_age_s,
         last_heartbeat_age_s=v.last_heartbeat_age_s,
         has_plan=has_plan,
-        state=(VehicleState.INVALID if reason is not None else VehicleState.OK).value,
+        state=(VehicleState.INVALID if reason is not None else VehicleState.NO_POSITION if v.position_enu_m is None else VehicleState.OK).value,
         invalid_reason=reason,
+        no_position_reason=v.position_reason,
         rejected=dict(v.rejected),
     )
 
@@ -131,6 +132,8 @@ async def vehicle_forecast(
     why = invalid_reason(services, v)
     if why is not None:
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
+    if v.position_enu_m is None:
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: no position ({v.position_reason})")
     spec = services.engine.resolve_spec(v.vehicle_type)  # UnknownModelError: 404
     dt = services.engine.model(spec).tm.dt_s
     inp = forecast_input(services.bridge, v, services.plans.get(v.uid), horizon_s, step_s, dt)  # VehicleDataError: 409

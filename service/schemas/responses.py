@@ -44,8 +44,15 @@ class VehicleOut(BaseModel):
     data_age_s: float
     last_heartbeat_age_s: float | None
     has_plan: bool
-    state: Literal["ok", "invalid"] = Field("ok", description="invalid: its data cannot be forecast (see invalid_reason); left out of forecasts and conflicts")
+    state: Literal["ok", "invalid", "no_position"] = Field(
+        "ok",
+        description="invalid: its data cannot be forecast (see invalid_reason); no_position: nothing trusted places it yet (see no_position_reason); "
+        "either way it is left out of forecasts and conflicts",
+    )
     invalid_reason: str | None = Field(None, description="why the vehicle is invalid (a non-finite or out-of-range value, a failed forecast)")
+    no_position_reason: str | None = Field(
+        None, description="why it has no position: no GPS 3-D fix, no HOME_POSITION or GPS_GLOBAL_ORIGIN, or a reboot that restarted its local frame"
+    )
     rejected: dict[str, int] = Field(
         default_factory=dict,
         description="its MAVLink messages the bridge rejected, by reason (non_finite, out_of_range, zero_position, time); those never changed its state",
@@ -111,6 +118,23 @@ class HealthOut(BaseModel):
     auth: str
     version: str
     vehicles: int
+    components: int = Field(0, description="MAVLink components heard that are not vehicles (ground stations, companions, gimbals...): /v1/components")
+
+
+class ComponentOut(BaseModel):
+    id: str
+    sysid: int
+    compid: int
+    address: str
+    kind: Literal["ground_station", "companion", "gimbal", "camera", "adsb", "other"] = Field(description="from its HEARTBEAT's type and autopilot")
+    mav_type: str = Field(description="HEARTBEAT type, pymavlink's MAV_TYPE name")
+    autopilot: str = Field(description="HEARTBEAT autopilot, pymavlink's MAV_AUTOPILOT name")
+    last_heartbeat_age_s: float | None
+    messages: int
+
+
+class ComponentList(BaseModel):
+    components: list[ComponentOut]
 
 
 class ErrorOut(BaseModel):

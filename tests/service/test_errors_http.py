@@ -167,7 +167,9 @@ def test_vehicle_routes_unknown_404_and_no_position_409(serve: Callable[..., Run
             sock.sendto(heartbeat(9), ("127.0.0.1", port))
             time.sleep(0.1)
     r = httpx.get(f"{s.base}/v1/vehicles/9/forecast", headers=read, timeout=TIMEOUT)
-    assert r.status_code == 409 and "has sent no position yet" in r.json()["detail"], r.text  # VehicleDataError
+    assert r.status_code == 409 and "no position yet" in r.json()["detail"], r.text
+    listed = httpx.get(f"{s.base}/v1/vehicles/9", headers=read, timeout=TIMEOUT).json()
+    assert listed["state"] == "no_position" and "neither LOCAL_POSITION_NED nor GLOBAL_POSITION_INT" in listed["no_position_reason"], listed
 
 
 def test_finetune_names_the_field_422_and_storage_500(serve: Callable[..., Running], tmp_path: Path) -> None:

@@ -89,7 +89,7 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         for name in ("nan_position", "huge_position", "deep_altitude"):  # rejected at the edge, or refused by the live cycle
             (v,) = [v for v in vehicles if v["address"] == by_attack[name].addresses[0]]
             assert v["position_enu_m"] is None or v["state"] == "invalid", (name, v)
-            assert v["state"] == "ok" or v["invalid_reason"], (name, v)
+            assert (v["state"] == "no_position" and v["no_position_reason"]) or v["invalid_reason"], (name, v)
         metrics = httpx.get(f"{s.base}/metrics", timeout=TIMEOUT).text
         rejected = {
             line.split('reason="')[1].split('"')[0]: float(line.rsplit(" ", 1)[1])

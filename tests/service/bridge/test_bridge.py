@@ -24,6 +24,7 @@ from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.bridge import Bridge
+from service.bridge.components import ComponentKind, kind_of, vehicle_mask
 from service.bridge.config import BridgeSettings, TypeRule, VehicleTypeMap, mode_name, parse_listen, parse_type_rule
 from service.bridge.flightdb import list_flights, load_flight
 from service.bridge.view import LinkState, VehicleInfo
@@ -32,8 +33,8 @@ from sim.fleet.px4 import FlightMode, LandedState
 from sim.fleet.scenario import home_offsets_enu_m, load_scenario
 from sim.fleet.stack import Fleet
 from sim.fleet.telemetry import STREAMS, Stream
-from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
-from trajcast.errors import BridgeError
+from sim.frames import LocalFrame, enu_to_ned, ned_to_enu, yaw_ned_to_enu_rad
+from trajcast.errors import BridgeError, UnknownVehicleError, VehicleDataError
 
 REF = (47.397742, 8.545594, 488.0)  # PX4 SITL's home; the converging scenario's reference
 MISSION_CUSTOM = FlightMode.MISSION.custom_mode
@@ -69,8 +70,18 @@ class Vehicle:
     def local(self, t_ms: int, ned: tuple[float, float, float], vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
         return self.pack(self.mav.local_position_ned_encode(t_ms, *ned, *vel_ned))
 
-    def global_int(self, t_ms: int, lat_e7: int, lon_e7: int, alt_mm: int, rel_alt_mm: int = 0, vel_cm_s: tuple[int, int, int] = (0, 0, 0)) -> bytes:
-        return self.pack(self.mav.global_position_int_encode(t_ms, lat_e7, lon_e7, alt_mm, rel_alt_mm, *vel_cm_s, 0))
+    def global_int(
+        self, t_ms: int, lat_e7: int, lon_e7: int, alt_mm: int, rel_alt_mm: int = 0, vel_cm_s: tuple[int, int, int] = (0, 0, 0), fix_type: int | None = 3
+    ) -> bytes:
+        """GLOBAL_POSITION_INT, after a GPS_RAW_INT with ``fix_type`` in the same datagram (None: without)."""
+        frame = self.pack(self.mav.global_position_int_encode(t_ms, lat_e7, lon_e7, alt_mm, rel_alt_mm, *vel_cm_s, 0))
+        return frame if fix_type is None else self.gps(t_ms, fix_type, lat_e7, lon_e7, alt_mm) + frame
+
+    def gps(self, t_ms: int, fix_type: int, lat_e7: int = 0, lon_e7: int = 0, alt_mm: int = 0) -> bytes:
+        return self.pack(self.mav.gps_raw_int_encode(t_ms * 1000, fix_type, lat_e7, lon_e7, alt_mm, 100, 100, 0, 0, 10))
+
+    def origin(self, lat_e7: int, lon_e7: int, alt_mm: int) -> bytes:
+        return self.pack(self.mav.gps_global_origin_encode(lat_e7, lon_e7, alt_mm))
 
     def home(self, lat_e7: int, lon_e7: int, alt_mm: int, local_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> bytes:
         return self.pack(self.mav.home_position_encode(lat_e7, lon_e7, alt_mm, *local_ned, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0))
@@ -433,7 +444,7 @@ def test_liveness_live_stale_dropped_and_back_as_a_new_track(clock: FakeClock) -
     clock.t_s = 1100.0
     bridge.ingest([v.global_int(2000, e7(47.0), e7(8.0), 500_000)], [("10.0.0.1", 1)])
     back = bridge.vehicle(uid)
-    assert back.uid == uid and back.messages == 1 and back.reboots == 0 and back.out_of_order == 0
+    assert back.uid == uid and back.messages == 2 and back.reboots == 0 and back.out_of_order == 0
     assert back.link_state is LinkState.NO_HEARTBEAT and not back.armed and back.mode == "unknown"
     assert bridge.history(uid, 60.0, 0.1).t_s.shape == (1,)  # only the new sample
     assert bridge.counters.vehicles_seen == 3
@@ -456,21 +467,27 @@ def test_one_sysid_from_two_addresses_is_two_vehicles_and_a_conflict(bridge: Bri
 
 
 # --- clock alignment -------------------------------------------------------------------------------------------
-def test_reboot_is_counted_and_later_samples_are_accepted(bridge: Bridge) -> None:
+def test_reboot_restarts_the_local_frame_until_a_new_home_places_it_without_a_jump(bridge: Bridge) -> None:
     v = homed(bridge)
     bridge.ingest([v.local(100_000, (0.0, 0.0, -1.0))], [ADDR], now_s=1000.0)
     bridge.ingest([v.local(100_100, (0.0, 0.0, -2.0))], [ADDR], now_s=1000.1)
-    bridge.ingest([v.local(500, (0.0, 0.0, -3.0))], [ADDR], now_s=1000.2)  # boot time back by 99.6 s: a reboot
+    # boot time back by 99.6 s: a reboot in the air; its new local frame starts where it is (3 m up)
+    bridge.ingest([v.local(500, (0.0, 0.0, 0.0))], [ADDR], now_s=1000.2)
     info = bridge.vehicles()[0]
-    assert info.reboots == 1 and info.out_of_order == 0
-    assert info.position_enu_m[2] == pytest.approx(3.0) and info.position_t_s == pytest.approx(1000.2, abs=1e-9)
-    bridge.ingest([v.local(600, (0.0, 0.0, -4.0))], [ADDR], now_s=1000.3)
+    assert info.reboots == 1 and info.out_of_order == 0 and bridge.stats()["apply"]["reboots"] == 1
+    # the old home placed the old local frame: nothing is placed through it any more
+    assert info.position_enu_m is None and info.position_source == "none"
+    assert info.position_reason is not None and "HOME_POSITION" in info.position_reason
+    with pytest.raises(VehicleDataError):
+        bridge.history(info.uid, 10.0, 0.1)
+    # the vehicle's new HOME_POSITION: home is 3 m below its new local origin (NED z = +3)
+    bridge.ingest([v.home(e7(REF[0]), e7(REF[1]), round(REF[2] * 1000.0), local_ned=(0.0, 0.0, 3.0))], [ADDR], now_s=1000.25)
+    bridge.ingest([v.local(600, (0.0, 0.0, -1.0))], [ADDR], now_s=1000.3)
     info = bridge.vehicles()[0]
     assert info.position_enu_m[2] == pytest.approx(4.0) and info.position_t_s == pytest.approx(1000.3, abs=1e-9)
-    assert info.reboots == 1 and bridge.stats()["apply"]["reboots"] == 1
     h = bridge.history(info.uid, 10.0, 0.1)
-    np.testing.assert_allclose(h.t_s, [1000.0, 1000.1, 1000.2, 1000.3], atol=1e-9)
-    np.testing.assert_allclose(h.pos_enu_m[:, 2], [1.0, 2.0, 3.0, 4.0], atol=1e-6)
+    np.testing.assert_allclose(h.t_s, [1000.2, 1000.3], atol=1e-9)  # only the new frame's samples
+    np.testing.assert_allclose(h.pos_enu_m[:, 2], [3.0, 4.0], atol=1e-6)  # 1, 2 before it: no jump
 
 
 def test_a_step_back_of_less_than_2_s_is_out_of_order_not_a_reboot(bridge: Bridge) -> None:
@@ -480,6 +497,9 @@ def test_a_step_back_of_less_than_2_s_is_out_of_order_not_a_reboot(bridge: Bridg
     info = bridge.vehicles()[0]
     assert (info.reboots, info.out_of_order) == (0, 1) and info.position_enu_m[2] == pytest.approx(1.0)
     bridge.ingest([v.local(7_900, (0.0, 0.0, -5.0))], [ADDR], now_s=1000.2)  # back by 2.1 s: a reboot
+    info = bridge.vehicles()[0]
+    assert (info.reboots, info.out_of_order) == (1, 1) and info.position_enu_m is None  # placed again by its next home
+    homed(bridge)
     info = bridge.vehicles()[0]
     assert (info.reboots, info.out_of_order) == (1, 1) and info.position_enu_m[2] == pytest.approx(5.0)
 
@@ -562,7 +582,7 @@ def test_junk_between_valid_datagrams_is_skipped_and_counted(bridge: Bridge, rng
         bytes(v1.heartbeat_encode(2, 12, ARMED, MISSION_CUSTOM, 4, 3).pack(v1)),  # MAVLink 1
         v.local(1400, (3.0, 2.0, -3.0)),
     ]
-    not_decoded = v.pack(v.mav.gps_raw_int_encode(1, 3, e7(47.0), e7(8.0), 500_000, 80, 120, 0, 0, 12))
+    not_decoded = v.pack(v.mav.vfr_hud_encode(5.0, 5.0, 90, 50, 1.0, 0.0))
     junk = _junk(rng, v) + _junk(rng, Vehicle(9))
     datagrams: list[bytes] = []
     for k, d in enumerate(valid):
@@ -631,7 +651,7 @@ def test_started_bridge_survives_junk_over_udp(rng: np.random.Generator) -> None
             for d in junk:  # more junk, then a new position: the receive thread still runs
                 sock.sendto(d, target)
             sock.sendto(v.global_int(t_ms + 100, e7(47.0), e7(8.0), 510_000), target)
-            wait_until(lambda: bridge.vehicles()[0].messages == 3, WAIT_S, "the second position of vehicle 8")
+            wait_until(lambda: bridge.vehicles()[0].messages == 5, WAIT_S, "the second position of vehicle 8")  # each with its GPS_RAW_INT
         info = only(bridge)
         assert info.sysid == 8 and info.link_state is LinkState.LIVE and info.position_source == "global"
         frame = bridge.frame
@@ -936,12 +956,13 @@ def test_ardupilot_wind_message_is_the_air_velocity_in_the_shared_frame(bridge: 
     ]
 
     def fix(t_ms: int) -> bytes:  # ArduPilot without LOCAL_POSITION_NED: the global position at the reference
-        return bytes(apm.global_position_int_encode(t_ms, e7(REF[0]), e7(REF[1]), round(REF[2] * 1000), 10_000, 0, 0, 0, 0).pack(apm))
+        gps = bytes(apm.gps_raw_int_encode(t_ms * 1000, 3, e7(REF[0]), e7(REF[1]), round(REF[2] * 1000), 100, 100, 0, 0, 10).pack(apm))
+        return gps + bytes(apm.global_position_int_encode(t_ms, e7(REF[0]), e7(REF[1]), round(REF[2] * 1000), 10_000, 0, 0, 0, 0).pack(apm))
 
     bridge.ingest([*frames, fix(5000)], [ADDR] * 3, now_s=1000.0)
     bridge.ingest([bytes(apm.wind_encode(direction_deg, float(np.linalg.norm(wind_ned)), wind_ned[2]).pack(apm)), fix(5500)], [ADDR] * 2, now_s=1000.5)
     info = only(bridge)
-    assert info.mode == "LOITER" and info.messages == 5
+    assert info.mode == "LOITER" and info.messages == 7  # each position with its GPS_RAW_INT
     np.testing.assert_allclose(info.wind_enu_m_s, ned_to_enu(wind_ned), atol=1e-5)
     h = bridge.history(info.uid, 1.0, 0.5)
     assert h.wind_enu_m_s is not None
@@ -950,3 +971,154 @@ def test_ardupilot_wind_message_is_the_air_velocity_in_the_shared_frame(bridge: 
     bridge.ingest([bytes(apm.wind_encode(0.0, 9.0, 0.0).pack(apm))], [ADDR], now_s=1000.5)
     np.testing.assert_allclose(only(bridge).wind_enu_m_s, ned_to_enu(wind_ned), atol=1e-5)
     assert only(bridge).out_of_order == 1
+
+
+# --- a frame you can trust: only fixed, sane points anchor a vehicle ----------------------------------
+
+
+def test_no_fix_means_no_frame_and_no_position_and_the_first_3d_fix_anchors_both(clock: FakeClock) -> None:
+    """ArduPilot before a fix: GLOBAL_POSITION_INT at 0/0 (rejected), then a dead-reckoned position
+    with GPS_RAW_INT fix_type 1: neither chooses the shared frame nor places the vehicle, which is
+    listed with the reason. The first GLOBAL_POSITION_INT after a 3-D fix does both."""
+    bridge = Bridge(BridgeSettings(), clock=clock)  # no configured reference
+    v = Vehicle(1)
+    bridge.ingest([v.heartbeat(), v.global_int(1000, 0, 0, 0, fix_type=0)], [ADDR] * 2, now_s=1000.0)
+    info = only(bridge)
+    assert info.position_enu_m is None and "lat = lon = 0" in (info.position_reason or "")
+    assert bridge.frame is None
+    bridge.ingest([v.global_int(1100, e7(47.1), e7(8.1), 400_000, fix_type=1)], [ADDR], now_s=1000.1)
+    info = only(bridge)
+    assert info.position_enu_m is None and bridge.frame is None
+    assert "fix_type 1" in (info.position_reason or "") and "3-D fix" in (info.position_reason or "")
+    with pytest.raises(VehicleDataError):
+        bridge.history(info.uid, 1.0, 0.1)
+    bridge.ingest([v.global_int(1200, e7(REF[0]), e7(REF[1]), round(REF[2] * 1000), rel_alt_mm=0)], [ADDR], now_s=1000.2)  # fix_type 3
+    info = only(bridge)
+    frame = bridge.frame
+    assert frame is not None and (frame.lat_deg, frame.lon_deg) == pytest.approx(REF[:2], abs=1e-7)  # not 47.1, 8.1
+    assert info.position_reason is None and info.position_source == "global"
+    np.testing.assert_allclose(info.position_enu_m, (0.0, 0.0, 0.0), atol=1e-3)
+
+
+def test_local_positions_without_an_anchor_wait_for_gps_global_origin_which_places_them_exactly(clock: FakeClock) -> None:
+    bridge = Bridge(BridgeSettings(reference=REF), clock=clock)
+    v = Vehicle(2)
+    bridge.ingest([v.heartbeat(), v.local(1000, (10.0, 20.0, -5.0))], [ADDR] * 2, now_s=1000.0)
+    info = only(bridge)
+    assert info.position_enu_m is None and "no GPS_RAW_INT received" in (info.position_reason or "")
+    # the EKF origin, 100 m north and 50 m east of the reference, 10 m higher
+    frame = LocalFrame(*REF)
+    lat, lon, alt = geodetic_e7(frame, (50.0, 100.0, 10.0))
+    bridge.ingest([v.origin(lat, lon, alt)], [ADDR], now_s=1000.05)
+    info = only(bridge)
+    expected = enu_of_e7(frame, lat, lon, alt) + ned_to_enu([10.0, 20.0, -5.0])
+    np.testing.assert_allclose(info.position_enu_m, expected, atol=1e-6)
+    assert info.position_source == "local"
+
+
+def test_gps_global_origin_wins_over_an_ardupilot_home_whose_local_position_is_zero(clock: FakeClock) -> None:
+    """ArduPilot's HOME_POSITION says x = y = z = 0 wherever home is in the local frame; the local
+    frame's origin is GPS_GLOBAL_ORIGIN. Home 30 m east of the origin must not shift the vehicle."""
+    bridge = Bridge(BridgeSettings(reference=REF), clock=clock)
+    frame = LocalFrame(*REF)
+    v = Vehicle(3)
+    origin = geodetic_e7(frame, (0.0, 0.0, 0.0))
+    home = geodetic_e7(frame, (30.0, 0.0, 0.0))
+    bridge.ingest([v.heartbeat(), v.home(*home), v.origin(*origin), v.local(1000, (0.0, 0.0, -2.0))], [ADDR] * 4, now_s=1000.0)
+    np.testing.assert_allclose(only(bridge).position_enu_m, (0.0, 0.0, 2.0), atol=1e-3)
+
+
+def test_a_lost_fix_stops_new_global_positions_anchoring_a_vehicle_without_an_origin(clock: FakeClock) -> None:
+    bridge = Bridge(BridgeSettings(reference=REF), clock=clock)
+    frame = LocalFrame(*REF)
+    v = Vehicle(4)
+    bridge.ingest([v.heartbeat(), v.global_int(1000, *geodetic_e7(frame, (5.0, 0.0, 0.0)))], [ADDR] * 2, now_s=1000.0)
+    assert only(bridge).position_enu_m == pytest.approx((5.0, 0.0, 0.0), abs=1e-2)
+    bridge.ingest([v.global_int(1100, *geodetic_e7(frame, (900.0, 0.0, 0.0)), fix_type=0)], [ADDR], now_s=1000.1)  # fix lost: not taken
+    info = only(bridge)
+    assert info.position_enu_m == pytest.approx((5.0, 0.0, 0.0), abs=1e-2) and info.position_t_s == pytest.approx(1000.0)
+
+
+# --- vehicles only: what HEARTBEAT says is not a vehicle is a component ---------------------------
+
+
+def test_ground_stations_companions_and_gimbals_are_components_not_vehicles(bridge: Bridge) -> None:
+    vehicle, companion, gimbal, gcs = Vehicle(1), Vehicle(1, 194), Vehicle(1, 154), Vehicle(255, 190)
+    invalid = mavlink.MAV_AUTOPILOT_INVALID
+    datagrams = [
+        vehicle.heartbeat(),
+        companion.pack(companion.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, invalid, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)),
+        gimbal.pack(gimbal.mav.heartbeat_encode(mavlink.MAV_TYPE_GIMBAL, invalid, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)),
+        gcs.pack(gcs.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, invalid, 0, 0, mavlink.MAV_STATE_ACTIVE, 3)),
+    ]
+    bridge.ingest(datagrams, [ADDR] * 4, now_s=1000.0)
+    assert [v.uid for v in bridge.vehicles()] == [f"1:1@{ADDR[0]}:{ADDR[1]}"]
+    assert bridge.vehicle_count() == 1 and bridge.component_count() == 3
+    kinds = {(c.sysid, c.compid): (c.kind.value, c.mav_type, c.autopilot) for c in bridge.components()}
+    assert kinds == {
+        (1, 154): ("gimbal", "MAV_TYPE_GIMBAL", "MAV_AUTOPILOT_INVALID"),
+        (1, 194): ("companion", "MAV_TYPE_ONBOARD_CONTROLLER", "MAV_AUTOPILOT_INVALID"),
+        (255, 190): ("ground_station", "MAV_TYPE_GCS", "MAV_AUTOPILOT_INVALID"),
+    }
+    with pytest.raises(UnknownVehicleError, match="not a vehicle: its HEARTBEAT says companion"):
+        bridge.vehicle(f"1:194@{ADDR[0]}:{ADDR[1]}")
+    assert sum(bridge.link_state_counts().values()) == 1 and bridge.stats()["components"] == 3
+
+
+def test_component_kind_and_the_vehicle_mask_agree_on_every_type_and_autopilot() -> None:
+    types = np.array(sorted(mavlink.enums["MAV_TYPE"]), dtype=float)
+    autopilots = np.array(sorted(mavlink.enums["MAV_AUTOPILOT"]), dtype=float)
+    t, a = (g.ravel() for g in np.meshgrid(types, autopilots))
+    mask = vehicle_mask(t, a)
+    kinds = [kind_of(x, y) for x, y in zip(t.tolist(), a.tolist(), strict=True)]
+    assert [k is ComponentKind.VEHICLE for k in kinds] == mask.tolist()
+    assert kind_of(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA) is ComponentKind.VEHICLE
+    assert kind_of(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA) is ComponentKind.VEHICLE
+    assert kind_of(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_INVALID) is ComponentKind.OTHER
+    assert kind_of(math.nan, math.nan) is ComponentKind.UNKNOWN and vehicle_mask(np.array([math.nan]), np.array([math.nan]))[0]
+
+
+def test_power_on_without_fix_then_fix_flight_and_an_in_flight_reboot_track_the_global_position(clock: FakeClock) -> None:
+    """ArduPilot's life in one stream: powered on without a fix (0/0, then a 2-D fix), a 3-D fix, a
+    flight with its local frame at the EKF origin, then a reboot in the air: its new local frame
+    starts where it is, 40 m up. At every moment the bridge's position is the vehicle's own
+    GLOBAL_POSITION_INT (within centimetres), or none while nothing trusted places it: never the old
+    home under the new local frame (the 40 m jump a stale origin gives)."""
+    bridge = Bridge(BridgeSettings(), clock=clock)
+    frame_true = LocalFrame(*REF)
+    v = Vehicle(1)
+    t_ms, now = 1000, 1000.0
+
+    def send(*datagrams: bytes) -> None:
+        nonlocal t_ms, now
+        bridge.ingest(list(datagrams), [ADDR] * len(datagrams), now_s=now)
+        t_ms, now = t_ms + 100, now + 0.1
+
+    for _ in range(5):
+        send(v.heartbeat(), v.global_int(t_ms, 0, 0, 0, fix_type=0))
+    send(v.global_int(t_ms, e7(REF[0] + 1e-3), e7(REF[1]), 0, fix_type=2))  # a 2-D fix: not trusted
+    assert only(bridge).position_enu_m is None and bridge.frame is None
+    errors = []
+    for k in range(40):  # the flight: east at 2 m/s, climbing to 40 m
+        enu = np.array([0.2 * k, 0.0, min(1.0 * k, 40.0)])
+        gp = geodetic_e7(frame_true, tuple(enu))
+        send(v.global_int(t_ms, *gp, rel_alt_mm=round(enu[2] * 1000)), v.local(t_ms, tuple(enu_to_ned(enu))))
+        info = only(bridge)
+        frame = bridge.frame
+        assert frame is not None and info.position_enu_m is not None
+        errors.append(np.linalg.norm(np.asarray(info.position_enu_m) - frame.to_enu_m(gp[0] * 1e-7, gp[1] * 1e-7, gp[2] * 1e-3)))
+    # the reboot: time_boot_ms back to 0.5 s, the new local frame's origin where the vehicle is
+    reboot_at = np.array([0.2 * 39, 0.0, 40.0])
+    t_ms = 500
+    for k in range(20):
+        enu = reboot_at + np.array([0.2 * k, 0.0, 0.0])
+        gp = geodetic_e7(frame_true, tuple(enu))
+        send(v.global_int(t_ms, *gp, rel_alt_mm=0), v.local(t_ms, tuple(enu_to_ned(enu - reboot_at))))
+        info = only(bridge)
+        if info.position_enu_m is not None:
+            frame = bridge.frame
+            assert frame is not None
+            errors.append(np.linalg.norm(np.asarray(info.position_enu_m) - frame.to_enu_m(gp[0] * 1e-7, gp[1] * 1e-7, gp[2] * 1e-3)))
+    info = only(bridge)
+    assert info.reboots == 1 and info.position_enu_m is not None and info.position_source == "local"
+    assert len(errors) >= 55 and max(errors) < 0.05, max(errors)

@@ -264,8 +264,10 @@ def test_sample_times_from_the_future_are_rejected_and_a_clock_jump_for_good_is_
     info = bridge.vehicles()[0]
     assert accepted_at is not None and accepted_at - 1000.6 == pytest.approx(T.AHEAD_RESYNC_S, abs=0.11)
     assert info.reboots == 1 and abs(info.rejected["time"] - (1 + round(T.AHEAD_RESYNC_S / 0.1))) <= 1
-    # a reboot: time_boot_ms back to 0.5 s, accepted and counted as before
+    # a reboot: time_boot_ms back to 0.5 s, accepted and counted as before; placed again by its new home
     bridge.ingest([v.local(500, (7.0, 0.0, -5.0))], [ADDR], now_s=now)
+    assert bridge.vehicles()[0].position_enu_m is None
+    bridge.ingest([v.home(*HOME)], [ADDR], now_s=now)
     info = bridge.vehicles()[0]
     assert info.reboots == 2 and info.position_t_s == pytest.approx(now) and info.position_enu_m[1] == pytest.approx(7.0)
     h = bridge.history(info.uid, 100.0, 0.1)

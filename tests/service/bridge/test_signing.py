@@ -55,6 +55,12 @@ class Sender:
         self.mav.seq = (self.mav.seq + 1) % 256
         return frame
 
+    def fix(self) -> bytes:
+        """A GPS_RAW_INT with a 3-D fix: the GLOBAL_POSITION_INT after it can anchor the frame."""
+        frame = bytes(self.mav.gps_raw_int_encode(self.t_ms * 1000, 3, 473_977_420, 85_455_940, 100_000, 100, 100, 0, 0, 10).pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return frame
+
     def close(self) -> None:
         self.sock.close()
 
@@ -150,11 +156,11 @@ def test_keys_are_not_in_the_settings_repr() -> None:
 def test_correctly_signed_frames_are_applied(start: Callable[..., Link]) -> None:
     link = start({"7": "passphrase:seven's secret"}, "verify")
     v = Sender(7, KEY_7)
-    link.send(v, *(v.position(100.0 + k) for k in range(5)))
+    link.send(v, v.fix(), *(v.position(100.0 + k) for k in range(5)))
     info = link.vehicle(7)
-    assert info is not None and info.messages == 5
+    assert info is not None and info.messages == 6
     assert info.position_enu_m is not None
-    assert link.counts()["verified"] == 5
+    assert link.counts()["verified"] == 6
     assert sum(n for k, n in link.counts().items() if k.startswith("dropped")) == 0
     v.close()
 
@@ -172,12 +178,13 @@ def test_forged_signature_is_dropped(start: Callable[..., Link]) -> None:
 def test_tampered_payload_is_dropped(start: Callable[..., Link]) -> None:
     link = start({"7": hexkey(KEY_7)}, "verify")
     v = Sender(7, KEY_7)
+    fix = v.fix()  # packed first: signing time stamps must increase
     good = v.position(100.0)
     bad = retamper(v.position(200.0), at=12)  # inside alt: a CRC-valid frame the decoder accepts
-    link.send(v, good, bad)
-    assert link.bridge.decoder_counters()["frames_ok"] == 2  # both passed the CRC
-    assert link.messages(7) == 1
-    assert (link.counts()["verified"], link.counts()["dropped_bad_signature"]) == (1, 1)
+    link.send(v, fix, good, bad)
+    assert link.bridge.decoder_counters()["frames_ok"] == 3  # all passed the CRC
+    assert link.messages(7) == 2
+    assert (link.counts()["verified"], link.counts()["dropped_bad_signature"]) == (2, 1)
     info = link.vehicle(7)
     assert info is not None and info.position_enu_m is not None and abs(info.position_enu_m[2]) < 1.0  # 100 m is the origin's height: 200 m never applied
     v.close()

@@ -183,7 +183,7 @@ def test_hostile_live_vehicle_is_invalid_and_the_others_still_conflict(serve: Ca
                 continue
             fc = httpx.get(f"{s.base}/v1/vehicles/{sysid}/forecast", headers=h, timeout=TIMEOUT)
             if listed[sysid]["position_enu_m"] is None:  # the bridge rejected every position: counted, nothing to forecast
-                assert sum(listed[sysid]["rejected"].values()) > 0 and listed[sysid]["state"] == "ok", listed[sysid]
+                assert sum(listed[sysid]["rejected"].values()) > 0 and listed[sysid]["state"] == "no_position", listed[sysid]
                 assert fc.status_code == 409, fc.text
                 continue
             assert listed[sysid]["state"] == "invalid" and listed[sysid]["invalid_reason"], listed[sysid]
