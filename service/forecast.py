@@ -34,6 +34,7 @@ from models.base import Mode, predict_open_loop
 from models.envelope import guard
 from models.pipeline import TrainedModel, load
 from models.registry import ArtifactInfo, Registry, parse_spec, validate_vehicle_type, write_atomic
+from service.intent import IntentSource, SpreadTable, guess_setpoints, history_velocity_m_s, intent_half_width_m, spread_table
 from trajcast.errors import NotFoundError, RegistryError, RegistryStorageError, TrajcastError, UnavailableError
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,8 @@ class ForecastInput:
     setpoint_vel_m_s: NDArray[np.float64] | None = None  # (3,) without a plan: the last setpoint moves on with it
     horizon_s: float = 60.0
     step_s: float = 1.0
+    # where the future setpoints come from (service.intent); NONE: setpoint_m is ignored, guessed from the motion
+    intent: IntentSource = IntentSource.SETPOINTS
 
 
 class ForecastStatus(enum.StrEnum):
@@ -86,6 +89,7 @@ class Forecast:
     model: str  # vehicle_type@version
     level: float | None  # interval level (0.9) or None
     status: ForecastStatus = field(default_factory=lambda: ForecastStatus.MODEL)
+    intent: IntentSource = IntentSource.SETPOINTS  # where its setpoints came from; its interval includes that spread
 
 
 @dataclass
@@ -231,9 +235,12 @@ def _describe(active: dict[str, int]) -> str:
 class ForecastEngine:
     """Loads models from a registry and rolls them out; thread-safe."""
 
-    def __init__(self, registry: Registry, active: ActiveVersions | None = None) -> None:
+    def __init__(self, registry: Registry, active: ActiveVersions | None = None, intent_spread: SpreadTable | bool | None = True) -> None:
+        """``intent_spread``: the table of service.intent added to every interval (True: the measured
+        one, False: none, the model's own only)."""
         self.registry = registry
         self.active = active or ActiveVersions(None)
+        self.intent_spread = spread_table() if intent_spread is True else intent_spread or None
         self._models: dict[str, _Loaded] = {}
         self._lock = threading.Lock()
 
@@ -298,7 +305,7 @@ class ForecastEngine:
             for b, k in enumerate(members):
                 status = ForecastStatus.FALLBACK if g.fallback[b] else ForecastStatus.OUTSIDE_ENVELOPE if g.outside[b] else ForecastStatus.MODEL
                 half = None if g.half_width_m is None else g.half_width_m[b]
-                out[k] = _output(inputs[k], rows[k], g.pos_m[b], half, spec, tm, status)
+                out[k] = _output(inputs[k], rows[k], g.pos_m[b], half, spec, tm, status, self.intent_spread)
         return [f for f in out if f is not None]
 
     def forecast(self, vehicle_type: str, inp: ForecastInput, version: int | None = None) -> Forecast:
@@ -319,12 +326,18 @@ def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArra
     x[n_past:, 3:6] = x[n_past - 1, 3:6]  # placeholders, overwritten by the rollout
     sp = np.empty((grid.size, 3))
     k = np.clip(np.searchsorted(t, past, side="right") - 1, 0, t.size - 1)
-    sp[:n_past] = inp.setpoint_m[k]
+    setpoints, guessed = inp.setpoint_m, None
+    if inp.intent is IntentSource.NONE:  # nothing known of its setpoints: guessed from its motion
+        setpoints, guessed = guess_setpoints(t, inp.pos_m, grid[n_past:])
+    sp[:n_past] = setpoints[k]
     yaw = np.zeros(grid.size)
     if inp.yaw_sp_rad is not None:
         yaw[:n_past] = inp.yaw_sp_rad[k]
     future = grid[n_past:]
-    if inp.plan_t_s is not None and inp.plan_m is not None and inp.plan_t_s.size:
+    if guessed is not None:
+        sp[n_past:] = guessed
+        yaw[n_past:] = yaw[n_past - 1]
+    elif inp.plan_t_s is not None and inp.plan_m is not None and inp.plan_t_s.size:
         pt = np.concatenate([[now], inp.plan_t_s])
         pp = np.vstack([inp.setpoint_m[-1], inp.plan_m])
         sp[n_past:] = _interp(future, pt, pp)  # straight between planned points, the last one held
@@ -349,7 +362,14 @@ GridRows = tuple[NDArray[np.float32], int, NDArray[np.float64]]  # model input r
 
 
 def _output(
-    inp: ForecastInput, rows: GridRows, pred: NDArray[np.float64], hw: NDArray[np.float64] | None, spec: str, tm: TrainedModel, status: ForecastStatus
+    inp: ForecastInput,
+    rows: GridRows,
+    pred: NDArray[np.float64],
+    hw: NDArray[np.float64] | None,
+    spec: str,
+    tm: TrainedModel,
+    status: ForecastStatus,
+    spread: SpreadTable | None,
 ) -> Forecast:
     x, _, grid = rows
     now = float(inp.t_s[-1])
@@ -358,8 +378,10 @@ def _output(
     pos = _interp(t_out, grid, pred)
     sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64))
     half = _interp(t_out, grid, hw) if hw is not None else None
+    speed = float(np.linalg.norm(history_velocity_m_s(inp.t_s, inp.pos_m)[:2]))
+    half = intent_half_width_m(half, inp.intent, t_out - now, speed, spread)
     level = tm.calibration.level if tm.calibration is not None else None
-    return Forecast(t_out, pos, half, sp, spec, level, status)
+    return Forecast(t_out, pos, half, sp, spec, level, status, inp.intent)
 
 
 def _interp(t: NDArray[np.float64], tp: NDArray[np.float64], fp: NDArray[np.float64]) -> NDArray[np.float64]:

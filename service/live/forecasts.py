@@ -20,6 +20,7 @@ import numpy as np
 from service.bridge.bridge import Bridge
 from service.bridge.view import LinkState, VehicleInfo
 from service.forecast import Forecast, ForecastEngine, ForecastInput, UnknownModelError
+from service.intent import IntentSource
 from service.live.checks import LiveLimits, VehicleState, check_forecast, check_input, check_vehicle
 from service.live.plans import DeclaredPlan, PlanStore
 from trajcast.errors import BridgeError
@@ -58,10 +59,12 @@ def forecast_input(bridge: Bridge, info: VehicleInfo, plan: DeclaredPlan | None,
         sp[bad] = hist.pos_enu_m[bad]
     yaw = np.nan_to_num(hist.yaw_sp_rad, nan=0.0)
     inp = ForecastInput(hist.t_s, hist.pos_enu_m, sp, hist.wind_enu_m_s if hist.wind_known else None, yaw, horizon_s=horizon_s, step_s=step_s)
+    inp.intent = IntentSource.SETPOINTS if known.any() else IntentSource.NONE
     now = float(hist.t_s[-1])
     if plan is not None:
         ahead = plan.t_s > now
         if ahead.any():
+            inp.intent = IntentSource.DECLARED_PLAN
             inp.plan_t_s, inp.plan_m = plan.t_s[ahead], plan.pos_m[ahead]
             inp.plan_yaw_rad = plan.yaw_rad[ahead] if plan.yaw_rad is not None else None
             return inp

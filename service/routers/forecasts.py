@@ -17,6 +17,7 @@ from fastapi import APIRouter, Response
 
 from service.deps import ReadPrincipal, ServicesDep
 from service.forecast import Forecast, ForecastInput, OverloadedError, validate_input
+from service.intent import IntentSource
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
 from service.settings import ServiceSettings
@@ -38,6 +39,7 @@ def to_input(req: ForecastRequest) -> ForecastInput:
     )
     now = h.t_s[-1]
     if req.plan is not None and req.plan.waypoints is not None:
+        inp.intent = IntentSource.DECLARED_PLAN
         inp.plan_t_s = np.array([w.t_s for w in req.plan.waypoints])
         inp.plan_m = np.array([w.position_m for w in req.plan.waypoints], dtype=float).reshape(-1, 3)
         if req.plan.waypoints and all(w.yaw_rad is not None for w in req.plan.waypoints):
@@ -52,6 +54,7 @@ def to_input(req: ForecastRequest) -> ForecastInput:
             points.append(p)
             prev = p
         inp.plan_t_s, inp.plan_m = np.array(times), np.array(points).reshape(-1, 3)
+        inp.intent = IntentSource.DECLARED_PLAN
     return inp
 
 
@@ -71,6 +74,7 @@ def forecast_body(vehicle_type: str, fc: Forecast, latency_ms: float) -> dict[st
         "upper_m": fc.pos_m + hw if with_interval else None,
         "baseline_tracking_m": fc.setpoint_m,
         "status": fc.status.value,
+        "intent": fc.intent.value,
         "latency_ms": latency_ms,
     }
 

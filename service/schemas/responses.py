@@ -20,6 +20,10 @@ class ForecastOut(BaseModel):
         description="model: the model's forecast; outside_envelope: inputs beyond what it was trained on, interval widened; "
         "fallback: the model diverged, the rest is the delayed setpoint"
     )
+    intent: Literal["declared_plan", "mission", "setpoints", "none"] = Field(
+        description="where its future setpoints came from: a declared plan, the vehicle's mission, the setpoints it streamed "
+        "(the last one moved on), or none (guessed from its motion); the interval includes that source's spread"
+    )
     latency_ms: float
 
 

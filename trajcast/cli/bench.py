@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
-from trajcast.errors import FleetError
+from trajcast.errors import ConfigError, FleetError
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,25 @@ def run_real_flights(args: argparse.Namespace) -> int:
     return 0
 
 
+def _intent_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--flights", type=int, default=100, help="simulated flights per seed, 3 forecasts each (default: 100)")
+    p.add_argument("--write", action="store_true", help="store the fitted intent spread as service/intent_spread.json")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def run_intent(args: argparse.Namespace) -> int:
+    from trajcast.bench.intent import print_report, run
+
+    if args.flights < 10:
+        raise ConfigError(f"--flights must be at least 10, got {args.flights}")
+    report = run(n_flights=args.flights, write=args.write)
+    if args.json:
+        _print_json(report)
+    else:
+        print_report(report)
+    return 0
+
+
 BENCHES: tuple[BenchCommand, ...] = (
     BenchCommand("sim", "simulator throughput, batched vs per-vehicle reference", _json_and_quick("fewer steps (a smoke run)"), run_sim),
     BenchCommand(
@@ -174,6 +193,13 @@ BENCHES: tuple[BenchCommand, ...] = (
         "calibrated physics, fine-tuned, sim-only and real-only models against the baselines on held-out real flights",
         _real_flights_arguments,
         run_real_flights,
+        needs_torch=True,
+    ),
+    BenchCommand(
+        "intent",
+        "forecasts by intent source (declared plan, streamed setpoints, nothing) with their interval coverage; fits the intent spread",
+        _intent_arguments,
+        run_intent,
         needs_torch=True,
     ),
     BenchCommand("fleet", "simulated vehicles in one process: can they keep real time at PX4's default rates?", _fleet_arguments, run_fleet),

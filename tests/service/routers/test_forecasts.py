@@ -32,6 +32,7 @@ def test_the_body_is_the_schema_value_for_value() -> None:
         upper_m=(fc.pos_m + 0.25).tolist(),
         baseline_tracking_m=fc.setpoint_m.tolist(),
         status="model",
+        intent="setpoints",
         latency_ms=3.5,
     )
     assert BatchForecastOut.model_validate(got) == BatchForecastOut(forecasts=[expected])  # every float exact, as pydantic writes them

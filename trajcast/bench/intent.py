@@ -1,0 +1,213 @@
+"""``trajcast bench intent``: forecasts by intent source on simulated flights, and the intent spread.
+
+Smooth-turn flights of the paper's dataset (the paper-quadrotor profile, Dryden wind), each forecast
+at several moments from 2 s of history at 10 Hz, 60 s ahead, with the shipped model, four ways:
+its future setpoints from a declared plan (the desired path every 1 s), from the setpoints streamed
+so far only (the last one moved on with its velocity), or from nothing (``service.intent``'s guess
+from the motion). Beside them the one-line baselines at the same times: at the last setpoint, and
+constant velocity.
+
+Flights of the first seed fit the intent spread (``k`` per source and lead time, so that each axis's
+90 % interval covers 90 % of the flown positions); ``--write`` stores it as service/intent_spread.json.
+Flights of another seed are then scored: RMSE and the share of flown positions inside the 90 %
+interval (all three axes at once, and per axis) at 10, 30 and 60 s, which is the honest check.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from trajcast.defaults import DEFAULT_VEHICLE_TYPE
+
+HISTORY_S = 2.0
+HISTORY_HZ = 10.0
+HORIZON_S = 60.0
+STEP_S = 1.0
+NOW_S = (4.0, 34.0, 64.0)  # forecasts made at these times of each flight
+LEADS_REPORTED_S = (10.0, 30.0, 60.0)
+LEVEL = 0.9  # the share of flown positions (all three axes at once) inside the interval
+LEVEL_HORIZONTAL = 0.95  # east and north together, before up is fitted to bring all three to LEVEL
+
+
+@dataclass
+class Samples:
+    inputs: dict[str, list[Any]]  # by intent source value: ForecastInput per sample
+    truth_m: NDArray[np.float64]  # (S, M, 3) flown positions at the forecast times
+    last_setpoint_m: NDArray[np.float64]  # (S, 3)
+    cv_m: NDArray[np.float64]  # (S, M, 3) constant velocity from the last two history samples
+    speed_m_s: NDArray[np.float64]  # (S,) horizontal speed over the last second of history
+    lead_s: NDArray[np.float64]  # (M,)
+
+
+def samples(n_flights: int, seed: int) -> Samples:
+    from service.forecast import ForecastInput
+    from service.intent import IntentSource, history_velocity_m_s
+    from sim.dataset import generate
+    from sim.params import load_profile
+
+    profile = load_profile(DEFAULT_VEHICLE_TYPE)
+    ds = generate(profile, n_flights, duration_s=max(NOW_S) + HORIZON_S + 0.02, seed=seed)
+    dt = float(ds.metadata["dt_s"])
+    lead = STEP_S * np.arange(1, math.floor(HORIZON_S / STEP_S + 1e-9) + 1)
+    inputs: dict[str, list[Any]] = {s.value: [] for s in (IntentSource.DECLARED_PLAN, IntentSource.SETPOINTS, IntentSource.NONE)}
+    truth, last_sp, cv, speed = [], [], [], []
+
+    def at(t: NDArray[np.float64]) -> NDArray[np.intp]:
+        return np.rint(t / dt).astype(np.intp)
+
+    for now in NOW_S:
+        t_hist = now - HISTORY_S + np.arange(round(HISTORY_S * HISTORY_HZ) + 1) / HISTORY_HZ
+        t_plan = now + np.arange(1.0, HORIZON_S + 1e-9, 1.0)
+        ih, ip, io = at(t_hist), at(t_plan), at(now + lead)
+        for j in range(n_flights):
+            pos, sp = ds.pos_m[j, ih], ds.pos_d_m[j, ih]
+            wind, yaw = ds.wind_m_s[j, ih], ds.psi_d_rad[j, ih]
+            sp_vel = (ds.pos_d_m[j, ih[-1]] - ds.pos_d_m[j, ih[-1] - 1]) / dt  # what POSITION_TARGET_LOCAL_NED streams
+            common = {"wind_m_s": wind, "yaw_sp_rad": yaw, "horizon_s": HORIZON_S, "step_s": STEP_S}
+            plan = ForecastInput(t_hist, pos, sp, plan_t_s=t_plan, plan_m=ds.pos_d_m[j, ip], intent=IntentSource.DECLARED_PLAN, **common)
+            streamed = ForecastInput(t_hist, pos, sp, setpoint_vel_m_s=sp_vel, intent=IntentSource.SETPOINTS, **common)
+            nothing = ForecastInput(t_hist, pos, pos.copy(), intent=IntentSource.NONE, **common)
+            for src, inp in ((IntentSource.DECLARED_PLAN, plan), (IntentSource.SETPOINTS, streamed), (IntentSource.NONE, nothing)):
+                inputs[src.value].append(inp)
+            truth.append(ds.pos_m[j, io])
+            last_sp.append(sp[-1])
+            v = (pos[-1] - pos[-2]) / (t_hist[-1] - t_hist[-2])
+            cv.append(pos[-1] + lead[:, None] * v)
+            speed.append(float(np.linalg.norm(history_velocity_m_s(t_hist, pos)[:2])))
+    return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead)
+
+
+def forecast_all(s: Samples, spread: Any) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """Per source: predicted positions (S, M, 3) and 90 % half-widths (S, M, 3)."""
+    from pathlib import Path
+
+    from models.registry import Registry
+    from service.forecast import ForecastEngine
+
+    engine = ForecastEngine(Registry(Path("/nonexistent-trajcast-bench-root")), intent_spread=spread)  # the shipped models only
+    spec = engine.resolve_spec(DEFAULT_VEHICLE_TYPE)
+    out = {}
+    for src, inputs in s.inputs.items():
+        fcs = engine.forecast_many(spec, inputs)
+        out[src] = (np.array([f.pos_m for f in fcs]), np.array([f.half_width_m for f in fcs]))
+    return out
+
+
+def fit_spread(s: Samples, raw: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], seed: int, n_flights: int) -> Any:
+    """k per source and lead: the smallest that makes each axis's interval cover LEVEL of the samples."""
+    from service.intent import MIN_SPEED_M_S, IntentSource, SpreadTable
+
+    scale = np.maximum(s.speed_m_s, MIN_SPEED_M_S)[:, None]  # (S, 1)
+    k_h, k_z = {}, {}
+    for src, (pred, hw) in raw.items():
+        err = np.abs(pred - s.truth_m)  # (S, M, 3)
+        kh, kz = [], []
+        for m in range(s.lead_s.size):
+            h, z = _fit_lead(err[:, m], hw[:, m], scale)
+            kh.append(h)
+            kz.append(z)
+        k_h[IntentSource(src)], k_z[IntentSource(src)] = np.array(kh), np.array(kz)
+    k_h[IntentSource.MISSION], k_z[IntentSource.MISSION] = k_h[IntentSource.DECLARED_PLAN], k_z[IntentSource.DECLARED_PLAN]
+    provenance = {
+        "what": "trajcast bench intent --write",
+        "date": datetime.date.today().isoformat(),
+        "flights": n_flights,
+        "forecasts_per_source": int(s.truth_m.shape[0]),
+        "seed": seed,
+        "profile": DEFAULT_VEHICLE_TYPE,
+        "scenario": "smooth-turn (4 m/s, Dryden wind 0-9 m/s)",
+        "level": LEVEL,
+        "mission": "as declared_plan (a mission flown as planned), until measured on missions",
+    }
+    return SpreadTable(s.lead_s, k_h, k_z, provenance)
+
+
+def _fit_lead(err: NDArray[np.float64], hw: NDArray[np.float64], scale: NDArray[np.float64]) -> tuple[float, float]:
+    """(k_h, k_z) at one lead from errors and model half-widths (S, 3): east and north together to
+    LEVEL_HORIZONTAL first, then up so that all three axes are inside together for LEVEL."""
+    h = _smallest_k(lambda k: _inside(err[:, :2], hw[:, :2], k * scale).all(axis=1), LEVEL_HORIZONTAL)
+    inside_h = _inside(err[:, :2], hw[:, :2], h * scale).all(axis=1)
+    z = _smallest_k(lambda k: inside_h & _inside(err[:, 2], hw[:, 2], np.full(err.shape[0], k)), LEVEL)
+    return h, z
+
+
+def _inside(err: NDArray[np.float64], hw: NDArray[np.float64], spread: NDArray[np.float64]) -> NDArray[np.bool_]:
+    return err <= np.sqrt(hw**2 + spread**2)
+
+
+def _smallest_k(inside: Callable[[float], NDArray[np.bool_]], level: float) -> float:
+    """The smallest k >= 0 whose ``inside(k)`` holds for ``level`` of the samples (bisection; it grows with k)."""
+    if np.mean(inside(0.0)) >= level:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while np.mean(inside(hi)) < level and hi < 1e6:
+        hi *= 2.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if np.mean(inside(mid)) >= level:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def score(s: Samples, fc: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]) -> dict[str, Any]:
+    rows: dict[str, Any] = {}
+    idx = [int(np.argmin(np.abs(s.lead_s - h))) for h in LEADS_REPORTED_S]
+
+    def rmse(pred: NDArray[np.float64], m: int) -> float:
+        return float(np.sqrt(np.mean(np.sum((pred[:, m] - s.truth_m[:, m]) ** 2, axis=-1))))
+
+    for src, (pred, hw) in fc.items():
+        inside = np.abs(pred - s.truth_m) <= hw
+        rows[src] = {
+            f"{h:g}s": {"rmse_m": rmse(pred, m), "coverage_xyz": float(inside[:, m].all(axis=-1).mean()), "coverage_axis": float(inside[:, m].mean())}
+            for h, m in zip(LEADS_REPORTED_S, idx, strict=True)
+        }
+    last = np.repeat(s.last_setpoint_m[:, None], s.lead_s.size, axis=1)
+    rows["baseline at the last setpoint"] = {f"{h:g}s": {"rmse_m": rmse(last, m)} for h, m in zip(LEADS_REPORTED_S, idx, strict=True)}
+    rows["baseline constant velocity"] = {f"{h:g}s": {"rmse_m": rmse(s.cv_m, m)} for h, m in zip(LEADS_REPORTED_S, idx, strict=True)}
+    return rows
+
+
+def run(n_flights: int = 60, fit_seed: int = 11, test_seed: int = 12, write: bool = False) -> dict[str, Any]:
+    from service.intent import SPREAD_FILE
+
+    fit = samples(n_flights, fit_seed)
+    table = fit_spread(fit, forecast_all(fit, False), fit_seed, n_flights)
+    if write:
+        SPREAD_FILE.write_text(json.dumps(table.to_json(), indent=1) + "\n")
+    test = samples(n_flights, test_seed)
+    return {
+        "flights": n_flights,
+        "forecasts_per_source": int(test.truth_m.shape[0]),
+        "fit_seed": fit_seed,
+        "test_seed": test_seed,
+        "written": str(SPREAD_FILE) if write else None,
+        "model_interval_only": score(test, forecast_all(test, False)),
+        "with_intent_spread": score(test, forecast_all(test, table)),
+    }
+
+
+def print_report(r: dict[str, Any]) -> None:
+    print(f"intent sources on {r['forecasts_per_source']} forecasts of {r['flights']} simulated smooth-turn flights (test seed {r['test_seed']})")
+    for label, key in (("90 % interval: the model's own", "model_interval_only"), ("90 % interval with the intent spread", "with_intent_spread")):
+        print(f"\n{label}")
+        print(f"{'intent source':32s}" + "".join(f"{'RMSE ' + h:>11s}{'cov xyz':>9s}{'cov axis':>9s}" for h in ("10s", "30s", "60s")))
+        for src, row in r[key].items():
+            cells = ""
+            for h in ("10s", "30s", "60s"):
+                c = row[h]
+                cov = f"{c['coverage_xyz']:9.2f}{c['coverage_axis']:9.2f}" if "coverage_xyz" in c else f"{'':9s}{'':9s}"
+                cells += f"{c['rmse_m']:11.2f}{cov}"
+            print(f"{src:32s}{cells}")
+    if r["written"]:
+        print(f"\nintent spread written to {r['written']}")
