@@ -28,7 +28,11 @@ REPO = Path(__file__).resolve().parents[1]
 # the other core from the tests and processes running beside them (measured: a 6-vehicle fleet step
 # 2.5-7 ms instead of 0.4 ms); results are the same either way.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-SHARED_FLIGHTS = REPO.parent / "shared" / "flights"
+# the shared data beside the repository (../shared: real flights, real logs); TRAJCAST_SHARED_DIR
+# points elsewhere (a git worktree's parent is not the main checkout's)
+SHARED = Path(os.environ.get("TRAJCAST_SHARED_DIR") or REPO.parent / "shared")
+SHARED_FLIGHTS = SHARED / "flights"
+SHARED_LOGS = SHARED / "logs"
 
 
 @pytest.fixture(scope="session")
@@ -56,6 +60,13 @@ def shared_flights() -> Path:
     if not SHARED_FLIGHTS.is_dir():
         pytest.skip(f"real flights not available: {SHARED_FLIGHTS} is absent")
     return SHARED_FLIGHTS
+
+
+@pytest.fixture(scope="session")
+def shared_logs() -> Path:
+    if not SHARED_LOGS.is_dir():
+        pytest.skip(f"real flight logs not available: {SHARED_LOGS} is absent (set TRAJCAST_SHARED_DIR)")
+    return SHARED_LOGS
 
 
 def free_udp_port() -> int:
