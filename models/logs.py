@@ -1,39 +1,81 @@
 """Flight-log readers: real logs in, :class:`sim.flight.Flight` out, ready for the models.
 
-Formats, chosen by the file's extension (case-insensitive):
+Formats, chosen by the file's extension (case-insensitive). Each reader takes a position source and
+a setpoint source that share a frame (the first setpoint source, in the order below, that a position
+source goes with); ``meta`` names both, the origin used for geodetic data and which altitude it is.
 
 ``.csv``
     The standard flight CSV of :mod:`sim.flight` (``t,x_d,y_d,z_d[,psi_d],x,y,z[,w_x,w_y,w_z]``,
     ENU already), read by :meth:`Flight.from_csv`.
 ``.ulg``
-    PX4 ULog, read with pyulog. Position: ``vehicle_local_position`` (``x, y, z``). Setpoint:
-    ``vehicle_local_position_setpoint`` (``x, y, z, yaw``) or else ``trajectory_setpoint`` (newer PX4:
-    ``position[0..2], yaw``; older: ``x, y, z, yaw``). Wind (optional): ``wind`` or else
-    ``wind_estimate`` (``windspeed_north, windspeed_east``; no vertical wind is logged, it is 0).
-    Times are each message's ``timestamp`` (microseconds since boot). Instance 0 of each topic.
+    PX4 ULog, read with pyulog; instance 0 of each topic; times are each message's ``timestamp``
+    (microseconds since boot, or since the epoch where PX4 logs so). Position:
+    ``vehicle_local_position`` (``x, y, z``; only samples with ``xy_valid`` and ``z_valid``; estimator
+    resets are counted in ``meta['position_resets']``), or else ``vehicle_global_position`` (``lat,
+    lon, alt`` AMSL) placed in the local frame through the first valid ``home_position`` (PX4 logs
+    home's local ``x, y, z`` beside its latitude, longitude and altitude). Setpoint: the first of
+    ``trajectory_setpoint`` (the position controller's input; newer PX4: ``position[0..2], yaw``, older:
+    ``x, y, z, yaw``) and ``vehicle_local_position_setpoint`` (the controller's own telemetry) that has
+    a sample with finite x, y, z. Wind (optional): ``wind`` or else ``wind_estimate``
+    (``windspeed_north, windspeed_east``; no vertical wind is logged, it is 0).
 ``.tlog``
     MAVLink telemetry log (as written by ground stations: per message an 8-byte big-endian time in
-    microseconds since the Unix epoch, then the packet), read with pymavlink. Position:
-    ``LOCAL_POSITION_NED``; setpoint: ``POSITION_TARGET_LOCAL_NED``; wind (optional): ``WIND_COV``.
-    Only messages from the system that sends the first ``LOCAL_POSITION_NED`` are used.
-    Time base: ``time_boot_ms / 1000`` (the autopilot's clock, free of telemetry-link jitter) for
-    position and setpoint; ``WIND_COV.time_usec`` may be epoch or boot time, so wind is placed by the
-    tlog's own timestamp, shifted onto the boot clock by the median offset seen on the position
-    messages. If ``time_boot_ms`` is 0 throughout, the tlog timestamps are used for all three.
-    Setpoints whose ``type_mask`` ignores any of x, y, z (bits 0-2) or whose frame is not
-    ``MAV_FRAME_LOCAL_NED`` are skipped; a yaw ignored by bit 10 counts as no yaw.
+    microseconds since the Unix epoch, then the packet), read with pymavlink. Only the vehicle's
+    messages are used: the (system, component) of a ``HEARTBEAT`` whose autopilot is not
+    ``MAV_AUTOPILOT_INVALID`` and whose type is not a ground station, companion computer or
+    peripheral (:data:`models.logs_mavlink.NON_VEHICLE_TYPES`); of several vehicles, the one that sent
+    most position messages (``meta['other_vehicles']`` names the rest); a log without any
+    ``HEARTBEAT``: the sender of most position messages other than system 255. Position:
+    ``LOCAL_POSITION_NED``, or else ``GLOBAL_POSITION_INT`` (``lat, lon`` and ``alt``, AMSL;
+    ``relative_alt`` is not used; samples at lat = lon = 0, sent before a fix, are dropped) through an
+    origin: ``GPS_GLOBAL_ORIGIN`` (the local frame's own origin), else ``HOME_POSITION``, else the first
+    ``GLOBAL_POSITION_INT`` received while ``GPS_RAW_INT`` had a 3-D fix (``fix_type >= 3``), each the
+    first that passes :func:`sim.frames.geodetic_problem`. Setpoint, the first usable of:
+    ``POSITION_TARGET_LOCAL_NED`` (``MAV_FRAME_LOCAL_NED``; its frame is the autopilot's local one,
+    so with ``GLOBAL_POSITION_INT`` it needs ``GPS_GLOBAL_ORIGIN``); ``POSITION_TARGET_GLOBAL_INT``
+    (altitude AMSL, or above home plus home's AMSL altitude from ``HOME_POSITION`` or else
+    ``GLOBAL_POSITION_INT``'s ``alt - relative_alt``; above-terrain frames are not usable); and in
+    missions the item flown: ``MISSION_CURRENT`` names the item, whose ``MISSION_ITEM_INT`` (a navigation
+    command with a position, sent by the vehicle or to it) gives the setpoint, held until the next
+    item and in force only in a mission mode (``MISSION_CURRENT.mission_mode`` where the autopilot
+    reports it, else the ``HEARTBEAT``'s mode AUTO / MISSION). Targets whose ``type_mask`` ignores any of
+    x, y, z (bits 0-2) are in force but are no position setpoint; a yaw ignored by bit 10 counts as no
+    yaw. Wind (optional): ``WIND_COV``. Time base: ``time_boot_ms / 1000`` (the autopilot's clock, free
+    of telemetry-link jitter); messages without it (``WIND_COV``, ``MISSION_CURRENT``, ``HEARTBEAT``)
+    are placed by the tlog's own timestamp shifted onto the boot clock by the median offset seen on the
+    position messages. If ``time_boot_ms`` is 0 throughout, the tlog timestamps are used for all.
+``.bin``
+    ArduPilot DataFlash log, read with pymavlink's ``DFReader_binary``; times are ``TimeUS``
+    (microseconds since boot). Position: ``XKF1`` (EKF3) or else ``NKF1`` (EKF2), lowest core ``C``:
+    ``PN, PE, PD``, metres NED from the EKF origin; or else ``POS`` (``Lat, Lng, Alt`` AMSL) through an
+    origin: ``ORGN`` Type 0 (the EKF origin), else ``ORGN`` Type 1 (home), else the first ``GPS`` with
+    ``Status >= 3``. Setpoint: the position controller's targets ``PSCN.TPN``, ``PSCE.TPE``,
+    ``PSCD.TPD`` (ArduPilot 4.1 and later, metres NED from the EKF origin; the three joined at the
+    ``PSCN`` times, each with the sample logged nearest; ``PSC``/``PSCZ`` of older versions are not
+    read), or else the mission items executed (``MISE``, or ``CMD`` in logs without ``MISE``: before
+    4.1 ``CMD`` was written as each item started), each held until the next while the flight mode
+    (``MODE``) is AUTO; ``Frame`` is read as a ``MAV_FRAME`` (AMSL or above home; home's AMSL altitude
+    from ``ORGN`` Type 1 or ``POS.Alt - RelHomeAlt``). No yaw target is read. Wind (optional): ``XKF2``
+    or ``NKF2`` ``VWN, VWE``.
 
 Frames and units: everything returned is local ENU (x east, y north, z up), metres, radians, seconds.
-NED exists only inside the raw logs and is converted through :mod:`sim.frames` (position and wind by
-``ned_to_enu``, headings by ``yaw_ned_to_enu_rad``).
+NED and geodetic coordinates exist only inside the raw logs and are converted through
+:mod:`sim.frames` (:class:`~sim.frames.LocalFrame`, ``ned_to_enu``, ``yaw_ned_to_enu_rad``); see
+:mod:`models.logs_common` for how geodetic data enter the local frame.
 
 Time base of :func:`read_log`: the position stream's own samples (not resampled). Onto it,
 
 - setpoints are held (zero-order hold: the last setpoint at or before each position sample), since a
-  setpoint is a command that stays in force until the next one. Position samples before the first
-  setpoint are dropped. PX4 logs NaN for axes not under position control: setpoint rows with NaN in
-  x, y or z are dropped first. Yaw is held from the last finite yaw (before the first one, the first
-  one is used; none at all: 0, ``meta['yaw_setpoint'] = 'absent'``);
+  setpoint is a command that stays in force until the next one; a streamed setpoint (everything but
+  mission items) stays in force for at most ``max(1 s, 5 x its median interval)``, after which the
+  stream has stopped (another flight mode). Position samples with no position setpoint in force are
+  dropped: before the first one, after a stream went stale, and under a setpoint that is no position
+  (PX4 logs NaN for axes not under position control; a MAVLink target may ignore position; a mission
+  item may have none, or the vehicle may be out of its mission mode). ``meta['dropped_without_setpoint']``
+  counts them and ``meta['setpoint_holes']`` the stretches inside the flight; each such stretch is a
+  hole in the time base, which :func:`resample` splits at when it is longer than ``max_gap_s``. Yaw is
+  held from the last finite yaw (before the first one, the first one is used; none at all: 0,
+  ``meta['yaw_setpoint'] = 'absent'``);
 - wind is interpolated linearly (held constant beyond its first and last sample); without a wind
   stream it is 0 and ``meta['wind'] = 'absent'``.
 
@@ -48,9 +90,9 @@ resampling (say dt = 0.1 s) from splitting at every other sample. Each segment i
 onto its own uniform grid ``t0 + k * dt_s`` starting at the segment's first sample time. Times stay
 absolute (log time), they are not reset to 0, so segments of one log keep their order and distance.
 
-Every problem with a log is a :class:`~trajcast.errors.FlightLogError` naming the file and the topic,
-message or field at fault; bad ``dt_s`` / ``max_gap_s`` arguments are a
-:class:`~trajcast.errors.ConfigError`.
+Every problem with a log is a :class:`~trajcast.errors.FlightLogError`, one line naming the file and
+what is missing or wrong (the topics or messages looked for and what the log has instead); bad
+``dt_s`` / ``max_gap_s`` arguments are a :class:`~trajcast.errors.ConfigError`.
 """
 
 from __future__ import annotations
@@ -58,60 +100,42 @@ from __future__ import annotations
 import logging
 import math
 import numbers
-import os
-import struct
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from models.logs_common import interp_columns
+from models.logs_mavlink import read_dataflash, read_tlog
+from models.logs_ulog import read_ulog
 from sim.flight import Flight
-from sim.frames import ned_to_enu, wrap_angle_array_rad, yaw_ned_to_enu_rad
+from sim.frames import wrap_angle_array_rad
 from trajcast.errors import ConfigError, DatasetError, FlightLogError
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_GAP_S = 0.2  # s; the default gap is max(DEFAULT_MAX_GAP_S, DEFAULT_MAX_GAP_STEPS * dt_s)
 DEFAULT_MAX_GAP_STEPS = 5
-SUPPORTED_EXTENSIONS = (".csv", ".ulg", ".tlog")
+SUPPORTED_EXTENSIONS = (".csv", ".ulg", ".tlog", ".bin")
 
 # A segment whose every sample lies within this fraction of dt_s of the uniform grid is taken as it
 # is (copied onto the grid). 5 % absorbs logger clock drift: the 100 Hz NanoBench CSVs drift by up
 # to 0.4 ms over 27 s; re-stamping by that moves a 1 m/s vehicle by 0.4 mm.
 _UNIFORM_TOL = 0.05
 
-ULOG_POSITION_TOPIC = "vehicle_local_position"
-ULOG_SETPOINT_TOPICS = ("vehicle_local_position_setpoint", "trajectory_setpoint")
-ULOG_WIND_TOPICS = ("wind", "wind_estimate")
-_ULOG_POSITION_FIELDS = (("x", "y", "z"),)
-_ULOG_SETPOINT_FIELDS = (("x", "y", "z", "yaw"), ("position[0]", "position[1]", "position[2]", "yaw"))
-_ULOG_WIND_FIELDS = (("windspeed_north", "windspeed_east"),)
-
-TLOG_POSITION_MSG = "LOCAL_POSITION_NED"
-TLOG_SETPOINT_MSG = "POSITION_TARGET_LOCAL_NED"
-TLOG_WIND_MSG = "WIND_COV"
-_MAV_FRAME_LOCAL_NED = 1
-_TYPE_MASK_POSITION_IGNORE = 0b111  # bits 0-2: x, y, z ignored
-_TYPE_MASK_YAW_IGNORE = 1 << 10
-
-
 # --- public API -----------------------------------------------------------------------------------
 
 
 def read_log(path: str | Path) -> Flight:
-    """Read a flight log by extension: ``.csv`` (standard flight CSV), ``.ulg`` (PX4 ULog) or
-    ``.tlog`` (MAVLink telemetry log).
+    """Read a flight log by extension: ``.csv`` (standard flight CSV), ``.ulg`` (PX4 ULog), ``.tlog``
+    (MAVLink telemetry log) or ``.bin`` (ArduPilot DataFlash log).
 
     Returns the raw flight on the position stream's time base, ENU: setpoints held (zero-order hold),
     wind interpolated linearly (0 if absent). ``meta`` names the source and the streams used.
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    readers: dict[str, Callable[[Path], Flight]] = {".csv": _read_csv, ".ulg": _read_ulog, ".tlog": _read_tlog}
+    readers: dict[str, Callable[[Path], Flight]] = {".csv": _read_csv, ".ulg": read_ulog, ".tlog": read_tlog, ".bin": read_dataflash}
     if suffix not in readers:
         raise FlightLogError(f"{path}: unsupported flight log extension {path.suffix or '(none)'!r}; supported: {', '.join(SUPPORTED_EXTENSIONS)}")
     _check_readable(path)
@@ -172,102 +196,6 @@ def read_flights(path: str | Path, dt_s: float, max_gap_s: float | None = None) 
     return segments
 
 
-# --- common assembly: raw streams -> Flight ------------------------------------------------------
-
-
-@dataclass
-class _Stream:
-    """One topic or message stream as logged: times (s), values (M, k) in the log's frame (NED)."""
-
-    name: str  # topic or message name, for error messages
-    fields: tuple[str, ...]  # names of the value columns
-    t_s: NDArray[np.float64]
-    values: NDArray[np.float64]
-
-
-def _assemble(path: Path, position: _Stream, setpoint: _Stream, wind: _Stream | None, meta: dict[str, Any]) -> Flight:
-    """Check the streams and put setpoint and wind on the position time base; NED -> ENU.
-
-    ``position``: x, y, z NED. ``setpoint``: x, y, z, yaw NED (yaw may be NaN). ``wind``: north, east,
-    down, or None.
-    """
-    position = _dedupe(path, position)
-    if position.t_s.shape[0] < 2:
-        raise FlightLogError(f"{path}: {position.name} needs at least 2 samples, has {position.t_s.shape[0]}")
-    for k, field in enumerate(position.fields):
-        bad = np.flatnonzero(~np.isfinite(position.values[:, k]))
-        if bad.size:
-            i = int(bad[0])
-            raise FlightLogError(f"{path}: {position.name}.{field} is NaN/inf at sample {i} (t={position.t_s[i]:.6f} s) and {bad.size - 1} more")
-
-    setpoint = _dedupe(path, _finite_rows(setpoint, 3))
-    if setpoint.t_s.shape[0] == 0:
-        raise FlightLogError(f"{path}: {setpoint.name} has no sample with finite {', '.join(setpoint.fields[:3])} (NaN marks axes not under position control)")
-
-    keep = position.t_s >= setpoint.t_s[0]
-    if not np.all(keep):
-        log.info("%s: dropped %d position samples before the first setpoint at t=%.3f s", path, int(np.sum(~keep)), setpoint.t_s[0])
-    t_s = position.t_s[keep]
-    if t_s.shape[0] < 2:
-        raise FlightLogError(f"{path}: fewer than 2 {position.name} samples from the first {setpoint.name} on (t >= {setpoint.t_s[0]:.6f} s)")
-    pos_ned = position.values[keep]
-    pos_d_ned = _hold(setpoint.t_s, setpoint.values[:, :3], t_s)
-
-    yaw_rows = np.isfinite(setpoint.values[:, 3])
-    if np.any(yaw_rows):
-        psi_d_rad = yaw_ned_to_enu_rad(_hold(setpoint.t_s[yaw_rows], setpoint.values[yaw_rows, 3], t_s))
-        meta["yaw_setpoint"] = setpoint.name
-    else:
-        psi_d_rad = np.zeros_like(t_s)
-        meta["yaw_setpoint"] = "absent"
-
-    wind_ned = np.zeros((t_s.shape[0], 3))
-    meta["wind"] = "absent"
-    if wind is not None:
-        wind = _dedupe(path, _finite_rows(wind, 3))
-        if wind.t_s.shape[0]:
-            wind_ned = _interp_columns(t_s, wind.t_s, wind.values)
-            meta["wind"] = wind.name
-        else:
-            log.warning("%s: %s has no finite sample; wind taken as 0", path, wind.name)
-
-    meta.update({"position": position.name, "setpoint": setpoint.name})
-    return Flight(t_s, ned_to_enu(pos_d_ned), psi_d_rad, ned_to_enu(pos_ned), ned_to_enu(wind_ned), meta)
-
-
-def _dedupe(path: Path, stream: _Stream) -> _Stream:
-    """Reject non-finite or decreasing times; drop exact repeats of a time (keep the first)."""
-    t = stream.t_s
-    if not np.all(np.isfinite(t)):
-        raise FlightLogError(f"{path}: {stream.name} has a non-finite time at sample {int(np.argmax(~np.isfinite(t)))}")
-    step = np.diff(t)
-    if np.any(step < 0):
-        i = int(np.argmax(step < 0))
-        raise FlightLogError(f"{path}: {stream.name} time is not monotonic: it goes back at sample {i + 1} ({t[i]:.6f} s -> {t[i + 1]:.6f} s)")
-    repeated = np.concatenate([[False], step == 0])
-    if np.any(repeated):
-        log.debug("%s: %s: dropped %d samples repeating the previous time", path, stream.name, int(np.sum(repeated)))
-        return _Stream(stream.name, stream.fields, t[~repeated], stream.values[~repeated])
-    return stream
-
-
-def _finite_rows(stream: _Stream, n_cols: int) -> _Stream:
-    """Only the rows whose first ``n_cols`` values are all finite."""
-    ok = np.all(np.isfinite(stream.values[:, :n_cols]), axis=1)
-    return _Stream(stream.name, stream.fields, stream.t_s[ok], stream.values[ok])
-
-
-def _hold(t_from: NDArray[np.float64], values: NDArray[np.float64], t_to: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Zero-order hold: per ``t_to``, the last row of ``values`` at or before it (the first row before the first)."""
-    idx = np.searchsorted(t_from, t_to, side="right") - 1
-    return values[np.maximum(idx, 0)]
-
-
-def _interp_columns(t_to: NDArray[np.float64], t_from: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Linear interpolation of each column of ``values`` (M, k) onto ``t_to``; constant beyond the ends."""
-    return np.column_stack([np.interp(t_to, t_from, values[:, k]) for k in range(values.shape[1])])
-
-
 # --- resampling ------------------------------------------------------------------------------------
 
 
@@ -300,10 +228,10 @@ def _resample_segment(flight: Flight, start: int, stop: int, dt_s: float) -> Fli
     psi_d_rad = wrap_angle_array_rad(np.interp(grid, t, np.unwrap(flight.psi_d_rad[rows])))
     return Flight(
         grid,
-        _interp_columns(grid, t, flight.pos_d_m[rows]),
+        interp_columns(grid, t, flight.pos_d_m[rows]),
         psi_d_rad,
-        _interp_columns(grid, t, flight.pos_m[rows]),
-        _interp_columns(grid, t, flight.wind_m_s[rows]),
+        interp_columns(grid, t, flight.pos_m[rows]),
+        interp_columns(grid, t, flight.wind_m_s[rows]),
     )
 
 
@@ -329,127 +257,3 @@ def _read_csv(path: Path) -> Flight:
         raise FlightLogError(str(err)) from err
     flight.meta.update({"source": str(path), "format": "csv"})
     return flight
-
-
-def _read_ulog(path: Path) -> Flight:
-    from pyulog import ULog
-    from pyulog.core import ULogException
-
-    topics = [ULOG_POSITION_TOPIC, *ULOG_SETPOINT_TOPICS, *ULOG_WIND_TOPICS]
-    try:
-        ulog = ULog(str(path), topics)
-    except (ULogException, OSError, ValueError, struct.error, IndexError, KeyError, UnicodeDecodeError) as err:
-        raise FlightLogError(f"{path}: not a readable ULog file ({err})") from err
-    data = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
-
-    if ULOG_POSITION_TOPIC not in data:
-        raise FlightLogError(f"{path}: ULog has no {ULOG_POSITION_TOPIC!r} topic (the measured position)")
-    position = _ulog_stream(path, ULOG_POSITION_TOPIC, data[ULOG_POSITION_TOPIC], _ULOG_POSITION_FIELDS)
-
-    setpoint_topic = next((name for name in ULOG_SETPOINT_TOPICS if name in data), None)
-    if setpoint_topic is None:
-        raise FlightLogError(f"{path}: ULog has no setpoint topic (need {' or '.join(map(repr, ULOG_SETPOINT_TOPICS))})")
-    setpoint = _ulog_stream(path, setpoint_topic, data[setpoint_topic], _ULOG_SETPOINT_FIELDS)
-
-    wind = None
-    wind_topic = next((name for name in ULOG_WIND_TOPICS if name in data), None)
-    if wind_topic is not None:
-        try:
-            horizontal = _ulog_stream(path, wind_topic, data[wind_topic], _ULOG_WIND_FIELDS)
-        except FlightLogError as err:
-            log.warning("%s; wind taken as 0", err)
-        else:
-            down = np.zeros((horizontal.t_s.shape[0], 1))  # PX4 estimates no vertical wind
-            wind = _Stream(wind_topic, (*horizontal.fields, "down"), horizontal.t_s, np.hstack([horizontal.values, down]))
-    return _assemble(path, position, setpoint, wind, {"source": str(path), "format": "ulg"})
-
-
-def _ulog_stream(path: Path, topic: str, data: Mapping[str, NDArray[Any]], namings: Sequence[tuple[str, ...]]) -> _Stream:
-    """The topic's ``timestamp`` (µs) in seconds and the first complete naming of its fields."""
-    fields = next((naming for naming in namings if all(f in data for f in naming)), None)
-    if fields is None or "timestamp" not in data:
-        wanted = " or ".join("(" + ", ".join(naming) + ")" for naming in namings)
-        raise FlightLogError(f"{path}: topic {topic!r} lacks the fields timestamp and {wanted}; it has {', '.join(sorted(data))}")
-    t_s = np.asarray(data["timestamp"], dtype=np.float64) * 1e-6
-    values = np.column_stack([np.asarray(data[f], dtype=np.float64) for f in fields])
-    return _Stream(topic, fields, t_s, values)
-
-
-def _mavutil() -> ModuleType:
-    """pymavlink's mavutil, parsing MAVLink 2 (which also reads MAVLink 1 packets).
-
-    pymavlink keeps its wire protocol in process-wide state (the ``MAVLINK20`` variable and the
-    loaded dialect) and switches to MAVLink 2 itself on the first v2 packet it sees; selecting it
-    up front makes reading independent of what the log starts with.
-    """
-    from pymavlink import mavutil
-
-    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
-        os.environ["MAVLINK20"] = "1"
-        mavutil.set_dialect(mavutil.current_dialect)
-    return mavutil
-
-
-def _read_tlog(path: Path) -> Flight:
-    mavutil = _mavutil()
-    wanted = [TLOG_POSITION_MSG, TLOG_SETPOINT_MSG, TLOG_WIND_MSG]
-    n_cols = {TLOG_POSITION_MSG: 6, TLOG_SETPOINT_MSG: 9, TLOG_WIND_MSG: 5}  # as appended below
-    rows: dict[str, list[tuple[float, ...]]] = {name: [] for name in wanted}
-    try:
-        conn = mavutil.mavlink_connection(str(path))
-    except (OSError, ValueError, struct.error) as err:
-        raise FlightLogError(f"{path}: cannot open MAVLink telemetry log ({err})") from err
-    try:
-        while (msg := conn.recv_match(type=wanted, blocking=False)) is not None:
-            kind = msg.get_type()
-            head = (float(msg.get_srcSystem()), float(msg._timestamp))
-            if kind == TLOG_POSITION_MSG:
-                rows[kind].append((*head, msg.time_boot_ms, msg.x, msg.y, msg.z))
-            elif kind == TLOG_SETPOINT_MSG:
-                rows[kind].append((*head, msg.time_boot_ms, msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z, msg.yaw))
-            elif kind == TLOG_WIND_MSG:
-                rows[kind].append((*head, msg.wind_x, msg.wind_y, msg.wind_z))
-    except (OSError, ValueError, struct.error) as err:
-        raise FlightLogError(f"{path}: cannot parse MAVLink telemetry log ({err})") from err
-    finally:
-        conn.close()
-
-    if not rows[TLOG_POSITION_MSG]:
-        raise FlightLogError(f"{path}: no {TLOG_POSITION_MSG} message (the measured position); is it a MAVLink telemetry log?")
-    system = float(rows[TLOG_POSITION_MSG][0][0])
-    tables = {name: _from_system(np.asarray(r, dtype=np.float64).reshape(-1, n_cols[name]), system) for name, r in rows.items()}
-    pos, sp, wind = tables[TLOG_POSITION_MSG], tables[TLOG_SETPOINT_MSG], tables[TLOG_WIND_MSG]
-    if any(len(r) != len(tables[name]) for name, r in rows.items()):
-        log.info("%s: using system %d only; messages from other systems ignored", path, int(system))
-    if sp.shape[0] == 0:
-        raise FlightLogError(f"{path}: no {TLOG_SETPOINT_MSG} message from system {int(system)} (the position setpoint)")
-
-    meta: dict[str, Any] = {"source": str(path), "format": "tlog", "system": int(system)}
-    if np.any(pos[:, 2] != 0):
-        meta["time_base"] = "time_boot_ms"
-        pos_t, sp_t = pos[:, 2] * 1e-3, sp[:, 2] * 1e-3
-        wind_t = wind[:, 1] - float(np.median(pos[:, 1] - pos_t))
-    else:
-        meta["time_base"] = "tlog timestamp"
-        pos_t, sp_t, wind_t = pos[:, 1], sp[:, 1], wind[:, 1]
-    position = _Stream(TLOG_POSITION_MSG, ("x", "y", "z"), pos_t, pos[:, 3:6])
-
-    frame, mask = sp[:, 3].astype(np.int64), sp[:, 4].astype(np.int64)
-    usable = (frame == _MAV_FRAME_LOCAL_NED) & (mask & _TYPE_MASK_POSITION_IGNORE == 0)
-    if not np.any(usable):
-        raise FlightLogError(
-            f"{path}: no usable {TLOG_SETPOINT_MSG}: all {sp.shape[0]} ignore a position axis (type_mask bits 0-2) or are not in MAV_FRAME_LOCAL_NED"
-        )
-    if not np.all(usable):
-        log.info("%s: skipped %d %s without a local NED position (type_mask/frame)", path, int(np.sum(~usable)), TLOG_SETPOINT_MSG)
-    sp_values = sp[:, 5:9].copy()
-    sp_values[mask & _TYPE_MASK_YAW_IGNORE != 0, 3] = np.nan
-    setpoint = _Stream(TLOG_SETPOINT_MSG, ("x", "y", "z", "yaw"), sp_t[usable], sp_values[usable])
-
-    wind_stream = _Stream(TLOG_WIND_MSG, ("wind_x", "wind_y", "wind_z"), wind_t, wind[:, 2:5]) if wind.shape[0] else None
-    return _assemble(path, position, setpoint, wind_stream, meta)
-
-
-def _from_system(table: NDArray[np.float64], system: float) -> NDArray[np.float64]:
-    """Rows of a tlog table (first column: source system) sent by ``system``."""
-    return table[table[:, 0] == system]

@@ -12,13 +12,14 @@ from types import ModuleType
 
 import numpy as np
 import pytest
+from pymavlink import DFReader
 from pymavlink.dialects.v10 import ardupilotmega as mavlink1
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from pyulog import ULog
 
 from models.logs import DEFAULT_MAX_GAP_S, default_max_gap_s, read_flights, read_log, resample
 from sim.flight import Flight
-from sim.frames import enu_to_ned, wrap_angle_array_rad, yaw_enu_to_ned_rad, yaw_ned_to_enu_rad
+from sim.frames import LocalFrame, enu_to_ned, ned_to_enu, wrap_angle_array_rad, yaw_enu_to_ned_rad, yaw_ned_to_enu_rad
 from trajcast.errors import ConfigError, DatasetError, FlightLogError
 
 T0_S = 12.5  # log time of the first sample: logs do not start at 0, and read_log keeps log time
@@ -67,7 +68,7 @@ def write_ulog(path: Path, topics: dict[str, dict[str, np.ndarray]]) -> None:
 
 
 def _ulog_field_spec(field: str, values: np.ndarray) -> str:
-    kind = "uint64_t" if field == "timestamp" else "float"
+    kind = "uint64_t" if field == "timestamp" else "double" if field in ("lat", "lon") else "float"
     return f"{kind}[{values.shape[1]}] {field};" if values.ndim == 2 else f"{kind} {field};"
 
 
@@ -104,11 +105,13 @@ EPOCH_S = 1.7e9  # wall clock of boot
 def tlog_packets(dialect: ModuleType = mavlink2, n: int = 101, *, with_wind: bool = True) -> tuple[list[tuple[float, bytes]], np.ndarray]:
     """Vehicle (system 1) at 50 Hz: position, setpoint (one message in 5 ignores position), wind.
 
-    The tlog time lags the boot clock by 30 ms +- link jitter; a ground station (system 255) also
-    sends a LOCAL_POSITION_NED that must be ignored.
+    The tlog time lags the boot clock by 30 ms +- link jitter. Beside the vehicle, as in real tlogs: a
+    ground station (system 255) and a companion computer on the vehicle's own system (1/194), each
+    with its HEARTBEAT and a LOCAL_POSITION_NED that must be ignored.
     """
     vehicle = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
     gcs = dialect.MAVLink(None, srcSystem=255, srcComponent=190)
+    companion = dialect.MAVLink(None, srcSystem=1, srcComponent=194)
     jitter = np.random.default_rng(3).uniform(0.0, 0.004, n)
     t = T0_S + 0.02 * np.arange(n)
     pos, pos_d, yaw, wind = (enu_to_ned(a) if a.ndim == 2 else yaw_enu_to_ned_rad(a) for a in circle(t))
@@ -116,6 +119,10 @@ def tlog_packets(dialect: ModuleType = mavlink2, n: int = 101, *, with_wind: boo
     for i in range(n):
         wall = EPOCH_S + t[i] + 0.03 + jitter[i]
         ms = round(t[i] * 1000)
+        if i % 25 == 0:
+            packets.append((wall, heartbeat(vehicle, dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA)))
+            packets.append((wall, heartbeat(gcs, dialect.MAV_TYPE_GCS, dialect.MAV_AUTOPILOT_INVALID)))
+            packets.append((wall, heartbeat(companion, dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID)))
         packets.append((wall, vehicle.local_position_ned_encode(ms, *pos[i], 0, 0, 0).pack(vehicle)))
         if i % 5 == 4:  # velocity-only setpoint: position ignored (type_mask bits 0-2)
             packets.append((wall, vehicle.position_target_local_ned_encode(ms, 1, 0b111, 99.0, 99.0, 99.0, 1, 0, 0, 0, 0, 0, 0.0, 0).pack(vehicle)))
@@ -125,7 +132,13 @@ def tlog_packets(dialect: ModuleType = mavlink2, n: int = 101, *, with_wind: boo
             packets.append((wall, vehicle.wind_cov_encode(0, *wind[i], 0, 0, 0, 0, 0).pack(vehicle)))
         if i == 3:
             packets.append((wall, gcs.local_position_ned_encode(ms, 50.0, 50.0, 50.0, 0, 0, 0).pack(gcs)))
+            packets.append((wall, companion.local_position_ned_encode(ms + 1, -40.0, 40.0, 9.0, 0, 0, 0).pack(companion)))
     return packets, t
+
+
+def heartbeat(mav, mav_type: int, autopilot: int, custom_mode: int = 0) -> bytes:
+    base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED if custom_mode else 0
+    return mav.heartbeat_encode(mav_type, autopilot, base_mode, custom_mode, mavlink2.MAV_STATE_ACTIVE).pack(mav)
 
 
 def test_heading_ned_to_yaw_enu() -> None:
@@ -168,7 +181,10 @@ def test_ulog_read_in_enu_with_setpoint_held_and_wind_interpolated(tmp_path: Pat
         "source": str(tmp_path / "f.ulg"),
         "format": "ulg",
         "position": "vehicle_local_position",
+        "altitude": "vehicle_local_position.z (down from the estimator's origin)",
         "setpoint": "trajectory_setpoint",
+        "dropped_without_setpoint": 2,  # the two position samples before the first setpoint
+        "setpoint_holes": 0,
         "yaw_setpoint": "trajectory_setpoint",
         "wind": "wind",
     }
@@ -187,9 +203,15 @@ def test_ulog_older_field_names_nan_setpoints_and_no_wind(tmp_path: Path, setpoi
     f = read_log(tmp_path / "old.ulg")
     assert f.meta["setpoint"] == setpoint_topic and f.meta["wind"] == "absent" and f.meta["yaw_setpoint"] == "absent"
     assert np.all(np.isfinite(f.pos_d_m)) and np.all(f.psi_d_rad == 0.0) and np.all(f.wind_m_s == 0.0)
-    # samples 10..19 of the setpoint were dropped: the last good one (9) is held over their span
-    held = (f.t_s >= t[2 + 2 * 9]) & (f.t_s < t[2 + 2 * 20])
-    np.testing.assert_allclose(f.pos_d_m[held], np.broadcast_to(f.pos_d_m[held][0], f.pos_d_m[held].shape))
+    # while setpoints 10..19 are NaN no position setpoint is in force: those 20 samples are dropped, not
+    # given the last finite setpoint; the hole (0.2 s) is a gap that resample splits at
+    t_sp = t[2::2]
+    hole = (t >= t_sp[10]) & (t < t_sp[20])
+    assert not np.any(np.isin(np.round(f.t_s, 6), np.round(t[hole], 6)))
+    assert f.n_samples == t.shape[0] - 2 - 20 and f.meta["dropped_without_setpoint"] == 22 and f.meta["setpoint_holes"] == 1
+    np.testing.assert_allclose(f.pos_d_m, circle(t_sp)[1][np.searchsorted(t_sp, f.t_s + 1e-9) - 1], atol=1e-5)
+    before, after = resample(f, 0.01, max_gap_s=0.1)
+    assert before.t_s[-1] < t_sp[10] <= t_sp[20] <= after.t_s[0]
 
 
 def test_ulog_wind_estimate_topic_is_the_fallback(tmp_path: Path) -> None:
@@ -199,6 +221,36 @@ def test_ulog_wind_estimate_topic_is_the_fallback(tmp_path: Path) -> None:
     f = read_log(tmp_path / "f.ulg")
     assert f.meta["wind"] == "wind_estimate"
     np.testing.assert_allclose(f.wind_m_s, circle(f.t_s)[3], atol=1e-5)
+
+
+def test_ulog_global_position_through_home_when_the_local_one_is_never_valid(tmp_path: Path) -> None:
+    topics, t = ulog_topics(101)
+    local = topics["vehicle_local_position"]
+    local["xy_valid"], local["z_valid"] = np.zeros(t.shape[0]), np.ones(t.shape[0])  # PX4 without a horizontal estimate
+    home_ned = np.array([1.0, -2.0, -0.5])  # home is not the estimator's origin
+    frame = LocalFrame(*HOME)
+    lat, lon, alt = frame.to_geodetic(circle(t)[0] - ned_to_enu(home_ned))
+    topics["vehicle_global_position"] = {"timestamp": local["timestamp"], "lat": lat, "lon": lon, "alt": alt}
+    one = np.ones(1)
+    topics["home_position"] = {"timestamp": local["timestamp"][:1], "lat": HOME[0] * one, "lon": HOME[1] * one, "alt": HOME[2] * one}
+    topics["home_position"].update({**dict(zip("xyz", home_ned[:, None], strict=True)), "valid_hpos": one, "valid_alt": one, "valid_lpos": one})
+    write_ulog(tmp_path / "global.ulg", topics)
+    f = read_log(tmp_path / "global.ulg")
+    np.testing.assert_allclose(f.t_s, t[2:], atol=1e-9)
+    np.testing.assert_allclose(f.pos_m, circle(f.t_s)[0], atol=1e-3)  # in the setpoints' local frame: alt is a float32
+    assert f.meta["position"] == "vehicle_global_position" and f.meta["altitude"] == "vehicle_global_position.alt (AMSL)"
+    assert f.meta["origin"] == "home_position (lat 47.3977420, lon 8.5455940, 488.00 m AMSL)"
+
+    del topics["home_position"]
+    write_ulog(tmp_path / "nohome.ulg", topics)
+    with pytest.raises(FlightLogError) as info:
+        read_log(tmp_path / "nohome.ulg")
+    assert str(info.value) == (
+        f"{tmp_path / 'nohome.ulg'}: no position shares a frame with the setpoints: trajectory_setpoint is in the autopilot's local frame "
+        "and needs vehicle_local_position, or vehicle_global_position with home_position (with valid local coordinates); positions: "
+        "vehicle_local_position never has a valid position (xy_valid = 0 in all 101 samples); vehicle_global_position: 101 valid samples; "
+        "no home_position with lat, lon, alt, x, y, z"
+    )
 
 
 def _drop(topic: str):
@@ -212,13 +264,27 @@ def _set(topic: str, field: str, index: int, value: float):
     return change
 
 
+def _all_nan(topic: str, field: str):
+    return lambda topics: topics[topic][field].fill(np.nan)
+
+
 @pytest.mark.parametrize(
     ("change", "needle"),
     [
-        (_drop("vehicle_local_position"), r"no 'vehicle_local_position' topic"),
-        (_drop("trajectory_setpoint"), r"no setpoint topic \(need 'vehicle_local_position_setpoint' or 'trajectory_setpoint'\)"),
+        (
+            _drop("vehicle_local_position"),
+            r"bad\.ulg: no usable position: no vehicle_local_position; no vehicle_global_position$",
+        ),
+        (
+            _drop("trajectory_setpoint"),
+            r"no position setpoints: the log has vehicle_local_position but none of trajectory_setpoint, vehicle_local_position_setpoint is in the log$",
+        ),
         (_set("vehicle_local_position", "y", 7, np.nan), r"vehicle_local_position\.y is NaN/inf at sample 7"),
-        (lambda topics: topics["trajectory_setpoint"]["position"].fill(np.nan), r"trajectory_setpoint has no sample with finite position\[0\]"),
+        (
+            _all_nan("trajectory_setpoint", "position"),
+            r"no position setpoints: the log has vehicle_local_position but none of trajectory_setpoint, vehicle_local_position_setpoint "
+            r"has a usable position \(trajectory_setpoint: 25 samples, all NaN; vehicle_local_position_setpoint: absent\)$",
+        ),
     ],
 )
 def test_ulog_without_the_needed_data_is_rejected(tmp_path: Path, change, needle: str) -> None:
@@ -248,7 +314,7 @@ def test_ulog_setpoint_topic_without_position_fields_is_rejected(tmp_path: Path)
     topics, _ = ulog_topics(51)
     topics["trajectory_setpoint"] = {"timestamp": topics["trajectory_setpoint"]["timestamp"], "velocity": np.zeros((25, 3))}
     write_ulog(tmp_path / "bad.ulg", topics)
-    with pytest.raises(FlightLogError, match=r"topic 'trajectory_setpoint' lacks the fields timestamp and \(x, y, z, yaw\) or \(position\[0\]"):
+    with pytest.raises(FlightLogError, match=r"\(trajectory_setpoint: no position fields, it has timestamp, velocity\[0\], velocity\[1\], velocity\[2\];"):
         read_log(tmp_path / "bad.ulg")
 
 
@@ -267,18 +333,21 @@ def test_tlog_read_in_enu_on_the_boot_clock(tmp_path: Path, dialect: ModuleType)
     write_tlog(tmp_path / "f.tlog", packets)
     f = read_log(tmp_path / "f.tlog")
 
-    np.testing.assert_allclose(f.t_s, t, atol=1e-9)  # time_boot_ms, not the jittered tlog time
-    pos, pos_d, yaw, wind = circle(f.t_s)
-    np.testing.assert_allclose(f.pos_m, pos, atol=1e-5)  # the ground station's position is not mixed in
-    # every 5th setpoint ignores position and is skipped: the one before it is held
+    # every 5th setpoint ignores position: no position setpoint is in force until the next, so the
+    # position sample it came with is dropped (not given the previous setpoint)
     usable = np.arange(t.shape[0]) % 5 != 4
-    np.testing.assert_allclose(f.pos_d_m[usable], pos_d[usable], atol=1e-5)
-    np.testing.assert_allclose(f.pos_d_m[~usable], pos_d[np.flatnonzero(~usable) - 1], atol=1e-5)
-    assert np.all(angle_error(f.psi_d_rad[usable], yaw[usable]) < 1e-5)
+    np.testing.assert_allclose(f.t_s, t[usable], atol=1e-9)  # time_boot_ms, not the jittered tlog time
+    pos, pos_d, yaw, wind = circle(f.t_s)
+    np.testing.assert_allclose(f.pos_m, pos, atol=1e-5)  # neither the ground station's nor the companion's position is mixed in
+    np.testing.assert_allclose(f.pos_d_m, pos_d, atol=1e-5)
+    assert np.all(angle_error(f.psi_d_rad, yaw) < 1e-5)
     # wind is placed by the tlog time minus its median lag: within the link jitter (<= 4 ms at 0.5 m/s^2)
     np.testing.assert_allclose(f.wind_m_s, wind, atol=0.5 * 0.004)
     assert f.wind_m_s[:, 1] == pytest.approx(-1.0) and np.all(f.wind_m_s[:, 2] == 0.0)
-    assert f.meta["format"] == "tlog" and f.meta["system"] == 1 and f.meta["time_base"] == "time_boot_ms" and f.meta["wind"] == "WIND_COV"
+    assert f.meta["format"] == "tlog" and (f.meta["system"], f.meta["component"]) == (1, 1)
+    assert f.meta["vehicle"] == "MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA" and "other_vehicles" not in f.meta
+    assert f.meta["time_base"] == "time_boot_ms" and f.meta["wind"] == "WIND_COV" and f.meta["position"] == "LOCAL_POSITION_NED"
+    assert f.meta["setpoint_not_position"] == 20 and f.meta["dropped_without_setpoint"] == 20 and f.meta["setpoint_holes"] == 20
 
 
 def test_tlog_without_wind_and_without_boot_time(tmp_path: Path) -> None:
@@ -290,6 +359,7 @@ def test_tlog_without_wind_and_without_boot_time(tmp_path: Path) -> None:
         packets.append((wall, mav.position_target_local_ned_encode(0, 1, 1 << 10, 1.0, 2.0, -3.5, 0, 0, 0, 0, 0, 0, 1.0, 0).pack(mav)))
     write_tlog(tmp_path / "f.tlog", packets)
     f = read_log(tmp_path / "f.tlog")
+    assert f.meta["vehicle"].startswith("unknown: no HEARTBEAT")  # the sender of the positions
     assert f.meta["time_base"] == "tlog timestamp" and f.meta["wind"] == "absent" and f.meta["yaw_setpoint"] == "absent"
     np.testing.assert_allclose(f.t_s - EPOCH_S, 0.1 * np.arange(20), atol=1e-6)
     np.testing.assert_allclose(f.pos_m[0], [2.0, 1.0, 3.0])  # east, north, up
@@ -319,10 +389,22 @@ def _tlog_all_velocity(packets: list[tuple[float, bytes]]) -> list[tuple[float, 
 @pytest.mark.parametrize(
     ("edit", "needle"),
     [
-        (_tlog_without("LOCAL_POSITION_NED"), r"no LOCAL_POSITION_NED message"),
-        (_tlog_without("POSITION_TARGET_LOCAL_NED"), r"no POSITION_TARGET_LOCAL_NED message from system 1"),
+        (
+            _tlog_without("LOCAL_POSITION_NED"),
+            r"no usable position: no LOCAL_POSITION_NED; no GLOBAL_POSITION_INT; no GPS_GLOBAL_ORIGIN; no HOME_POSITION; "
+            r"no GPS_RAW_INT \(for a first 3-D fix\) \[vehicle 1/1: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA\]$",
+        ),
+        (
+            _tlog_without("POSITION_TARGET_LOCAL_NED"),
+            r"no position setpoints: the log has LOCAL_POSITION_NED but none of POSITION_TARGET_LOCAL_NED, POSITION_TARGET_GLOBAL_INT, "
+            r"MISSION_ITEM_INT is in the log \[vehicle 1/1",
+        ),
         (_tlog_time_back, r"LOCAL_POSITION_NED time is not monotonic: it goes back at sample 101 \(14\.500000 s -> 1\.000000 s\)"),
-        (_tlog_all_velocity, r"no usable POSITION_TARGET_LOCAL_NED: all 1 ignore a position axis \(type_mask bits 0-2\)"),
+        (
+            _tlog_all_velocity,
+            r"has a usable position \(POSITION_TARGET_LOCAL_NED: all 1 ignore a position axis \(type_mask bits 0-2\) or are not in MAV_FRAME_LOCAL_NED; "
+            r"POSITION_TARGET_GLOBAL_INT: absent; MISSION_ITEM_INT: absent\)",
+        ),
     ],
 )
 def test_tlog_without_the_needed_data_is_rejected(tmp_path: Path, edit, needle: str) -> None:
@@ -330,7 +412,132 @@ def test_tlog_without_the_needed_data_is_rejected(tmp_path: Path, edit, needle: 
     write_tlog(tmp_path / "bad.tlog", edit(packets))
     with pytest.raises(FlightLogError, match=needle) as info:
         read_log(tmp_path / "bad.tlog")
-    assert str(tmp_path / "bad.tlog") in str(info.value)
+    assert str(tmp_path / "bad.tlog") in str(info.value) and "\n" not in str(info.value)
+    assert "is it a MAVLink telemetry log" not in str(info.value)
+
+
+def _packet_source(packet: bytes) -> tuple[int, int, int]:
+    """(system, component, message id) of a MAVLink 2 packet."""
+    return packet[5], packet[6], int.from_bytes(packet[7:10], "little")
+
+
+def test_tlog_vehicle_is_the_heartbeat_with_most_positions(tmp_path: Path) -> None:
+    packets, _ = tlog_packets(with_wind=False)
+    other = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    packets.append((packets[0][0], heartbeat(other, mavlink2.MAV_TYPE_HEXAROTOR, mavlink2.MAV_AUTOPILOT_PX4)))
+    for i in range(10):  # a second vehicle, with fewer position messages
+        ms = 20_000 + 100 * i
+        packets.append((packets[i][0], other.local_position_ned_encode(ms, 5.0, 5.0, -5.0, 0, 0, 0).pack(other)))
+        packets.append((packets[i][0], other.position_target_local_ned_encode(ms, 1, 0, 5.0, 5.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(other)))
+    write_tlog(tmp_path / "two.tlog", packets)
+    f = read_log(tmp_path / "two.tlog")
+    assert (f.meta["system"], f.meta["component"]) == (1, 1) and f.meta["other_vehicles"] == ["2/1 (MAV_TYPE_HEXAROTOR, MAV_AUTOPILOT_PX4)"]
+    np.testing.assert_allclose(f.pos_m, circle(f.t_s)[0], atol=1e-5)
+
+    # without the vehicle's own HEARTBEAT, the ground station and the companion are not taken for it
+    alone = [(w, p) for w, p in packets if _packet_source(p)[2] != 0 or _packet_source(p)[0] == 255 or _packet_source(p)[1] == 194]
+    write_tlog(tmp_path / "gcs.tlog", alone)
+    with pytest.raises(FlightLogError, match=r"no vehicle HEARTBEAT: .*\(255/190 \(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID\), 1/194 \(MAV_TYPE_ONBOARD_CONTROLLER"):
+        read_log(tmp_path / "gcs.tlog")
+
+
+HOME = (47.397742, 8.545594, 488.0)  # lat, lon (deg), alt (m AMSL)
+
+
+def geodetic_ints(frame: LocalFrame, pos_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MAVLink's integers of ENU positions in ``frame``: lat, lon (degE7), alt (mm AMSL)."""
+    lat, lon, alt = frame.to_geodetic(pos_enu)
+    return np.round(lat * 1e7).astype(int), np.round(lon * 1e7).astype(int), np.round(alt * 1000).astype(int)
+
+
+def test_tlog_global_positions_through_home_with_global_setpoints(tmp_path: Path) -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    home = LocalFrame(*HOME)
+    t = T0_S + 0.1 * np.arange(41)
+    pos, pos_d, yaw, _ = circle(t)
+    lat, lon, alt_mm = geodetic_ints(home, pos)
+    sp_lat, sp_lon, sp_alt_mm = geodetic_ints(home, pos_d)
+    packets = [(EPOCH_S, heartbeat(mav, mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA))]
+    # ArduPilot's HOME_POSITION: x = y = z = 0 whatever home's local position is
+    packets.append((EPOCH_S, mav.home_position_encode(*geodetic_ints(home, np.zeros(3)), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0).pack(mav)))
+    for i in range(3):  # before a fix: lat = lon = 0
+        packets.append((EPOCH_S + 0.01 * i, mav.global_position_int_encode(round(t[0] * 1000) - 30 + 10 * i, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)))
+    for i in range(t.shape[0]):
+        wall, ms = EPOCH_S + t[i], round(t[i] * 1000)
+        rel_mm = alt_mm[i] - round(HOME[2] * 1000)
+        packets.append((wall, mav.global_position_int_encode(ms, lat[i], lon[i], alt_mm[i], rel_mm, 0, 0, 0, 0).pack(mav)))
+        rel_m = (sp_alt_mm[i] - round(HOME[2] * 1000)) / 1000  # above home, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        target = mav.position_target_global_int_encode(ms, 6, 0b1000_1111_1000, sp_lat[i], sp_lon[i], rel_m, 0, 0, 0, 0, 0, 0, yaw_enu_to_ned_rad(yaw[i]), 0)
+        packets.append((wall, target.pack(mav)))
+    write_tlog(tmp_path / "global.tlog", packets)
+    f = read_log(tmp_path / "global.tlog")
+    np.testing.assert_allclose(f.t_s, t, atol=1e-9)
+    np.testing.assert_allclose(f.pos_m, pos, atol=0.01)  # the integers' resolution: 1e-7 deg is 1.1 cm
+    np.testing.assert_allclose(f.pos_d_m, pos_d, atol=0.01)
+    assert np.all(angle_error(f.psi_d_rad, yaw) < 1e-5)
+    assert f.meta["position"] == "GLOBAL_POSITION_INT" and f.meta["setpoint"] == "POSITION_TARGET_GLOBAL_INT"
+    assert f.meta["origin"].startswith("HOME_POSITION (lat 47.3977420, lon 8.5455940, 488.00 m AMSL)")
+    assert f.meta["altitude"] == "GLOBAL_POSITION_INT.alt (AMSL; relative_alt unused)" and f.meta["position_invalid_dropped"] == 3
+    assert f.meta["setpoint_altitude"] == "above home (+ home AMSL from HOME_POSITION.altitude)"
+
+    # the same positions with local setpoints: HOME_POSITION does not place the autopilot's local frame
+    local = [(w, p) for w, p in packets if _packet_source(p)[2] != 87]
+    local += [(EPOCH_S + t[i], mav.position_target_local_ned_encode(round(t[i] * 1000), 1, 0, 1, 2, -3, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)) for i in range(5)]
+    write_tlog(tmp_path / "local.tlog", sorted(local, key=lambda wp: wp[0]))
+    with pytest.raises(
+        FlightLogError,
+        match=r"no position shares a frame with the setpoints: POSITION_TARGET_LOCAL_NED is in the autopilot's local frame and needs "
+        r"LOCAL_POSITION_NED, or GLOBAL_POSITION_INT with GPS_GLOBAL_ORIGIN; positions: no LOCAL_POSITION_NED; GLOBAL_POSITION_INT: 41 valid of 44;",
+    ):
+        read_log(tmp_path / "local.tlog")
+    # with GPS_GLOBAL_ORIGIN (the local frame's origin, here home) they do
+    origin = mav.gps_global_origin_encode(*geodetic_ints(home, np.zeros(3)), 0).pack(mav)
+    write_tlog(tmp_path / "origin.tlog", [(EPOCH_S, origin), *sorted(local, key=lambda wp: wp[0])])
+    g = read_log(tmp_path / "origin.tlog")
+    assert g.meta["origin"].startswith("GPS_GLOBAL_ORIGIN") and g.meta["setpoint"] == "POSITION_TARGET_LOCAL_NED"
+    np.testing.assert_allclose(g.pos_m, pos[: g.n_samples], atol=0.01)
+    np.testing.assert_allclose(g.pos_d_m, np.broadcast_to([2.0, 1.0, 3.0], g.pos_d_m.shape))
+
+
+def test_tlog_mission_items_flown_are_the_setpoints_from_the_first_fix_origin(tmp_path: Path) -> None:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    gcs = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    home = LocalFrame(*HOME)
+    t = 0.1 * np.arange(41)  # 4 s at 10 Hz
+    pos = np.column_stack([2.0 * t, 1.0 + 0.0 * t, 5.0 + 0.5 * t])  # ENU from home
+    lat, lon, alt_mm = geodetic_ints(home, pos)
+    wp_enu = {1: np.array([10.0, 0.0, 10.0]), 2: np.array([10.0, 10.0, 12.0])}
+    packets = []
+    for seq in range(4):  # the mission as the ground station uploads it: home, A (above home), B (AMSL), RTL
+        if seq in wp_enu:
+            la, lo, al = geodetic_ints(home, wp_enu[seq])
+            frame, z = (6, float(wp_enu[seq][2])) if seq == 1 else (5, al / 1000)
+        else:
+            (la, lo, al), frame, z = geodetic_ints(home, np.zeros(3)), 0, HOME[2]
+        command = mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH if seq == 3 else mavlink2.MAV_CMD_NAV_WAYPOINT
+        if seq == 3:
+            la, lo, z = 0, 0, 0.0
+        item = gcs.mission_item_int_encode(1, 1, seq, frame, command, 0, 1, 0, 0, 0, 0, la, lo, z, 0)
+        packets.append((EPOCH_S - 1.0, item.pack(gcs)))
+    for i in range(t.shape[0]):
+        wall, ms = EPOCH_S + t[i], 1000 + round(t[i] * 1000)
+        if i % 5 == 0:  # LOITER (5) for the first second, then AUTO (3)
+            packets.append((wall, heartbeat(mav, mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 5 if t[i] < 1.0 - 1e-9 else 3)))
+        packets.append((wall, mav.gps_raw_int_encode(0, 0 if i < 5 else 3, lat[i], lon[i], alt_mm[i], 0, 0, 0, 0, 8).pack(mav)))
+        packets.append((wall, mav.global_position_int_encode(ms, lat[i], lon[i], alt_mm[i], alt_mm[i] - round(HOME[2] * 1000), 0, 0, 0, 0).pack(mav)))
+        packets.append((wall, mav.mission_current_encode(1 if t[i] < 2.0 - 1e-9 else 2 if t[i] < 3.0 - 1e-9 else 3).pack(mav)))
+    write_tlog(tmp_path / "mission.tlog", packets)
+    f = read_log(tmp_path / "mission.tlog")
+
+    in_auto = (t >= 1.0 - 1e-9) & (t < 3.0 - 1e-9)  # item 3 (RTL) has no position: no setpoint after 3 s
+    np.testing.assert_allclose(f.t_s, 1.0 + t[in_auto], atol=1e-9)
+    # the origin: the first position after the GPS had a 3-D fix (sample 5)
+    assert f.meta["origin"].startswith("first GLOBAL_POSITION_INT with a 3-D fix")
+    np.testing.assert_allclose(f.pos_m, pos[in_auto] - pos[5], atol=0.02)
+    expected = np.where((t[in_auto] < 2.0 - 1e-9)[:, None], wp_enu[1], wp_enu[2]) - pos[5]
+    np.testing.assert_allclose(f.pos_d_m, expected, atol=0.02)
+    assert f.meta["setpoint"] == "MISSION_ITEM_INT" and f.meta["mission_mode"] == "HEARTBEAT mode AUTO/MISSION"
+    assert f.meta["setpoint_altitude"] == "AMSL, above home (+ home AMSL from GLOBAL_POSITION_INT.alt - relative_alt)"
 
 
 def test_tlog_nan_position_is_rejected(tmp_path: Path) -> None:
@@ -340,6 +547,132 @@ def test_tlog_nan_position_is_rejected(tmp_path: Path) -> None:
     write_tlog(tmp_path / "nan.tlog", packets)
     with pytest.raises(FlightLogError, match=r"nan\.tlog: LOCAL_POSITION_NED\.z is NaN/inf at sample 10"):
         read_log(tmp_path / "nan.tlog")
+
+
+# --- ArduPilot DataFlash (.bin) ----------------------------------------------------------------------
+
+# ArduPilot 4.x message definitions (name, format, columns) as its logs carry them in FMT records;
+# GPS with a subset of its columns (the reader and DFReader go by the FMT's names)
+DF_FORMATS = {
+    "MSG": ("QZ", "TimeUS,Message"),
+    "MODE": ("QMBB", "TimeUS,Mode,ModeNum,Rsn"),
+    "ORGN": ("QBLLe", "TimeUS,Type,Lat,Lng,Alt"),
+    "GPS": ("QBBLLe", "TimeUS,I,Status,Lat,Lng,Alt"),
+    "XKF1": ("QBccCfffffffccce", "TimeUS,C,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD,GX,GY,GZ,OH"),
+    "POS": ("QLLfff", "TimeUS,Lat,Lng,Alt,RelHomeAlt,RelOriginAlt"),
+    "PSCN": ("Qffffffff", "TimeUS,TPN,PN,DVN,TVN,VN,DAN,TAN,AN"),
+    "PSCE": ("Qffffffff", "TimeUS,TPE,PE,DVE,TVE,VE,DAE,TAE,AE"),
+    "PSCD": ("Qffffffff", "TimeUS,TPD,PD,DVD,TVD,VD,DAD,TAD,AD"),
+    "MISE": ("QHHHffffLLfB", "TimeUS,CTot,CNum,CId,Prm1,Prm2,Prm3,Prm4,Lat,Lng,Alt,Frame"),
+}
+
+
+class DataFlashWriter:
+    """A DataFlash log written with pymavlink's own encoders (DFFormat, DFReader_binary's
+    make_format_msgbuf and make_msgbuf, the helpers its tools write logs with)."""
+
+    def __init__(self) -> None:
+        self.formats = {0x80: DFReader.DFFormat(0x80, "FMT", 89, "BBnNZ", "Type,Length,Name,Format,Columns")}  # what make_* read
+        self.by_name: dict[str, DFReader.DFFormat] = {}
+        self.data = bytearray()
+
+    def write(self, name: str, **values: object) -> None:
+        if name not in self.by_name:
+            fmt, columns = DF_FORMATS[name]
+            self.by_name[name] = DFReader.DFFormat(130 + len(self.by_name), name, 0, fmt, columns)
+            self.data += DFReader.DFReader_binary.make_format_msgbuf(self, self.by_name[name])  # type: ignore[arg-type]
+        fmt = self.by_name[name]
+        row = [values.get(c, 0) for c in fmt.columns]
+        self.data += DFReader.DFReader_binary.make_msgbuf(self, fmt, row)  # type: ignore[arg-type]
+
+    def save(self, path: Path) -> Path:
+        path.write_bytes(bytes(self.data))
+        return path
+
+
+def us_int(t_s: float) -> int:
+    return round(t_s * 1e6)
+
+
+def test_dataflash_ekf_positions_and_position_controller_targets(tmp_path: Path) -> None:
+    t = T0_S + 0.02 * np.arange(401)  # XKF1 at 50 Hz for 8 s
+    pos_ned = enu_to_ned(circle(t)[0])
+    t_sp = t[::2]  # PSCN/PSCE/PSCD at 25 Hz, each written a few microseconds after the one before
+    sp_ned = enu_to_ned(circle(t_sp)[1])
+    w = DataFlashWriter()
+    w.write("MSG", TimeUS=us_int(T0_S - 1), Message=b"ArduCopter V4.5.7 (2a3dc4b7)")
+    for i in range(t.shape[0]):
+        for core, offset_m in ((0, 0.0), (1, 100.0)):  # the lowest EKF core is used
+            w.write("XKF1", TimeUS=us_int(t[i]) + core, C=core, PN=pos_ned[i, 0] + offset_m, PE=pos_ned[i, 1], PD=pos_ned[i, 2])
+        k = i // 2
+        if i % 2 == 0 and not 100 <= k < 150:  # from 4 s to 6 s only the vertical controller runs (as in AltHold): PSCD alone
+            w.write("PSCN", TimeUS=us_int(t_sp[k]) + 3, TPN=sp_ned[k, 0], PN=pos_ned[i, 0])
+            w.write("PSCE", TimeUS=us_int(t_sp[k]) + 6, TPE=sp_ned[k, 1], PE=pos_ned[i, 1])
+        if i % 2 == 0:
+            w.write("PSCD", TimeUS=us_int(t_sp[k]) + 9, TPD=sp_ned[k, 2], PD=pos_ned[i, 2])
+    f = read_log(w.save(tmp_path / "f.bin"))
+
+    np.testing.assert_allclose(f.pos_m, circle(f.t_s)[0], atol=1e-5)
+    t_pscn = np.delete(t_sp, np.s_[100:150])
+    held = circle(t_pscn[np.searchsorted(t_pscn + 3e-6, f.t_s, side="right") - 1])[1]
+    np.testing.assert_allclose(f.pos_d_m, held, atol=1e-5)  # TPE and TPD joined to TPN though logged microseconds later
+    # PSCN stops at 4 s: its last target stays in force for 1 s (a streamed setpoint's staleness), then
+    # no horizontal target is in force and the samples are dropped
+    assert f.t_s[0] == pytest.approx(t_sp[0] + 0.02) and np.all((f.t_s < t_sp[100] + 1.0 + 1e-6) | (f.t_s >= t_sp[150]))
+    assert np.any(f.t_s > t_sp[150]) and f.meta["setpoint_holes"] == 1
+    assert f.meta["format"] == "bin" and f.meta["position"] == "XKF1" and f.meta["setpoint"] == "PSCN/PSCE/PSCD"
+    assert f.meta["altitude"] == "XKF1.PD (down from the EKF origin)" and f.meta["yaw_setpoint"] == "absent" and f.meta["wind"] == "absent"
+
+
+def test_dataflash_mission_items_executed_in_auto_through_the_home_origin(tmp_path: Path) -> None:
+    home = LocalFrame(*HOME)
+    t = 0.1 * np.arange(41)
+    pos = np.column_stack([2.0 * t, 1.0 + 0.0 * t, 5.0 + 0.5 * t])
+    lat, lon, alt = home.to_geodetic(pos)
+    wp_enu = {1: np.array([10.0, 0.0, 10.0]), 2: np.array([10.0, 10.0, 12.0])}
+    w = DataFlashWriter()
+    w.write("MSG", TimeUS=1, Message=b"ArduCopter V4.5.7 (2a3dc4b7)")
+    w.write("ORGN", TimeUS=2, Type=1, Lat=round(HOME[0] * 1e7), Lng=round(HOME[1] * 1e7), Alt=round(HOME[2] * 100))  # home, cm
+    w.write("MODE", TimeUS=3, Mode=5, ModeNum=5)  # LOITER
+    for i in range(t.shape[0]):
+        now = us_int(1.0 + t[i])
+        if i == 10:
+            w.write("MODE", TimeUS=now - 2, Mode=3, ModeNum=3)  # AUTO
+        if i == 30:
+            w.write("MODE", TimeUS=now - 2, Mode=5, ModeNum=5)  # LOITER: the item in force ends
+        if i in (10, 15):  # items executed: WP 1 above home, WP 2 AMSL
+            seq = 1 if i == 10 else 2
+            la, lo, al = home.to_geodetic(wp_enu[seq])
+            frame, z = (3, float(wp_enu[seq][2])) if seq == 1 else (0, float(al))
+            w.write("MISE", TimeUS=now - 1, CTot=3, CNum=seq, CId=16, Lat=round(float(la) * 1e7), Lng=round(float(lo) * 1e7), Alt=z, Frame=frame)
+        w.write("POS", TimeUS=now, Lat=round(float(lat[i]) * 1e7), Lng=round(float(lon[i]) * 1e7), Alt=float(alt[i]), RelHomeAlt=float(alt[i] - HOME[2]))
+    f = read_log(w.save(tmp_path / "mission.bin"))
+
+    # in AUTO from sample 10: WP 1 is in force until WP 2 starts at sample 15; LOITER at 30 ends it
+    kept = (np.arange(t.shape[0]) >= 10) & (np.arange(t.shape[0]) < 30)
+    np.testing.assert_allclose(f.t_s, 1.0 + t[kept], atol=1e-9)
+    np.testing.assert_allclose(f.pos_m, pos[kept], atol=0.01)  # relative to ORGN Type 1 (home), the anchor
+    expected = np.where((np.arange(t.shape[0])[kept] < 15)[:, None], wp_enu[1], wp_enu[2])
+    np.testing.assert_allclose(f.pos_d_m, expected, atol=0.01)
+    assert f.meta["origin"].startswith("ORGN Type 1 (home)") and f.meta["setpoint"] == "MISE" and f.meta["mission_mode"] == "MODE AUTO"
+    assert f.meta["setpoint_altitude"] == "AMSL, above home (+ home AMSL from ORGN Type 1)" and f.meta["altitude"] == "POS.Alt (AMSL)"
+
+
+def test_dataflash_without_the_needed_data_is_rejected(tmp_path: Path) -> None:
+    w = DataFlashWriter()
+    for i in range(20):
+        w.write("GPS", TimeUS=100_000 * i, I=0, Status=1)  # no fix
+        w.write("POS", TimeUS=100_000 * i + 1)  # lat = lon = 0
+    with pytest.raises(FlightLogError) as info:
+        read_log(w.save(tmp_path / "nofix.bin"))
+    assert str(info.value) == (
+        f"{tmp_path / 'nofix.bin'}: no position setpoints: none of PSCN/PSCE/PSCD, MISE/CMD is in the log; and no usable position: "
+        "none of XKF1, NKF1; 20 POS but none with a valid position; no ORGN Type 0 (EKF origin); no ORGN Type 1 (home); "
+        "no GPS with Status >= 3 (20 samples, best Status 1)"
+    )
+    (tmp_path / "junk.bin").write_bytes(b"this is not a DataFlash log" * 40)
+    with pytest.raises(FlightLogError, match=r"junk\.bin: no DataFlash message definitions \(FMT\): not an ArduPilot DataFlash log"):
+        read_log(tmp_path / "junk.bin")
 
 
 # --- CSV, extensions, files ------------------------------------------------------------------------
@@ -372,9 +705,9 @@ def test_csv_errors_become_flight_log_errors(tmp_path: Path) -> None:
 
 
 def test_unknown_extension_and_missing_file(tmp_path: Path) -> None:
-    (tmp_path / "f.bin").write_bytes(b"\x00")
-    with pytest.raises(FlightLogError, match=r"f\.bin: unsupported flight log extension '\.bin'; supported: \.csv, \.ulg, \.tlog"):
-        read_log(tmp_path / "f.bin")
+    (tmp_path / "f.log").write_bytes(b"\x00")
+    with pytest.raises(FlightLogError, match=r"f\.log: unsupported flight log extension '\.log'; supported: \.csv, \.ulg, \.tlog, \.bin"):
+        read_log(tmp_path / "f.log")
     with pytest.raises(FlightLogError, match=r"flight log not found: .*nowhere\.ulg"):
         read_log(tmp_path / "nowhere.ulg")
     with pytest.raises(FlightLogError, match=r"flight log not found"):
