@@ -88,3 +88,22 @@ def test_bad_input_is_one_line(cli, tmp_path: Path) -> None:
     for proc, (_, needle) in zip(procs, cases, strict=True):
         _one_line_error(proc, needle)
     assert not (tmp_path / "p.toml").exists()
+
+
+@pytest.mark.parametrize(
+    ("command", "log", "needle"),
+    [
+        (["calibrate", "--out", "{tmp}/sub.toml"], "ardupilot/ardusub_00025.tlog", "no usable position: no LOCAL_POSITION_NED; 724 GLOBAL_POSITION_INT"),
+        (["finetune", "--vehicle-type", "cube", "--registry", "{tmp}/reg"], "px4/sample_log_small.ulg", "no position setpoints: none of trajectory_setpoint"),
+        (["train", "--vehicle-type", "cube", "--registry", "{tmp}/reg"], "px4/sample_appended_multiple.ulg", "xy_valid = 0 in all 95 samples"),
+    ],
+)
+def test_a_real_log_without_what_is_needed_is_one_line_and_exit_2(shared_logs: Path, tmp_path: Path, capsys, command, log, needle) -> None:
+    # in this process (trajcast.cli.main, the entry point's own handler): a fresh interpreter per case
+    # would add seconds of imports for the same code path
+    from trajcast.cli import main
+
+    code = main([*(a.format(tmp=tmp_path) for a in command), "--flight", str(shared_logs / log)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and err.startswith(f"trajcast: error: {shared_logs / log}: "), err
+    assert needle in err and "is it a MAVLink telemetry log" not in err and "Traceback" not in err

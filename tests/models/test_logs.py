@@ -808,3 +808,57 @@ def test_reads_the_shared_real_flights_at_100_hz(shared_flights: Path) -> None:
             np.testing.assert_allclose(f.pos_m[:526], raw.pos_m[:526], atol=1e-4)
         (half,) = read_flights(path, 0.02)
         assert half.n_samples == (f.n_samples + 1) // 2
+
+
+# --- the real logs in ../shared/logs: each imported or refused with its true reason ----------------
+
+
+def test_real_px4_sitl_log_imports_via_trajectory_setpoint(shared_logs: Path) -> None:
+    path = shared_logs / "px4" / "sample_px4_events.ulg"
+    f = read_log(path)
+    # both setpoint topics are NaN in parts (vehicle_local_position_setpoint is finite from 16.35 s to
+    # 27.75 s only): trajectory_setpoint, the position controller's input, is the one taken
+    assert f.meta["setpoint"] == "trajectory_setpoint" and f.meta["position"] == "vehicle_local_position"
+    # positions before the estimator is valid (xy_valid at 10.05 s) and before trajectory_setpoint is
+    # finite (10.14 s) are dropped; the rest is one stretch at about 10 Hz
+    assert f.meta["position_invalid_dropped"] == 98 and f.meta["dropped_without_setpoint"] == 1 and f.meta["setpoint_holes"] == 0
+    assert f.n_samples == 214 and f.duration_s == pytest.approx(21.3, abs=0.01)
+    assert f.t_s[0] == pytest.approx(1710773360.15, abs=0.01)  # epoch-based log time, kept
+    assert np.all(np.diff(f.t_s) > 0.09) and np.all(np.diff(f.t_s) < 0.11)
+    # plausible metres: a takeoff to 2.16 m, hover, landing; horizontally within 7 cm of the start
+    assert np.all(np.isfinite(f.pos_m)) and np.all(np.isfinite(f.pos_d_m)) and f.pos_m.dtype == np.float64
+    assert np.ptp(f.pos_m[:, 0]) < 0.07 and np.ptp(f.pos_m[:, 1]) < 0.08
+    assert f.pos_m[:, 2].max() == pytest.approx(2.159, abs=0.01)
+    assert np.max(np.abs(np.diff(f.pos_m, axis=0))) < 0.11  # continuous: at most 1.1 m/s between samples
+    assert np.median(f.tracking_error_m()) < 0.1
+    (segment,) = read_flights(path, 0.1)
+    assert segment.n_samples == 214
+
+
+@pytest.mark.parametrize(("name", "n_position"), [("sample_log_small.ulg", 636), ("sample_appended_multiple.ulg", 95)])
+def test_real_px4_logs_without_position_setpoints_are_refused(shared_logs: Path, name: str, n_position: int) -> None:
+    # a CubeOrange and a PX4FMU_V4PRO board: attitude and rate setpoints only, and no horizontal
+    # position estimate (x = y = 0, xy_valid = 0 throughout)
+    with pytest.raises(FlightLogError) as info:
+        read_log(shared_logs / "px4" / name)
+    assert str(info.value) == (
+        f"{shared_logs / 'px4' / name}: no position setpoints: none of trajectory_setpoint, vehicle_local_position_setpoint is in the log; "
+        f"and no usable position: vehicle_local_position never has a valid position (xy_valid = 0 in all {n_position} samples); "
+        "no vehicle_global_position"
+    )
+
+
+def test_real_ardusub_tlog_is_refused_for_what_it_lacks(shared_logs: Path) -> None:
+    # ArduSub 4.1.2, in MANUAL throughout: no GPS (GPS_RAW_INT fix_type 0 in all 484), so
+    # GLOBAL_POSITION_INT is 0/0 throughout; no LOCAL_POSITION_NED, no position target, no mission.
+    # Its companion (1/194) and the ground station (255/240) send heartbeats of their own.
+    path = shared_logs / "ardupilot" / "ardusub_00025.tlog"
+    with pytest.raises(FlightLogError) as info:
+        read_log(path)
+    assert str(info.value) == (
+        f"{path}: no position setpoints: none of POSITION_TARGET_LOCAL_NED, POSITION_TARGET_GLOBAL_INT, MISSION_ITEM_INT has a usable position "
+        "(POSITION_TARGET_LOCAL_NED: absent; POSITION_TARGET_GLOBAL_INT: absent; MISSION_ITEM_INT: 484 MISSION_CURRENT messages (seq 0) "
+        "but no mission item in the log); and no usable position: no LOCAL_POSITION_NED; 724 GLOBAL_POSITION_INT but none with a valid "
+        "position (lat = lon = 0, what an autopilot sends before a GPS fix); no GPS_GLOBAL_ORIGIN; no HOME_POSITION; no GPS_RAW_INT with a "
+        "3-D fix (484 messages, best fix_type 0) [vehicle 1/1: MAV_TYPE_SUBMARINE, MAV_AUTOPILOT_ARDUPILOTMEGA]"
+    )
