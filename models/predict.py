@@ -3,7 +3,8 @@
 PRED CSV: ``t,x,y,z`` (ENU metres, the flight's frame and time base at the model's step) and, when
 the model is calibrated, ``x_lo,x_hi,y_lo,y_hi,z_lo,z_hi``: the bounds of its 90 % (or the
 calibrated level's) prediction interval. One row per input row; a log split at gaps gives its
-segments one after another, each predicted from its own first position.
+segments one after another, each predicted from its own first position. ``t`` has 6 decimals (the
+flight CSV's time format, :data:`sim.flight.CSV_TIME_FORMAT`), the rest 9 significant digits.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 from models.base import FlightBatch, Mode, predict
 from models.envelope import guard
 from models.pipeline import TrainedModel
-from sim.flight import Flight
+from sim.flight import Flight, csv_formats
 from trajcast.errors import ModelError
 
 
@@ -59,7 +60,7 @@ def write_prediction_csv(path: str | Path, preds: Sequence[FlightPrediction], wi
         cols += ["x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi"]
     table = np.vstack(blocks)
     try:
-        np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+        np.savetxt(path, table, delimiter=",", header=",".join(cols), comments="", fmt=csv_formats(table.shape[1]))
     except OSError as err:
         raise ModelError(f"cannot write {path}: {err}") from err
     return int(table.shape[0])

@@ -6,7 +6,8 @@ by other tools too (``../shared/flights/README.md``)::
     t,x_d,y_d,z_d,psi_d,x,y,z,w_x,w_y,w_z
 
 seconds; ENU metres, z up; psi_d in rad; wind in m/s. ``psi_d`` and ``w_*`` are optional on reading
-(default 0); other columns are ignored.
+(default 0); other columns are ignored. ``t`` is written with 6 decimals (exact to the microsecond
+at epoch times too), the other columns with 9 significant digits.
 """
 
 from __future__ import annotations
@@ -25,6 +26,15 @@ from trajcast.errors import DatasetError
 
 CSV_COLUMNS = ("t", "x_d", "y_d", "z_d", "psi_d", "x", "y", "z", "w_x", "w_y", "w_z")
 REQUIRED_COLUMNS = ("t", "x_d", "y_d", "z_d", "x", "y", "z")
+# Time is written to the microsecond at any magnitude: 9 significant digits (CSV_VALUE_FORMAT) are
+# whole seconds at epoch times (1.7e9 s), where a 100 Hz flight's rows would collapse onto one time.
+CSV_TIME_FORMAT = "%.6f"
+CSV_VALUE_FORMAT = "%.9g"
+
+
+def csv_formats(n_columns: int) -> list[str]:
+    """np.savetxt formats of a CSV whose first column is the time: CSV_TIME_FORMAT, then values."""
+    return [CSV_TIME_FORMAT] + [CSV_VALUE_FORMAT] * (n_columns - 1)
 
 
 @dataclass
@@ -62,7 +72,7 @@ class Flight:
     def to_csv(self, path: str | Path) -> None:
         table = np.column_stack([self.t_s, self.pos_d_m, self.psi_d_rad, self.pos_m, self.wind_m_s])
         header = ",".join(CSV_COLUMNS)
-        np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
+        np.savetxt(path, table, delimiter=",", header=header, comments="", fmt=csv_formats(table.shape[1]))
 
     @classmethod
     def from_csv(cls, path: str | Path) -> Flight:

@@ -691,6 +691,18 @@ def test_csv_is_read_through_the_standard_reader(tmp_path: Path) -> None:
     assert f.meta == {"source": str(tmp_path / "f.csv"), "format": "csv"}
 
 
+def test_epoch_times_survive_the_flight_csv(tmp_path: Path) -> None:
+    # a log's own clock (the PX4 SITL log starts at 1710773350 s): 9 significant digits were whole
+    # seconds there, and 100 rows at 0.01 s collapsed onto one time
+    t = 1.7e9 + 0.01 * np.arange(300)
+    flight = uniform_flight(t)
+    flight.to_csv(tmp_path / "epoch.csv")
+    back = read_log(tmp_path / "epoch.csv")
+    np.testing.assert_allclose(back.t_s - 1.7e9, t - 1.7e9, atol=1e-6)
+    assert np.all(np.diff(back.t_s) > 0.0099) and back.t_s.shape == t.shape
+    np.testing.assert_allclose(back.pos_m, flight.pos_m, rtol=1e-8)
+
+
 def test_csv_errors_become_flight_log_errors(tmp_path: Path) -> None:
     (tmp_path / "bad.csv").write_text("t,x_d,y_d,z_d,x,y\n0,0,0,0,0,0\n")
     with pytest.raises(FlightLogError, match=r"bad\.csv: missing column 'z'") as info:

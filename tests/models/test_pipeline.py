@@ -19,7 +19,7 @@ from models import pipeline
 from models.base import FlightBatch, Mode, flight_inputs, predict_one_step, predict_open_loop
 from models.evaluate import Calibration, evaluate
 from models.families import FAMILIES, TRAINABLE
-from models.predict import predict_flights, write_prediction_csv
+from models.predict import FlightPrediction, predict_flights, write_prediction_csv
 from models.registry import METADATA_FILE, WEIGHTS_FILE, Registry
 from models.reproduce import quick_config
 from models.train import PRESETS, Preset
@@ -284,3 +284,16 @@ def test_hybrid_beats_real_only_on_bebop_like(quad: Any, bebop: Any, hybrid_pres
     # both learnt from the same real flight; only the hybrid one started from the simulation model
     assert real_only.metadata["training_data"]["n_flights"] == 1 and real_only.metadata["parent"] is None
     assert hybrid.metadata["training_data"]["inputs_sha256"] == real_only.metadata["training_data"]["inputs_sha256"]
+
+
+def test_prediction_csv_keeps_distinct_epoch_times(tmp_path: Path) -> None:
+    # flights on a log's own clock (about 1.7e9 s): 9 significant digits were whole seconds there
+    t = 1.7e9 + 0.01 * np.arange(300)
+    pos = np.column_stack([np.cos(t - 1.7e9), np.sin(t - 1.7e9), 0.1 * (t - 1.7e9)])
+    flight = Flight(t, pos, np.zeros(300), pos, np.zeros((300, 3)))
+    n = write_prediction_csv(tmp_path / "pred.csv", [FlightPrediction(flight, pos, np.full((300, 3), 0.1))], with_intervals=True)
+    pred = np.loadtxt(tmp_path / "pred.csv", delimiter=",", skiprows=1)
+    assert n == 300 and pred.shape == (300, 10) and np.all(np.diff(pred[:, 0]) > 0.0099)
+    np.testing.assert_allclose(pred[:, 0] - 1.7e9, t - 1.7e9, atol=1e-6)
+    np.testing.assert_allclose(pred[:, 1:4], pos, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(pred[:, 5] - pred[:, 4], 0.2, atol=1e-8)
