@@ -19,7 +19,7 @@ from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 def register(sub: argparse._SubParsersAction) -> None:
     ca = sub.add_parser("calibrate", help="identify a vehicle's closed-loop dynamics from flight logs: a profile TOML (and a physics model)")
-    ca.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog) with setpoints; repeatable")
+    ca.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog, .bin) with setpoints; repeatable")
     ca.add_argument("--out", type=Path, required=True, help="the calibrated profile to write (.toml)")
     ca.add_argument("--base", default=DEFAULT_VEHICLE_TYPE, help="profile whose unidentifiable fields (mass, limits, yaw loop) are kept (default: %(default)s)")
     ca.add_argument("--vehicle-type", default=None, help="also register the calibrated profile as a physics model of this vehicle type")

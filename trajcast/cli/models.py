@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--vehicle-type", required=True, help="vehicle type name to register the model under")
     src = tr.add_mutually_exclusive_group(required=True)
     src.add_argument("--dataset", type=Path, help="a dataset directory written by 'trajcast simulate'")
-    src.add_argument("--flight", type=Path, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
+    src.add_argument("--flight", type=Path, action="append", help="a flight log (.csv, .ulg, .tlog, .bin); repeatable")
     tr.add_argument("--arch", default="delta", help="model architecture: delta (ours, default), mlp, lstm (the paper's)")
     tr.add_argument("--preset", default="fast", help="training preset: fast (default), paper, quick")
     tr.add_argument(
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ft = sub.add_parser("finetune", help="fine-tune a registered model on a few flights of a vehicle type (the hybrid framework)")
     ft.add_argument("--vehicle-type", required=True, help="vehicle type name to register the fine-tuned model under")
     ft.add_argument("--base", default=DEFAULT_VEHICLE_TYPE, help="base model TYPE[@VERSION] (default: %(default)s)")
-    ft.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog); repeatable")
+    ft.add_argument("--flight", type=Path, action="append", required=True, help="a flight log (.csv, .ulg, .tlog, .bin); repeatable")
     ft.add_argument("--preset", default="fast", help="preset whose fine-tuning variant to use: fast (default), paper, quick")
     ft.add_argument(
         "--method",
@@ -65,7 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pr = sub.add_parser("predict", help="predict a flight's positions from its setpoints (and wind)")
     pr.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
-    pr.add_argument("--flight", type=Path, required=True, help="a flight log (.csv, .ulg, .tlog)")
+    pr.add_argument("--flight", type=Path, required=True, help="a flight log (.csv, .ulg, .tlog, .bin)")
     pr.add_argument("--mode", required=True, choices=MODES, help="open-loop (only the initial position is known) or one-step")
     pr.add_argument("--out", type=Path, required=True, help="output CSV: t,x,y,z and interval columns when the model has them")
     registry_arg(pr)
@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     ev = sub.add_parser("evaluate", help="errors of a model on a flight in both modes, beside the baselines")
     ev.add_argument("--vehicle-type", required=True, help="model TYPE[@VERSION]")
-    ev.add_argument("--flight", type=Path, required=True, action="append", help="a flight log (.csv, .ulg, .tlog); repeatable")
+    ev.add_argument("--flight", type=Path, required=True, action="append", help="a flight log (.csv, .ulg, .tlog, .bin); repeatable")
     ev.add_argument("--json", action="store_true", help="print JSON instead of a table")
     registry_arg(ev)
     ev.set_defaults(func=cmd_evaluate, needs_torch=True)
