@@ -50,10 +50,10 @@ source goes with); ``meta`` names both, the origin used for geodetic data and wh
     ``PN, PE, PD``, metres NED from the EKF origin; or else ``POS`` (``Lat, Lng, Alt`` AMSL) through an
     origin: ``ORGN`` Type 0 (the EKF origin), else ``ORGN`` Type 1 (home), else the first ``GPS`` with
     ``Status >= 3``. Setpoint: the position controller's targets ``PSCN.TPN``, ``PSCE.TPE``,
-    ``PSCD.TPD`` (ArduPilot 4.1 and later, metres NED from the EKF origin; the three joined at the
+    ``PSCD.TPD`` (newer ArduPilot, metres NED from the EKF origin; the three joined at the
     ``PSCN`` times, each with the sample logged nearest; ``PSC``/``PSCZ`` of older versions are not
-    read), or else the mission items executed (``MISE``, or ``CMD`` in logs without ``MISE``: before
-    4.1 ``CMD`` was written as each item started), each held until the next while the flight mode
+    read), or else the mission items executed (``MISE``, or ``CMD`` in logs without ``MISE``: the
+    versions without it wrote ``CMD`` as each item started), each held until the next while the flight mode
     (``MODE``) is AUTO; ``Frame`` is read as a ``MAV_FRAME`` (AMSL or above home; home's AMSL altitude
     from ``ORGN`` Type 1 or ``POS.Alt - RelHomeAlt``). No yaw target is read. Wind (optional): ``XKF2``
     or ``NKF2`` ``VWN, VWE``.

@@ -472,10 +472,10 @@ DF_LOCAL_POSITIONS = ("XKF1", "NKF1")  # EKF3, EKF2: PN, PE, PD metres NED from 
 DF_GLOBAL_POSITION = "POS"  # the AHRS's position: Lat, Lng, Alt (AMSL)
 DF_ORIGIN = "ORGN"  # Type 0: the EKF origin, 1: home
 DF_GPS = "GPS"
-DF_SETPOINT = "PSCN/PSCE/PSCD"  # the position controller's targets TPN, TPE, TPD (ArduPilot 4.1+)
+DF_SETPOINT = "PSCN/PSCE/PSCD"  # the position controller's targets TPN, TPE, TPD (newer ArduPilot)
 DF_SETPOINT_MESSAGES = (("PSCN", "TPN"), ("PSCE", "TPE"), ("PSCD", "TPD"))
-DF_OLD_SETPOINTS = ("PSC", "PSCZ")  # before ArduPilot 4.1; not read
-DF_MISSIONS = ("MISE", "CMD")  # MISE: executed mission items (4.1+); CMD: executed before 4.1, uploaded since
+DF_OLD_SETPOINTS = ("PSC", "PSCZ")  # older ArduPilot; not read
+DF_MISSIONS = ("MISE", "CMD")  # MISE: executed mission items; CMD: executed in versions without MISE, uploaded in those with it
 DF_MODE = "MODE"
 DF_WINDS = ("XKF2", "NKF2")  # VWN, VWE
 _ORGN_EKF_ORIGIN = 0
@@ -647,7 +647,7 @@ def _df_psc(df: _DataFlash) -> tuple[Stream | None, str]:
             return None, "absent"
         text = ", ".join(f"{name}: {plural(n, 'sample')}" if n else f"{name}: absent" for name, n in counts.items())
         if old:
-            text += f"; the log has {'/'.join(old)} (ArduPilot before 4.1), which is not read"
+            text += f"; the log has {'/'.join(old)} (older ArduPilot), which is not read"
         return None, text
     (north, n_field), (east, e_field), (down, d_field) = DF_SETPOINT_MESSAGES
     t = df.t_s(north)
