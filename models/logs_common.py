@@ -25,7 +25,7 @@ it cancels from every difference.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 # last value through that stretch would invent a setpoint.
 STALE_MIN_S = 1.0
 STALE_STEPS = 5
+ABSENT = "absent"  # a setpoint source the log does not have at all
 
 
 @dataclass
@@ -168,6 +169,20 @@ def pair(path: Path, src: Sources) -> tuple[Stream, Stream, dict[str, Any]]:
             return position, setpoint, meta
         refusals.append(_refusal(sp, src))
     raise FlightLogError(f"{path}: no position shares a frame with the setpoints: {'; '.join(refusals)}; positions: {src.position_report}")
+
+
+def gather_setpoints(candidates: Sequence[tuple[str, Callable[[], tuple[Stream | None, str]]]]) -> tuple[list[Stream], dict[str, str]]:
+    """Build each candidate setpoint source in order: the usable streams, and per unusable one what
+    is wrong with it (those merely absent are left out: :func:`none_of` says "absent" for them)."""
+    streams: list[Stream] = []
+    found: dict[str, str] = {}
+    for name, build in candidates:
+        stream, problem = build()
+        if stream is not None:
+            streams.append(stream)
+        elif problem != ABSENT:
+            found[name] = problem
+    return streams, found
 
 
 def _position_names(src: Sources) -> str:
@@ -332,7 +347,7 @@ def none_of(names: Sequence[str], found: dict[str, str]) -> str:
     samples, all NaN)' where some are there but unusable (``found``: name -> what is wrong)."""
     if not found:
         return f"none of {', '.join(names)} is in the log"
-    detail = "; ".join(f"{name}: {found.get(name, 'absent')}" for name in names)
+    detail = "; ".join(f"{name}: {found.get(name, ABSENT)}" for name in names)
     return f"none of {', '.join(names)} has a usable position ({detail})"
 
 

@@ -19,11 +19,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.logs_common import (
+    ABSENT,
     Origin,
     Sources,
     Stream,
     assemble,
     first_origin,
+    gather_setpoints,
     geodetic_rows_ok,
     hold,
     mavutil,
@@ -278,18 +280,13 @@ def read_tlog(path: Path) -> Flight:
     anchors = [o for o in (home, fix) if o is not None]
     home_alt_m, home_alt_source = _home_alt(home, gpi, gpi_ok)
 
-    setpoints: list[Stream] = []
-    found: dict[str, str] = {}
-    for name, build in (
-        (TLOG_SETPOINT_LOCAL, lambda: _tlog_local_setpoints(tables, clock, frames)),
-        (TLOG_SETPOINT_GLOBAL, lambda: _tlog_global_setpoints(tables, clock, frames, home_alt_m, home_alt_source)),
-        (TLOG_MISSION, lambda: _tlog_mission(tlog, tables, vehicle, clock, frames, home_alt_m, home_alt_source, mav)),
-    ):
-        stream, problem = build()
-        if stream is not None:
-            setpoints.append(stream)
-        elif problem != "absent":
-            found[name] = problem
+    setpoints, found = gather_setpoints(
+        (
+            (TLOG_SETPOINT_LOCAL, lambda: _tlog_local_setpoints(tables, clock, frames)),
+            (TLOG_SETPOINT_GLOBAL, lambda: _tlog_global_setpoints(tables, clock, frames, home_alt_m, home_alt_source)),
+            (TLOG_MISSION, lambda: _tlog_mission(tlog, tables, vehicle, clock, frames, home_alt_m, home_alt_source, mav)),
+        )
+    )
     sources = Sources(
         local_position=local,
         global_position=glob,
@@ -361,7 +358,7 @@ def _home_alt(home: Origin | None, gpi: NDArray[np.float64], gpi_ok: NDArray[np.
 def _tlog_local_setpoints(tables: dict[str, NDArray[np.float64]], clock: _Clock, frames: _Frames) -> tuple[Stream | None, str]:
     sp = tables[TLOG_SETPOINT_LOCAL]
     if sp.shape[0] == 0:
-        return None, "absent"
+        return None, ABSENT
     frame, mask = sp[:, 4].astype(np.int64), sp[:, 5].astype(np.int64)
     usable = (frame == frames.local_ned) & (mask & _TYPE_MASK_POSITION_IGNORE == 0)
     if not np.any(usable):
@@ -378,7 +375,7 @@ def _tlog_global_setpoints(
 ) -> tuple[Stream | None, str]:
     sp = tables[TLOG_SETPOINT_GLOBAL]
     if sp.shape[0] == 0:
-        return None, "absent"
+        return None, ABSENT
     frame, mask = sp[:, 4], sp[:, 5].astype(np.int64)
     geo = np.column_stack([sp[:, 6] * DEG_PER_E7, sp[:, 7] * DEG_PER_E7, frames.alt_amsl_m(frame, sp[:, 8], home_alt_m)])
     usable = (mask & _TYPE_MASK_POSITION_IGNORE == 0) & np.isfinite(geo[:, 2]) & geodetic_rows_ok(geo)
@@ -418,7 +415,7 @@ def _tlog_mission(
     where the autopilot reports it, else the HEARTBEAT's flight mode (AUTO, MISSION)."""
     current = tables["MISSION_CURRENT"]
     if current.shape[0] == 0:
-        return None, "absent" if tlog.count(TLOG_MISSION) == 0 else "mission items but no MISSION_CURRENT (which item is flown)"
+        return None, ABSENT if tlog.count(TLOG_MISSION) == 0 else "mission items but no MISSION_CURRENT (which item is flown)"
     items_all = tlog.tables[TLOG_MISSION]
     to_vehicle = (items_all[:, 3] == vehicle[0]) | _from(items_all, vehicle)
     items = items_all[to_vehicle & (items_all[:, 11] == 0)]  # mission_type 0: the mission (not fence, rally)
@@ -606,21 +603,8 @@ def read_dataflash(path: Path) -> Flight:
         if np.all(np.isfinite(pos[:, 4])):
             home_alt_m, home_alt_source = float(np.median(pos[:, 3] - pos[:, 4])), f"{DF_GLOBAL_POSITION}.Alt - RelHomeAlt"
 
-    setpoints: list[Stream] = []
-    found: dict[str, str] = {}
-    psc, problem = _df_psc(df)
-    if psc is not None:
-        setpoints.append(psc)
-    elif problem != "absent":
-        found[DF_SETPOINT] = problem
-    mission_name = next((n for n in DF_MISSIONS if df.count(n)), None)
     mission_key = "/".join(DF_MISSIONS)
-    if mission_name is not None:
-        stream, problem = _df_mission(df, mission_name, frames, home_alt_m, home_alt_source, mav)
-        if stream is not None:
-            setpoints.append(stream)
-        else:
-            found[mission_key] = problem
+    setpoints, found = gather_setpoints(((DF_SETPOINT, lambda: _df_psc(df)), (mission_key, lambda: _df_mission(df, frames, home_alt_m, home_alt_source, mav))))
     sources = Sources(
         local_position=local,
         global_position=glob,
@@ -644,7 +628,7 @@ def _df_psc(df: _DataFlash) -> tuple[Stream | None, str]:
     if not all(counts.values()):
         old = [n for n in DF_OLD_SETPOINTS if n in df.present]
         if not any(counts.values()) and not old:
-            return None, "absent"
+            return None, ABSENT
         text = ", ".join(f"{name}: {plural(n, 'sample')}" if n else f"{name}: absent" for name, n in counts.items())
         if old:
             text += f"; the log has {'/'.join(old)} (older ArduPilot), which is not read"
@@ -663,9 +647,12 @@ def _df_psc(df: _DataFlash) -> tuple[Stream | None, str]:
     return Stream(DF_SETPOINT, ("TPN", "TPE", "TPD", "yaw"), t, values), ""
 
 
-def _df_mission(df: _DataFlash, name: str, frames: _Frames, home_alt_m: float | None, home_alt_source: str, mav: ModuleType) -> tuple[Stream | None, str]:
-    """Each executed mission item's position is the setpoint from its TimeUS until the next; only
-    while the flight mode is AUTO when the log has MODE messages."""
+def _df_mission(df: _DataFlash, frames: _Frames, home_alt_m: float | None, home_alt_source: str, mav: ModuleType) -> tuple[Stream | None, str]:
+    """Each executed mission item (MISE, else CMD) is the setpoint from its TimeUS until the next;
+    only while the flight mode is AUTO when the log has MODE messages."""
+    name = next((n for n in DF_MISSIONS if df.count(n)), None)
+    if name is None:
+        return None, ABSENT
     rows = df.tables[name]
     t = rows[:, 0] * S_PER_US
     nav = np.isin(rows[:, 2], _nav_commands(mav.mavlink))

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.logs_common import Origin, Sources, Stream, assemble, first_origin, geodetic_rows_ok, none_of, pair, plural
+from models.logs_common import ABSENT, Origin, Sources, Stream, assemble, first_origin, gather_setpoints, geodetic_rows_ok, none_of, pair, plural
 from sim.flight import Flight
 from trajcast.errors import FlightLogError
 
@@ -51,20 +51,7 @@ def read_ulog(path: Path) -> Flight:
     tie, tie_report = _home_tie(data)
     position_report = f"{local_report}; {glob_report}" + (f"; {tie_report}" if glob is not None else "")
 
-    setpoints: list[Stream] = []
-    found: dict[str, str] = {}
-    for topic in ULOG_SETPOINT_TOPICS:
-        if topic not in data:
-            continue
-        fields = _fields(data[topic], _SETPOINT_FIELDS)
-        if fields is None:
-            found[topic] = f"no position fields, it has {', '.join(sorted(data[topic]))}"
-            continue
-        stream = ulog_stream(topic, data[topic], fields)
-        if stream.finite_rows() == 0:
-            found[topic] = f"{plural(stream.t_s.shape[0], 'sample')}, all NaN"
-            continue
-        setpoints.append(stream)
+    setpoints, found = gather_setpoints([(topic, lambda topic=topic: _setpoint(data, topic)) for topic in ULOG_SETPOINT_TOPICS])
     sources = Sources(
         local_position=local,
         global_position=glob,
@@ -79,6 +66,18 @@ def read_ulog(path: Path) -> Flight:
     )
     position, setpoint, meta = pair(path, sources)
     return assemble(path, position, setpoint, _wind(path, data), {"source": str(path), "format": "ulg", **meta})
+
+
+def _setpoint(data: Topics, topic: str) -> tuple[Stream | None, str]:
+    if topic not in data:
+        return None, ABSENT
+    fields = _fields(data[topic], _SETPOINT_FIELDS)
+    if fields is None:
+        return None, f"no position fields, it has {', '.join(sorted(data[topic]))}"
+    stream = ulog_stream(topic, data[topic], fields)
+    if stream.finite_rows() == 0:
+        return None, f"{plural(stream.t_s.shape[0], 'sample')}, all NaN"
+    return stream, ""
 
 
 def _local_position(path: Path, data: Topics) -> tuple[Stream | None, str]:
