@@ -99,8 +99,8 @@ def first_origin(source: str, rows: NDArray[np.float64], offsets_ned_m: NDArray[
         return None, f"no {source}"
     for i, (lat, lon, alt) in enumerate(rows[:, :3].tolist()):
         if geodetic_problem(lat, lon, alt) is None:
-            offset = (0.0, 0.0, 0.0) if offsets_ned_m is None else tuple(float(v) for v in offsets_ned_m[i])
-            origin = Origin(source, lat, lon, alt, offset)  # type: ignore[arg-type]
+            north, east, down = (0.0, 0.0, 0.0) if offsets_ned_m is None else offsets_ned_m[i, :3].tolist()
+            origin = Origin(source, lat, lon, alt, (north, east, down))
             return origin, origin.describe()
     lat, lon, alt = rows[0, :3].tolist()
     return None, f"{rows.shape[0]} {source} but none usable ({geodetic_problem(lat, lon, alt)})"
