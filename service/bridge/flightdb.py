@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.flight import Flight
+from sim.flight import CSV_TIME_FORMAT, Flight
 from trajcast.errors import FlightDatabaseError, RecorderError
 
 log = logging.getLogger(__name__)
@@ -189,15 +189,16 @@ def load_flight(path: Path | str, flight_id: int) -> Flight:
 def export_flight(path: Path | str, flight_id: int, out_csv: Path | str) -> Flight:
     """Write a recorded flight as the standard flight CSV (``Flight.to_csv``) and return it.
 
-    The CSV keeps 9 significant digits; samples whose ``t`` would print equal to the previous one's
-    (sub-microsecond spacing) are left out, so the file always has strictly increasing ``t``."""
+    The CSV writes ``t`` as CSV_TIME_FORMAT (microseconds); samples whose ``t`` would print equal to
+    the previous one's (sub-microsecond spacing) are left out, so the file always has strictly
+    increasing ``t``."""
     flight = load_flight(path, flight_id)
-    printed = np.array([float(f"{v:.9g}") for v in flight.t_s.tolist()])
+    printed = np.array([float(CSV_TIME_FORMAT % v) for v in flight.t_s.tolist()])
     keep = np.ones(printed.size, dtype=bool)
     keep[1:] = printed[1:] > np.maximum.accumulate(printed)[:-1]
     if not keep.all():
         n = int(np.count_nonzero(~keep))
-        log.warning("flight %d: %d sample(s) closer than the CSV's 9 significant digits left out", flight_id, n)
+        log.warning("flight %d: %d sample(s) closer than the CSV's microsecond times left out", flight_id, n)
         flight = Flight(flight.t_s[keep], flight.pos_d_m[keep], flight.psi_d_rad[keep], flight.pos_m[keep], flight.wind_m_s[keep], flight.meta)
     out = Path(out_csv)
     try:

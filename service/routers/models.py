@@ -74,7 +74,7 @@ async def activate(vehicle_type: str, req: ActivateRequest, services: ServicesDe
     return version_out(info, info.spec)
 
 
-FORMATS = {"csv": ".csv", "ulg": ".ulg", "tlog": ".tlog"}
+FORMATS = {"csv": ".csv", "ulg": ".ulg", "tlog": ".tlog", "bin": ".bin"}  # bin: ArduPilot DataFlash
 UPLOAD_MEDIA_TYPES = ("application/octet-stream", "text/csv")  # not text/plain: a browser sends that cross-origin unasked
 
 
@@ -92,7 +92,7 @@ async def finetune(
     services: ServicesDep,
     _: AdminPrincipal,
     base: str | None = Query(None, description="base model TYPE[@VERSION] (default: the active version of this type, else paper-quadrotor)"),
-    format: str | None = Query(None, description="the uploaded body's format: csv, ulg or tlog"),
+    format: str | None = Query(None, description="the uploaded body's format: csv, ulg, tlog or bin (ArduPilot DataFlash)"),
     flight_id: list[int] | None = Query(None, description="recorded flights to use instead of an upload (repeatable)"),
     activate: bool = Query(False, description="activate the new version once the job has succeeded (default: the served version stays)"),
     method: Method = Query(
@@ -129,7 +129,7 @@ async def finetune(
         job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate, method=method)
         return job_out(job)
     if format not in FORMATS:
-        raise HTTPException(422, detail="format: give csv, ulg or tlog for the uploaded body (or flight_id for recorded flights)")
+        raise HTTPException(422, detail="format: give csv, ulg, tlog or bin for the uploaded body (or flight_id for recorded flights)")
     body = await request.body()
     if not body:
         raise HTTPException(422, detail="body: the flight file is empty")
