@@ -452,6 +452,14 @@ class Bridge:
             m = self.missions.mission(self._key_of(track))
             return dataclasses.replace(m, received=list(m.received)) if m is not None else VehicleMission()
 
+    def mission_enu(self, uid: str) -> tuple[VehicleMission, NDArray[np.float64]]:
+        """The vehicle's mission and its items' positions in the shared ENU frame (NaN where none)."""
+        with self._lock:
+            track = self._track(uid)
+            m = self.missions.mission(self._key_of(track))
+            m = dataclasses.replace(m, received=list(m.received)) if m is not None else VehicleMission()
+            return m, self.view.mission_enu(track, m.items)
+
     def _upkeep_recording(self, now: float) -> None:
         if self.recorder is None:
             return

@@ -52,6 +52,8 @@ GLOBAL_FRAMES = frozenset(
         mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
     }
 )
+RELATIVE_ALT_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})  # z above home
+AMSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})  # z above mean sea level
 # Commands whose x, y are a position to fly to (NAV_*), as PX4 and ArduPilot fly them.
 POSITION_COMMANDS = frozenset(
     {

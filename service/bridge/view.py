@@ -27,7 +27,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge import tracks as T  # noqa: N812 - the track layout constants, read as T.LP_X
 from service.bridge.config import BridgeSettings, mode_name
+from service.bridge.missions import AMSL_FRAMES, POSITION_COMMANDS, RELATIVE_ALT_FRAMES, MissionItem
 from service.bridge.tracks import Ring, TrackStore
 from sim.fleet.px4 import LandedState
 from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
@@ -244,6 +245,35 @@ class TrackView:
         gps = "no GPS_RAW_INT received" if np.isnan(fix) else f"GPS_RAW_INT fix_type {int(fix)}, under the 3-D fix (3) needed"
         what = "LOCAL_POSITION_NED" if lp.shape[0] else "GLOBAL_POSITION_INT"
         return f"no geodetic anchor for its {what}: no HOME_POSITION or GPS_GLOBAL_ORIGIN, and no GLOBAL_POSITION_INT with a 3-D fix ({gps})"
+
+    def mission_enu(self, track: TrackRef, items: Sequence[MissionItem]) -> NDArray[np.float64]:
+        """(K, 3) the items' positions in the shared ENU frame (float64); NaN where an item has none
+        or it cannot be placed: a DO item, 0/0 ("here") for takeoff or land, a terrain-relative
+        altitude, a relative altitude without a home, no frame yet."""
+        out = np.full((len(items), 3), np.nan)
+        frame = self.ensure_frame(track.slot)
+        if frame is None or not items:
+            return out
+        lt = self.store.latest[track.slot]
+        home_alt = lt[T.L_HOME_ALT] if not np.isnan(lt[T.L_HOME_T]) else np.nan
+        origin = self.origin_enu(track.slot)
+        for k, it in enumerate(items):
+            if it.command not in POSITION_COMMANDS:
+                continue
+            if it.is_global:
+                if it.x == 0.0 and it.y == 0.0:
+                    continue
+                if it.frame in RELATIVE_ALT_FRAMES:
+                    alt = home_alt + it.z
+                elif it.frame in AMSL_FRAMES:
+                    alt = it.z
+                else:
+                    continue  # above terrain: unknown here
+                if np.isfinite(alt):
+                    out[k] = frame.to_enu_m(it.x, it.y, alt)
+            elif it.frame == mavlink.MAV_FRAME_LOCAL_NED and origin is not None:
+                out[k] = origin + ned_to_enu([it.x, it.y, it.z])
+        return out
 
     def setpoints(self, track: TrackRef) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Setpoint times, positions and velocities (shared ENU; NaN for ignored axes) and ENU yaw."""

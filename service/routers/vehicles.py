@@ -7,10 +7,14 @@ then 409 with the reason, as is a forecast whose input or output is not plausibl
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Response
+from numpy.typing import NDArray
 
+from service.bridge.components import enum_name
+from service.bridge.missions import AMSL_FRAMES, RELATIVE_ALT_FRAMES, VehicleMission
 from service.bridge.view import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import OverloadedError, validate_input
@@ -18,7 +22,7 @@ from service.live.checks import VehicleState, check_forecast, check_input, check
 from service.live.forecasts import forecast_input
 from service.live.plans import DeclaredPlan
 from service.schemas.requests import PlanRequest
-from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, PlanOut, VehicleList, VehicleOut, error_responses
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, MissionItemOut, MissionOut, PlanOut, VehicleList, VehicleOut, error_responses
 from trajcast.errors import UnknownVehicleError
 
 log = logging.getLogger(__name__)
@@ -63,6 +67,29 @@ def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> Ve
     )
 
 
+def mission_out(uid: str, m: VehicleMission, enu: NDArray[np.float64]) -> MissionOut:
+    def num(x: float) -> float | None:
+        return None if not math.isfinite(x) else float(x)
+
+    items = []
+    for it, p in zip(m.items, enu, strict=True):
+        ref = "above_home" if it.frame in RELATIVE_ALT_FRAMES else "amsl" if it.frame in AMSL_FRAMES else "above_terrain" if it.is_global else "local_down"
+        items.append(
+            MissionItemOut(
+                seq=it.seq,
+                command=enum_name("MAV_CMD", it.command),
+                frame=enum_name("MAV_FRAME", it.frame),
+                lat_deg=it.x if it.is_global else None,
+                lng_deg=it.y if it.is_global else None,
+                alt_m=num(it.z),
+                alt_reference=ref,
+                position_enu_m=[float(c) for c in p] if np.all(np.isfinite(p)) else None,
+                params=[num(it.param1), num(it.param2), num(it.param3), num(it.param4)],
+            )
+        )
+    return MissionOut(id=uid, state=m.state.value, reason=m.reason, current_seq=m.current_seq, items=items)
+
+
 def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
     """By id ("sysid:compid@host:port"), or by a bare system id when it names one vehicle."""
     if services.bridge is None:
@@ -91,6 +118,15 @@ async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
 async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
     v = find_vehicle(services, vehicle_id)
     return vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v))
+
+
+@router.get("/{vehicle_id}/mission", response_model=MissionOut, responses=ONE_VEHICLE_ERRORS, summary="the vehicle's mission, as the bridge downloaded it")
+async def get_mission(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> MissionOut:
+    v = find_vehicle(services, vehicle_id)
+    if services.bridge is None:
+        raise HTTPException(404, detail="no MAVLink bridge is running")
+    m, enu = services.bridge.mission_enu(v.uid)
+    return mission_out(v.uid, m, enu)
 
 
 @router.put(

@@ -63,6 +63,26 @@ class VehicleOut(BaseModel):
     )
 
 
+class MissionItemOut(BaseModel):
+    seq: int
+    command: str = Field(description="pymavlink's MAV_CMD name")
+    frame: str = Field(description="pymavlink's MAV_FRAME name")
+    lat_deg: float | None = Field(description="WGS-84; null for local frames")
+    lng_deg: float | None
+    alt_m: float | None = Field(description="in the item's frame: see alt_reference")
+    alt_reference: Literal["amsl", "above_home", "above_terrain", "local_down"] = Field(description="what alt_m is measured from")
+    position_enu_m: list[float] | None = Field(description="in the service's shared ENU frame; null where the item has no place (DO items, 'here')")
+    params: list[float | None] = Field(description="param1..param4 as sent (null: NaN, unused)")
+
+
+class MissionOut(BaseModel):
+    id: str
+    state: Literal["unknown", "downloading", "known", "failed"] = Field(description="where the bridge's download of the vehicle's mission stands")
+    reason: str | None = Field(description="why it failed (refused or unanswered)")
+    current_seq: int | None = Field(description="MISSION_CURRENT's seq: the item being flown")
+    items: list[MissionItemOut]
+
+
 class VehicleList(BaseModel):
     vehicles: list[VehicleOut]
 

@@ -11,6 +11,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -20,6 +21,8 @@ from service.bridge.config import BridgeSettings
 from service.bridge.missions import MissionState
 
 WAIT_S = 15.0
+HOME = (47.3977, 8.5456, 488.0)  # lat, lon deg, alt m AMSL
+HOME_E7 = (round(HOME[0] * 1e7), round(HOME[1] * 1e7), round(HOME[2] * 1000))
 REL = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
 
@@ -65,6 +68,7 @@ class ScriptedVehicle:
             if now >= next_hb:
                 self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
                 self.send(self.mav.mission_current_encode(self.current, len(self.items)))
+                self.send(self.mav.home_position_encode(*HOME_E7, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0))
                 next_hb = now + 0.2
             try:
                 data, addr = self.sock.recvfrom(65536)
@@ -131,6 +135,13 @@ def test_a_vehicles_mission_is_downloaded_and_acknowledged(started: tuple[Bridge
     assert m.current_seq == 0 and m.reason is None
     wait_for(lambda: v.acks == [mavlink.MAV_MISSION_ACCEPTED], "the bridge's ACK")
     assert v.requests.count("MISSION_REQUEST_INT") == len(MISSION)
+    # placed in the shared frame (the first home): relative altitudes above home's AMSL altitude
+    _m, enu = bridge.mission_enu(uid_of(bridge, 1))
+    frame = bridge.frame
+    assert frame is not None
+    expected = [frame.to_enu_m(i.x, i.y, HOME[2] + i.z) for i in m.items]
+    np.testing.assert_allclose(enu, expected, atol=1e-6)
+    assert enu[1, 1] == pytest.approx(0.0003 * 111_200, rel=0.01) and enu[2, 2] == pytest.approx(20.0, abs=0.01)  # 33 m north, 20 m up
 
 
 def test_a_changed_mission_is_downloaded_again(started: tuple[Bridge, Callable[..., ScriptedVehicle]]) -> None:
