@@ -145,6 +145,8 @@ class OpenLoopModel(nn.Module):
     """A family whose open loop is primary (physics, hybrid, baselines): it implements
     ``rollout_fast`` and gets ``next_position`` from it, the window's last setpoint held one row more."""
 
+    TRANSLATION_INVARIANT: ClassVar[bool] = True  # the same motion anywhere: forecasts run it relative to the last position
+
     def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:  # (B, N, 10) -> (B, N, 3)
         raise NotImplementedError
 

@@ -63,6 +63,7 @@ class DeltaConfig:
 
 class DeltaMLP(nn.Module):
     family: ClassVar[str] = "delta-mlp"
+    TRANSLATION_INVARIANT: ClassVar[bool] = True  # only displacements and relative setpoints go in: forecasts run it relative to the last position
 
     def __init__(self, config: DeltaConfig = DeltaConfig()) -> None:
         super().__init__()

@@ -80,6 +80,10 @@ class ForecastStatus(enum.StrEnum):
     FALLBACK = "fallback"
 
 
+# model input rows (n, 10) float32, known rows, grid times (n,), the anchor subtracted from positions (3,)
+GridRows = tuple[NDArray[np.float32], int, NDArray[np.float64], NDArray[np.float64]]
+
+
 @dataclass
 class Forecast:
     t_s: NDArray[np.float64]  # (M,) from now (exclusive) to now + horizon, every step_s
@@ -291,10 +295,13 @@ class ForecastEngine:
         tm = loaded.tm
         dt = tm.dt_s
         history_rows = int(getattr(tm.model, "history", 1))
-        rows = [_grid_rows(inp, dt, history_rows) for inp in inputs]
+        # float64 to the model's edge: a translation-invariant model sees positions relative to the
+        # vehicle's last one (float32 is a millimetre at 10 km; relative, a micrometre), others as they are
+        relative = bool(getattr(tm.model, "TRANSLATION_INVARIANT", False))
+        rows = [_grid_rows(inp, dt, history_rows, relative) for inp in inputs]
         out: list[Forecast | None] = [None] * len(inputs)
         groups: dict[tuple[int, int], list[int]] = {}
-        for k, (x, n_known, _grid) in enumerate(rows):
+        for k, (x, n_known, _grid, _anchor) in enumerate(rows):
             groups.setdefault((x.shape[0], n_known), []).append(k)
         for (_n, n_known), members in groups.items():
             x = torch.from_numpy(np.stack([rows[k][0] for k in members])).float()
@@ -312,8 +319,10 @@ class ForecastEngine:
         return self.forecast_many(self.resolve_spec(vehicle_type, version), [inp])[0]
 
 
-def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArray[np.float32], int, NDArray[np.float64]]:
-    """The model's input rows (n, 10) on a grid of step dt, the number of known rows, and the grid."""
+def _grid_rows(inp: ForecastInput, dt: float, history_rows: int, relative: bool = False) -> GridRows:
+    """The model's input rows (n, 10) on a grid of step dt, the number of known rows, the grid, and
+    the anchor subtracted from every position and setpoint (the last position with ``relative``,
+    else zero; computed in float64 before the rows become float32)."""
     t = inp.t_s
     now = float(t[-1])
     span = min(float(t[-1] - t[0]), (history_rows + 1) * dt)  # the model sees no further back than its window
@@ -321,8 +330,9 @@ def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArra
     n_future = math.ceil(inp.horizon_s / dt - 1e-9)
     grid = now + dt * np.arange(-(n_past - 1), n_future + 1)
     past = grid[:n_past]
+    anchor = inp.pos_m[-1].astype(np.float64) if relative else np.zeros(3)
     x = np.zeros((grid.size, 10), dtype=np.float32)
-    x[:n_past, 3:6] = _interp(past, t, inp.pos_m)
+    x[:n_past, 3:6] = _interp(past, t, inp.pos_m) - anchor
     x[n_past:, 3:6] = x[n_past - 1, 3:6]  # placeholders, overwritten by the rollout
     sp = np.empty((grid.size, 3))
     k = np.clip(np.searchsorted(t, past, side="right") - 1, 0, t.size - 1)
@@ -350,15 +360,12 @@ def _grid_rows(inp: ForecastInput, dt: float, history_rows: int) -> tuple[NDArra
         vel = np.zeros(3) if inp.setpoint_vel_m_s is None else inp.setpoint_vel_m_s
         sp[n_past:] = inp.setpoint_m[-1] + (future - now)[:, None] * vel
         yaw[n_past:] = yaw[n_past - 1]
-    x[:, 0:3] = sp
+    x[:, 0:3] = sp - anchor
     x[:, 9] = yaw
     if inp.wind_m_s is not None:
         x[:n_past, 6:9] = _interp(past, t, inp.wind_m_s)
         x[n_past:, 6:9] = x[n_past - 1, 6:9]
-    return x, n_past, grid
-
-
-GridRows = tuple[NDArray[np.float32], int, NDArray[np.float64]]  # model input rows, known rows, grid times
+    return x, n_past, grid, anchor
 
 
 def _output(
@@ -371,12 +378,12 @@ def _output(
     status: ForecastStatus,
     spread: SpreadTable | None,
 ) -> Forecast:
-    x, _, grid = rows
+    x, _, grid, anchor = rows
     now = float(inp.t_s[-1])
     m = math.floor(inp.horizon_s / inp.step_s + 1e-9)
     t_out = now + inp.step_s * np.arange(1, m + 1)
-    pos = _interp(t_out, grid, pred)
-    sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64))
+    pos = _interp(t_out, grid, pred) + anchor
+    sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64)) + anchor
     half = _interp(t_out, grid, hw) if hw is not None else None
     speed = float(np.linalg.norm(history_velocity_m_s(inp.t_s, inp.pos_m)[:2]))
     half = intent_half_width_m(half, inp.intent, t_out - now, speed, spread)

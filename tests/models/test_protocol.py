@@ -121,3 +121,25 @@ def test_unknown_family_and_hyperparameter_are_model_errors() -> None:
         families.build("delta-mlp", {"history_points": 1})
     with pytest.raises(ModelError):
         families.build("paper-lstm", {"window": 0})
+
+
+@pytest.mark.parametrize("family", FAMILY_NAMES)
+def test_a_family_that_claims_translation_invariance_has_it(family: str) -> None:
+    """The forecast engine runs TRANSLATION_INVARIANT models relative to the vehicle's last position
+    (float64 to the model's edge): the claim must hold, the same motion 150 m away."""
+    from models.base import predict_open_loop
+
+    model = families.build(family)
+    if not getattr(model, "TRANSLATION_INVARIANT", False):
+        pytest.skip(f"{family} works on absolute positions (scaled): not claimed")
+    model.eval()
+    x = _raw_windows(3, int(getattr(model, "history", 1)) + 5)  # a few steps: an untrained model may grow fast
+    offset = torch.tensor([150.0, -90.0, 30.0])
+    moved = x.clone()
+    moved[..., 0:3] += offset
+    moved[..., 3:6] += offset
+    n_known = int(getattr(model, "history", 1))
+    with torch.inference_mode():
+        a = predict_open_loop(model, x, n_known)
+        b = predict_open_loop(model, moved, n_known)
+    torch.testing.assert_close(b - offset, a, atol=2e-3, rtol=0)
