@@ -45,8 +45,9 @@ from service.bridge import tracks as T  # noqa: N812 - the track layout constant
 from service.bridge.commands import REQUEST_RETRY_S, REQUEST_ROUNDS, VERSION_REQUESTS, RequestEncoder
 from service.bridge.components import ComponentInfo, ComponentKind, enum_name, kind_of, vehicle_mask
 from service.bridge.config import BridgeSettings
-from service.bridge.decode import FIELDS, META_DATAGRAM, META_MSGID, FrameDecoder
+from service.bridge.decode import FIELDS, META_DATAGRAM, META_FRAME_LEN, META_FRAME_OFFSET, META_MSGID, FrameDecoder
 from service.bridge.missions import MISSION_MESSAGE_IDS, MissionDownloads, VehicleMission
+from service.bridge.params import PARAM_VALUE, ParamReads
 from service.bridge.recorder import FlightRecorder
 from service.bridge.signing import SignatureScreen, SigningCounters
 from service.bridge.sources import SourceTable
@@ -115,6 +116,7 @@ class Bridge:
         self._requests = RequestEncoder()
         self.missions = MissionDownloads()  # each vehicle's mission, downloaded as it is heard
         self._mission_ids = np.array(MISSION_MESSAGE_IDS, dtype=np.int64)
+        self.params = ParamReads()  # the autopilot parameters a mission forecast needs
         self.recorder: FlightRecorder | None = None
 
     # --- life cycle ------------------------------------------------------------------------------------
@@ -261,6 +263,9 @@ class Bridge:
             self.store.apply(meta, values, slots, np.full(slots.size, now_s))
             mission_rows = np.flatnonzero(np.isin(meta[:, META_MSGID], self._mission_ids))  # rare: Python per message is fine
             outgoing = self._on_mission_messages(meta, values, slots, mission_rows, now_s) if mission_rows.size else []
+            param_rows = np.flatnonzero(meta[:, META_MSGID] == PARAM_VALUE)
+            if param_rows.size:
+                self._on_param_values(buf, meta, slots, param_rows)
         for track, datagram in outgoing:  # the next request of a download goes out at once, outside the lock
             self._send_to(track, datagram)
 
@@ -284,6 +289,14 @@ class Bridge:
             if reply is not None:
                 out.append((track, reply))
         return out
+
+    def _on_param_values(self, buf: NDArray[np.uint8], meta: NDArray[np.int64], slots: NDArray[np.int64], rows: NDArray[np.int64]) -> None:
+        by_slot = {t.slot: t for t in self.tracks.by_key.values()}
+        for j in rows.tolist():
+            track = by_slot.get(int(slots[j]))
+            if track is not None:
+                off, n = int(meta[j, META_FRAME_OFFSET]), int(meta[j, META_FRAME_LEN])
+                self.params.on_frame(self._key_of(track), bytes(buf[off : off + n]))
 
     @staticmethod
     def _key_of(track: Track) -> int:
@@ -398,6 +411,7 @@ class Bridge:
                 self.sources.vehicles[track.source] -= 1
                 self.view.forget(track.slot)
                 self.missions.forget(key)
+                self.params.forget(key)
                 self.counters.vehicles_dropped += 1
                 dropped += 1
                 log.info("vehicle %s dropped: silent for %.0f s", track.uid, silent)
@@ -429,15 +443,19 @@ class Bridge:
                 self._upkeep_failed(f"requests of {track.uid}", now)
 
     def _upkeep_missions(self, now: float) -> None:
-        """Ask new vehicles for their missions; resend unanswered requests; retry failed downloads."""
+        """Ask new vehicles for their missions and parameters; resend unanswered requests; retry failed downloads."""
         pending: list[tuple[Track, bytes]] = []
         with self._lock:
             for t in self._split_tracks()[0]:
                 if t.sock_index < 0:
                     continue
-                first = self.missions.start_if_new(self._key_of(t), t.sysid, t.compid, now)
+                key = self._key_of(t)
+                first = self.missions.start_if_new(key, t.sysid, t.compid, now)
                 if first is not None:
                     pending.append((t, first))
+                reads = self.params.due(key, t.sysid, t.compid, self.store.latest[t.slot, T.L_AUTOPILOT], now)
+                if reads is not None:
+                    pending.append((t, reads))
             for key, datagram in self.missions.due(now):
                 track = self.tracks.by_key.get(key)
                 if track is not None:
@@ -451,6 +469,11 @@ class Bridge:
             track = self._track(uid)
             m = self.missions.mission(self._key_of(track))
             return dataclasses.replace(m, received=list(m.received)) if m is not None else VehicleMission()
+
+    def vehicle_params(self, uid: str) -> dict[str, float]:
+        """The autopilot parameters the vehicle answered (PX4 names and SI units; service.bridge.params)."""
+        with self._lock:
+            return self.params.values(self._key_of(self._track(uid)))
 
     def mission_enu(self, uid: str) -> tuple[VehicleMission, NDArray[np.float64]]:
         """The vehicle's mission and its items' positions in the shared ENU frame (NaN where none)."""

@@ -79,6 +79,7 @@ DECODED_MESSAGES: tuple[str, ...] = (
     "MISSION_COUNT",
     "MISSION_ITEM_INT",
     "MISSION_ACK",
+    "PARAM_VALUE",  # its name (char[16]) is read from the frame by service.bridge.params; only the numbers here
 )
 
 # --- layouts from pymavlink's metadata -----------------------------------------------------------

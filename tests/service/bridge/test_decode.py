@@ -377,7 +377,7 @@ def test_fuzz_garbage_and_bit_flips(decoder: d.FrameDecoder) -> None:
     left intact is decoded exactly once, in order, with pymavlink's values. Signature bytes are not
     covered by the CRC (and not verified), so damage there leaves the frame intact."""
     rng = np.random.default_rng(2024)
-    names = (*d.DECODED_MESSAGES, "SERVO_OUTPUT_RAW", "GPS_RAW_INT")  # two valid but not decoded
+    names = (*d.DECODED_MESSAGES, "SERVO_OUTPUT_RAW", "VFR_HUD")  # two valid but not decoded
     datagrams: list[bytes] = []
     sources: list[int] = []
     intact: list[tuple[bytes, int, int]] = []  # (frame, source, datagram) of untouched decoded frames

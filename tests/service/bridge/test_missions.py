@@ -16,6 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge import missions as M  # noqa: N812
+from service.bridge import params as M_PARAMS  # noqa: N812
 from service.bridge.bridge import Bridge
 from service.bridge.config import BridgeSettings
 from service.bridge.missions import MissionState
@@ -41,7 +42,16 @@ MISSION = [
 class ScriptedVehicle:
     """A MAVLink vehicle on its own socket: heartbeats to the bridge, mission answers as scripted."""
 
-    def __init__(self, sysid: int, target: tuple[str, int], items: list[tuple], count: int | None = None, answer: bool = True) -> None:
+    def __init__(
+        self,
+        sysid: int,
+        target: tuple[str, int],
+        items: list[tuple],
+        count: int | None = None,
+        answer: bool = True,
+        params: dict[str, float] | None = None,
+        autopilot: int = mavlink.MAV_AUTOPILOT_PX4,
+    ) -> None:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -50,6 +60,8 @@ class ScriptedVehicle:
         self.items = items
         self.count = len(items) if count is None else count
         self.answer = answer
+        self.params = params or {}
+        self.autopilot = autopilot
         self.acks: list[int] = []
         self.requests: list[str] = []
         self.current = 0
@@ -66,7 +78,7 @@ class ScriptedVehicle:
         while not self._stop.is_set():
             now = time.monotonic()
             if now >= next_hb:
-                self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
+                self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, 0, 0, mavlink.MAV_STATE_STANDBY, 3))
                 self.send(self.mav.mission_current_encode(self.current, len(self.items)))
                 self.send(self.mav.home_position_encode(*HOME_E7, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0))
                 next_hb = now + 0.2
@@ -81,6 +93,12 @@ class ScriptedVehicle:
         self.requests.append(kind)
         if kind == "MISSION_ACK":
             self.acks.append(msg.type)
+        if kind == "PARAM_REQUEST_READ":
+            name = msg.param_id.rstrip("\x00")
+            self.requests.append(f"read {name}")
+            if name in self.params:
+                value = self.mav.param_value_encode(name.encode(), self.params[name], mavlink.MAV_PARAM_TYPE_REAL32, len(self.params), 0)
+                self.sock.sendto(bytes(value.pack(self.mav)), addr)
         if not self.answer:
             return
         if kind == "MISSION_REQUEST_LIST":
@@ -189,3 +207,22 @@ def test_a_vehicle_that_never_answers_fails_after_bounded_retries_and_ingest_goe
     before = next(v.messages for v in bridge.vehicles() if v.sysid == 5)
     wait_for(lambda: next(v.messages for v in bridge.vehicles() if v.sysid == 5) > before + 5, "vehicle 5's messages")
     assert state_of(bridge, 5) is MissionState.KNOWN
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "answers", "expected", "asked"),
+    [
+        (mavlink.MAV_AUTOPILOT_PX4, {"MPC_XY_CRUISE": 7.5, "NAV_ACC_RAD": 2.0}, {"MPC_XY_CRUISE": 7.5, "NAV_ACC_RAD": 2.0}, "MPC_ACC_HOR"),
+        (mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, {"WPNAV_SPEED": 1000.0, "WPNAV_RADIUS": 200.0}, {"MPC_XY_CRUISE": 10.0, "NAV_ACC_RAD": 2.0}, "WPNAV_ACCEL"),
+    ],
+    ids=["px4", "ardupilot-cm"],
+)
+def test_the_mission_parameters_are_read_by_name_and_unanswered_ones_asked_a_bounded_number_of_times(
+    started: tuple[Bridge, Callable[..., ScriptedVehicle]], autopilot: int, answers: dict[str, float], expected: dict[str, float], asked: str
+) -> None:
+    bridge, vehicle = started
+    v = vehicle(6, MISSION, params=answers, autopilot=autopilot)
+    wait_for(lambda: any(x.sysid == 6 for x in bridge.vehicles()) and bridge.vehicle_params(uid_of(bridge, 6)) == expected, "the parameters")
+    wait_for(lambda: v.requests.count(f"read {asked}") == M_PARAMS.READ_ROUNDS, "the unanswered one's last round")
+    time.sleep(1.5 * M_PARAMS.READ_RETRY_S)
+    assert v.requests.count(f"read {asked}") == M_PARAMS.READ_ROUNDS  # then no more
