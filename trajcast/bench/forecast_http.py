@@ -222,7 +222,8 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     tm = loaded.tm
     history_rows = int(getattr(tm.model, "history", 1))
     inputs = [to_input(r) for r in reqs]
-    rows = [_grid_rows(inp, tm.dt_s, history_rows) for inp in inputs]
+    relative = bool(getattr(tm.model, "TRANSLATION_INVARIANT", False))
+    rows = [_grid_rows(inp, tm.dt_s, history_rows, relative) for inp in inputs]
     x = torch.from_numpy(np.stack([r[0] for r in rows])).float()
     n_known = rows[0][1]
     with torch.inference_mode():
@@ -238,7 +239,7 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     def outputs() -> list[Any]:
         half = g.half_width_m
         return [
-            _output(inp, r, g.pos_m[k], None if half is None else half[k], spec, tm, ForecastStatus.MODEL)
+            _output(inp, r, g.pos_m[k], None if half is None else half[k], spec, tm, ForecastStatus.MODEL, engine.intent_spread)
             for k, (inp, r) in enumerate(zip(inputs, rows, strict=True))
         ]
 
@@ -260,7 +261,7 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     stages: list[tuple[str, Callable[[], Any]]] = [
         ("request JSON + pydantic", lambda: req_type.validate_python(json.loads(raw))),
         ("to_input + validate_input", convert),
-        ("model input grid", lambda: [_grid_rows(inp, tm.dt_s, history_rows) for inp in inputs]),
+        ("model input grid", lambda: [_grid_rows(inp, tm.dt_s, history_rows, relative) for inp in inputs]),
         ("model rollout", rollout),
         ("envelope guard", guarded),
         ("outputs resampled", outputs),
