@@ -16,12 +16,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from service.bridge.bridge import Bridge
+from service.bridge.missions import MissionState
 from service.bridge.view import LinkState, VehicleInfo
 from service.forecast import Forecast, ForecastEngine, ForecastInput, UnknownModelError
-from service.intent import IntentSource
+from service.intent import IntentSource, history_velocity_m_s
 from service.live.checks import LiveLimits, VehicleState, check_forecast, check_input, check_vehicle
+from service.live.missions import mission_params, mission_reference
 from service.live.plans import DeclaredPlan, PlanStore
 from trajcast.errors import BridgeError
 
@@ -43,6 +46,24 @@ class LiveSnapshot:
 
     def state(self, uid: str) -> VehicleState:
         return VehicleState.INVALID if uid in self.errors else VehicleState.OK
+
+
+MISSION_MODES = frozenset({"MISSION", "AUTO"})  # PX4's AUTO.MISSION and ArduPilot's Auto, as service.bridge.config names them
+
+
+def _mission_plan(
+    bridge: Bridge, info: VehicleInfo, t_s: NDArray[np.float64], pos_m: NDArray[np.float64], horizon_s: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """The predicted reference of the rest of the vehicle's mission (times from now > 0, positions), or None."""
+    mission, items_enu = bridge.mission_enu(info.uid)
+    if mission.state is not MissionState.KNOWN or not mission.items or mission.current_seq is None:
+        return None
+    speed = float(np.linalg.norm(history_velocity_m_s(t_s, pos_m)[:2]))
+    ref = mission_reference(pos_m[-1], speed, mission.items, items_enu, mission.current_seq, mission_params(bridge.vehicle_params(info.uid)), horizon_s)
+    if ref is None:
+        return None
+    ahead = ref[0] > 1e-9
+    return ref[0][ahead], ref[1][ahead]
 
 
 def forecast_input(bridge: Bridge, info: VehicleInfo, plan: DeclaredPlan | None, horizon_s: float, step_s: float, model_dt_s: float) -> ForecastInput:
@@ -67,6 +88,12 @@ def forecast_input(bridge: Bridge, info: VehicleInfo, plan: DeclaredPlan | None,
             inp.intent = IntentSource.DECLARED_PLAN
             inp.plan_t_s, inp.plan_m = plan.t_s[ahead], plan.pos_m[ahead]
             inp.plan_yaw_rad = plan.yaw_rad[ahead] if plan.yaw_rad is not None else None
+            return inp
+    if info.mode in MISSION_MODES:  # flying its own mission: the rest of it is the plan
+        ref = _mission_plan(bridge, info, hist.t_s, hist.pos_enu_m, horizon_s)
+        if ref is not None:
+            inp.intent = IntentSource.MISSION
+            inp.plan_t_s, inp.plan_m = now + ref[0], ref[1]
             return inp
     vel = np.nan_to_num(hist.setpoint_vel_enu_m_s[-1]) if known.any() else np.zeros(3)
     inp.setpoint_vel_m_s = vel  # no plan: the last setpoint moves on with its velocity feed-forward (0: holds)
