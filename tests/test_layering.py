@@ -21,7 +21,7 @@ CORE = ("sim", "models", "service")
 SHELL = ("trajcast.cli", "trajcast.bench")
 SHARED = ("trajcast/__init__.py", "trajcast/errors.py", "trajcast/defaults.py")
 FLEET = "sim.fleet"
-FLEET_ALLOWED = {("service/bridge/", "sim.fleet.px4")}  # (a folder of importers, the module they may import)
+FLEET_ALLOWED = {("service/bridge/", "sim.fleet.px4"), ("service/live/", "sim.fleet.px4")}  # (a folder of importers, the module they may import)
 
 
 def imports(source: str, module: str) -> Iterator[tuple[int, list[str]]]:
