@@ -1,0 +1,206 @@
+"""The reference of the auto modes: jerk-limited, batched over vehicles (numpy; no loop over vehicles).
+
+Missions, Return, Hold / reposition and position mode (:mod:`sim.fleet.auto`) give each vehicle a
+goal: a point (with the horizontal speed it may have when it gets there), or a velocity. Every
+0.01 s period :meth:`ReferenceGenerator.step` moves each vehicle's reference (position, velocity,
+acceleration; local ENU) towards its goal within PX4's limits: speed (``MPC_XY_CRUISE`` or what the
+mission asks, climb and descent rates), acceleration (``MPC_ACC_HOR``, ``MPC_ACC_UP_MAX``,
+``MPC_ACC_DOWN_MAX``) and jerk (``MPC_JERK_AUTO``). It is not PX4's algorithm (PX4 runs a
+jerk-limited smoother per axis behind its waypoint logic); what it does:
+
+- **Axes.** Horizontally a point is approached along a *leg axis*, the direction from the reference
+  to the goal when the goal was set, and across it: the reference flies the straight line from where
+  it was to the goal, and a velocity left over from the previous leg (a corner flown through) is
+  taken out across the axis. Vertically the goal altitude is approached on its own axis, with the
+  climb limits going up and the descent limits going down. A velocity goal (position mode) is
+  tracked on the east, north and up axes.
+- **Per axis** the jerk of the period is the one that brings the speed fastest to its target without
+  overshooting it (the speed the current acceleration still adds while it ramps to zero at the jerk
+  limit is counted first). The target is the velocity goal, or towards a point the speed limit, but
+  no more than a jerk-limited stop from zero acceleration allows over the distance left. Towards a
+  point that jerk is only taken if one period later the reference could still stop at the goal (or
+  slow to the goal speed) within the remaining distance; otherwise the period brakes at full jerk.
+  On the leg axis first: the cross axis gets what is left of the jerk limit. The
+  stopping distance is exact for a jerk-limited stop (acceleration ramped to a peak, held, ramped
+  back to zero), so the reference arrives without overshoot, in about the time-optimal time.
+- **Limits as norms.** The horizontal jerk, acceleration and speed vectors are clipped to their
+  limits (norms: the projection onto a ball never increases the change of a vector that was inside
+  it, so clipping the acceleration keeps the jerk within its limit); vertically the same per axis.
+  So speed, acceleration and jerk never exceed their limits, whatever the geometry.
+- **Arrival.** Within 0.1 mm of a goal point with a goal speed of zero, nearly at rest, the
+  reference is set onto it and stays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.frames import wrap_angle_array_rad
+
+EPS = 1e-9
+NO_GOAL_M = 1e12  # the distance "to the goal" on an axis that has a velocity goal instead
+ARRIVED_M = 1e-4  # a reference this close to its goal point, nearly at rest, is put onto it
+ARRIVED_M_S = 1e-3
+NEW_GOAL_M = 1e-3  # a goal that moved by more than this horizontally starts a new leg
+VELOCITY_SHARE = math.sqrt(0.5)  # of the horizontal limits, for each of the east and north axes of a velocity goal
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The limits of the vehicles in one :meth:`ReferenceGenerator.step` call, each (k,)."""
+
+    speed_h_m_s: Array
+    acc_h_m_s2: Array
+    jerk_m_s3: Array
+    speed_up_m_s: Array
+    speed_dn_m_s: Array
+    acc_up_m_s2: Array
+    acc_dn_m_s2: Array
+
+
+def stop_distance_m(speed: Array, acc: Array, v_final: Array, a_max: Array, j_max: Array) -> Array:
+    """Distance a 1-D reference moving at ``speed`` (towards the goal, m/s) with acceleration ``acc``
+    needs to slow to ``v_final`` and end with zero acceleration, braking as hard as the limits allow:
+    the acceleration ramps at ``j_max`` to a peak deceleration (at most ``a_max``), holds it, and ramps
+    back to zero as the speed reaches ``v_final``. Elementwise."""
+    w = speed - v_final  # speed to lose
+    acc2 = acc * acc
+    brake = 2.0 * j_max * w + acc * np.abs(acc) > 0.0  # the current acceleration, released, would not do it
+    peak = np.where(brake, np.minimum(a_max, np.sqrt(np.maximum(j_max * w + 0.5 * acc2, 0.0))), 0.0)
+    t1 = np.maximum(np.where(brake, acc + peak, acc), 0.0) / j_max  # acc -> -peak (or acc -> 0)
+    t2 = np.maximum(w + (0.5 * acc2 - peak * peak) / j_max, 0.0) / np.maximum(peak, EPS) * brake
+    t3 = peak / j_max  # -peak -> 0
+    w1 = w + (acc - 0.5 * j_max * t1) * t1
+    w2 = w1 - peak * t2
+    d = t1 * (w + t1 * (0.5 * acc - j_max * t1 / 6.0)) + t2 * (w1 - 0.5 * peak * t2) + t3 * (w2 + t3 * (j_max * t3 / 6.0 - 0.5 * peak))
+    return d + v_final * (t1 + t2 + t3)  # relative to a frame moving at v_final, plus its travel
+
+
+def _axis_jerk(dist: Array, speed: Array, acc: Array, v_final: Array, v_target: Array, a_max: Array, j_max: Array, dt: float) -> Array:
+    """The jerk of one period on one axis (elementwise): ``dist`` to the goal along the axis (signed;
+    NO_GOAL_M: a velocity goal), ``speed`` and ``acc`` along it; ``v_target`` is the speed towards
+    the goal (the limit) or, for a velocity goal, the velocity."""
+    sign = np.where(dist < 0.0, -1.0, 1.0)  # past the goal: mirror the axis (the goal speed no longer applies)
+    dist, speed, acc = dist * sign, speed * sign, acc * sign
+    v_final = v_final * (sign > 0.0)
+    # towards a point, no faster than a jerk-limited stop from zero acceleration allows over the
+    # distance left: at the goal the target is the goal speed, so a reference at rest there stays
+    k = a_max * a_max / j_max
+    reach = 0.5 * (np.sqrt(k * k + 4.0 * (2.0 * a_max * np.minimum(dist, NO_GOAL_M) + v_final * (v_final + k))) - k)
+    v_target = np.where(dist >= NO_GOAL_M, v_target, np.minimum(v_target, reach))
+    gap = v_target - (speed + acc * np.abs(acc) / (2.0 * j_max))  # what remains once the acceleration is released
+    # the jerk-limited time-optimal acceleration, sqrt(2 j |gap|), made linear for the last bit
+    # (|gap| / (2 dt)) so that a reference at its speed does not chatter between +-j
+    size = np.abs(gap)
+    acc_wanted = np.copysign(np.minimum(np.minimum(np.sqrt(2.0 * j_max * size), size / (2.0 * dt)), a_max), gap)
+    jerk = np.minimum(np.maximum((acc_wanted - acc) / dt, -j_max), j_max)
+    acc1 = np.minimum(np.maximum(acc + jerk * dt, -a_max), a_max)
+    speed1 = speed + acc1 * dt
+    can_stop = stop_distance_m(speed1, acc1, v_final, a_max, j_max) <= dist - 0.5 * (speed + speed1) * dt
+    return sign * np.where(can_stop, jerk, -j_max)
+
+
+def _clip_norm(x: Array, y: Array, limit: Array) -> tuple[Array, Array]:
+    scale = np.minimum(1.0, limit / np.maximum(np.hypot(x, y), EPS))
+    return x * scale, y * scale
+
+
+class ReferenceGenerator:
+    """The jerk-limited reference of n vehicles; it keeps each vehicle's horizontal leg axis."""
+
+    def __init__(self, n: int) -> None:
+        self._axis = np.tile([1.0, 0.0], (n, 1))  # leg axis (unit, ENU horizontal)
+        self._goal_xy = np.full((n, 2), np.nan)  # the goal the axis belongs to
+
+    def step(
+        self,
+        rows: NDArray[np.intp],
+        ref: Array,
+        goal_m: Array,
+        vel_goal_m_s: Array,
+        velocity_mode: NDArray[np.bool_],
+        v_final_m_s: Array,
+        lim: Limits,
+        dt: float,
+    ) -> Array:
+        """One period for the vehicles ``rows`` (k,): their references ``ref`` (k, >= 9: position,
+        velocity, acceleration, ENU) move towards ``goal_m`` (k, 3), or follow ``vel_goal_m_s`` (k, 3)
+        where ``velocity_mode``; ``v_final_m_s`` is the horizontal speed allowed at a goal point.
+        Returns the new (k, 9) position, velocity and acceleration."""
+        k = len(rows)
+        to_goal = goal_m - ref[:, 0:3]
+        # leg axes: a new goal point starts a new leg from where the reference is
+        new_leg = ~(velocity_mode | (np.abs(goal_m[:, :2] - self._goal_xy[rows]) <= NEW_GOAL_M).all(axis=1))
+        if new_leg.any():
+            d = np.hypot(to_goal[:, 0], to_goal[:, 1])
+            reset = new_leg & (d > EPS)
+            self._axis[rows[reset]] = to_goal[reset, :2] / d[reset, None]
+            self._goal_xy[rows[new_leg]] = goal_m[new_leg, :2]
+        if velocity_mode.any():
+            self._goal_xy[rows[velocity_mode]] = np.nan
+        ux = np.where(velocity_mode, 1.0, self._axis[rows, 0])  # velocity goals: east and north
+        uy = np.where(velocity_mode, 0.0, self._axis[rows, 1])
+        vel, acc = ref[:, 3:6], ref[:, 6:9]
+        vx, vy, ax, ay = vel[:, 0], vel[:, 1], acc[:, 0], acc[:, 1]
+
+        # per axis: along the leg, across it (n = (-uy, ux)), up
+        dist, speed, accel, target, a_max, j_max = (np.empty((k, 3)) for _ in range(6))
+        speed[:, 0], speed[:, 1], speed[:, 2] = vx * ux + vy * uy, vy * ux - vx * uy, vel[:, 2]
+        accel[:, 0], accel[:, 1], accel[:, 2] = ax * ux + ay * uy, ay * ux - ax * uy, acc[:, 2]
+        dist[:, 0] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 0] * ux + to_goal[:, 1] * uy)
+        dist[:, 1] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 1] * ux - to_goal[:, 0] * uy)
+        dist[:, 2] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 2])
+        up = np.where(velocity_mode, vel_goal_m_s[:, 2], to_goal[:, 2]) >= 0.0
+        target[:, 0] = np.where(velocity_mode, vel_goal_m_s[:, 0], lim.speed_h_m_s)
+        target[:, 1] = np.where(velocity_mode, vel_goal_m_s[:, 1], lim.speed_h_m_s)
+        target[:, 2] = np.where(velocity_mode, vel_goal_m_s[:, 2], np.where(up, lim.speed_up_m_s, lim.speed_dn_m_s))
+        v_final = np.zeros((k, 3))
+        v_final[:, 0] = np.minimum(v_final_m_s, lim.speed_h_m_s)
+        # velocity goals: east and north share the limits, so that clipping the norms takes from
+        # neither axis what its law counted on; vertically one limit for speeding up and braking
+        share = np.where(velocity_mode, VELOCITY_SHARE, 1.0)
+        a_max[:, 0] = a_max[:, 1] = lim.acc_h_m_s2 * share
+        a_max[:, 2] = np.minimum(lim.acc_up_m_s2, lim.acc_dn_m_s2)
+        j_max[:, 0] = j_max[:, 1] = lim.jerk_m_s3 * share
+        j_max[:, 2] = lim.jerk_m_s3
+        jerk = _axis_jerk(dist, speed, accel, v_final, target, a_max, j_max, dt)
+
+        # the leg axis first (its braking keeps the stop feasible); across it, what is left of the jerk limit
+        j_lim = lim.jerk_m_s3
+        j_al = np.minimum(np.maximum(jerk[:, 0], -j_lim), j_lim)
+        j_left = np.sqrt(np.maximum(j_lim * j_lim - j_al * j_al, 0.0))
+        j_cr = np.minimum(np.maximum(jerk[:, 1], -j_left), j_left)
+        ax1, ay1 = _clip_norm(ax + (j_al * ux - j_cr * uy) * dt, ay + (j_al * uy + j_cr * ux) * dt, lim.acc_h_m_s2)
+        vx1, vy1 = _clip_norm(vx + ax1 * dt, vy + ay1 * dt, lim.speed_h_m_s)
+        az1 = np.minimum(np.maximum(acc[:, 2] + jerk[:, 2] * dt, -lim.acc_dn_m_s2), lim.acc_up_m_s2)
+        vz1 = np.minimum(np.maximum(vel[:, 2] + az1 * dt, -lim.speed_dn_m_s), lim.speed_up_m_s)
+        out = np.empty((k, 9))
+        out[:, 3], out[:, 4], out[:, 5] = vx1, vy1, vz1
+        out[:, 6], out[:, 7], out[:, 8] = ax1, ay1, az1
+        out[:, 0:3] = ref[:, 0:3] + 0.5 * (vel + out[:, 3:6]) * dt
+        arrived = (
+            ~velocity_mode
+            & (v_final_m_s <= 0.0)
+            & (np.abs(goal_m - out[:, 0:3]) < ARRIVED_M).all(axis=1)
+            & (np.abs(out[:, 3:6]) < ARRIVED_M_S).all(axis=1)
+            & (np.abs(acc) < 0.5 * j_lim[:, None] * dt).all(axis=1)  # so that zeroing it stays within the jerk limit
+        )
+        if arrived.any():
+            out[arrived, 0:3] = goal_m[arrived]
+            out[arrived, 3:9] = 0.0
+        return out
+
+
+def yaw_step(yaw_rad: Array, yaw_goal_rad: Array, rate_max_rad_s: Array | float, dt: float) -> tuple[Array, Array]:
+    """Turn each yaw (ENU) towards its goal (NaN: keep) no faster than ``rate_max_rad_s``; the new
+    yaw and the rate flown."""
+    err = wrap_angle_array_rad(np.where(np.isnan(yaw_goal_rad), yaw_rad, yaw_goal_rad) - yaw_rad)
+    step = np.asarray(rate_max_rad_s) * dt
+    turn = np.minimum(np.maximum(err, -step), step)
+    return wrap_angle_array_rad(yaw_rad + turn), turn / dt
