@@ -76,6 +76,16 @@ def yaw_enu_to_ned_rad(yaw_enu_rad: ArrayLike) -> NDArray[np.float64]:
     return yaw_ned_to_enu_rad(yaw_enu_rad)
 
 
+def heading_frame_to_ned(vec_frd: ArrayLike, heading_ned_rad: ArrayLike) -> NDArray[np.float64]:
+    """(..., 3) forward, right, down in a frame turned by the heading (yaw only: MAVLink's
+    MAV_FRAME_BODY_NED / BODY_OFFSET_NED as PX4 reads them) -> NED. ``heading_ned_rad`` (...,)
+    from north, clockwise."""
+    v = np.asarray(vec_frd, dtype=float)
+    h = np.asarray(heading_ned_rad, dtype=float)
+    c, s = np.cos(h), np.sin(h)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
+
+
 # --- attitude: ENU / body FLU (the simulator) <-> NED / body FRD (MAVLink) ------------------------
 
 

@@ -11,11 +11,15 @@ vehicles in one batch) at 0.01 s, under a small PX4-like flight stack:
 - ``OFFBOARD`` follows the last SET_POSITION_TARGET_LOCAL_NED (position, velocity and acceleration
   feed-forward per axis as its type_mask says) and falls back to ``HOLD`` after ``COM_OF_LOSS_T``
   without setpoints; entering it needs setpoints already flowing, as in PX4;
-- ``MISSION`` follows a scripted setpoint table (a path or a smooth-turn mission from a scenario),
-  then lands.
+- ``MISSION`` flies an uploaded mission (:mod:`sim.fleet.mission`), or a scripted setpoint table (a
+  path or a smooth-turn mission from a scenario) and then lands;
+- ``RTL`` returns home and lands, ``POSCTL`` flies MANUAL_CONTROL sticks (:mod:`sim.fleet.auto`);
+  ``HOLD`` in the air brakes to a stop and holds, or flies to a reposition point.
 
-The controller's reference is the mode's target after a PX4-like limiter (horizontal speed
-``MPC_XY_VEL_MAX``, climb and descent rates), and that reference is what the vehicle reports as its
+In Hold (in the air), Mission (uploaded), Return and position mode the controller's reference
+comes from the jerk-limited generator (:mod:`sim.fleet.trajectory`: speed, acceleration and jerk
+limits); in the other modes it is the mode's target after a PX4-like speed limiter (horizontal speed
+``MPC_XY_VEL_MAX``, climb and descent rates). That reference is what the vehicle reports as its
 setpoint. Everything is in each vehicle's local ENU frame with its home as origin; NED and
 geodetic coordinates exist only in the MAVLink layer (:mod:`sim.fleet.link`).
 """
@@ -30,7 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.dynamics import N_REF, hover_state
+from sim.fleet.auto import Goals, Rtl, RtlPhase, land_speed_m_s, manual_velocity, stopping_point
+from sim.fleet.mission import Missions, NavItem, NavKind, SpeedKind
 from sim.fleet.px4 import PX4_DEFAULTS, FlightMode, LandedState
+from sim.fleet.trajectory import Limits, ReferenceGenerator, yaw_step
 from sim.params import VehicleParams
 from sim.simulator import DT_S, Simulator
 from sim.wind import DrydenWind
@@ -39,6 +46,11 @@ GROUND_CONTACT_M = 0.05  # below this height a landing vehicle has touched down
 TAKEOFF_REACHED_M = 0.1  # takeoff ends within this of the target altitude
 LIFTOFF_TARGET_M = 0.3  # an armed vehicle on the ground lifts off when its target is this high,
 LIFTOFF_CLIMB_M_S = 0.1  # or when it is asked to climb at least this fast
+
+# the modes as plain ints for the per-period array comparisons (an enum member lookup costs microseconds)
+_HOLD, _TAKEOFF, _LAND, _OFFBOARD = int(FlightMode.HOLD), int(FlightMode.TAKEOFF), int(FlightMode.LAND), int(FlightMode.OFFBOARD)
+_MISSION, _RTL, _POSCTL = int(FlightMode.MISSION), int(FlightMode.RTL), int(FlightMode.POSCTL)
+_NAV_TAKEOFF, _NAV_LAND, _RTL_LANDING = int(NavKind.TAKEOFF), int(NavKind.LAND), int(RtlPhase.LAND)
 
 
 class CommandResult(enum.IntEnum):
@@ -129,6 +141,14 @@ class Fleet:
         self.pos_m = np.zeros((b, 3))  # measured position, local ENU
         self.vel_m_s = np.zeros((b, 3))  # ground velocity, local ENU
         self.wind_m_s = np.zeros((b, 3))
+        # the auto modes: their goals, the jerk-limited reference generator, missions, Return
+        self.goals = Goals.empty(b)
+        self.generator = ReferenceGenerator(b)
+        self.missions = Missions(b)
+        self.rtl = Rtl(b)
+        self.hold_speed_m_s = np.full(b, np.nan)  # reposition speed (NaN: MPC_XY_CRUISE)
+        self.manual = np.tile([0.0, 0.0, 0.5, 0.0], (b, 1))  # MANUAL_CONTROL x, y, z, r, normalised
+        self.manual_t_s = np.full(b, -np.inf)
 
     # --- scripted missions: one padded array, so that sampling is vectorised ---------------------
 
@@ -162,7 +182,9 @@ class Fleet:
             if not self.armed[i]:
                 self.armed[i] = True
                 self.armed_since_s[i] = self.t_s
-                self._enter(i, FlightMode.HOLD)
+                # armed in Mission mode with a mission, the mission starts (PX4); else Hold
+                in_mission = self.mode[i] == FlightMode.MISSION and self._flies_upload(i)
+                self._enter(i, FlightMode.MISSION if in_mission else FlightMode.HOLD)
             return CommandResult.ACCEPTED
         if not self.on_ground[i] and not force:
             return CommandResult.DENIED  # PX4 refuses to disarm in the air unless forced
@@ -188,15 +210,27 @@ class Fleet:
         return self._enter(i, FlightMode.LAND) if self.armed[i] else CommandResult.ACCEPTED
 
     def set_mode(self, i: int, mode: FlightMode) -> CommandResult:
-        if mode is FlightMode.OFFBOARD and self.t_s - self.offboard_t_s[i] > self.settings["COM_OF_LOSS_T"]:
-            return CommandResult.TEMPORARILY_REJECTED  # PX4: offboard needs a setpoint stream first
-        if mode is FlightMode.MISSION and not self.scripted[i]:
-            return CommandResult.DENIED
+        refused = self._refusal(i, mode)
+        if refused is not None:
+            return refused
         if mode is FlightMode.TAKEOFF:
             return self.takeoff(i)
         if mode is FlightMode.LAND:
             return self.land(i)
         return self._enter(i, mode)
+
+    def _refusal(self, i: int, mode: FlightMode) -> CommandResult | None:
+        """Why vehicle i cannot enter ``mode`` now, or None."""
+        s = self.settings
+        if mode is FlightMode.OFFBOARD and self.t_s - self.offboard_t_s[i] > s["COM_OF_LOSS_T"]:
+            return CommandResult.TEMPORARILY_REJECTED  # PX4: offboard needs a setpoint stream first
+        if mode is FlightMode.MISSION and not (self.scripted[i] or self.missions.count[i] > 0):
+            return CommandResult.DENIED  # no mission
+        if mode is FlightMode.RTL and (not self.armed[i] or self.on_ground[i]):
+            return CommandResult.DENIED
+        if mode is FlightMode.POSCTL and self.t_s - self.manual_t_s[i] > s["COM_RC_LOSS_T"]:
+            return CommandResult.TEMPORARILY_REJECTED  # PX4: position mode needs manual control input
+        return None
 
     def set_offboard_setpoint(
         self,
@@ -216,11 +250,78 @@ class Fleet:
         self.offboard_mask[i] = int(type_mask)
         self.offboard_t_s[i] = self.t_s
 
+    # --- missions, Return, reposition, sticks ----------------------------------------------------------
+
+    def load_mission(self, i: int, items: list[NavItem], current: int = 0) -> None:
+        """Vehicle i's mission is now ``items`` (empty: none); it replaces a scenario's scripted
+        mission. Flying Mission mode, the vehicle goes on with the new mission (none: Hold)."""
+        self.scripted[i] = False
+        self.missions.load(i, items, current)
+        if self.mode[i] == FlightMode.MISSION:
+            if not items:
+                self._enter(i, FlightMode.HOLD)
+            elif self.armed[i]:
+                self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+
+    def set_mission_current(self, i: int, seq: int) -> CommandResult:
+        if not self.missions.set_current(i, seq):
+            return CommandResult.DENIED
+        if self._flies_upload(i) and self.mode[i] == FlightMode.MISSION and self.armed[i]:
+            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+        return CommandResult.ACCEPTED
+
+    def start_mission(self, i: int, first: int | None = None) -> CommandResult:
+        """MAV_CMD_MISSION_START: Mission mode, from item ``first`` if given."""
+        if self.missions.count[i] == 0 and not self.scripted[i]:
+            return CommandResult.DENIED
+        if first is not None and not self.scripted[i] and not self.missions.set_current(i, first):
+            return CommandResult.DENIED
+        return self.set_mode(i, FlightMode.MISSION)
+
+    def change_speed(self, i: int, kind: SpeedKind, speed_m_s: float) -> CommandResult:
+        """MAV_CMD_DO_CHANGE_SPEED: the mission's speeds, and a reposition's."""
+        if not self.missions.change_speed(i, kind, speed_m_s):
+            return CommandResult.DENIED
+        if kind in (SpeedKind.AIRSPEED, SpeedKind.GROUNDSPEED) and speed_m_s != -1.0:
+            self.hold_speed_m_s[i] = speed_m_s if speed_m_s > 0 else np.nan
+        return CommandResult.ACCEPTED
+
+    def reposition(self, i: int, target_enu_m: NDArray[np.float64], speed_m_s: float, yaw_rad: float, change_mode: bool) -> CommandResult:
+        """MAV_CMD_DO_REPOSITION: fly to ``target_enu_m`` in Hold (NaN components: keep, from where the
+        vehicle can stop), at ``speed_m_s`` if > 0 (else MPC_XY_CRUISE), turning to ``yaw_rad`` (ENU;
+        NaN: keep). Without ``change_mode`` only in Hold. Denied on the ground."""
+        if not self.armed[i] or self.on_ground[i]:
+            return CommandResult.DENIED
+        if self.mode[i] != FlightMode.HOLD:
+            if not change_mode:
+                return CommandResult.DENIED
+            self._enter(i, FlightMode.HOLD)
+        base = stopping_point(self.ref[i : i + 1], self.settings)[0]
+        self.hold[i] = np.where(np.isnan(target_enu_m), base, target_enu_m)
+        self.hold_speed_m_s[i] = speed_m_s if math.isfinite(speed_m_s) and speed_m_s > 0 else np.nan
+        if math.isfinite(yaw_rad):
+            self.hold_yaw[i] = yaw_rad
+        return CommandResult.ACCEPTED
+
+    def set_manual_control(self, i: int, sticks: NDArray[np.float64]) -> None:
+        """MANUAL_CONTROL, normalised: x, y, r in [-1, 1], z in [0, 1]; flown in POSCTL only."""
+        self.manual[i] = sticks
+        self.manual_t_s[i] = self.t_s
+
+    def _flies_upload(self, i: int) -> bool:
+        return bool(not self.scripted[i] and self.missions.count[i] > 0)
+
     def _enter(self, i: int, mode: FlightMode) -> CommandResult:
         self.mode[i] = int(mode)
         if mode is FlightMode.HOLD:
-            self.hold[i] = self.ref[i, :3] if not self.on_ground[i] else self.pos_m[i] * [1.0, 1.0, 0.0]
+            airborne = not self.on_ground[i]
+            self.hold[i] = stopping_point(self.ref[i : i + 1], self.settings)[0] if airborne else self.pos_m[i] * [1.0, 1.0, 0.0]
             self.hold_yaw[i] = self.ref[i, 9]
+            self.hold_speed_m_s[i] = np.nan
+        elif mode is FlightMode.MISSION and self._flies_upload(i) and self.armed[i]:
+            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+        elif mode is FlightMode.RTL:
+            self.rtl.begin(i, self.ref[i, :3], self.settings)
         return CommandResult.ACCEPTED
 
     def _disarm(self, i: int) -> None:
@@ -242,26 +343,45 @@ class Fleet:
             self.takeoff_alt_m[i] = max(self._tables[i, 0, 2], LIFTOFF_TARGET_M + 0.1)
             self._enter(int(i), FlightMode.TAKEOFF)
         mission_refs, mission_over = self._mission_refs(t)
-        waiting = (mode == FlightMode.TAKEOFF) | (mode == FlightMode.HOLD)
+        waiting = (mode == _TAKEOFF) | (mode == _HOLD)
         to_mission = self.scripted & self.started & ~self.mission_begun & ~self.on_ground & waiting & (t >= self._table_t0) & ~mission_over
-        mode[to_mission] = int(FlightMode.MISSION)
+        mode[to_mission] = _MISSION
         self.mission_begun |= to_mission
-        mode[(mode == FlightMode.MISSION) & mission_over] = int(FlightMode.LAND)
-        lost = (mode == FlightMode.OFFBOARD) & (t - self.offboard_t_s > s["COM_OF_LOSS_T"])
+        mode[(mode == _MISSION) & mission_over & self.scripted] = _LAND
+        lost = (mode == _OFFBOARD) & (t - self.offboard_t_s > s["COM_OF_LOSS_T"])
         for i in np.flatnonzero(lost):
             self._enter(int(i), FlightMode.HOLD)
+        sticks_lost = (mode == _POSCTL) & (t - self.manual_t_s > s["COM_RC_LOSS_T"])
+        for i in np.flatnonzero(sticks_lost):  # PX4's manual control loss failsafe (NAV_RCL_ACT): Return
+            self._enter(int(i), FlightMode.RTL if self.armed[i] and not self.on_ground[i] else FlightMode.HOLD)
 
         target, vmax_up, vmax_dn = self._targets(mission_refs)
-        self.ref = self._limit(self.ref, target, vmax_up, vmax_dn)
+        new_ref = self._limit(self.ref, target, vmax_up, vmax_dn)
+        climb = (target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S)
+        descend = (mode == _LAND) | (target[:, 2] <= GROUND_CONTACT_M)
+        auto = self._auto_goals()
+        if np.any(auto):
+            rows = np.flatnonzero(auto)
+            new_ref[rows] = self._generate(rows)
+            g = self.goals
+            vz_goal = g.vel_m_s[rows, 2]
+            vel_mode = g.velocity_mode[rows]
+            climb[rows] = np.where(vel_mode, vz_goal > LIFTOFF_CLIMB_M_S, g.pos_m[rows, 2] > LIFTOFF_TARGET_M)
+            descend[rows] = np.where(vel_mode, vz_goal < -LIFTOFF_CLIMB_M_S, g.pos_m[rows, 2] <= GROUND_CONTACT_M)
+        self.ref = new_ref
+        for i in self.missions.rtl_requests:  # a mission's RETURN_TO_LAUNCH item
+            if self.mode[i] == _MISSION and self.armed[i] and not self.on_ground[i]:
+                self._enter(i, FlightMode.RTL)
+        self.missions.rtl_requests.clear()
 
         # lift-off and touch-down
-        airborne_target = self.armed & ((target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S))
+        airborne_target = self.armed & climb
         self.on_ground &= ~airborne_target
         was_down = self.on_ground.copy()
         xy_before = self.sim.state[:, :2].copy()
         pos, wind = self.sim.step(self.ref)
         st = self.sim.state
-        touch = ~self.on_ground & (st[:, 2] <= GROUND_CONTACT_M) & ((mode == FlightMode.LAND) | (target[:, 2] <= GROUND_CONTACT_M))
+        touch = ~self.on_ground & (st[:, 2] <= GROUND_CONTACT_M) & descend
         self.on_ground |= touch
         self.landed_since_s[touch] = t
         crashed_low = ~self.on_ground & (st[:, 2] < 0.0)
@@ -282,12 +402,12 @@ class Fleet:
 
         # timers: auto-disarm after landing, or armed on the ground without taking off
         land_done = g & self.armed & (t - self.landed_since_s >= s["COM_DISARM_LAND"]) & (self.landed_since_s > self.armed_since_s)
-        idle = g & self.armed & (mode != FlightMode.TAKEOFF) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
+        idle = g & self.armed & (mode != _TAKEOFF) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
         for i in np.flatnonzero(land_done | idle):
             self._disarm(int(i))
         # takeoff ends when the climbing reference reaches the altitude (the PD has no integrator: in a
         # steady vertical wind the vehicle itself settles off it)
-        takeoff_done = (mode == FlightMode.TAKEOFF) & ~self.on_ground & (np.abs(self.ref[:, 2] - self.takeoff_alt_m) < 1e-9)
+        takeoff_done = (mode == _TAKEOFF) & ~self.on_ground & (np.abs(self.ref[:, 2] - self.takeoff_alt_m) < 1e-9)
         for i in np.flatnonzero(takeoff_done):
             self._enter(int(i), FlightMode.HOLD)
             self.hold[i, 2] = self.takeoff_alt_m[i]  # hold the altitude asked for, not where the climb ended
@@ -303,28 +423,79 @@ class Fleet:
         vup = np.full(self.n, s["MPC_Z_VEL_MAX_UP"])
         vdn = np.full(self.n, s["MPC_Z_VEL_MAX_DN"])
 
-        tk = mode == FlightMode.TAKEOFF
+        tk = mode == _TAKEOFF
         target[tk, :2] = ref[tk, :2]
         target[tk, 2] = self.takeoff_alt_m[tk]
         target[tk, 9] = ref[tk, 9]
         vup[tk] = s["MPC_TKO_SPEED"]
 
-        ld = mode == FlightMode.LAND
+        ld = mode == _LAND
         target[ld, :2] = ref[ld, :2]
         target[ld, 2] = -1.0  # keep descending until touch-down
         target[ld, 9] = ref[ld, 9]
-        vdn[ld] = s["MPC_LAND_SPEED"]
+        vdn[ld] = land_speed_m_s(self.pos_m[ld, 2], s)
 
-        ms = mode == FlightMode.MISSION
+        ms = mode == _MISSION
         target[ms] = mission_refs[ms]
 
-        ob = mode == FlightMode.OFFBOARD
+        ob = mode == _OFFBOARD
         if np.any(ob):
             target[ob] = self._offboard_targets(ob)
         disarmed = ~self.armed
         target[disarmed, :3] = self.pos_m[disarmed] * [1.0, 1.0, 0.0]
         target[disarmed, 9] = ref[disarmed, 9]
         return target, vup, vdn
+
+    def _auto_goals(self) -> NDArray[np.bool_]:
+        """The goals of the vehicles the generator flies this period (Hold in the air, an uploaded
+        mission, Return, position mode; armed); their mask."""
+        s, mode, g = self.settings, self.mode, self.goals
+        g.reset(s)
+        armed = self.armed
+        rows = np.flatnonzero((mode == _HOLD) & armed & ~self.on_ground)
+        if rows.size:
+            g.point(rows, self.hold[rows], self.ref, self.hold_yaw[rows])
+            speed = self.hold_speed_m_s[rows]
+            g.speed_h_m_s[rows] = np.minimum(np.where(np.isnan(speed), s["MPC_XY_CRUISE"], speed), s["MPC_XY_VEL_MAX"])
+        rows = np.flatnonzero((mode == _MISSION) & ~self.scripted & (self.missions.count > 0) & armed)
+        if rows.size:
+            self.missions.update(self.t_s, rows, self.pos_m, self.ref, self.on_ground, g, s)
+        rows = np.flatnonzero((mode == _RTL) & armed)
+        if rows.size:
+            self.rtl.update(self.t_s, rows, self.pos_m, self.ref, g, s)
+        rows = np.flatnonzero((mode == _POSCTL) & armed)
+        if rows.size:
+            vel, rate = manual_velocity(self.manual[rows], self.ref[rows, 9], s)
+            g.active[rows] = True
+            g.velocity_mode[rows] = True
+            g.vel_m_s[rows] = vel
+            g.yaw_rate_rad_s[rows] = rate
+            g.jerk_m_s3[rows] = s["MPC_JERK_MAX"]
+            g.speed_h_m_s[rows] = min(s["MPC_VEL_MANUAL"], s["MPC_XY_VEL_MAX"])
+            g.speed_up_m_s[rows] = s["MPC_Z_VEL_MAX_UP"]
+            g.speed_dn_m_s[rows] = s["MPC_Z_VEL_MAX_DN"]
+        return g.active
+
+    def _generate(self, rows: NDArray[np.intp]) -> NDArray[np.float64]:
+        """(k, 11) the generator's next references for the vehicles ``rows``."""
+        s, g, k = self.settings, self.goals, len(rows)
+        lim = Limits(
+            g.speed_h_m_s[rows],
+            np.full(k, s["MPC_ACC_HOR"]),
+            g.jerk_m_s3[rows],
+            g.speed_up_m_s[rows],
+            g.speed_dn_m_s[rows],
+            np.full(k, s["MPC_ACC_UP_MAX"]),
+            np.full(k, s["MPC_ACC_DOWN_MAX"]),
+        )
+        out = np.zeros((k, N_REF))
+        out[:, 0:9] = self.generator.step(rows, self.ref[rows], g.pos_m[rows], g.vel_m_s[rows], g.velocity_mode[rows], g.v_final_m_s[rows], lim, self.dt_s)
+        yaw = self.ref[rows, 9]
+        vel_mode = g.velocity_mode[rows]
+        turned, rate = yaw_step(yaw, g.yaw_rad[rows], math.radians(s["MPC_YAWRAUTO_MAX"]), self.dt_s)
+        out[:, 9] = np.where(vel_mode, yaw + g.yaw_rate_rad_s[rows] * self.dt_s, turned)
+        out[:, 10] = np.where(vel_mode, g.yaw_rate_rad_s[rows], rate)
+        return out
 
     def _offboard_targets(self, ob: NDArray[np.bool_]) -> NDArray[np.float64]:
         """Per axis: the setpoint's position if given, else its velocity integrated from the
@@ -367,8 +538,12 @@ class Fleet:
 
     def _update_landed_state(self) -> None:
         ls = np.full(self.n, int(LandedState.IN_AIR), dtype=np.int8)
-        ls[(self.mode == FlightMode.TAKEOFF) & ~self.on_ground] = int(LandedState.TAKEOFF)
-        ls[(self.mode == FlightMode.LAND) & ~self.on_ground] = int(LandedState.LANDING)
+        m, mi = self.mode, self.missions
+        in_mission = (m == _MISSION) & ~self.scripted & ~mi.finished
+        taking_off = (m == _TAKEOFF) | (in_mission & (mi.climb_first | (mi.kind == _NAV_TAKEOFF)))
+        landing = (m == _LAND) | (in_mission & mi.landing & (mi.kind == _NAV_LAND)) | ((m == _RTL) & (self.rtl.phase == _RTL_LANDING))
+        ls[taking_off & ~self.on_ground] = int(LandedState.TAKEOFF)
+        ls[landing & ~self.on_ground] = int(LandedState.LANDING)
         ls[self.on_ground] = int(LandedState.ON_GROUND)
         self.landed_state = ls
 

@@ -109,6 +109,15 @@ def slope(t: NDArray[np.float64], z: NDArray[np.float64], lo: float, hi: float) 
     return float(np.polyfit(t[inside], z[inside], 1)[0])
 
 
+def land_time_s(height_m: float) -> float:
+    """PX4's landing from height_m: MPC_Z_V_AUTO_DN above MPC_LAND_ALT1 (10 m), MPC_LAND_SPEED below
+    MPC_LAND_ALT2 (5 m), linear in between; the time is the integral of dz / v(z)."""
+    p = PX4_DEFAULTS
+    z = np.linspace(0.0, height_m, 20001)
+    v = np.interp(z, [p["MPC_LAND_ALT2"], p["MPC_LAND_ALT1"]], [p["MPC_LAND_SPEED"], p["MPC_Z_V_AUTO_DN"]])
+    return float(np.sum(np.diff(z) / (0.5 * (v[1:] + v[:-1]))))
+
+
 def wrap(angle: NDArray[np.float64] | float) -> NDArray[np.float64]:
     return np.asarray((np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi)
 
@@ -140,6 +149,8 @@ def strong_wind() -> DrydenWind:
         (FlightMode.TAKEOFF, 33816576),
         (FlightMode.LAND, 100925440),
         (FlightMode.MISSION, 67371008),
+        (FlightMode.RTL, 84148224),
+        (FlightMode.POSCTL, 196608),
     ],
 )
 def test_custom_mode_values_are_px4s(mode: FlightMode, value: int) -> None:
@@ -159,14 +170,14 @@ def test_split_custom_mode_inverts_custom_mode() -> None:
 @pytest.mark.parametrize(
     ("main", "sub", "expected"),
     [
-        (Px4MainMode.POSCTL, 0, FlightMode.HOLD),
+        (Px4MainMode.POSCTL, 0, FlightMode.POSCTL),
         (Px4MainMode.AUTO, Px4AutoSubMode.LOITER, FlightMode.HOLD),
         (Px4MainMode.AUTO, Px4AutoSubMode.READY, FlightMode.HOLD),
         (Px4MainMode.AUTO, Px4AutoSubMode.TAKEOFF, FlightMode.TAKEOFF),
         (Px4MainMode.AUTO, Px4AutoSubMode.LAND, FlightMode.LAND),
         (Px4MainMode.AUTO, Px4AutoSubMode.MISSION, FlightMode.MISSION),
         (Px4MainMode.OFFBOARD, 0, FlightMode.OFFBOARD),
-        (Px4MainMode.AUTO, Px4AutoSubMode.RTL, None),
+        (Px4MainMode.AUTO, Px4AutoSubMode.RTL, FlightMode.RTL),
         (Px4MainMode.AUTO, 0, None),
         (Px4MainMode.AUTO, 9, None),
         (Px4MainMode.MANUAL, 0, None),
@@ -434,7 +445,7 @@ def test_climb_and_descent_are_limited(quad: VehicleParams) -> None:
 
 # --- a scripted scenario end to end -------------------------------------------------------------------------
 
-CONVERGING_END_S = 199.0  # both vehicles touch down by ~195 s (35 m at 0.7 m/s from 145 s) and disarm 2 s later
+CONVERGING_END_S = 178.0  # both vehicles touch down by ~174 s (from up to 35 m at PX4's landing speeds, from 145 s) and disarm 2 s later
 
 
 @dataclass
@@ -491,7 +502,7 @@ def test_converging_vehicles_land_and_disarm_after_the_path(converging: Scenario
         t_land = tr.first(tr.mode[:, b] == FlightMode.LAND)
         assert t_land == pytest.approx(145.0, abs=0.02)
         t_down = tr.first(tr.on_ground[:, b] & (tr.t > t_land))
-        assert t_down - t_land == pytest.approx(v.mission.refs[-1, 2] / PX4_DEFAULTS["MPC_LAND_SPEED"], abs=1.0)
+        assert t_down - t_land == pytest.approx(land_time_s(v.mission.refs[-1, 2]), abs=1.0)
         descending = (tr.t > t_land) & (tr.t < t_down - 0.05)
         assert np.all(tr.landed[descending, b] == LandedState.LANDING)
         t_disarm = tr.first(~tr.armed[:, b])
