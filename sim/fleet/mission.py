@@ -8,9 +8,9 @@ each vehicle's current item becomes a goal for the jerk-limited reference (:mod:
 - ``NAV_WAYPOINT``: fly to the point; reached when the vehicle is within the acceptance radius
   (param2, else ``NAV_ACC_RAD``) horizontally and ``NAV_MC_ALT_RAD`` vertically; then wait the hold
   time (param1) and go on. A waypoint without hold time followed by another waypoint is flown
-  through: the reference may pass it at the speed that turns onto the next leg with ``MPC_ACC_HOR``
-  on a circle touching both legs at the acceptance radius (sqrt(a r / tan(turn / 2))), at most the
-  cruise speed; every other waypoint is stopped at.
+  through: the reference may pass it at the speed that turns onto the next leg with half of
+  ``MPC_ACC_HOR`` on a circle touching both legs at the acceptance radius (sqrt(a r / tan(turn / 2))),
+  at most the cruise speed; every other waypoint is stopped at.
 - ``NAV_TAKEOFF``: climb vertically at ``MPC_TKO_SPEED`` to its altitude (``MIS_TAKEOFF_ALT`` if
   none). A mission started on the ground without one climbs first, straight up, to the first
   item's altitude (at least ``MIS_TAKEOFF_ALT``), as PX4 does.
@@ -305,6 +305,7 @@ class Missions:
                 continue
             if nxt.kind not in (NavKind.WAYPOINT, NavKind.LOITER_TIME, NavKind.LOITER_UNLIM) or np.isnan(nxt.pos_enu_m).any():
                 return 0.0
-            v = corner_speed_m_s(goal[:2] - ref_pos[:2], np.array(nxt.pos_enu_m[:2]) - goal[:2], float(self.radius_m[i]), s["MPC_ACC_HOR"])
+            # half the acceleration limit for the turn: the jerk limit makes the reference take a while to build it
+            v = corner_speed_m_s(goal[:2] - ref_pos[:2], np.array(nxt.pos_enu_m[:2]) - goal[:2], float(self.radius_m[i]), 0.5 * s["MPC_ACC_HOR"])
             return min(v, s["MPC_XY_VEL_MAX"])
         return 0.0

@@ -46,6 +46,7 @@ NO_GOAL_M = 1e12  # the distance "to the goal" on an axis that has a velocity go
 ARRIVED_M = 1e-4  # a reference this close to its goal point, nearly at rest, is put onto it
 ARRIVED_M_S = 1e-3
 NEW_GOAL_M = 1e-3  # a goal that moved by more than this horizontally starts a new leg
+LEG_FROM_PREVIOUS_M = 15.0  # a new leg starts at the previous goal if the reference is this close to it
 VELOCITY_SHARE = math.sqrt(0.5)  # of the horizontal limits, for each of the east and north axes of a velocity goal
 
 Array = NDArray[np.float64]
@@ -82,28 +83,35 @@ def stop_distance_m(speed: Array, acc: Array, v_final: Array, a_max: Array, j_ma
     return d + v_final * (t1 + t2 + t3)  # relative to a frame moving at v_final, plus its travel
 
 
-def _axis_jerk(dist: Array, speed: Array, acc: Array, v_final: Array, v_target: Array, a_max: Array, j_max: Array, dt: float) -> Array:
-    """The jerk of one period on one axis (elementwise): ``dist`` to the goal along the axis (signed;
-    NO_GOAL_M: a velocity goal), ``speed`` and ``acc`` along it; ``v_target`` is the speed towards
-    the goal (the limit) or, for a velocity goal, the velocity."""
+def _reach_m_s(dist: Array, v_final: Array, a_max: Array, j_max: Array) -> Array:
+    """The highest speed from which a jerk-limited stop (from zero acceleration) still slows to
+    ``v_final`` within ``dist`` (>= 0): the inverse of :func:`stop_distance_m` at zero acceleration."""
+    k = a_max * a_max / j_max
+    return 0.5 * (np.sqrt(k * k + 4.0 * (2.0 * a_max * dist + v_final * (v_final + k))) - k)
+
+
+def _wanted_acc(dist: Array, speed: Array, acc: Array, v_final: Array, v_target: Array, a_max: Array, j_max: Array, dt: float) -> tuple[Array, Array]:
+    """The acceleration one axis should head for this period, and whether it must brake (elementwise).
+    ``dist`` to the goal along the axis (signed; NO_GOAL_M: no goal point), ``speed`` and ``acc`` along
+    it; ``v_target`` is the speed limit towards the goal or, without a goal point, the velocity.
+
+    Towards the target speed (no faster than a stop at the goal allows, :func:`_reach_m_s`) it is the
+    time-optimal sqrt(2 j |gap|) with ``gap`` the target less the speed the current acceleration still
+    adds while it ramps to zero (linear, |gap| / (2 dt), for the last bit, so that a reference at its
+    speed does not chatter). If one period of heading there would leave the reference unable to stop
+    at the goal (or slow to ``v_final``) in the distance left, it is full braking instead."""
     sign = np.where(dist < 0.0, -1.0, 1.0)  # past the goal: mirror the axis (the goal speed no longer applies)
     dist, speed, acc = dist * sign, speed * sign, acc * sign
     v_final = v_final * (sign > 0.0)
-    # towards a point, no faster than a jerk-limited stop from zero acceleration allows over the
-    # distance left: at the goal the target is the goal speed, so a reference at rest there stays
-    k = a_max * a_max / j_max
-    reach = 0.5 * (np.sqrt(k * k + 4.0 * (2.0 * a_max * np.minimum(dist, NO_GOAL_M) + v_final * (v_final + k))) - k)
-    v_target = np.where(dist >= NO_GOAL_M, v_target, np.minimum(v_target, reach))
-    gap = v_target - (speed + acc * np.abs(acc) / (2.0 * j_max))  # what remains once the acceleration is released
-    # the jerk-limited time-optimal acceleration, sqrt(2 j |gap|), made linear for the last bit
-    # (|gap| / (2 dt)) so that a reference at its speed does not chatter between +-j
+    goal = dist < NO_GOAL_M
+    v_target = np.where(goal, np.minimum(v_target, _reach_m_s(np.minimum(dist, NO_GOAL_M), v_final, a_max, j_max)), v_target)
+    gap = v_target - (speed + acc * np.abs(acc) / (2.0 * j_max))
     size = np.abs(gap)
-    acc_wanted = np.copysign(np.minimum(np.minimum(np.sqrt(2.0 * j_max * size), size / (2.0 * dt)), a_max), gap)
-    jerk = np.minimum(np.maximum((acc_wanted - acc) / dt, -j_max), j_max)
-    acc1 = np.minimum(np.maximum(acc + jerk * dt, -a_max), a_max)
+    wanted = np.copysign(np.minimum(np.minimum(np.sqrt(2.0 * j_max * size), size / (2.0 * dt)), a_max), gap)
+    acc1 = acc + np.minimum(np.maximum(wanted - acc, -j_max * dt), j_max * dt)
     speed1 = speed + acc1 * dt
-    can_stop = stop_distance_m(speed1, acc1, v_final, a_max, j_max) <= dist - 0.5 * (speed + speed1) * dt
-    return sign * np.where(can_stop, jerk, -j_max)
+    late = goal & (stop_distance_m(speed1, acc1, v_final, a_max, j_max) > dist - 0.5 * (speed + speed1) * dt)
+    return sign * np.where(late, -a_max, wanted), late
 
 
 def _clip_norm(x: Array, y: Array, limit: Array) -> tuple[Array, Array]:
@@ -138,48 +146,61 @@ class ReferenceGenerator:
         # leg axes: a new goal point starts a new leg from where the reference is
         new_leg = ~(velocity_mode | (np.abs(goal_m[:, :2] - self._goal_xy[rows]) <= NEW_GOAL_M).all(axis=1))
         if new_leg.any():
-            d = np.hypot(to_goal[:, 0], to_goal[:, 1])
+            # the leg starts at the previous goal if the reference is near it (a waypoint flown through:
+            # the line between the waypoints), else where the reference is
+            prev = self._goal_xy[rows]
+            near = np.hypot(prev[:, 0] - ref[:, 0], prev[:, 1] - ref[:, 1]) < LEG_FROM_PREVIOUS_M  # False for NaN
+            start = np.where(near[:, None], prev, ref[:, 0:2])
+            leg = goal_m[:, :2] - start
+            d = np.hypot(leg[:, 0], leg[:, 1])
             reset = new_leg & (d > EPS)
-            self._axis[rows[reset]] = to_goal[reset, :2] / d[reset, None]
+            self._axis[rows[reset]] = leg[reset] / d[reset, None]
             self._goal_xy[rows[new_leg]] = goal_m[new_leg, :2]
         if velocity_mode.any():
             self._goal_xy[rows[velocity_mode]] = np.nan
-        ux = np.where(velocity_mode, 1.0, self._axis[rows, 0])  # velocity goals: east and north
-        uy = np.where(velocity_mode, 0.0, self._axis[rows, 1])
+        ux, uy = self._axis[rows, 0], self._axis[rows, 1]
         vel, acc = ref[:, 3:6], ref[:, 6:9]
         vx, vy, ax, ay = vel[:, 0], vel[:, 1], acc[:, 0], acc[:, 1]
+        a_h, j_h, v_h = lim.acc_h_m_s2, lim.jerk_m_s3, lim.speed_h_m_s
 
-        # per axis: along the leg, across it (n = (-uy, ux)), up
-        dist, speed, accel, target, a_max, j_max = (np.empty((k, 3)) for _ in range(6))
-        speed[:, 0], speed[:, 1], speed[:, 2] = vx * ux + vy * uy, vy * ux - vx * uy, vel[:, 2]
-        accel[:, 0], accel[:, 1], accel[:, 2] = ax * ux + ay * uy, ay * ux - ax * uy, acc[:, 2]
-        dist[:, 0] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 0] * ux + to_goal[:, 1] * uy)
-        dist[:, 1] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 1] * ux - to_goal[:, 0] * uy)
-        dist[:, 2] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 2])
+        # horizontally: along the leg towards the goal, across it back onto the leg line, each axis's
+        # wanted acceleration from its own law (:func:`_wanted_acc`) within a shared limit: the cross
+        # axis first (so a velocity left over from the last leg is taken out before the reference
+        # speeds up along the new one), unless the leg axis must brake, then it gets the whole limit
+        x_al = to_goal[:, 0] * ux + to_goal[:, 1] * uy
+        x_cr = to_goal[:, 1] * ux - to_goal[:, 0] * uy
+        s_al, s_cr = vx * ux + vy * uy, vy * ux - vx * uy
+        a_al, a_cr = ax * ux + ay * uy, ay * ux - ax * uy
+        v_fin = np.minimum(v_final_m_s, v_h)
+        brake_al, late_al = _wanted_acc(x_al, s_al, a_al, v_fin, v_h, a_h, j_h, dt)
+        want_cr, _ = _wanted_acc(x_cr, s_cr, a_cr, 0.0 * x_cr, v_h, a_h, j_h, dt)
+        want_cr = np.where(late_al, 0.0, want_cr)
+        left = np.sqrt(np.maximum(a_h * a_h - want_cr * want_cr, 0.0))
+        want_al, _ = _wanted_acc(x_al, s_al, a_al, v_fin, v_h, np.maximum(left, EPS), j_h, dt)
+        want_al = np.where(late_al, brake_al, want_al)
+        want_x, want_y = want_al * ux - want_cr * uy, want_al * uy + want_cr * ux
+        # a velocity goal: one law on the velocity vector (the error's direction, the time-optimal size)
+        a_n = np.hypot(ax, ay)
+        gx, gy = vel_goal_m_s[:, 0] - (vx + ax * a_n / (2.0 * j_h)), vel_goal_m_s[:, 1] - (vy + ay * a_n / (2.0 * j_h))
+        g_n = np.hypot(gx, gy)
+        mag = np.minimum(np.minimum(np.sqrt(2.0 * j_h * g_n), g_n / (2.0 * dt)), a_h) / np.maximum(g_n, EPS)
+        want_x, want_y = np.where(velocity_mode, gx * mag, want_x), np.where(velocity_mode, gy * mag, want_y)
+        # towards the wanted acceleration at most at the jerk limit: both inside the limit, so the new
+        # acceleration is too
+        dx, dy = _clip_norm(want_x - ax, want_y - ay, j_h * dt)
+        ax1, ay1 = _clip_norm(ax + dx, ay + dy, a_h)
+        vx1, vy1 = _clip_norm(vx + ax1 * dt, vy + ay1 * dt, v_h)
+
+        # vertically, one axis with the climb limits up and the descent limits down
         up = np.where(velocity_mode, vel_goal_m_s[:, 2], to_goal[:, 2]) >= 0.0
-        target[:, 0] = np.where(velocity_mode, vel_goal_m_s[:, 0], lim.speed_h_m_s)
-        target[:, 1] = np.where(velocity_mode, vel_goal_m_s[:, 1], lim.speed_h_m_s)
-        target[:, 2] = np.where(velocity_mode, vel_goal_m_s[:, 2], np.where(up, lim.speed_up_m_s, lim.speed_dn_m_s))
-        v_final = np.zeros((k, 3))
-        v_final[:, 0] = np.minimum(v_final_m_s, lim.speed_h_m_s)
-        # velocity goals: east and north share the limits, so that clipping the norms takes from
-        # neither axis what its law counted on; vertically one limit for speeding up and braking
-        share = np.where(velocity_mode, VELOCITY_SHARE, 1.0)
-        a_max[:, 0] = a_max[:, 1] = lim.acc_h_m_s2 * share
-        a_max[:, 2] = np.minimum(lim.acc_up_m_s2, lim.acc_dn_m_s2)
-        j_max[:, 0] = j_max[:, 1] = lim.jerk_m_s3 * share
-        j_max[:, 2] = lim.jerk_m_s3
-        jerk = _axis_jerk(dist, speed, accel, v_final, target, a_max, j_max, dt)
-
-        # the leg axis first (its braking keeps the stop feasible); across it, what is left of the jerk limit
-        j_lim = lim.jerk_m_s3
-        j_al = np.minimum(np.maximum(jerk[:, 0], -j_lim), j_lim)
-        j_left = np.sqrt(np.maximum(j_lim * j_lim - j_al * j_al, 0.0))
-        j_cr = np.minimum(np.maximum(jerk[:, 1], -j_left), j_left)
-        ax1, ay1 = _clip_norm(ax + (j_al * ux - j_cr * uy) * dt, ay + (j_al * uy + j_cr * ux) * dt, lim.acc_h_m_s2)
-        vx1, vy1 = _clip_norm(vx + ax1 * dt, vy + ay1 * dt, lim.speed_h_m_s)
-        az1 = np.minimum(np.maximum(acc[:, 2] + jerk[:, 2] * dt, -lim.acc_dn_m_s2), lim.acc_up_m_s2)
+        dist_z = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 2])
+        target_z = np.where(velocity_mode, vel_goal_m_s[:, 2], np.where(up, lim.speed_up_m_s, lim.speed_dn_m_s))
+        a_z = np.minimum(lim.acc_up_m_s2, lim.acc_dn_m_s2)  # one limit for speeding up and braking on the axis
+        want_z, _ = _wanted_acc(dist_z, vel[:, 2], acc[:, 2], 0.0 * dist_z, target_z, a_z, j_h, dt)
+        az1 = acc[:, 2] + np.minimum(np.maximum(want_z - acc[:, 2], -j_h * dt), j_h * dt)
+        az1 = np.minimum(np.maximum(az1, -lim.acc_dn_m_s2), lim.acc_up_m_s2)
         vz1 = np.minimum(np.maximum(vel[:, 2] + az1 * dt, -lim.speed_dn_m_s), lim.speed_up_m_s)
+        j_lim = j_h
         out = np.empty((k, 9))
         out[:, 3], out[:, 4], out[:, 5] = vx1, vy1, vz1
         out[:, 6], out[:, 7], out[:, 8] = ax1, ay1, az1
