@@ -4,8 +4,10 @@ Every vehicle has its own UDP socket, its own system id (component 1), its own s
 and speaks like PX4 SITL: telemetry streams at PX4's Onboard-link rates (changeable with
 MAV_CMD_SET_MESSAGE_INTERVAL), COMMAND_ACK for every command addressed to it, replies to whoever
 sent the command. As PX4 does, the messages a vehicle has due in one period leave in one UDP
-datagram. The frame conversions (ENU -> NED, local -> WGS-84) happen here, through
-:mod:`sim.frames`; :mod:`sim.fleet.stack` knows nothing of MAVLink.
+datagram. The frame conversions (ENU -> NED, local -> WGS-84) happen here and in the two modules
+this one hands messages to, through :mod:`sim.frames`: the mission protocol
+(:mod:`sim.fleet.mission_link`) and the commands and setpoints that fly a vehicle somewhere
+(:mod:`sim.fleet.nav_link`). :mod:`sim.fleet.stack` knows nothing of MAVLink.
 """
 
 from __future__ import annotations
@@ -24,16 +26,13 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim.fleet import mission_link, nav_link
+from sim.fleet.mission_link import MissionProtocol
+from sim.fleet.nav_link import Guidance
 from sim.fleet.px4 import FlightMode, split_custom_mode
 from sim.fleet.stack import CommandResult, Fleet
 from sim.fleet.telemetry import CAPABILITIES, DEFAULT_RATES_HZ, ON_REQUEST, PX4_VERSION, STREAMS, Snapshot, Stream
-from sim.frames import (
-    ecef_to_geodetic,
-    enu_rotation,
-    geodetic_to_ecef_m,
-    ned_to_enu,
-    yaw_ned_to_enu_rad,
-)
+from sim.frames import LocalFrame, ecef_to_geodetic, enu_rotation, geodetic_to_ecef_m
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +47,11 @@ KEPT_UP_FRACTION = 0.95  # a run whose pace (real-time factor / speed-up) is bel
 
 FORCE_ARM_MAGIC = 21196  # param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces it
 
-_STATE_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_SET_MODE)
+_STATE_COMMANDS = frozenset(
+    {mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_SET_MODE, *nav_link.MODE_COMMANDS}
+)
 _HEARTBEAT_K = STREAMS.index(Stream.HEARTBEAT)
+_MISSION_CURRENT_K = STREAMS.index(Stream.MISSION_CURRENT)
 _PARAM_IDS = (mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mavlink.MAVLINK_MSG_ID_PARAM_SET)
 
 
@@ -97,6 +99,7 @@ class FleetLink:
         self.next_s = np.random.default_rng(0).uniform(0.0, 1.0, size=(b, 1)) * self.interval_s
         self.peers: list[dict[tuple[str, int], float]] = [{} for _ in range(b)]
         self.boot_offset_ms = np.zeros(b, dtype=np.int64) if boot_offset_ms is None else np.asarray(boot_offset_ms, dtype=np.int64)
+        self.homes = [LocalFrame(v.home_lat_deg, v.home_lon_deg, v.home_alt_m) for v in fleet.vehicles]  # geodetic -> local ENU
         homes = np.array([(v.home_lat_deg, v.home_lon_deg, v.home_alt_m) for v in fleet.vehicles])
         self._home_ecef = geodetic_to_ecef_m(homes[:, 0], homes[:, 1], homes[:, 2])
         self._home_rot = np.array([enu_rotation(v.home_lat_deg, v.home_lon_deg) for v in fleet.vehicles])  # (B, 3, 3)
@@ -110,6 +113,9 @@ class FleetLink:
             self.socks.append(s)
             self.selector.register(s, selectors.EVENT_READ, i)
         self._out = [bytearray() for _ in range(b)]
+        self._queued: list[list[mavlink.MAVLink_message]] = [[] for _ in range(b)]  # sent with the next telemetry
+        self.missions = MissionProtocol(self)
+        self.guidance = Guidance(self)
 
     def close(self) -> None:
         self.selector.close()
@@ -181,15 +187,21 @@ class FleetLink:
             if self._for_me(i, msg):
                 self.stats.commands += 1
                 self._on_command(i, msg, addr)
-        elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+        elif mid in mission_link.MESSAGE_IDS:
+            if msg.target_system == self.sysids[i] and msg.target_component in (0, COMPONENT_ID, mission_link.MISSION_PLANNER_COMPONENT):
+                self.missions.handle(i, msg, addr)
+        elif mid == mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL:
+            if msg.target == self.sysids[i]:
+                self.guidance.message(i, msg)
+        elif mid in nav_link.MESSAGES:
             if self._for_me(i, msg):
-                self._on_setpoint(i, msg)
+                self.guidance.message(i, msg)
         elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:  # a request: answer with our clock
-                self._reply(i, self.mav[i].timesync_encode(self.time_usec(i) * 1000, msg.ts1), addr)
+                self.reply(i, self.mav[i].timesync_encode(self.time_usec(i) * 1000, msg.ts1), addr)
         elif mid == mavlink.MAVLINK_MSG_ID_PING:
             if msg.target_system == 0:  # a ping request: answer it to the sender, as PX4 does
-                self._reply(i, self.mav[i].ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()), addr)
+                self.reply(i, self.mav[i].ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()), addr)
         elif mid == mavlink.MAVLINK_MSG_ID_SET_MODE:
             if msg.target_system in (0, self.sysids[i]):
                 self._set_px4_mode(i, msg.custom_mode)
@@ -237,13 +249,15 @@ class FleetLink:
         elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
             result = CommandResult.ACCEPTED
             follow_up.append(self._message(i, mavlink.MAVLINK_MSG_ID_HOME_POSITION))
+        elif cmd in nav_link.COMMANDS:
+            result = self.guidance.command(i, msg)
         else:
             result = CommandResult.UNSUPPORTED
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         ack = self.mav[i].command_ack_encode(cmd, int(result), 0, 0, src_sys, src_comp)
-        self._reply(i, ack, addr)
+        self.reply(i, ack, addr)
         for m in follow_up:
-            self._reply(i, m, addr)
+            self.reply(i, m, addr)
         if result is CommandResult.ACCEPTED and cmd in _STATE_COMMANDS:
             self.next_s[i, _HEARTBEAT_K] = f.t_s  # announce the new mode or arming state at once, as PX4 does
         log.debug("vehicle %d: command %d from %s -> %s", self.sysids[i], cmd, addr, result.name)
@@ -277,31 +291,6 @@ class FleetLink:
         v = self.interval_s[i, k]
         return -1 if math.isinf(v) else round(v * 1e6)
 
-    def _on_setpoint(self, i: int, msg: mavlink.MAVLink_message) -> None:
-        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
-            self.stats.bad_input += 1
-            log.info("vehicle %d: setpoint in frame %d ignored (only MAV_FRAME_LOCAL_NED)", self.sysids[i], msg.coordinate_frame)
-            return
-        vals = np.array([msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz], dtype=float)
-        mask = int(msg.type_mask)
-        # an axis whose value is not finite counts as ignored, whatever the mask says
-        for k in range(9):
-            if not math.isfinite(vals[k]):
-                vals[k] = 0.0
-                mask |= 1 << k
-        pos, vel, acc = ned_to_enu(vals[0:3]), ned_to_enu(vals[3:6]), ned_to_enu(vals[6:9])
-        enu_mask = mask & ~0x1FF
-        for group in range(3):  # NED bit order (N, E, D) -> ENU (E, N, U): swap the first two
-            n, e, d = (mask >> (3 * group)) & 1, (mask >> (3 * group + 1)) & 1, (mask >> (3 * group + 2)) & 1
-            enu_mask |= (e | (n << 1) | (d << 2)) << (3 * group)
-        yaw = float(yaw_ned_to_enu_rad(msg.yaw)) if math.isfinite(msg.yaw) else 0.0
-        if not math.isfinite(msg.yaw):
-            enu_mask |= 1024
-        rate = -float(msg.yaw_rate) if math.isfinite(msg.yaw_rate) else 0.0
-        if not math.isfinite(msg.yaw_rate):
-            enu_mask |= 2048
-        self.fleet.set_offboard_setpoint(i, pos, vel, acc, yaw, rate, enu_mask)
-
     def _on_param(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
         """A small PX4 parameter table (the ones the simulator uses), read and written as floats."""
         names = sorted(self.fleet.settings)
@@ -319,7 +308,7 @@ class FleetLink:
             wanted = [name]
         for name in wanted:
             value = self.mav[i].param_value_encode(name.encode(), self.fleet.settings[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name))
-            self._reply(i, value, addr)
+            self.reply(i, value, addr)
 
     # --- sending ---------------------------------------------------------------------------------------
 
@@ -330,7 +319,8 @@ class FleetLink:
         mav.seq = (mav.seq + 1) % 256
         return data
 
-    def _reply(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+    def reply(self, i: int, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        """Send msg from vehicle i to addr, now, in a datagram of its own."""
         self._sendto(i, self._pack(i, msg), addr)
         self.stats.messages_sent += 1
 
@@ -344,20 +334,31 @@ class FleetLink:
             if err.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
                 log.warning("vehicle %d: send to %s failed: %s", self.sysids[i], addr, err)
 
+    def queue(self, i: int, msg: mavlink.MAVLink_message) -> None:
+        """Send msg from vehicle i with its next telemetry (to the target and every peer)."""
+        self._queued[i].append(msg)
+
     def send_due(self) -> int:
-        """Send every stream that is due at the fleet's current time; returns messages sent."""
+        """Send every stream that is due at the fleet's current time, and the queued messages;
+        returns messages sent. Mission transfers' retries and timeouts run here, once a period."""
         t = self.fleet.t_s
+        self.missions.tick()
+        self.missions.before_send(_MISSION_CURRENT_K)
         due = self.next_s <= t + 1e-9
-        if not due.any():
+        queued = [i for i, q in enumerate(self._queued) if q]
+        if not due.any() and not queued:
             return 0
         self.next_s = np.where(due, np.maximum(self.next_s + self.interval_s, t), self.next_s)
         snap = Snapshot(self)
         now = time.monotonic()
         sent = 0
-        for i in np.flatnonzero(due.any(axis=1)).tolist():
+        rows = np.flatnonzero(due.any(axis=1)).tolist()
+        for i in sorted(set(rows).union(queued)):
             out = self._out[i]
-            for k in np.flatnonzero(due[i]).tolist():
-                data = self._pack(i, snap.message(i, STREAMS[k]))
+            msgs = [snap.message(i, STREAMS[k]) for k in np.flatnonzero(due[i]).tolist()] + self._queued[i]
+            self._queued[i] = []
+            for msg in msgs:
+                data = self._pack(i, msg)
                 if len(out) + len(data) > MAX_DATAGRAM_BYTES:
                     self._flush(i, out, now)
                 out += data

@@ -36,10 +36,12 @@ class Stream(enum.IntEnum):
     WIND_COV = mavlink.MAVLINK_MSG_ID_WIND_COV
     HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
     EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+    MISSION_CURRENT = mavlink.MAVLINK_MSG_ID_MISSION_CURRENT
 
 
 # PX4's Onboard link defaults (Hz; PX4 SITL's API link on 14540 runs in Onboard mode), in fleet
-# time. GPS_RAW_INT (PX4: every new fix) is sent at 1 Hz.
+# time. GPS_RAW_INT (PX4: every new fix) is sent at 1 Hz; MISSION_CURRENT at 1 Hz as PX4's mission
+# manager sends it (and at once when it changes, :mod:`sim.fleet.mission_link`).
 DEFAULT_RATES_HZ: dict[Stream, float] = {
     Stream.HEARTBEAT: 1.0,
     Stream.SYS_STATUS: 5.0,
@@ -51,6 +53,7 @@ DEFAULT_RATES_HZ: dict[Stream, float] = {
     Stream.WIND_COV: 10.0,
     Stream.HOME_POSITION: 0.5,
     Stream.EXTENDED_SYS_STATE: 5.0,
+    Stream.MISSION_CURRENT: 1.0,
 }
 
 
@@ -79,10 +82,15 @@ SENSORS = (
 )
 
 
+# What the vehicles do (AUTOPILOT_VERSION.capabilities); not geofence or rally points (MISSION_FENCE,
+# MISSION_RALLY), attitude setpoints, terrain, FTP or parameter extensions.
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 )
 
@@ -91,6 +99,7 @@ PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0
 
 
 _AUTO_FLAGS = mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+_POSCTL_FLAGS = mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
 
 
 class Snapshot:
@@ -126,7 +135,7 @@ def _heartbeat(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_mes
     f = s.f
     mode = FlightMode(int(f.mode[i]))
     armed = bool(f.armed[i])
-    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _AUTO_FLAGS
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (_POSCTL_FLAGS if mode is FlightMode.POSCTL else _AUTO_FLAGS)
     if armed:
         base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     status = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
@@ -193,6 +202,10 @@ def _extended_sys_state(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MA
     return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, int(s.f.landed_state[i]))
 
 
+def _mission_current(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
+    return s.link.missions.current_message(i)
+
+
 _ENCODERS: dict[Stream, Callable[[Snapshot, int, mavlink.MAVLink], mavlink.MAVLink_message]] = {
     Stream.HEARTBEAT: _heartbeat,
     Stream.SYS_STATUS: _sys_status,
@@ -204,6 +217,7 @@ _ENCODERS: dict[Stream, Callable[[Snapshot, int, mavlink.MAVLink], mavlink.MAVLi
     Stream.WIND_COV: _wind_cov,
     Stream.HOME_POSITION: _home_position,
     Stream.EXTENDED_SYS_STATE: _extended_sys_state,
+    Stream.MISSION_CURRENT: _mission_current,
 }
 
 assert set(_ENCODERS) == set(STREAMS)

@@ -465,7 +465,7 @@ def _setpoint(mav: mavlink.MAVLink, frame: int, type_mask: int = 0) -> Any:
     return mav.set_position_target_local_ned_encode(0, 1, 1, frame, type_mask, 3.0, 4.0, -5.0, 1.0, 2.0, -0.5, 0.1, 0.2, 0.3, 0.3, 0.2)
 
 
-@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_BODY_FRD])
+@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FLU])
 def test_a_setpoint_in_another_frame_is_ignored_and_counted(rig: Rig, frame: int) -> None:
     rig.pump(200)
     bad = rig.link.stats.bad_input
