@@ -16,8 +16,11 @@ another.
 - **Download** (the vehicle sends): MISSION_REQUEST_LIST -> MISSION_COUNT -> MISSION_REQUEST_INT (or
   MISSION_REQUEST) -> MISSION_ITEM_INT (MISSION_ITEM) -> MISSION_ACK; the items come back as they were
   uploaded, ``current`` set on the vehicle's current item.
+- An upload asks with MISSION_REQUEST_INT; a partner that answers it with MISSION_ACK
+  MAV_MISSION_UNSUPPORTED is asked with MISSION_REQUEST instead (and the other way round), as PX4 does.
+  An upload answered with MISSION_ITEM (degrees) goes on in that form.
 - MISSION_CLEAR_ALL, MISSION_SET_CURRENT (answered with MISSION_CURRENT at once, as MAVSDK waits for),
-  MISSION_ACK (cancels a transfer).
+  MISSION_ACK (ends a download; MAV_MISSION_OPERATION_CANCELLED cancels an upload).
 - **Geofence and rally points** (mission_type 1, 2): not supported. An upload is refused with
   MAV_MISSION_UNSUPPORTED, a download gets a count of 0 (there is none), clearing them is accepted;
   AUTOPILOT_VERSION does not advertise MAV_PROTOCOL_CAPABILITY_MISSION_FENCE / _RALLY. Other
@@ -270,9 +273,11 @@ class MissionProtocol:
             self._on_request(i, int(msg.seq), mission_type, mid == mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT, partner, addr)
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_ACK:
             if tr.state is not TransferState.IDLE and partner == tr.partner and mission_type == tr.mission_type:
-                if tr.state is TransferState.RECEIVING and msg.type != MissionAck.OPERATION_CANCELLED:
-                    return  # PX4 only lets a partner cancel an upload
-                self._idle(i)
+                if tr.state is TransferState.RECEIVING and msg.type == MissionAck.UNSUPPORTED:
+                    tr.int_mode = not tr.int_mode  # the partner does not speak this form: PX4 asks in the other
+                    self._request(i)
+                elif tr.state is TransferState.SENDING or msg.type == MissionAck.OPERATION_CANCELLED:
+                    self._idle(i)  # a download acknowledged, or an upload cancelled
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL:
             self._on_clear(i, mission_type, partner, addr)
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_SET_CURRENT:
@@ -301,7 +306,7 @@ class MissionProtocol:
             self._ack(i, partner, addr, MissionAck.ACCEPTED, mission_type)
             return
         tr.state, tr.partner, tr.addr, tr.mission_type = TransferState.RECEIVING, partner, addr, mission_type
-        tr.count, tr.next_seq, tr.items, tr.nav, tr.current = count, 0, [], [], 0
+        tr.count, tr.next_seq, tr.items, tr.nav, tr.current, tr.int_mode = count, 0, [], [], 0, True
         tr.last_heard_s = now
         self._busy.add(i)
         self._request(i)
