@@ -90,7 +90,9 @@ def _reach_m_s(dist: Array, v_final: Array, a_max: Array, j_max: Array) -> Array
     return 0.5 * (np.sqrt(k * k + 4.0 * (2.0 * a_max * dist + v_final * (v_final + k))) - k)
 
 
-def _wanted_acc(dist: Array, speed: Array, acc: Array, v_final: Array, v_target: Array, a_max: Array, j_max: Array, dt: float) -> tuple[Array, Array]:
+def _wanted_acc(
+    dist: Array, speed: Array, acc: Array, v_final: Array, v_target: Array, a_max: Array, a_speed_up: Array, j_max: Array, dt: float
+) -> tuple[Array, Array]:
     """The acceleration one axis should head for this period, and whether it must brake (elementwise).
     ``dist`` to the goal along the axis (signed; NO_GOAL_M: no goal point), ``speed`` and ``acc`` along
     it; ``v_target`` is the speed limit towards the goal or, without a goal point, the velocity.
@@ -98,8 +100,9 @@ def _wanted_acc(dist: Array, speed: Array, acc: Array, v_final: Array, v_target:
     Towards the target speed (no faster than a stop at the goal allows, :func:`_reach_m_s`) it is the
     time-optimal sqrt(2 j |gap|) with ``gap`` the target less the speed the current acceleration still
     adds while it ramps to zero (linear, |gap| / (2 dt), for the last bit, so that a reference at its
-    speed does not chatter). If one period of heading there would leave the reference unable to stop
-    at the goal (or slow to ``v_final``) in the distance left, it is full braking instead."""
+    speed does not chatter), within ``a_speed_up`` (<= ``a_max``). If one period of heading there would
+    leave the reference unable to stop at the goal (or slow to ``v_final``) in the distance left, it is
+    full braking (``a_max``) instead."""
     sign = np.where(dist < 0.0, -1.0, 1.0)  # past the goal: mirror the axis (the goal speed no longer applies)
     dist, speed, acc = dist * sign, speed * sign, acc * sign
     v_final = v_final * (sign > 0.0)
@@ -107,7 +110,7 @@ def _wanted_acc(dist: Array, speed: Array, acc: Array, v_final: Array, v_target:
     v_target = np.where(goal, np.minimum(v_target, _reach_m_s(np.minimum(dist, NO_GOAL_M), v_final, a_max, j_max)), v_target)
     gap = v_target - (speed + acc * np.abs(acc) / (2.0 * j_max))
     size = np.abs(gap)
-    wanted = np.copysign(np.minimum(np.minimum(np.sqrt(2.0 * j_max * size), size / (2.0 * dt)), a_max), gap)
+    wanted = np.copysign(np.minimum(np.minimum(np.sqrt(2.0 * j_max * size), size / (2.0 * dt)), a_speed_up), gap)
     acc1 = acc + np.minimum(np.maximum(wanted - acc, -j_max * dt), j_max * dt)
     speed1 = speed + acc1 * dt
     late = goal & (stop_distance_m(speed1, acc1, v_final, a_max, j_max) > dist - 0.5 * (speed + speed1) * dt)
@@ -163,21 +166,29 @@ class ReferenceGenerator:
         vx, vy, ax, ay = vel[:, 0], vel[:, 1], acc[:, 0], acc[:, 1]
         a_h, j_h, v_h = lim.acc_h_m_s2, lim.jerk_m_s3, lim.speed_h_m_s
 
-        # horizontally: along the leg towards the goal, across it back onto the leg line, each axis's
-        # wanted acceleration from its own law (:func:`_wanted_acc`) within a shared limit: the cross
-        # axis first (so a velocity left over from the last leg is taken out before the reference
-        # speeds up along the new one), unless the leg axis must brake, then it gets the whole limit
+        # per axis (along the leg towards the goal, across it back onto the leg line, up), the wanted
+        # acceleration from its own law (:func:`_wanted_acc`); horizontally within a shared limit:
+        # the cross axis first (so that a velocity left over from the last leg is taken out before the
+        # reference speeds up along the new one), unless the leg axis must brake, then it gets all of it
         x_al = to_goal[:, 0] * ux + to_goal[:, 1] * uy
-        x_cr = to_goal[:, 1] * ux - to_goal[:, 0] * uy
-        s_al, s_cr = vx * ux + vy * uy, vy * ux - vx * uy
-        a_al, a_cr = ax * ux + ay * uy, ay * ux - ax * uy
-        v_fin = np.minimum(v_final_m_s, v_h)
-        brake_al, late_al = _wanted_acc(x_al, s_al, a_al, v_fin, v_h, a_h, j_h, dt)
-        want_cr, _ = _wanted_acc(x_cr, s_cr, a_cr, 0.0 * x_cr, v_h, a_h, j_h, dt)
-        want_cr = np.where(late_al, 0.0, want_cr)
-        left = np.sqrt(np.maximum(a_h * a_h - want_cr * want_cr, 0.0))
-        want_al, _ = _wanted_acc(x_al, s_al, a_al, v_fin, v_h, np.maximum(left, EPS), j_h, dt)
-        want_al = np.where(late_al, brake_al, want_al)
+        a_cr = ay * ux - ax * uy
+        up = np.where(velocity_mode, vel_goal_m_s[:, 2], to_goal[:, 2]) >= 0.0
+        a_z = np.minimum(lim.acc_up_m_s2, lim.acc_dn_m_s2)  # one limit for speeding up and braking on the axis
+        dist, speed, accel, v_final, v_target, a_max, a_up, j_max = (np.empty((k, 3)) for _ in range(8))
+        dist[:, 0] = np.where(velocity_mode, NO_GOAL_M, x_al)
+        dist[:, 1] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 1] * ux - to_goal[:, 0] * uy)
+        dist[:, 2] = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 2])
+        speed[:, 0], speed[:, 1], speed[:, 2] = vx * ux + vy * uy, vy * ux - vx * uy, vel[:, 2]
+        accel[:, 0], accel[:, 1], accel[:, 2] = ax * ux + ay * uy, a_cr, acc[:, 2]
+        v_final[:, 0], v_final[:, 1:] = np.minimum(v_final_m_s, v_h), 0.0
+        v_target[:, 0] = v_target[:, 1] = v_h
+        v_target[:, 2] = np.where(velocity_mode, vel_goal_m_s[:, 2], np.where(up, lim.speed_up_m_s, lim.speed_dn_m_s))
+        a_max[:, 0] = a_max[:, 1] = a_up[:, 1] = a_h
+        a_max[:, 2] = a_up[:, 2] = a_z
+        a_up[:, 0] = np.sqrt(np.maximum(a_h * a_h - a_cr * a_cr, EPS))  # what the cross axis leaves
+        j_max[:, 0] = j_max[:, 1] = j_max[:, 2] = j_h
+        want, late = _wanted_acc(dist, speed, accel, v_final, v_target, a_max, a_up, j_max, dt)
+        want_al, want_cr = want[:, 0], np.where(late[:, 0], 0.0, want[:, 1])
         want_x, want_y = want_al * ux - want_cr * uy, want_al * uy + want_cr * ux
         # a velocity goal: one law on the velocity vector (the error's direction, the time-optimal size)
         a_n = np.hypot(ax, ay)
@@ -191,12 +202,7 @@ class ReferenceGenerator:
         ax1, ay1 = _clip_norm(ax + dx, ay + dy, a_h)
         vx1, vy1 = _clip_norm(vx + ax1 * dt, vy + ay1 * dt, v_h)
 
-        # vertically, one axis with the climb limits up and the descent limits down
-        up = np.where(velocity_mode, vel_goal_m_s[:, 2], to_goal[:, 2]) >= 0.0
-        dist_z = np.where(velocity_mode, NO_GOAL_M, to_goal[:, 2])
-        target_z = np.where(velocity_mode, vel_goal_m_s[:, 2], np.where(up, lim.speed_up_m_s, lim.speed_dn_m_s))
-        a_z = np.minimum(lim.acc_up_m_s2, lim.acc_dn_m_s2)  # one limit for speeding up and braking on the axis
-        want_z, _ = _wanted_acc(dist_z, vel[:, 2], acc[:, 2], 0.0 * dist_z, target_z, a_z, j_h, dt)
+        want_z = want[:, 2]
         az1 = acc[:, 2] + np.minimum(np.maximum(want_z - acc[:, 2], -j_h * dt), j_h * dt)
         az1 = np.minimum(np.maximum(az1, -lim.acc_dn_m_s2), lim.acc_up_m_s2)
         vz1 = np.minimum(np.maximum(vel[:, 2] + az1 * dt, -lim.speed_dn_m_s), lim.speed_up_m_s)
