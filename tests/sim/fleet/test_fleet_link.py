@@ -9,6 +9,7 @@ timeout), so every message is paired with the state it was made from.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import socket
@@ -47,12 +48,18 @@ CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL  # 511
 CMD_GET_MESSAGE_INTERVAL = mavlink.MAV_CMD_GET_MESSAGE_INTERVAL  # 510
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_numba_thread() -> Iterator[None]:
+@contextlib.contextmanager
+def one_numba_thread() -> Iterator[None]:
     before = numba.get_num_threads()
     numba.set_num_threads(1)
     yield
     numba.set_num_threads(before)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_numba_thread() -> Iterator[None]:
+    with one_numba_thread():
+        yield
 
 
 # --- the client socket, the pump, the pairing of messages with states --------------------------------------
@@ -186,15 +193,23 @@ def make_rig(params: VehicleParams) -> Rig:
     return Rig(fleet, link, client)
 
 
-@pytest.fixture
-def rig(quad: VehicleParams) -> Iterator[Rig]:
+@contextlib.contextmanager
+def taking_off(params: VehicleParams) -> Iterator[Rig]:
     """Vehicle 0 (sysid 1) armed and taking off, vehicle 1 (sysid 7) disarmed on the ground."""
-    r = make_rig(quad)
+    r = make_rig(params)
     r.fleet.arm(0, True)
     r.fleet.takeoff(0)
-    yield r
-    r.link.close()
-    r.client.close()
+    try:
+        yield r
+    finally:
+        r.link.close()
+        r.client.close()
+
+
+@pytest.fixture
+def rig(quad: VehicleParams) -> Iterator[Rig]:
+    with taking_off(quad) as r:
+        yield r
 
 
 def ned(v: NDArray[np.float64]) -> NDArray[np.float64]:
