@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim.fleet import mission_link, nav_link
 from sim.fleet.mission_link import MissionProtocol
 from sim.fleet.nav_link import Guidance
-from sim.fleet.px4 import FlightMode, split_custom_mode
+from sim.fleet.px4 import PARAM_RANGES, FlightMode, split_custom_mode
 from sim.fleet.stack import CommandResult, Fleet
 from sim.fleet.telemetry import CAPABILITIES, DEFAULT_RATES_HZ, ON_REQUEST, PX4_VERSION, STREAMS, Snapshot, Stream
 from sim.frames import LocalFrame, ecef_to_geodetic, enu_rotation, geodetic_to_ecef_m
@@ -304,7 +304,8 @@ class FleetLink:
             if name not in self.fleet.settings:
                 return  # PX4 stays silent about unknown parameters
             if mid == mavlink.MAVLINK_MSG_ID_PARAM_SET and math.isfinite(msg.param_value):
-                self.fleet.settings[name] = float(msg.param_value)
+                lo, hi = PARAM_RANGES.get(name, (-math.inf, math.inf))
+                self.fleet.settings[name] = min(max(float(msg.param_value), lo), hi)
             wanted = [name]
         for name in wanted:
             value = self.mav[i].param_value_encode(name.encode(), self.fleet.settings[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name))

@@ -6,7 +6,9 @@ vehicles (:mod:`sim.fleet.stack`) fly a handful of these modes.
 
 ``PX4_DEFAULTS`` are the parameters the simulated stack reads, with PX4's default values (as of
 PX4 v1.15, from the parameter definitions of ``mc_pos_control``, ``navigator``, ``commander``); the
-vehicles answer PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for exactly these.
+vehicles answer PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET for exactly these. A PARAM_SET
+outside ``PARAM_RANGES`` (PX4's documented minimum and maximum) is clamped into it, and the
+PARAM_VALUE answer says the value kept.
 """
 
 from __future__ import annotations
@@ -149,3 +151,42 @@ PX4_DEFAULTS: dict[str, float] = {
     "COM_OF_LOSS_T": 0.5,  # s without offboard setpoints before the failsafe (Hold)
     "COM_RC_LOSS_T": 0.5,  # s without MANUAL_CONTROL in position mode before the failsafe (Return, PX4's NAV_RCL_ACT)
 }
+
+
+# PX4's documented range of each parameter (min, max); PARAM_SET is clamped into it.
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "MIS_TAKEOFF_ALT": (0.0, 10_000.0),
+    "MPC_TKO_SPEED": (1.0, 5.0),
+    "MPC_LAND_SPEED": (0.6, 4.0),
+    "MPC_LAND_ALT1": (0.0, 122.0),
+    "MPC_LAND_ALT2": (0.0, 122.0),
+    "MPC_XY_VEL_MAX": (0.0, 20.0),
+    "MPC_Z_VEL_MAX_UP": (0.5, 8.0),
+    "MPC_Z_VEL_MAX_DN": (0.5, 4.0),
+    "MPC_XY_CRUISE": (3.0, 20.0),
+    "MPC_Z_V_AUTO_UP": (0.5, 8.0),
+    "MPC_Z_V_AUTO_DN": (0.5, 4.0),
+    "MPC_ACC_HOR": (2.0, 15.0),
+    "MPC_ACC_UP_MAX": (2.0, 15.0),
+    "MPC_ACC_DOWN_MAX": (2.0, 15.0),
+    "MPC_JERK_AUTO": (1.0, 80.0),
+    "MPC_JERK_MAX": (0.5, 500.0),
+    "MPC_YAWRAUTO_MAX": (5.0, 360.0),
+    "MPC_VEL_MANUAL": (3.0, 20.0),
+    "MPC_MAN_Y_MAX": (0.0, 400.0),
+    "MPC_HOLD_DZ": (0.0, 1.0),
+    "MPC_XY_MAN_EXPO": (0.0, 1.0),
+    "MPC_Z_MAN_EXPO": (0.0, 1.0),
+    "MPC_YAW_EXPO": (0.0, 1.0),
+    "NAV_ACC_RAD": (0.05, 200.0),
+    "NAV_MC_ALT_RAD": (0.05, 200.0),
+    "RTL_RETURN_ALT": (0.0, 10_000.0),
+    "RTL_DESCEND_ALT": (0.0, 10_000.0),
+    "RTL_LAND_DELAY": (-1.0, 3_600.0),
+    "RTL_CONE_ANG": (0.0, 90.0),
+    "COM_DISARM_LAND": (0.0, 20.0),
+    "COM_DISARM_PRFLT": (0.0, 30.0),
+    "COM_OF_LOSS_T": (0.0, 60.0),
+    "COM_RC_LOSS_T": (0.0, 35.0),
+}
+assert set(PARAM_RANGES) == set(PX4_DEFAULTS)

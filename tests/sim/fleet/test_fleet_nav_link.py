@@ -149,6 +149,9 @@ def test_the_new_parameters_read_and_set_and_the_capabilities(rig: Rig) -> None:
     rig.client.send(rig.link, 0, mav.param_set_encode(1, 1, b"RTL_RETURN_ALT", 25.0, mavlink.MAV_PARAM_TYPE_REAL32))
     (value,) = rig.serve(0.2)
     assert value.param_value == 25.0 and rig.fleet.settings["RTL_RETURN_ALT"] == 25.0
+    rig.client.send(rig.link, 0, mav.param_set_encode(1, 1, b"MPC_JERK_AUTO", 0.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    (value,) = rig.serve(0.2)
+    assert value.param_value == 1.0, "clamped into PX4's range (1..80 m/s^3): a zero jerk limit would stop the generator"
     _, replies = rig.command(0, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     caps = replies[0].capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT and caps & mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
