@@ -14,7 +14,8 @@ hand the generator each period; this module fills it for
   ``MPC_Z_VEL_MAX_UP`` / ``_DN`` vertically, ``MPC_MAN_Y_MAX`` yaw rate); centred sticks brake to a
   stop and hold there.
 
-Missions (:mod:`sim.fleet.mission`) fill the same goals. The stack (:mod:`sim.fleet.stack`) runs it all.
+Missions (:mod:`sim.fleet.mission`) fill the same goals. :class:`AutoModes` gathers every vehicle's
+goal each period and turns them into references; the stack (:mod:`sim.fleet.stack`) runs it.
 """
 
 from __future__ import annotations
@@ -23,12 +24,18 @@ import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.fleet.trajectory import stop_distance_m
+from sim.dynamics import N_REF
+from sim.fleet.px4 import FlightMode
+from sim.fleet.trajectory import Limits, ReferenceGenerator, stop_distance_m, yaw_step
 from sim.frames import heading_frame_to_ned, ned_to_enu, yaw_enu_to_ned_rad
+
+if TYPE_CHECKING:
+    from sim.fleet.stack import Fleet
 
 Array = NDArray[np.float64]
 YAW_TOWARDS_M = 2.0  # farther than this from its goal (horizontally), an auto mode faces where it flies (MPC_YAW_MODE 0)
@@ -234,3 +241,67 @@ def manual_velocity(sticks: Array, yaw_enu_rad: Array, s: Mapping[str, float]) -
     vel = ned_to_enu(heading_frame_to_ned(down_frd, yaw_enu_to_ned_rad(yaw_enu_rad)))
     yaw_rate_ned = _shape(sticks[:, 3], s["MPC_YAW_EXPO"], dz) * math.radians(s["MPC_MAN_Y_MAX"])
     return vel, -yaw_rate_ned
+
+
+_HOLD, _MISSION, _RTL, _POSCTL = int(FlightMode.HOLD), int(FlightMode.MISSION), int(FlightMode.RTL), int(FlightMode.POSCTL)
+
+
+class AutoModes:
+    """The vehicles of a fleet that the generator flies (Hold in the air, an uploaded mission,
+    Return, position mode; armed): their goals each period and the references they give."""
+
+    def __init__(self, n: int) -> None:
+        self.goals = Goals.empty(n)
+        self.generator = ReferenceGenerator(n)
+        self.rtl = Rtl(n)
+
+    def plan(self, f: Fleet) -> NDArray[np.intp]:
+        """Write this period's goals; the vehicles that have one."""
+        s, mode, g, armed = f.settings, f.mode, self.goals, f.armed
+        g.reset(s)
+        rows = np.flatnonzero((mode == _HOLD) & armed & ~f.on_ground)
+        if rows.size:
+            g.point(rows, f.hold[rows], f.ref, f.hold_yaw[rows])
+            speed = f.hold_speed_m_s[rows]
+            g.speed_h_m_s[rows] = np.minimum(np.where(np.isnan(speed), s["MPC_XY_CRUISE"], speed), s["MPC_XY_VEL_MAX"])
+        rows = np.flatnonzero((mode == _MISSION) & ~f.scripted & (f.missions.count > 0) & armed)
+        if rows.size:
+            f.missions.update(f.t_s, rows, f.pos_m, f.ref, f.on_ground, g, s)
+        rows = np.flatnonzero((mode == _RTL) & armed)
+        if rows.size:
+            self.rtl.update(f.t_s, rows, f.pos_m, f.ref, g, s)
+        rows = np.flatnonzero((mode == _POSCTL) & armed)
+        if rows.size:
+            vel, rate = manual_velocity(f.manual[rows], f.ref[rows, 9], s)
+            g.active[rows] = True
+            g.velocity_mode[rows] = True
+            g.vel_m_s[rows] = vel
+            g.yaw_rate_rad_s[rows] = rate
+            g.jerk_m_s3[rows] = s["MPC_JERK_MAX"]
+            g.speed_h_m_s[rows] = min(s["MPC_VEL_MANUAL"], s["MPC_XY_VEL_MAX"])
+            g.speed_up_m_s[rows] = s["MPC_Z_VEL_MAX_UP"]
+            g.speed_dn_m_s[rows] = s["MPC_Z_VEL_MAX_DN"]
+        return np.flatnonzero(g.active)
+
+    def references(self, f: Fleet, rows: NDArray[np.intp]) -> Array:
+        """(k, 11) the next references of the vehicles ``rows``: the generator's position, velocity
+        and acceleration; the yaw turned towards its goal at ``MPC_YAWRAUTO_MAX`` (position mode: the
+        stick's rate)."""
+        s, g, k = f.settings, self.goals, len(rows)
+        lim = Limits(
+            g.speed_h_m_s[rows],
+            np.full(k, s["MPC_ACC_HOR"]),
+            g.jerk_m_s3[rows],
+            g.speed_up_m_s[rows],
+            g.speed_dn_m_s[rows],
+            np.full(k, s["MPC_ACC_UP_MAX"]),
+            np.full(k, s["MPC_ACC_DOWN_MAX"]),
+        )
+        out = np.zeros((k, N_REF))
+        out[:, 0:9] = self.generator.step(rows, f.ref[rows], g.pos_m[rows], g.vel_m_s[rows], g.velocity_mode[rows], g.v_final_m_s[rows], lim, f.dt_s)
+        yaw = f.ref[rows, 9]
+        vel_mode = g.velocity_mode[rows]
+        turned, rate = yaw_step(yaw, g.yaw_rad[rows], math.radians(s["MPC_YAWRAUTO_MAX"]), f.dt_s)
+        out[:, 9] = np.where(vel_mode, yaw + g.yaw_rate_rad_s[rows] * f.dt_s, turned)
+        out[:, 10] = np.where(vel_mode, g.yaw_rate_rad_s[rows], rate)
+        return out

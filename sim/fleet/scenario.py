@@ -39,7 +39,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.fleet.stack import FleetVehicle, SetpointTable
+from sim.fleet.script import SetpointTable
+from sim.fleet.stack import FleetVehicle
 from sim.frames import LocalFrame
 from sim.mobility import SmoothTurnConfig, smooth_turn
 from sim.params import VehicleParams, load_profile

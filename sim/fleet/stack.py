@@ -34,16 +34,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.dynamics import N_REF, hover_state
-from sim.fleet.auto import Goals, Rtl, RtlPhase, land_speed_m_s, manual_velocity, stopping_point
+from sim.fleet.auto import AutoModes, RtlPhase, land_speed_m_s, stopping_point
 from sim.fleet.mission import Missions, NavItem, NavKind, SpeedKind
 from sim.fleet.px4 import PX4_DEFAULTS, FlightMode, LandedState
-from sim.fleet.trajectory import Limits, ReferenceGenerator, yaw_step
+from sim.fleet.script import ScriptTables, SetpointTable
 from sim.params import VehicleParams
 from sim.simulator import DT_S, Simulator
 from sim.wind import DrydenWind
 
 GROUND_CONTACT_M = 0.05  # below this height a landing vehicle has touched down
-TAKEOFF_REACHED_M = 0.1  # takeoff ends within this of the target altitude
 LIFTOFF_TARGET_M = 0.3  # an armed vehicle on the ground lifts off when its target is this high,
 LIFTOFF_CLIMB_M_S = 0.1  # or when it is asked to climb at least this fast
 
@@ -69,21 +68,6 @@ MASK_VEL = (8, 16, 32)
 MASK_ACC = (64, 128, 256)
 MASK_YAW = 1024
 MASK_YAW_RATE = 2048
-
-
-@dataclass(frozen=True)
-class SetpointTable:
-    """A scripted mission: references sampled every ``dt_s`` from ``t0_s`` (fleet time), in the
-    vehicle's local ENU frame, (K, 11) as :data:`sim.dynamics.N_REF`. Linear in between; after the
-    last sample the vehicle lands."""
-
-    t0_s: float
-    dt_s: float
-    refs: NDArray[np.float64]
-
-    @property
-    def end_s(self) -> float:
-        return self.t0_s + (self.refs.shape[0] - 1) * self.dt_s
 
 
 @dataclass(frozen=True)
@@ -137,43 +121,17 @@ class Fleet:
         self.started = np.zeros(b, dtype=bool)
         self.mission_begun = np.zeros(b, dtype=bool)
         self.start_s = np.array([v.start_s for v in self.vehicles])
-        self._table_t0, self._table_dt, self._table_len, self._tables = self._pack_tables()
+        self.script = ScriptTables([v.mission for v in self.vehicles])
         self.pos_m = np.zeros((b, 3))  # measured position, local ENU
         self.vel_m_s = np.zeros((b, 3))  # ground velocity, local ENU
         self.wind_m_s = np.zeros((b, 3))
         # the auto modes: their goals, the jerk-limited reference generator, missions, Return
-        self.goals = Goals.empty(b)
-        self.generator = ReferenceGenerator(b)
+        self.auto = AutoModes(b)
+        self.goals, self.rtl = self.auto.goals, self.auto.rtl
         self.missions = Missions(b)
-        self.rtl = Rtl(b)
         self.hold_speed_m_s = np.full(b, np.nan)  # reposition speed (NaN: MPC_XY_CRUISE)
         self.manual = np.tile([0.0, 0.0, 0.5, 0.0], (b, 1))  # MANUAL_CONTROL x, y, z, r, normalised
         self.manual_t_s = np.full(b, -np.inf)
-
-    # --- scripted missions: one padded array, so that sampling is vectorised ---------------------
-
-    def _pack_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
-        b = self.n
-        lengths = np.array([v.mission.refs.shape[0] if v.mission else 1 for v in self.vehicles], dtype=np.int64)
-        tables = np.zeros((b, int(lengths.max()), N_REF))
-        t0 = np.zeros(b)
-        dt = np.ones(b)
-        for i, v in enumerate(self.vehicles):  # set-up only
-            if v.mission is not None:
-                tables[i, : lengths[i]] = v.mission.refs
-                tables[i, lengths[i] :] = v.mission.refs[-1]
-                t0[i], dt[i] = v.mission.t0_s, v.mission.dt_s
-        return t0, dt, lengths, tables
-
-    def _mission_refs(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """(B, 11) scripted references at t, and whether each mission is over."""
-        u = (t_s - self._table_t0) / self._table_dt
-        k = np.clip(np.floor(u).astype(np.int64), 0, self._table_len - 1)
-        k1 = np.minimum(k + 1, self._table_len - 1)
-        frac = np.clip(u - k, 0.0, 1.0)[:, None]
-        rows = np.arange(self.n)
-        refs = self._tables[rows, k] * (1.0 - frac) + self._tables[rows, k1] * frac
-        return refs, u >= self._table_len - 1
 
     # --- commands ----------------------------------------------------------------------------------
 
@@ -257,17 +215,14 @@ class Fleet:
         mission. Flying Mission mode, the vehicle goes on with the new mission (none: Hold)."""
         self.scripted[i] = False
         self.missions.load(i, items, current)
-        if self.mode[i] == FlightMode.MISSION:
-            if not items:
-                self._enter(i, FlightMode.HOLD)
-            elif self.armed[i]:
-                self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+        if self.mode[i] == _MISSION and not items:
+            self._enter(i, FlightMode.HOLD)
+        self._resume_mission(i)
 
     def set_mission_current(self, i: int, seq: int) -> CommandResult:
         if not self.missions.set_current(i, seq):
             return CommandResult.DENIED
-        if self._flies_upload(i) and self.mode[i] == FlightMode.MISSION and self.armed[i]:
-            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+        self._resume_mission(i)
         return CommandResult.ACCEPTED
 
     def start_mission(self, i: int, first: int | None = None) -> CommandResult:
@@ -311,6 +266,11 @@ class Fleet:
     def _flies_upload(self, i: int) -> bool:
         return bool(not self.scripted[i] and self.missions.count[i] > 0)
 
+    def _resume_mission(self, i: int) -> None:
+        """Flying its uploaded mission, vehicle i (re)starts its current item."""
+        if self._flies_upload(i) and self.mode[i] == _MISSION and self.armed[i]:
+            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+
     def _enter(self, i: int, mode: FlightMode) -> CommandResult:
         self.mode[i] = int(mode)
         if mode is FlightMode.HOLD:
@@ -318,8 +278,8 @@ class Fleet:
             self.hold[i] = stopping_point(self.ref[i : i + 1], self.settings)[0] if airborne else self.pos_m[i] * [1.0, 1.0, 0.0]
             self.hold_yaw[i] = self.ref[i, 9]
             self.hold_speed_m_s[i] = np.nan
-        elif mode is FlightMode.MISSION and self._flies_upload(i) and self.armed[i]:
-            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+        elif mode is FlightMode.MISSION:
+            self._resume_mission(i)
         elif mode is FlightMode.RTL:
             self.rtl.begin(i, self.ref[i, :3], self.settings)
         return CommandResult.ACCEPTED
@@ -340,11 +300,11 @@ class Fleet:
         for i in np.flatnonzero(go):  # rare events, not a per-period loop
             self.started[i] = True
             self.arm(int(i), True)
-            self.takeoff_alt_m[i] = max(self._tables[i, 0, 2], LIFTOFF_TARGET_M + 0.1)
+            self.takeoff_alt_m[i] = max(self.script.refs[i, 0, 2], LIFTOFF_TARGET_M + 0.1)
             self._enter(int(i), FlightMode.TAKEOFF)
-        mission_refs, mission_over = self._mission_refs(t)
+        mission_refs, mission_over = self.script.sample(t)
         waiting = (mode == _TAKEOFF) | (mode == _HOLD)
-        to_mission = self.scripted & self.started & ~self.mission_begun & ~self.on_ground & waiting & (t >= self._table_t0) & ~mission_over
+        to_mission = self.scripted & self.started & ~self.mission_begun & ~self.on_ground & waiting & (t >= self.script.t0_s) & ~mission_over
         mode[to_mission] = _MISSION
         self.mission_begun |= to_mission
         mode[(mode == _MISSION) & mission_over & self.scripted] = _LAND
@@ -359,10 +319,9 @@ class Fleet:
         new_ref = self._limit(self.ref, target, vmax_up, vmax_dn)
         climb = (target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S)
         descend = (mode == _LAND) | (target[:, 2] <= GROUND_CONTACT_M)
-        auto = self._auto_goals()
-        if np.any(auto):
-            rows = np.flatnonzero(auto)
-            new_ref[rows] = self._generate(rows)
+        rows = self.auto.plan(self)
+        if rows.size:
+            new_ref[rows] = self.auto.references(self, rows)
             g = self.goals
             vz_goal = g.vel_m_s[rows, 2]
             vel_mode = g.velocity_mode[rows]
@@ -445,57 +404,6 @@ class Fleet:
         target[disarmed, :3] = self.pos_m[disarmed] * [1.0, 1.0, 0.0]
         target[disarmed, 9] = ref[disarmed, 9]
         return target, vup, vdn
-
-    def _auto_goals(self) -> NDArray[np.bool_]:
-        """The goals of the vehicles the generator flies this period (Hold in the air, an uploaded
-        mission, Return, position mode; armed); their mask."""
-        s, mode, g = self.settings, self.mode, self.goals
-        g.reset(s)
-        armed = self.armed
-        rows = np.flatnonzero((mode == _HOLD) & armed & ~self.on_ground)
-        if rows.size:
-            g.point(rows, self.hold[rows], self.ref, self.hold_yaw[rows])
-            speed = self.hold_speed_m_s[rows]
-            g.speed_h_m_s[rows] = np.minimum(np.where(np.isnan(speed), s["MPC_XY_CRUISE"], speed), s["MPC_XY_VEL_MAX"])
-        rows = np.flatnonzero((mode == _MISSION) & ~self.scripted & (self.missions.count > 0) & armed)
-        if rows.size:
-            self.missions.update(self.t_s, rows, self.pos_m, self.ref, self.on_ground, g, s)
-        rows = np.flatnonzero((mode == _RTL) & armed)
-        if rows.size:
-            self.rtl.update(self.t_s, rows, self.pos_m, self.ref, g, s)
-        rows = np.flatnonzero((mode == _POSCTL) & armed)
-        if rows.size:
-            vel, rate = manual_velocity(self.manual[rows], self.ref[rows, 9], s)
-            g.active[rows] = True
-            g.velocity_mode[rows] = True
-            g.vel_m_s[rows] = vel
-            g.yaw_rate_rad_s[rows] = rate
-            g.jerk_m_s3[rows] = s["MPC_JERK_MAX"]
-            g.speed_h_m_s[rows] = min(s["MPC_VEL_MANUAL"], s["MPC_XY_VEL_MAX"])
-            g.speed_up_m_s[rows] = s["MPC_Z_VEL_MAX_UP"]
-            g.speed_dn_m_s[rows] = s["MPC_Z_VEL_MAX_DN"]
-        return g.active
-
-    def _generate(self, rows: NDArray[np.intp]) -> NDArray[np.float64]:
-        """(k, 11) the generator's next references for the vehicles ``rows``."""
-        s, g, k = self.settings, self.goals, len(rows)
-        lim = Limits(
-            g.speed_h_m_s[rows],
-            np.full(k, s["MPC_ACC_HOR"]),
-            g.jerk_m_s3[rows],
-            g.speed_up_m_s[rows],
-            g.speed_dn_m_s[rows],
-            np.full(k, s["MPC_ACC_UP_MAX"]),
-            np.full(k, s["MPC_ACC_DOWN_MAX"]),
-        )
-        out = np.zeros((k, N_REF))
-        out[:, 0:9] = self.generator.step(rows, self.ref[rows], g.pos_m[rows], g.vel_m_s[rows], g.velocity_mode[rows], g.v_final_m_s[rows], lim, self.dt_s)
-        yaw = self.ref[rows, 9]
-        vel_mode = g.velocity_mode[rows]
-        turned, rate = yaw_step(yaw, g.yaw_rad[rows], math.radians(s["MPC_YAWRAUTO_MAX"]), self.dt_s)
-        out[:, 9] = np.where(vel_mode, yaw + g.yaw_rate_rad_s[rows] * self.dt_s, turned)
-        out[:, 10] = np.where(vel_mode, g.yaw_rate_rad_s[rows], rate)
-        return out
 
     def _offboard_targets(self, ob: NDArray[np.bool_]) -> NDArray[np.float64]:
         """Per axis: the setpoint's position if given, else its velocity integrated from the
