@@ -8,32 +8,38 @@ mission asks, climb and descent rates), acceleration (``MPC_ACC_HOR``, ``MPC_ACC
 ``MPC_ACC_DOWN_MAX``) and jerk (``MPC_JERK_AUTO``). It is not PX4's algorithm (PX4 runs a
 jerk-limited smoother per axis behind its waypoint logic); what it does:
 
-- **Axes.** Horizontally a point is approached along a *leg axis*, the direction from the reference
-  to the goal when the goal was set, and across it: the reference flies the straight line from where
-  it was to the goal, and a velocity left over from the previous leg (a corner flown through) is
-  taken out across the axis. Vertically the goal altitude is approached on its own axis, with the
-  climb limits going up and the descent limits going down. A velocity goal (position mode) is
-  tracked on the east, north and up axes.
-- **Per axis** the jerk of the period is the one that brings the speed fastest to its target without
-  overshooting it (the speed the current acceleration still adds while it ramps to zero at the jerk
-  limit is counted first). The target is the velocity goal, or towards a point the speed limit, but
-  no more than a jerk-limited stop from zero acceleration allows over the distance left. Towards a
-  point that jerk is only taken if one period later the reference could still stop at the goal (or
-  slow to the goal speed) within the remaining distance; otherwise the period brakes at full jerk.
-  On the leg axis first: the cross axis gets what is left of the jerk limit. The
-  stopping distance is exact for a jerk-limited stop (acceleration ramped to a peak, held, ramped
-  back to zero), so the reference arrives without overshoot, in about the time-optimal time.
-- **Limits as norms.** The horizontal jerk, acceleration and speed vectors are clipped to their
-  limits (norms: the projection onto a ball never increases the change of a vector that was inside
-  it, so clipping the acceleration keeps the jerk within its limit); vertically the same per axis.
-  So speed, acceleration and jerk never exceed their limits, whatever the geometry.
+- **Axes.** Horizontally a point is approached along a *leg axis* and across it: the leg starts at
+  the previous goal if the reference is near it (a waypoint flown through: the line between the
+  waypoints), else where the reference is, so the reference flies the straight line to the goal, and a
+  velocity left over from the previous leg is taken out across the axis. Vertically the goal altitude
+  is approached on its own axis, at the climb rate going up and the descent rate going down, with the
+  smaller of the two acceleration limits (so that braking a climb, an acceleration downwards, stays
+  within the downward limit too).
+- **Per axis** the law picks the acceleration to head for: the one that brings the speed fastest to
+  its target without overshooting it (sqrt(2 j |gap|), where the gap counts the speed the current
+  acceleration still adds while it ramps to zero at the jerk limit). The target is the speed limit
+  towards the goal, but no more than a jerk-limited stop from zero acceleration allows over the
+  distance left (the goal speed at the goal). If one period of heading there would leave the
+  reference unable to stop at the goal (or slow to the goal speed) within the remaining distance, the
+  axis brakes with the full acceleration limit instead. The stopping distance is exact for a
+  jerk-limited stop (acceleration ramped to a peak, held, ramped back to zero), so the reference
+  arrives without overshoot, in about the time-optimal time.
+- **Sharing the horizontal limit.** The cross axis takes what it needs first (a corner's leftover
+  velocity is taken out before the reference speeds up along the new leg); the leg axis speeds up
+  within what is left, but when it must brake it gets the whole limit and the cross axis waits. A
+  velocity goal (position mode) is one law on the velocity vector: the error's direction, the
+  time-optimal size.
+- **Limits as norms.** The acceleration moves towards the one wanted by at most the jerk limit times
+  the period (a vector norm), and the acceleration and speed vectors are clipped to their limits (the
+  projection onto a ball never increases the change of a vector that was inside it, so the clip keeps
+  the jerk within its limit); vertically the same per axis. So speed, acceleration and jerk never
+  exceed their limits, whatever the geometry.
 - **Arrival.** Within 0.1 mm of a goal point with a goal speed of zero, nearly at rest, the
   reference is set onto it and stays.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +53,6 @@ ARRIVED_M = 1e-4  # a reference this close to its goal point, nearly at rest, is
 ARRIVED_M_S = 1e-3
 NEW_GOAL_M = 1e-3  # a goal that moved by more than this horizontally starts a new leg
 LEG_FROM_PREVIOUS_M = 15.0  # a new leg starts at the previous goal if the reference is this close to it
-VELOCITY_SHARE = math.sqrt(0.5)  # of the horizontal limits, for each of the east and north axes of a velocity goal
 
 Array = NDArray[np.float64]
 
@@ -146,7 +151,7 @@ class ReferenceGenerator:
         Returns the new (k, 9) position, velocity and acceleration."""
         k = len(rows)
         to_goal = goal_m - ref[:, 0:3]
-        # leg axes: a new goal point starts a new leg from where the reference is
+        # leg axes: a new goal point starts a new leg
         new_leg = ~(velocity_mode | (np.abs(goal_m[:, :2] - self._goal_xy[rows]) <= NEW_GOAL_M).all(axis=1))
         if new_leg.any():
             # the leg starts at the previous goal if the reference is near it (a waypoint flown through:
