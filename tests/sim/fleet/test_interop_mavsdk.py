@@ -11,11 +11,12 @@ Hold after takeoff, health flags, yaw) are collected, and reported together at t
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import socket
 import time
 import warnings
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
 
 import pytest
@@ -93,18 +94,24 @@ def distance_m(pv: Any, north: float, east: float, down: float) -> float:
     return math.sqrt((p.north_m - north) ** 2 + (p.east_m - east) ** 2 + (p.down_m - down) ** 2)
 
 
-async def fly(port: int, start_fleet: Callable[..., Any]) -> list[str]:
+@contextlib.asynccontextmanager
+async def discovered(port: int, start_fleet: Callable[..., Any], speedup: float) -> AsyncIterator[tuple[Any, Any]]:
+    """MAVSDK listening on ``udpin://0.0.0.0:port`` before a one-vehicle fleet starts at ``speedup``;
+    (the system it discovers, the fleet). Fails if none is found within CONNECT_TIMEOUT_S."""
     config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(config) as drone:
         await drone.add_any_connection(f"udpin://0.0.0.0:{port}")  # listening before the fleet starts
-        fleet = start_fleet(port, vehicles=1, speedup=SPEEDUP)
-        f = Flight(fleet)
-
-        # --- discovery ------------------------------------------------------------------------
+        fleet = start_fleet(port, vehicles=1, speedup=speedup)
         system = await drone.first_autopilot(timeout_s=CONNECT_TIMEOUT_S)
         if system is None:
             fleet.check_alive()
             pytest.fail(f"MAVSDK found no autopilot within {CONNECT_TIMEOUT_S:g} s\n{fleet.output()}")
+        yield system, fleet
+
+
+async def fly(port: int, start_fleet: Callable[..., Any]) -> list[str]:
+    async with discovered(port, start_fleet, SPEEDUP) as (system, fleet):
+        f = Flight(fleet)
         f.log("autopilot discovered")
         assert await system.is_connected()
         assert await system.get_system_id() == 1
@@ -227,14 +234,7 @@ MAVSDK_HEARTBEAT_TIMEOUT_S = 3.0  # mavsdk_impl.hpp DEFAULT_HEARTBEAT_TIMEOUT_S,
 
 
 async def watch_connection(port: int, start_fleet: Callable[..., Any], speedup: float, seconds: float) -> list[bool]:
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as drone:
-        await drone.add_any_connection(f"udpin://0.0.0.0:{port}")
-        fleet = start_fleet(port, vehicles=1, speedup=speedup)
-        system = await drone.first_autopilot(timeout_s=CONNECT_TIMEOUT_S)
-        if system is None:
-            fleet.check_alive()
-            pytest.fail(f"MAVSDK found no autopilot within {CONNECT_TIMEOUT_S:g} s\n{fleet.output()}")
+    async with discovered(port, start_fleet, speedup) as (system, fleet):
         states = []
         end = time.monotonic() + seconds
         while time.monotonic() < end:

@@ -21,13 +21,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim.frames import LocalFrame
-from tests.sim.fleet.test_interop_mavsdk import CONNECT_TIMEOUT_S, Flight
+from tests.sim.fleet.test_interop_mavsdk import Flight, discovered
 
 SPEEDUP = 4.0  # no offboard here (MAVSDK's 20 Hz setpoints are what limits the speed-up elsewhere)
 TEST_TIMEOUT_S = 150.0  # wall s, the whole flight
@@ -73,15 +72,8 @@ def closest_m(track: Track, point: tuple[float, float, float], alt_radius_m: flo
 
 
 async def fly(port: int, start_fleet: Callable[..., Any]) -> dict[str, float]:
-    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    async with Mavsdk(config) as drone:
-        await drone.add_any_connection(f"udpin://0.0.0.0:{port}")
-        fleet = start_fleet(port, vehicles=1, speedup=SPEEDUP)
+    async with discovered(port, start_fleet, SPEEDUP) as (system, fleet):
         f = Flight(fleet)
-        system = await drone.first_autopilot(timeout_s=CONNECT_TIMEOUT_S)
-        if system is None:
-            fleet.check_alive()
-            pytest.fail(f"MAVSDK found no autopilot within {CONNECT_TIMEOUT_S:g} s\n{fleet.output()}")
         telemetry, action, mission = TelemetryAsync(system), ActionAsync(system), MissionAsync(system)
         home = await f.eventually(telemetry.home, lambda h: math.isfinite(h.latitude_deg) and h.latitude_deg != 0.0, 10.0, "home position")
         assert home is not None
