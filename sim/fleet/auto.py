@@ -258,13 +258,17 @@ class AutoModes:
     def plan(self, f: Fleet) -> NDArray[np.intp]:
         """Write this period's goals; the vehicles that have one."""
         s, mode, g, armed = f.settings, f.mode, self.goals, f.armed
+        hold = (mode == _HOLD) & armed & ~f.on_ground
+        mission = (mode == _MISSION) & ~f.scripted & (f.missions.count > 0) & armed
+        if not (hold | mission | (armed & ((mode == _RTL) | (mode == _POSCTL)))).any():
+            return np.empty(0, dtype=np.intp)  # nobody (a fleet on the ground, or on scripted missions)
         g.reset(s)
-        rows = np.flatnonzero((mode == _HOLD) & armed & ~f.on_ground)
+        rows = np.flatnonzero(hold)
         if rows.size:
             g.point(rows, f.hold[rows], f.ref, f.hold_yaw[rows])
             speed = f.hold_speed_m_s[rows]
             g.speed_h_m_s[rows] = np.minimum(np.where(np.isnan(speed), s["MPC_XY_CRUISE"], speed), s["MPC_XY_VEL_MAX"])
-        rows = np.flatnonzero((mode == _MISSION) & ~f.scripted & (f.missions.count > 0) & armed)
+        rows = np.flatnonzero(mission)
         if rows.size:
             f.missions.update(f.t_s, rows, f.pos_m, f.ref, f.on_ground, g, s)
         rows = np.flatnonzero((mode == _RTL) & armed)

@@ -468,6 +468,8 @@ class MissionProtocol:
         changed; MISSION_ITEM_REACHED for the items done, and repeated with the next MISSION_CURRENT."""
         f, link = self.link.fleet, self.link
         m = f.missions
+        if not m.count.any() and not (self.sent_total > 0).any():
+            return  # no mission anywhere, and every vehicle has said so: nothing can change (scripted fleets)
         state = m.state(f.mode == FlightMode.MISSION)
         changed = (m.seq != self.sent_current) | (state != self.sent_state) | (m.count != self.sent_total)
         if changed.any():

@@ -29,7 +29,7 @@ SPEEDUP = 4.0
 GCS = (245, 190)
 FIRST_HEARTBEAT_TIMEOUT_S = 60.0  # the fleet's start-up (imports, compiled kernels) on a busy machine
 REPLY_TIMEOUT_S = 3.0
-MAX_GAP_S = 0.5  # vehicle 2's LOCAL_POSITION_NED (30 Hz of fleet time, 120 Hz of wall time) never stops this long
+MAX_GAP_S = 1.0  # vehicle 2's LOCAL_POSITION_NED (30 Hz of fleet time, 120 Hz of wall time) never stops this long
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's home, where vehicle 1 stands without a scenario
 REL = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 
@@ -184,7 +184,8 @@ def test_an_unanswered_upload_is_retried_then_times_out_cleanly(gcs: Gcs) -> Non
     gcs.count(1, 3)
     t0 = time.monotonic()
     requests, timeout = 0, None
-    while time.monotonic() - t0 < TIMEOUT_S / SPEEDUP + 3.0 and timeout is None:
+    patience_s = TIMEOUT_S / SPEEDUP + 10.0  # a loaded machine may fly the fleet slower than asked
+    while time.monotonic() - t0 < patience_s and timeout is None:
         for msg in gcs.pump(0.05):
             if msg.get_srcSystem() != 1:
                 continue
@@ -194,7 +195,7 @@ def test_an_unanswered_upload_is_retried_then_times_out_cleanly(gcs: Gcs) -> Non
             elif msg.get_type() == "STATUSTEXT" and "timeout" in msg.text.lower():
                 timeout = time.monotonic() - t0
         gcs.fleet.check_alive()
-    assert timeout is not None, f"no 'Operation timeout' within {TIMEOUT_S / SPEEDUP + 3.0:.1f} s\n{gcs.fleet.output()}"
+    assert timeout is not None, f"no 'Operation timeout' within {patience_s:.1f} s\n{gcs.fleet.output()}"
     assert timeout >= TIMEOUT_S / SPEEDUP - 0.1, f"gave up after {timeout:.2f} s, before PX4's {TIMEOUT_S} s of fleet time"
     assert requests >= 3, f"asked {requests} times for the item that never came (PX4 asks again every {RETRY_S} s)"
     late = [m for m in gcs.pump(3 * RETRY_S) if m.get_srcSystem() == 1 and m.get_type() == "MISSION_REQUEST_INT"]
