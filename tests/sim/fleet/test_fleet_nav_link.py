@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim.fleet.mission import MissionState
+from sim.fleet.mission import MissionState, NavItem, NavKind
 from sim.fleet.px4 import FlightMode
 from sim.frames import LocalFrame
 from sim.params import VehicleParams
@@ -156,3 +156,32 @@ def test_the_new_parameters_read_and_set_and_the_capabilities(rig: Rig) -> None:
     caps = replies[0].capabilities
     assert caps & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT and caps & mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     assert not caps & (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+
+
+def test_return_mission_start_current_and_speed_commands(rig: Rig) -> None:
+    rig.pump(300)
+    f = rig.fleet
+    accepted, denied = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+    assert rig.command(1, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)[0].result == denied, "Return on the ground"
+    assert rig.command(0, mavlink.MAV_CMD_MISSION_START, 0, 0)[0].result == denied, "no mission"
+    f.load_mission(0, [NavItem(NavKind.WAYPOINT, (5.0, 0.0, 4.0)), NavItem(NavKind.WAYPOINT, (5.0, 5.0, 4.0))])
+    assert rig.command(0, mavlink.MAV_CMD_MISSION_START, 1, 1)[0].result == accepted
+    assert f.mode[0] == FlightMode.MISSION and f.missions.seq[0] == 1, "from item param1"
+    assert rig.command(0, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, 5)[0].result == denied, "not in the mission"
+    assert rig.command(0, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, 0)[0].result == accepted and f.missions.seq[0] == 0
+    assert rig.command(0, mavlink.MAV_CMD_DO_CHANGE_SPEED, 7, 3.0, -1)[0].result == denied, "no such speed type"
+    assert rig.command(0, mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 3.0, -1)[0].result == accepted and f.missions.speed_h_m_s[0] == 3.0
+    ack, _ = rig.command(0, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    assert ack.result == accepted and f.mode[0] == FlightMode.RTL
+    assert any(m.get_type() == "HEARTBEAT" and m.custom_mode == FlightMode.RTL.custom_mode for m, _ in rig.pump(2)), "announced at once"
+
+
+def test_manual_control_is_scaled_and_only_for_its_target(rig: Rig) -> None:
+    f, mav = rig.fleet, rig.client.mav
+    rig.silent_after(0, mav.manual_control_encode(SYSIDS[0], 1000, -500, 750, 32767, 0))
+    np.testing.assert_allclose(f.manual[0], [1.0, -0.5, 0.75, 0.0])  # INT16_MAX: the axis is unused, centred
+    assert f.manual_t_s[0] == pytest.approx(f.t_s)
+    rig.silent_after(0, mav.manual_control_encode(SYSIDS[1], 1000, 1000, 1000, 1000, 0))
+    np.testing.assert_allclose(f.manual[0], [1.0, -0.5, 0.75, 0.0], err_msg="MANUAL_CONTROL for another vehicle")
+    rig.silent_after(0, mav.manual_control_encode(SYSIDS[0], 5000, -5000, -20, 0, 0))
+    np.testing.assert_allclose(f.manual[0], [1.0, -1.0, 0.0, 0.0], err_msg="out of range: clipped")
