@@ -11,11 +11,15 @@ vehicles in one batch) at 0.01 s, under a small PX4-like flight stack:
 - ``OFFBOARD`` follows the last SET_POSITION_TARGET_LOCAL_NED (position, velocity and acceleration
   feed-forward per axis as its type_mask says) and falls back to ``HOLD`` after ``COM_OF_LOSS_T``
   without setpoints; entering it needs setpoints already flowing, as in PX4;
-- ``MISSION`` follows a scripted setpoint table (a path or a smooth-turn mission from a scenario),
-  then lands.
+- ``MISSION`` flies an uploaded mission (:mod:`sim.fleet.mission`), or a scripted setpoint table (a
+  path or a smooth-turn mission from a scenario) and then lands;
+- ``RTL`` returns home and lands, ``POSCTL`` flies MANUAL_CONTROL sticks (:mod:`sim.fleet.auto`);
+  ``HOLD`` in the air brakes to a stop and holds, or flies to a reposition point.
 
-The controller's reference is the mode's target after a PX4-like limiter (horizontal speed
-``MPC_XY_VEL_MAX``, climb and descent rates), and that reference is what the vehicle reports as its
+In Hold (in the air), Mission (uploaded), Return and position mode the controller's reference
+comes from the jerk-limited generator (:mod:`sim.fleet.trajectory`: speed, acceleration and jerk
+limits); in the other modes it is the mode's target after a PX4-like speed limiter (horizontal speed
+``MPC_XY_VEL_MAX``, climb and descent rates). That reference is what the vehicle reports as its
 setpoint. Everything is in each vehicle's local ENU frame with its home as origin; NED and
 geodetic coordinates exist only in the MAVLink layer (:mod:`sim.fleet.link`).
 """
@@ -30,15 +34,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.dynamics import N_REF, hover_state
+from sim.fleet.auto import AutoModes, RtlPhase, land_speed_m_s, stopping_point
+from sim.fleet.mission import Missions, NavItem, NavKind, SpeedKind
 from sim.fleet.px4 import PX4_DEFAULTS, FlightMode, LandedState
+from sim.fleet.script import ScriptTables, SetpointTable
 from sim.params import VehicleParams
 from sim.simulator import DT_S, Simulator
 from sim.wind import DrydenWind
 
 GROUND_CONTACT_M = 0.05  # below this height a landing vehicle has touched down
-TAKEOFF_REACHED_M = 0.1  # takeoff ends within this of the target altitude
 LIFTOFF_TARGET_M = 0.3  # an armed vehicle on the ground lifts off when its target is this high,
 LIFTOFF_CLIMB_M_S = 0.1  # or when it is asked to climb at least this fast
+
+# the modes as plain ints for the per-period array comparisons (an enum member lookup costs microseconds)
+_HOLD, _TAKEOFF, _LAND, _OFFBOARD = int(FlightMode.HOLD), int(FlightMode.TAKEOFF), int(FlightMode.LAND), int(FlightMode.OFFBOARD)
+_MISSION, _RTL, _POSCTL = int(FlightMode.MISSION), int(FlightMode.RTL), int(FlightMode.POSCTL)
+_NAV_TAKEOFF, _NAV_LAND, _RTL_LANDING = int(NavKind.TAKEOFF), int(NavKind.LAND), int(RtlPhase.LAND)
 
 
 class CommandResult(enum.IntEnum):
@@ -57,21 +68,6 @@ MASK_VEL = (8, 16, 32)
 MASK_ACC = (64, 128, 256)
 MASK_YAW = 1024
 MASK_YAW_RATE = 2048
-
-
-@dataclass(frozen=True)
-class SetpointTable:
-    """A scripted mission: references sampled every ``dt_s`` from ``t0_s`` (fleet time), in the
-    vehicle's local ENU frame, (K, 11) as :data:`sim.dynamics.N_REF`. Linear in between; after the
-    last sample the vehicle lands."""
-
-    t0_s: float
-    dt_s: float
-    refs: NDArray[np.float64]
-
-    @property
-    def end_s(self) -> float:
-        return self.t0_s + (self.refs.shape[0] - 1) * self.dt_s
 
 
 @dataclass(frozen=True)
@@ -125,35 +121,17 @@ class Fleet:
         self.started = np.zeros(b, dtype=bool)
         self.mission_begun = np.zeros(b, dtype=bool)
         self.start_s = np.array([v.start_s for v in self.vehicles])
-        self._table_t0, self._table_dt, self._table_len, self._tables = self._pack_tables()
+        self.script = ScriptTables([v.mission for v in self.vehicles])
         self.pos_m = np.zeros((b, 3))  # measured position, local ENU
         self.vel_m_s = np.zeros((b, 3))  # ground velocity, local ENU
         self.wind_m_s = np.zeros((b, 3))
-
-    # --- scripted missions: one padded array, so that sampling is vectorised ---------------------
-
-    def _pack_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
-        b = self.n
-        lengths = np.array([v.mission.refs.shape[0] if v.mission else 1 for v in self.vehicles], dtype=np.int64)
-        tables = np.zeros((b, int(lengths.max()), N_REF))
-        t0 = np.zeros(b)
-        dt = np.ones(b)
-        for i, v in enumerate(self.vehicles):  # set-up only
-            if v.mission is not None:
-                tables[i, : lengths[i]] = v.mission.refs
-                tables[i, lengths[i] :] = v.mission.refs[-1]
-                t0[i], dt[i] = v.mission.t0_s, v.mission.dt_s
-        return t0, dt, lengths, tables
-
-    def _mission_refs(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """(B, 11) scripted references at t, and whether each mission is over."""
-        u = (t_s - self._table_t0) / self._table_dt
-        k = np.clip(np.floor(u).astype(np.int64), 0, self._table_len - 1)
-        k1 = np.minimum(k + 1, self._table_len - 1)
-        frac = np.clip(u - k, 0.0, 1.0)[:, None]
-        rows = np.arange(self.n)
-        refs = self._tables[rows, k] * (1.0 - frac) + self._tables[rows, k1] * frac
-        return refs, u >= self._table_len - 1
+        # the auto modes: their goals, the jerk-limited reference generator, missions, Return
+        self.auto = AutoModes(b)
+        self.goals, self.rtl = self.auto.goals, self.auto.rtl
+        self.missions = Missions(b)
+        self.hold_speed_m_s = np.full(b, np.nan)  # reposition speed (NaN: MPC_XY_CRUISE)
+        self.manual = np.tile([0.0, 0.0, 0.5, 0.0], (b, 1))  # MANUAL_CONTROL x, y, z, r, normalised
+        self.manual_t_s = np.full(b, -np.inf)
 
     # --- commands ----------------------------------------------------------------------------------
 
@@ -162,7 +140,9 @@ class Fleet:
             if not self.armed[i]:
                 self.armed[i] = True
                 self.armed_since_s[i] = self.t_s
-                self._enter(i, FlightMode.HOLD)
+                # armed in Mission mode with a mission, the mission starts (PX4); else Hold
+                in_mission = self.mode[i] == FlightMode.MISSION and self._flies_upload(i)
+                self._enter(i, FlightMode.MISSION if in_mission else FlightMode.HOLD)
             return CommandResult.ACCEPTED
         if not self.on_ground[i] and not force:
             return CommandResult.DENIED  # PX4 refuses to disarm in the air unless forced
@@ -188,15 +168,27 @@ class Fleet:
         return self._enter(i, FlightMode.LAND) if self.armed[i] else CommandResult.ACCEPTED
 
     def set_mode(self, i: int, mode: FlightMode) -> CommandResult:
-        if mode is FlightMode.OFFBOARD and self.t_s - self.offboard_t_s[i] > self.settings["COM_OF_LOSS_T"]:
-            return CommandResult.TEMPORARILY_REJECTED  # PX4: offboard needs a setpoint stream first
-        if mode is FlightMode.MISSION and not self.scripted[i]:
-            return CommandResult.DENIED
+        refused = self._refusal(i, mode)
+        if refused is not None:
+            return refused
         if mode is FlightMode.TAKEOFF:
             return self.takeoff(i)
         if mode is FlightMode.LAND:
             return self.land(i)
         return self._enter(i, mode)
+
+    def _refusal(self, i: int, mode: FlightMode) -> CommandResult | None:
+        """Why vehicle i cannot enter ``mode`` now, or None."""
+        s = self.settings
+        if mode is FlightMode.OFFBOARD and self.t_s - self.offboard_t_s[i] > s["COM_OF_LOSS_T"]:
+            return CommandResult.TEMPORARILY_REJECTED  # PX4: offboard needs a setpoint stream first
+        if mode is FlightMode.MISSION and not (self.scripted[i] or self.missions.count[i] > 0):
+            return CommandResult.DENIED  # no mission
+        if mode is FlightMode.RTL and (not self.armed[i] or self.on_ground[i]):
+            return CommandResult.DENIED
+        if mode is FlightMode.POSCTL and self.t_s - self.manual_t_s[i] > s["COM_RC_LOSS_T"]:
+            return CommandResult.TEMPORARILY_REJECTED  # PX4: position mode needs manual control input
+        return None
 
     def set_offboard_setpoint(
         self,
@@ -216,11 +208,80 @@ class Fleet:
         self.offboard_mask[i] = int(type_mask)
         self.offboard_t_s[i] = self.t_s
 
+    # --- missions, Return, reposition, sticks ----------------------------------------------------------
+
+    def load_mission(self, i: int, items: list[NavItem], current: int = 0) -> None:
+        """Vehicle i's mission is now ``items`` (empty: none); it replaces a scenario's scripted
+        mission. Flying Mission mode, the vehicle goes on with the new mission (none: Hold)."""
+        self.scripted[i] = False
+        self.missions.load(i, items, current)
+        if self.mode[i] == _MISSION and not items:
+            self._enter(i, FlightMode.HOLD)
+        self._resume_mission(i)
+
+    def set_mission_current(self, i: int, seq: int) -> CommandResult:
+        if not self.missions.set_current(i, seq):
+            return CommandResult.DENIED
+        self._resume_mission(i)
+        return CommandResult.ACCEPTED
+
+    def start_mission(self, i: int, first: int | None = None) -> CommandResult:
+        """MAV_CMD_MISSION_START: Mission mode, from item ``first`` if given."""
+        if self.missions.count[i] == 0 and not self.scripted[i]:
+            return CommandResult.DENIED
+        if first is not None and not self.scripted[i] and not self.missions.set_current(i, first):
+            return CommandResult.DENIED
+        return self.set_mode(i, FlightMode.MISSION)
+
+    def change_speed(self, i: int, kind: SpeedKind, speed_m_s: float) -> CommandResult:
+        """MAV_CMD_DO_CHANGE_SPEED: the mission's speeds, and a reposition's."""
+        if not self.missions.change_speed(i, kind, speed_m_s):
+            return CommandResult.DENIED
+        if kind in (SpeedKind.AIRSPEED, SpeedKind.GROUNDSPEED) and speed_m_s != -1.0:
+            self.hold_speed_m_s[i] = speed_m_s if speed_m_s > 0 else np.nan
+        return CommandResult.ACCEPTED
+
+    def reposition(self, i: int, target_enu_m: NDArray[np.float64], speed_m_s: float, yaw_rad: float, change_mode: bool) -> CommandResult:
+        """MAV_CMD_DO_REPOSITION: fly to ``target_enu_m`` in Hold (NaN components: keep, from where the
+        vehicle can stop), at ``speed_m_s`` if > 0 (else MPC_XY_CRUISE), turning to ``yaw_rad`` (ENU;
+        NaN: keep). Without ``change_mode`` only in Hold. Denied on the ground."""
+        if not self.armed[i] or self.on_ground[i]:
+            return CommandResult.DENIED
+        if self.mode[i] != FlightMode.HOLD:
+            if not change_mode:
+                return CommandResult.DENIED
+            self._enter(i, FlightMode.HOLD)
+        base = stopping_point(self.ref[i : i + 1], self.settings)[0]
+        self.hold[i] = np.where(np.isnan(target_enu_m), base, target_enu_m)
+        self.hold_speed_m_s[i] = speed_m_s if math.isfinite(speed_m_s) and speed_m_s > 0 else np.nan
+        if math.isfinite(yaw_rad):
+            self.hold_yaw[i] = yaw_rad
+        return CommandResult.ACCEPTED
+
+    def set_manual_control(self, i: int, sticks: NDArray[np.float64]) -> None:
+        """MANUAL_CONTROL, normalised: x, y, r in [-1, 1], z in [0, 1]; flown in POSCTL only."""
+        self.manual[i] = sticks
+        self.manual_t_s[i] = self.t_s
+
+    def _flies_upload(self, i: int) -> bool:
+        return bool(not self.scripted[i] and self.missions.count[i] > 0)
+
+    def _resume_mission(self, i: int) -> None:
+        """Flying its uploaded mission, vehicle i (re)starts its current item."""
+        if self._flies_upload(i) and self.mode[i] == _MISSION and self.armed[i]:
+            self.missions.begin(i, self.t_s, self.ref[i, :3], bool(self.on_ground[i]), self.settings)
+
     def _enter(self, i: int, mode: FlightMode) -> CommandResult:
         self.mode[i] = int(mode)
         if mode is FlightMode.HOLD:
-            self.hold[i] = self.ref[i, :3] if not self.on_ground[i] else self.pos_m[i] * [1.0, 1.0, 0.0]
+            airborne = not self.on_ground[i]
+            self.hold[i] = stopping_point(self.ref[i : i + 1], self.settings)[0] if airborne else self.pos_m[i] * [1.0, 1.0, 0.0]
             self.hold_yaw[i] = self.ref[i, 9]
+            self.hold_speed_m_s[i] = np.nan
+        elif mode is FlightMode.MISSION:
+            self._resume_mission(i)
+        elif mode is FlightMode.RTL:
+            self.rtl.begin(i, self.ref[i, :3], self.settings)
         return CommandResult.ACCEPTED
 
     def _disarm(self, i: int) -> None:
@@ -239,29 +300,47 @@ class Fleet:
         for i in np.flatnonzero(go):  # rare events, not a per-period loop
             self.started[i] = True
             self.arm(int(i), True)
-            self.takeoff_alt_m[i] = max(self._tables[i, 0, 2], LIFTOFF_TARGET_M + 0.1)
+            self.takeoff_alt_m[i] = max(self.script.refs[i, 0, 2], LIFTOFF_TARGET_M + 0.1)
             self._enter(int(i), FlightMode.TAKEOFF)
-        mission_refs, mission_over = self._mission_refs(t)
-        waiting = (mode == FlightMode.TAKEOFF) | (mode == FlightMode.HOLD)
-        to_mission = self.scripted & self.started & ~self.mission_begun & ~self.on_ground & waiting & (t >= self._table_t0) & ~mission_over
-        mode[to_mission] = int(FlightMode.MISSION)
+        mission_refs, mission_over = self.script.sample(t)
+        waiting = (mode == _TAKEOFF) | (mode == _HOLD)
+        to_mission = self.scripted & self.started & ~self.mission_begun & ~self.on_ground & waiting & (t >= self.script.t0_s) & ~mission_over
+        mode[to_mission] = _MISSION
         self.mission_begun |= to_mission
-        mode[(mode == FlightMode.MISSION) & mission_over] = int(FlightMode.LAND)
-        lost = (mode == FlightMode.OFFBOARD) & (t - self.offboard_t_s > s["COM_OF_LOSS_T"])
+        mode[(mode == _MISSION) & mission_over & self.scripted] = _LAND
+        lost = (mode == _OFFBOARD) & (t - self.offboard_t_s > s["COM_OF_LOSS_T"])
         for i in np.flatnonzero(lost):
             self._enter(int(i), FlightMode.HOLD)
+        sticks_lost = (mode == _POSCTL) & (t - self.manual_t_s > s["COM_RC_LOSS_T"])
+        for i in np.flatnonzero(sticks_lost):  # PX4's manual control loss failsafe (NAV_RCL_ACT): Return
+            self._enter(int(i), FlightMode.RTL if self.armed[i] and not self.on_ground[i] else FlightMode.HOLD)
 
         target, vmax_up, vmax_dn = self._targets(mission_refs)
-        self.ref = self._limit(self.ref, target, vmax_up, vmax_dn)
+        new_ref = self._limit(self.ref, target, vmax_up, vmax_dn)
+        climb = (target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S)
+        descend = (mode == _LAND) | (target[:, 2] <= GROUND_CONTACT_M)
+        rows = self.auto.plan(self)
+        if rows.size:
+            new_ref[rows] = self.auto.references(self, rows)
+            g = self.goals
+            vz_goal = g.vel_m_s[rows, 2]
+            vel_mode = g.velocity_mode[rows]
+            climb[rows] = np.where(vel_mode, vz_goal > LIFTOFF_CLIMB_M_S, g.pos_m[rows, 2] > LIFTOFF_TARGET_M)
+            descend[rows] = np.where(vel_mode, vz_goal < -LIFTOFF_CLIMB_M_S, g.pos_m[rows, 2] <= GROUND_CONTACT_M)
+        self.ref = new_ref
+        for i in self.missions.rtl_requests:  # a mission's RETURN_TO_LAUNCH item
+            if self.mode[i] == _MISSION and self.armed[i] and not self.on_ground[i]:
+                self._enter(i, FlightMode.RTL)
+        self.missions.rtl_requests.clear()
 
         # lift-off and touch-down
-        airborne_target = self.armed & ((target[:, 2] > LIFTOFF_TARGET_M) | (target[:, 5] > LIFTOFF_CLIMB_M_S))
+        airborne_target = self.armed & climb
         self.on_ground &= ~airborne_target
         was_down = self.on_ground.copy()
         xy_before = self.sim.state[:, :2].copy()
         pos, wind = self.sim.step(self.ref)
         st = self.sim.state
-        touch = ~self.on_ground & (st[:, 2] <= GROUND_CONTACT_M) & ((mode == FlightMode.LAND) | (target[:, 2] <= GROUND_CONTACT_M))
+        touch = ~self.on_ground & (st[:, 2] <= GROUND_CONTACT_M) & descend
         self.on_ground |= touch
         self.landed_since_s[touch] = t
         crashed_low = ~self.on_ground & (st[:, 2] < 0.0)
@@ -282,12 +361,12 @@ class Fleet:
 
         # timers: auto-disarm after landing, or armed on the ground without taking off
         land_done = g & self.armed & (t - self.landed_since_s >= s["COM_DISARM_LAND"]) & (self.landed_since_s > self.armed_since_s)
-        idle = g & self.armed & (mode != FlightMode.TAKEOFF) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
+        idle = g & self.armed & (mode != _TAKEOFF) & (t - self.armed_since_s >= s["COM_DISARM_PRFLT"]) & (self.landed_since_s <= self.armed_since_s)
         for i in np.flatnonzero(land_done | idle):
             self._disarm(int(i))
         # takeoff ends when the climbing reference reaches the altitude (the PD has no integrator: in a
         # steady vertical wind the vehicle itself settles off it)
-        takeoff_done = (mode == FlightMode.TAKEOFF) & ~self.on_ground & (np.abs(self.ref[:, 2] - self.takeoff_alt_m) < 1e-9)
+        takeoff_done = (mode == _TAKEOFF) & ~self.on_ground & (np.abs(self.ref[:, 2] - self.takeoff_alt_m) < 1e-9)
         for i in np.flatnonzero(takeoff_done):
             self._enter(int(i), FlightMode.HOLD)
             self.hold[i, 2] = self.takeoff_alt_m[i]  # hold the altitude asked for, not where the climb ended
@@ -303,22 +382,22 @@ class Fleet:
         vup = np.full(self.n, s["MPC_Z_VEL_MAX_UP"])
         vdn = np.full(self.n, s["MPC_Z_VEL_MAX_DN"])
 
-        tk = mode == FlightMode.TAKEOFF
+        tk = mode == _TAKEOFF
         target[tk, :2] = ref[tk, :2]
         target[tk, 2] = self.takeoff_alt_m[tk]
         target[tk, 9] = ref[tk, 9]
         vup[tk] = s["MPC_TKO_SPEED"]
 
-        ld = mode == FlightMode.LAND
+        ld = mode == _LAND
         target[ld, :2] = ref[ld, :2]
         target[ld, 2] = -1.0  # keep descending until touch-down
         target[ld, 9] = ref[ld, 9]
-        vdn[ld] = s["MPC_LAND_SPEED"]
+        vdn[ld] = land_speed_m_s(self.pos_m[ld, 2], s)
 
-        ms = mode == FlightMode.MISSION
+        ms = mode == _MISSION
         target[ms] = mission_refs[ms]
 
-        ob = mode == FlightMode.OFFBOARD
+        ob = mode == _OFFBOARD
         if np.any(ob):
             target[ob] = self._offboard_targets(ob)
         disarmed = ~self.armed
@@ -367,8 +446,12 @@ class Fleet:
 
     def _update_landed_state(self) -> None:
         ls = np.full(self.n, int(LandedState.IN_AIR), dtype=np.int8)
-        ls[(self.mode == FlightMode.TAKEOFF) & ~self.on_ground] = int(LandedState.TAKEOFF)
-        ls[(self.mode == FlightMode.LAND) & ~self.on_ground] = int(LandedState.LANDING)
+        m, mi = self.mode, self.missions
+        in_mission = (m == _MISSION) & ~self.scripted & ~mi.finished
+        taking_off = (m == _TAKEOFF) | (in_mission & (mi.climb_first | (mi.kind == _NAV_TAKEOFF)))
+        landing = (m == _LAND) | (in_mission & mi.landing & (mi.kind == _NAV_LAND)) | ((m == _RTL) & (self.rtl.phase == _RTL_LANDING))
+        ls[taking_off & ~self.on_ground] = int(LandedState.TAKEOFF)
+        ls[landing & ~self.on_ground] = int(LandedState.LANDING)
         ls[self.on_ground] = int(LandedState.ON_GROUND)
         self.landed_state = ls
 

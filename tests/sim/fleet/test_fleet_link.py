@@ -9,6 +9,7 @@ timeout), so every message is paired with the state it was made from.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import socket
@@ -47,12 +48,18 @@ CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL  # 511
 CMD_GET_MESSAGE_INTERVAL = mavlink.MAV_CMD_GET_MESSAGE_INTERVAL  # 510
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_numba_thread() -> Iterator[None]:
+@contextlib.contextmanager
+def one_numba_thread() -> Iterator[None]:
     before = numba.get_num_threads()
     numba.set_num_threads(1)
     yield
     numba.set_num_threads(before)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_numba_thread() -> Iterator[None]:
+    with one_numba_thread():
+        yield
 
 
 # --- the client socket, the pump, the pairing of messages with states --------------------------------------
@@ -186,15 +193,23 @@ def make_rig(params: VehicleParams) -> Rig:
     return Rig(fleet, link, client)
 
 
-@pytest.fixture
-def rig(quad: VehicleParams) -> Iterator[Rig]:
+@contextlib.contextmanager
+def taking_off(params: VehicleParams) -> Iterator[Rig]:
     """Vehicle 0 (sysid 1) armed and taking off, vehicle 1 (sysid 7) disarmed on the ground."""
-    r = make_rig(quad)
+    r = make_rig(params)
     r.fleet.arm(0, True)
     r.fleet.takeoff(0)
-    yield r
-    r.link.close()
-    r.client.close()
+    try:
+        yield r
+    finally:
+        r.link.close()
+        r.client.close()
+
+
+@pytest.fixture
+def rig(quad: VehicleParams) -> Iterator[Rig]:
+    with taking_off(quad) as r:
+        yield r
 
 
 def ned(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -465,7 +480,7 @@ def _setpoint(mav: mavlink.MAVLink, frame: int, type_mask: int = 0) -> Any:
     return mav.set_position_target_local_ned_encode(0, 1, 1, frame, type_mask, 3.0, 4.0, -5.0, 1.0, 2.0, -0.5, 0.1, 0.2, 0.3, 0.3, 0.2)
 
 
-@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_BODY_FRD])
+@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FLU])
 def test_a_setpoint_in_another_frame_is_ignored_and_counted(rig: Rig, frame: int) -> None:
     rig.pump(200)
     bad = rig.link.stats.bad_input
