@@ -10,7 +10,7 @@ predicts that reference as PX4's multicopter navigator flies it, with the vehicl
   ``_DN``, the leg's speed the largest that keeps both;
 - speeds change at ``MPC_ACC_HOR`` (trapezoidal: no jerk limit); a waypoint without hold time
   followed by another is flown through at the speed that turns onto the next leg at half of
-  ``MPC_ACC_HOR`` on a circle touching both legs ``NAV_ACC_RAD`` from the corner,
+  ``MPC_ACC_HOR`` on a circle touching both legs an acceptance radius (param2, else ``NAV_ACC_RAD``) from the corner,
   ``sqrt(a r / tan(turn / 2))``; every other item is stopped at, and its hold time (param1) waited;
 - a takeoff climbs straight up at ``MPC_TKO_SPEED``; a land item flies over its point and descends at
   ``MPC_Z_V_AUTO_DN``, at ``MPC_LAND_SPEED`` in its last 5 m; after the last item (or a land, or an
@@ -115,8 +115,12 @@ def mission_reference(
     acc = s["MPC_ACC_HOR"]
     # the legs: (target, speed limit along the leg, hold after, stop at it, item kind)
     targets: list[tuple[NDArray[np.float64], float, float, bool]] = []
+    radii: dict[int, float] = {}  # target index -> acceptance radius, where the item gives one
     here = np.asarray(pos_now_m, dtype=float)
     prev = here
+    for it in items[: max(current_seq, 0)]:  # a speed change already flown past still holds
+        if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and it.param2 > 0 and int(it.param1) in (0, 1):
+            cruise = float(it.param2)
     for k in range(max(current_seq, 0), len(items)):
         it, p = items[k], items_enu_m[k]
         if it.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
@@ -143,6 +147,8 @@ def mission_reference(
         if not np.all(np.isfinite(p)):
             break
         hold = math.inf if it.command == mavlink.MAV_CMD_NAV_LOITER_UNLIM else max(float(it.param1), 0.0) if math.isfinite(it.param1) else 0.0
+        if it.command == mavlink.MAV_CMD_NAV_WAYPOINT and math.isfinite(it.param2) and it.param2 > 0:
+            radii[len(targets)] = float(it.param2)  # its own acceptance radius
         targets.append((p.copy(), cruise, hold, hold > 0))
         prev = p
     if not targets:
@@ -155,7 +161,7 @@ def mission_reference(
             ends.append(0.0)
             continue
         leg_in, leg_out = points[j + 1] - points[j], points[j + 2] - points[j + 1]
-        ends.append(min(_corner_speed(leg_in, leg_out, s["NAV_ACC_RAD"], acc / 2.0), v_max, targets[j + 1][1]))
+        ends.append(min(_corner_speed(leg_in, leg_out, radii.get(j, s["NAV_ACC_RAD"]), acc / 2.0), v_max, targets[j + 1][1]))
     times, positions = [np.zeros(1)], [here[None]]
     t0, v_in = 0.0, min(max(speed_now_m_s, 0.0), cruise)
     for j, (goal, v_max, hold, _stop) in enumerate(targets):

@@ -74,3 +74,11 @@ def test_a_live_vehicle_in_its_mission_is_forecast_along_the_rest_of_it() -> Non
     at = {s: inp.plan_m[int(np.argmin(np.abs(inp.plan_t_s - (1002.0 + s))))] for s in (10.0, 30.0)}
     assert at[10.0][0] == pytest.approx(10.0 + 50.0, abs=2.0) and abs(at[10.0][1]) < 0.5  # still on the first leg
     assert at[30.0][0] == pytest.approx(100.0, abs=0.5) and 40.0 < at[30.0][1] < 70.0  # turned north at the corner
+
+
+def test_a_speed_change_already_flown_past_still_sets_the_speed() -> None:
+    items = [item(0, mavlink.MAV_CMD_DO_CHANGE_SPEED, 1.0, 9.0), item(1), item(2)]
+    enu = np.vstack([np.full(3, np.nan), SQUARE_ENU[1:3]])
+    t, pos = mission_reference(np.array([50.0, 0.0, 20.0]), 9.0, items, enu, 1, mission_params({}), 30.0)  # current: item 1
+    v = np.hypot(*np.diff(pos[:, :2], axis=0).T) / np.diff(t)
+    assert v.max() == pytest.approx(9.0, abs=1e-6)  # not MPC_XY_CRUISE's 5 m/s

@@ -197,8 +197,8 @@ def run(n_flights: int = 60, fit_seed: int = 11, test_seed: int = 12, write: boo
     }
 
 
-def print_report(r: dict[str, Any]) -> None:
-    print(f"intent sources on {r['forecasts_per_source']} forecasts of {r['flights']} simulated smooth-turn flights (test seed {r['test_seed']})")
+def print_tables(r: dict[str, Any]) -> None:
+    """The two tables of a report (the model's own interval, and with the intent spread): RMSE and coverage per source."""
     for label, key in (("90 % interval: the model's own", "model_interval_only"), ("90 % interval with the intent spread", "with_intent_spread")):
         print(f"\n{label}")
         print(f"{'intent source':32s}" + "".join(f"{'RMSE ' + h:>11s}{'cov xyz':>9s}{'cov axis':>9s}" for h in ("10s", "30s", "60s")))
@@ -206,8 +206,13 @@ def print_report(r: dict[str, Any]) -> None:
             cells = ""
             for h in ("10s", "30s", "60s"):
                 c = row[h]
-                cov = f"{c['coverage_xyz']:9.2f}{c['coverage_axis']:9.2f}" if "coverage_xyz" in c else f"{'':9s}{'':9s}"
+                cov = f"{c['coverage_xyz']:9.2f}{c['coverage_axis']:9.2f}" if "coverage_xyz" in c else " " * 18
                 cells += f"{c['rmse_m']:11.2f}{cov}"
             print(f"{src:32s}{cells}")
+
+
+def print_report(r: dict[str, Any]) -> None:
+    print(f"intent sources on {r['forecasts_per_source']} forecasts of {r['flights']} simulated smooth-turn flights (test seed {r['test_seed']})")
+    print_tables(r)
     if r["written"]:
         print(f"\nintent spread written to {r['written']}")

@@ -163,23 +163,31 @@ def run_real_flights(args: argparse.Namespace) -> int:
     return 0
 
 
-def _intent_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--flights", type=int, default=100, help="simulated flights per seed, 3 forecasts each (default: 100)")
-    p.add_argument("--write", action="store_true", help="store the fitted intent spread as service/intent_spread.json")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+def _fit_arguments(size: str, size_default: int, size_help: str, write_help: str) -> Callable[[argparse.ArgumentParser], None]:
+    def add(p: argparse.ArgumentParser) -> None:
+        p.add_argument(f"--{size}", type=int, default=size_default, help=f"{size_help} (default: {size_default})")
+        p.add_argument("--write", action="store_true", help=write_help)
+        p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    return add
 
 
-def run_intent(args: argparse.Namespace) -> int:
-    from trajcast.bench.intent import print_report, run
+def _run_fit(module: str, size: str, minimum: int, keyword: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        import importlib
 
-    if args.flights < 10:
-        raise ConfigError(f"--flights must be at least 10, got {args.flights}")
-    report = run(n_flights=args.flights, write=args.write)
-    if args.json:
-        _print_json(report)
-    else:
-        print_report(report)
-    return 0
+        bench = importlib.import_module(f"trajcast.bench.{module}")
+        n = getattr(args, size)
+        if n < minimum:
+            raise ConfigError(f"--{size} must be at least {minimum}, got {n}")
+        report = bench.run(**{keyword: n}, write=args.write)
+        if args.json:
+            _print_json(report)
+        else:
+            bench.print_report(report)
+        return 0
+
+    return run
 
 
 BENCHES: tuple[BenchCommand, ...] = (
@@ -198,8 +206,15 @@ BENCHES: tuple[BenchCommand, ...] = (
     BenchCommand(
         "intent",
         "forecasts by intent source (declared plan, streamed setpoints, nothing) with their interval coverage; fits the intent spread",
-        _intent_arguments,
-        run_intent,
+        _fit_arguments("flights", 100, "simulated flights per seed, 3 forecasts each", "store the fitted intent spread as service/intent_spread.json"),
+        _run_fit("intent", "flights", 10, "n_flights"),
+        needs_torch=True,
+    ),
+    BenchCommand(
+        "missions",
+        "forecasts of simulated vehicles flying missions: the mission known (intent: mission) or not, beside the baselines, with interval coverage",
+        _fit_arguments("vehicles", 24, "simulated vehicles per half (fit, test), each flying its own mission", "store the mission rows of the intent spread"),
+        _run_fit("missions", "vehicles", 2, "n_vehicles"),
         needs_torch=True,
     ),
     BenchCommand("fleet", "simulated vehicles in one process: can they keep real time at PX4's default rates?", _fleet_arguments, run_fleet),
