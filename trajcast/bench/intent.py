@@ -7,10 +7,12 @@ so far only (the last one moved on with its velocity), or from nothing (``servic
 from the motion). Beside them the one-line baselines at the same times: at the last setpoint, and
 constant velocity.
 
-Flights of the first seed fit the intent spread (``k`` per source and lead time, so that each axis's
-90 % interval covers 90 % of the flown positions); ``--write`` stores it as service/intent_spread.json.
-Flights of another seed are then scored: RMSE and the share of flown positions inside the 90 %
-interval (all three axes at once, and per axis) at 10, 30 and 60 s, which is the honest check.
+With ``--write``, flights of the first seed fit the intent spread (``k`` per source and lead time, so
+that all three axes are inside together for 90 % of the flown positions) and store it as
+service/intent_spread.json (run ``trajcast bench missions --write`` after it: it adds the mission
+rows and widens the others to cover mission traffic too). Flights of another seed are then scored
+with the table (without ``--write``, the shipped one): RMSE and the share of flown positions inside
+the 90 % interval (all three axes at once, and per axis) at 10, 30 and 60 s, the honest check.
 """
 
 from __future__ import annotations
@@ -179,12 +181,14 @@ def score(s: Samples, fc: dict[str, tuple[NDArray[np.float64], NDArray[np.float6
 
 
 def run(n_flights: int = 60, fit_seed: int = 11, test_seed: int = 12, write: bool = False) -> dict[str, Any]:
-    from service.intent import SPREAD_FILE
+    from service.intent import SPREAD_FILE, spread_table
 
-    fit = samples(n_flights, fit_seed)
-    table = fit_spread(fit, forecast_all(fit, False), fit_seed, n_flights)
-    if write:
+    if write:  # fitted on the first seed and stored; else the shipped table is scored
+        fit = samples(n_flights, fit_seed)
+        table = fit_spread(fit, forecast_all(fit, False), fit_seed, n_flights)
         SPREAD_FILE.write_text(json.dumps(table.to_json(), indent=1) + "\n")
+    else:
+        table = spread_table()
     test = samples(n_flights, test_seed)
     return {
         "flights": n_flights,

@@ -8,9 +8,11 @@ setpoints from the rest of the mission (``service.live.missions``, the forecast'
 from the setpoints streamed so far (the reference it reports, moved on with its velocity), or from
 nothing (the motion); beside "at the last setpoint" and constant velocity at the same times.
 
-The first half of the vehicles fits the ``mission`` rows of the intent spread (``--write`` stores
-them in service/intent_spread.json beside the smooth-turn rows of ``trajcast bench intent``); the
-other half is scored: RMSE and the share of flown positions inside the 90 % interval at 10, 30, 60 s.
+With ``--write`` the first half of the vehicles fits the ``mission`` rows of the intent spread and
+widens its ``setpoints`` and ``none`` rows where mission traffic needs more than the smooth turns of
+``trajcast bench intent --write`` (run first); stored in service/intent_spread.json. The other half
+is scored with the table (without ``--write``, the shipped one): RMSE and the share of flown
+positions inside the 90 % interval at 10, 30, 60 s.
 """
 
 from __future__ import annotations
@@ -145,28 +147,39 @@ def samples(n_vehicles: int, seed: int) -> Samples:
     return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead)
 
 
-def run(n_vehicles: int = 24, fit_seed: int = 21, test_seed: int = 22, write: bool = False) -> dict[str, Any]:
-    from service.intent import MIN_SPEED_M_S, SPREAD_FILE, IntentSource, SpreadTable, spread_table
+def _fit_into(base: Any, fit: Samples, n_vehicles: int, fit_seed: int) -> Any:
+    """The table with its mission rows fitted on mission traffic, and its setpoints and none rows
+    widened where mission traffic needs more than the smooth turns they were fitted on."""
+    from service.intent import MIN_SPEED_M_S, IntentSource, SpreadTable
 
-    fit = samples(n_vehicles, fit_seed)
     raw = forecast_all(fit, False)
-    pred, hw = raw[IntentSource.MISSION.value]
-    err = np.abs(pred - fit.truth_m)
     scale = np.maximum(fit.speed_m_s, MIN_SPEED_M_S)[:, None]
-    fitted = [_fit_lead(err[:, m], hw[:, m], scale) for m in range(fit.lead_s.size)]
-    base = spread_table()
-    if base is None:
-        raise RuntimeError(f"no intent spread table at {SPREAD_FILE}: run trajcast bench intent --write first")
-    k_h = dict(base.k_h)
-    k_z = dict(base.k_z)
-    k_h[IntentSource.MISSION] = np.interp(base.lead_s, fit.lead_s, [h for h, _ in fitted])
-    k_z[IntentSource.MISSION] = np.interp(base.lead_s, fit.lead_s, [z for _, z in fitted])
+    k_h, k_z = dict(base.k_h), dict(base.k_z)
+    for src in (IntentSource.MISSION, IntentSource.SETPOINTS, IntentSource.NONE):
+        pred, hw = raw[src.value]
+        err = np.abs(pred - fit.truth_m)
+        fitted = [_fit_lead(err[:, m], hw[:, m], scale) for m in range(fit.lead_s.size)]
+        h = np.interp(base.lead_s, fit.lead_s, [a for a, _ in fitted])
+        z = np.interp(base.lead_s, fit.lead_s, [b for _, b in fitted])
+        if src is IntentSource.MISSION:
+            k_h[src], k_z[src] = h, z
+        else:
+            k_h[src], k_z[src] = np.maximum(k_h[src], h), np.maximum(k_z[src], z)
     provenance = dict(base.provenance)
-    provenance["mission"] = (
-        f"trajcast bench missions --write: {n_vehicles} fleet vehicles flying random missions (seed {fit_seed}), {fit.truth_m.shape[0]} forecasts"
-    )
-    table = SpreadTable(base.lead_s, k_h, k_z, provenance)
-    if write:
+    n_fit = fit.truth_m.shape[0]
+    provenance["mission"] = f"trajcast bench missions --write: {n_vehicles} fleet vehicles flying random missions (seed {fit_seed}), {n_fit} forecasts"
+    provenance["setpoints, none"] = "the larger of the smooth-turn fit and the mission fit at each lead"
+    return SpreadTable(base.lead_s, k_h, k_z, provenance)
+
+
+def run(n_vehicles: int = 24, fit_seed: int = 21, test_seed: int = 22, write: bool = False) -> dict[str, Any]:
+    from service.intent import SPREAD_FILE, spread_table
+
+    table = spread_table()
+    if table is None:
+        raise RuntimeError(f"no intent spread table at {SPREAD_FILE}: run trajcast bench intent --write first")
+    if write:  # fitted on the first half and stored; else the shipped table is scored
+        table = _fit_into(table, samples(n_vehicles, fit_seed), n_vehicles, fit_seed)
         SPREAD_FILE.write_text(json.dumps(table.to_json(), indent=1) + "\n")
     test = samples(n_vehicles, test_seed)
     return {
