@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import select
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,8 +77,99 @@ def run_cli(*args: str, cwd: Path | None = None, timeout_s: float = 300.0) -> su
 
 
 @pytest.fixture(scope="session")
-def cli():
+def cli() -> Callable[..., subprocess.CompletedProcess[str]]:
     return run_cli
+
+
+# --- runs that end in an error: forked from a warm interpreter ---------------------------------------
+
+
+FORKSERVER = Path(__file__).with_name("cli_forkserver.py")
+FORKSERVER_START_S = 120.0  # its imports (torch, numba, scipy) on a busy 2-core machine
+# What a child may have set otherwise than the server: variables trajcast reads when a command runs
+# (TRAJCAST_*), and pytest's own (PYTEST_CURRENT_TEST names the test). Any other difference (PYTHON*,
+# OMP_*, NUMBA_* ... are read when the interpreter or a library starts) and the run gets a fresh
+# interpreter instead.
+RUN_TIME_ENV = ("TRAJCAST_", "PYTEST_")
+
+
+class ForkServer:
+    """``trajcast ARGS`` in a process forked from tests/cli_forkserver.py (see there): a real process
+    with its own pid, file descriptors, working directory, environment and exit code, without a fresh
+    interpreter's seconds of importing torch, numba and scipy. For the runs that end at argument or
+    input checking; every command is also run in a fresh interpreter by the tests of its happy path."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.env = dict(os.environ, PYTHONPATH=str(REPO))
+        self.log = folder / "server.log"
+        self.lock = threading.Lock()
+        self.runs = 0
+        self._buf = b""
+        req_r, self._requests = os.pipe()
+        self._replies, rep_w = os.pipe()
+        argv = [sys.executable, "-c", FORKSERVER.read_text(), str(req_r), str(rep_w)]
+        with self.log.open("wb") as log:
+            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log, cwd=REPO, env=self.env, pass_fds=(req_r, rep_w))
+        os.close(req_r)
+        os.close(rep_w)
+        ready = self._reply(time.monotonic() + FORKSERVER_START_S)
+        printed = self.log.read_text(errors="replace")
+        if not ready.get("ready") or printed:  # a warning at import would be a line more on a command's stderr
+            self.close()
+            raise RuntimeError(f"the CLI fork server did not start cleanly: {ready}\n{printed}")
+
+    def _reply(self, deadline: float) -> dict[str, int]:
+        while b"\n" not in self._buf:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not select.select([self._replies], [], [], remaining)[0]:
+                raise subprocess.TimeoutExpired("cli fork server", 0.0)
+            chunk = os.read(self._replies, 65536)
+            if not chunk:
+                raise RuntimeError(f"the CLI fork server exited ({self.proc.poll()})\n{self.log.read_text(errors='replace')}")
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        return json.loads(line)
+
+    def run(self, *args: str, cwd: Path | None = None, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
+        """As :func:`run_cli`: stdout and stderr as text, the exit code; TimeoutExpired (the run killed) after timeout_s."""
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        differ = {k for k in env.keys() | self.env.keys() if env.get(k) != self.env.get(k)}
+        if any(not k.startswith(RUN_TIME_ENV) for k in differ):
+            return run_cli(*args, cwd=cwd, timeout_s=timeout_s)
+        cmd = [sys.executable, "-m", "trajcast.cli", *args]
+        with self.lock:
+            self.runs += 1
+            out, err = self.folder / f"{self.runs}.stdout", self.folder / f"{self.runs}.stderr"
+            request = {"argv": list(args), "cwd": str(cwd or REPO), "env": env, "stdout": str(out), "stderr": str(err)}
+            os.write(self._requests, json.dumps(request).encode() + b"\n")
+            pid = self._reply(time.monotonic() + FORKSERVER_START_S)["pid"]
+            try:
+                code = self._reply(time.monotonic() + timeout_s)["returncode"]
+            except subprocess.TimeoutExpired:
+                os.kill(pid, signal.SIGKILL)
+                self._reply(time.monotonic() + FORKSERVER_START_S)
+                raise subprocess.TimeoutExpired(cmd, timeout_s, out.read_text(), err.read_text()) from None
+        return subprocess.CompletedProcess(cmd, code, out.read_text(), err.read_text())
+
+    def close(self) -> None:
+        os.close(self._requests)  # EOF: the server ends
+        try:
+            self.proc.wait(timeout=30)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            os.close(self._replies)
+
+
+@pytest.fixture(scope="session")
+def cli_forked(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., subprocess.CompletedProcess[str]]]:
+    """:func:`run_cli` for runs that end in an error, each in a process forked from a warm
+    interpreter (:class:`ForkServer`): the same exit code, stdout and stderr, in a fraction of the time."""
+    server = ForkServer(tmp_path_factory.mktemp("cli-forkserver"))
+    yield server.run
+    server.close()
 
 
 # --- models: a tiny dataset and small models, built once per session ------------------------------

@@ -92,3 +92,23 @@ def test_sim_does_not_import_torch() -> None:
     code = "import sys, sim.dataset, sim.simulator, sim.plot; import trajcast.cli; print('torch' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parents[1])
     assert proc.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--version"], ["simulate", "--duration", "nan", "--out", "x"], ["flights", "list"], ["fleet", "--vehicles", "2", "--target", "udp:127.0.0.1:9"]],
+    ids=["exit-0", "bad-input", "cwd-and-env", "signal"],
+)
+def test_the_fork_server_runs_a_command_as_a_fresh_interpreter_does(args: list[str], cli, cli_forked, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """tests/conftest.py's ``cli_forked``, which the bad-input tests of the commands that import torch use:
+    the same exit code, stdout and stderr as a fresh interpreter, in the same working directory and
+    environment; a run past its timeout is killed and raises TimeoutExpired, as subprocess.run does."""
+    monkeypatch.setenv("TRAJCAST_FLIGHTS_DB", str(tmp_path / "nowhere.sqlite"))
+    if args[0] == "fleet":  # runs until stopped
+        for run in (cli, cli_forked):
+            with pytest.raises(subprocess.TimeoutExpired):
+                run(*args, cwd=tmp_path, timeout_s=1.0)
+        return
+    fresh, forked = cli(*args, cwd=tmp_path), cli_forked(*args, cwd=tmp_path)
+    assert (forked.returncode, forked.stdout, forked.stderr) == (fresh.returncode, fresh.stdout, fresh.stderr)
+    assert forked.args == fresh.args

@@ -2,7 +2,8 @@
 127.0.0.1 from ``trajcast fleet`` processes, a real SQLite flight database in tmp_path.
 
 The fleet starts first (it sends to a port nobody listens on yet); once it prints its banner, the
-bridge is started on that port, so the bridge hears the vehicles for its whole ``--duration``.
+bridge is started on that port, so the bridge hears the vehicles for its whole ``--duration``. Bad
+input is refused by processes forked from a warm interpreter (``cli_forked``, tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -304,13 +305,13 @@ def test_bridge_listens_on_two_ports_and_tracks_a_vehicle_from_each(tmp_path: Pa
         pytest.param(("--signing", "sometimes"), ("--signing", "invalid choice"), id="signing-mode"),
     ],
 )
-def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needles: tuple[str, ...]) -> None:
+def test_bridge_bad_input_is_one_line_and_exit_2(cli_forked: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needles: tuple[str, ...]) -> None:
     full = ["bridge", "--no-record", *args]
     if "--listen" not in args:  # should the input be accepted, listen where nobody else does
         full += ["--listen", "udpin:127.0.0.1:0"]
     if "--duration" not in args:  # ... and end
         full += ["--duration", "1"]
-    proc = cli(*full, cwd=tmp_path, timeout_s=120.0)
+    proc = cli_forked(*full, cwd=tmp_path, timeout_s=120.0)
     assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stderr and proc.stdout == "", (proc.stdout, proc.stderr)
     lines = proc.stderr.strip().splitlines()
@@ -329,10 +330,10 @@ def test_bridge_bad_input_is_one_line_and_exit_2(cli: Callable[..., Run], tmp_pa
     ],
 )
 def test_bridge_bad_signing_keys_from_the_environment_are_one_line(
-    cli: Callable[..., Run], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, env: str, needle: str
+    cli_forked: Callable[..., Run], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, env: str, needle: str
 ) -> None:
     monkeypatch.setenv("TRAJCAST_MAVLINK_SIGNING_KEYS", env)
-    proc = cli("bridge", "--no-record", "--signing", "verify", "--listen", "udpin:127.0.0.1:0", "--duration", "1", cwd=tmp_path, timeout_s=120.0)
+    proc = cli_forked("bridge", "--no-record", "--signing", "verify", "--listen", "udpin:127.0.0.1:0", "--duration", "1", cwd=tmp_path, timeout_s=120.0)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, (proc.returncode, proc.stderr)
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], proc.stderr
@@ -376,9 +377,9 @@ def test_bench_ingest_json_has_a_row_per_implementation(cli: Callable[..., Run],
 
 
 @pytest.mark.parametrize(("args", "needle"), [(("--vehicles", "0"), "--vehicles"), (("--seconds", "0"), "--seconds")], ids=["vehicles-0", "seconds-0"])
-def test_bench_ingest_bad_sizes_are_one_line(cli: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needle: str) -> None:
+def test_bench_ingest_bad_sizes_are_one_line(cli_forked: Callable[..., Run], tmp_path: Path, args: tuple[str, ...], needle: str) -> None:
     full = ("bench", "ingest", *args, *(("--seconds", "1") if "--seconds" not in args else ("--vehicles", "2")))
-    proc = cli(*full, cwd=tmp_path, timeout_s=120.0)
+    proc = cli_forked(*full, cwd=tmp_path, timeout_s=120.0)
     assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
     assert "Traceback" not in proc.stderr and proc.stdout == "", (proc.stdout, proc.stderr)
     lines = proc.stderr.strip().splitlines()

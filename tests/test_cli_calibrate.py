@@ -65,7 +65,7 @@ def _csv(path: Path, t: np.ndarray, sp: np.ndarray, pos: np.ndarray) -> Path:
     return path
 
 
-def test_bad_input_is_one_line(cli, tmp_path: Path) -> None:
+def test_bad_input_is_one_line(cli, cli_forked, tmp_path: Path) -> None:
     t = np.arange(0, 20.0, 0.01)
     sp = np.tile([1.0, 2.0, 10.0], (t.size, 1))
     hover = _csv(tmp_path / "hover.csv", t, sp, sp + 0.01)
@@ -83,8 +83,13 @@ def test_bad_input_is_one_line(cli, tmp_path: Path) -> None:
         ((nan, out), "non-finite"),
         ((hover, str(tmp_path / "p.json")), "--out must name a .toml file"),
     ]
-    with ThreadPoolExecutor(len(cases)) as pool:  # four interpreters at once: each spends its time importing
-        procs = list(pool.map(lambda c: cli("calibrate", "--flight", str(c[0][0]), "--out", c[0][1]), cases))
+    # the last case in a fresh interpreter (the calibration above needs ../shared/flights, which may be
+    # absent), beside the others, each in a process forked from a warm one (tests/conftest.py)
+    *forked, (fresh, _) = cases
+    with ThreadPoolExecutor(1) as pool:
+        in_fresh = pool.submit(cli, "calibrate", "--flight", str(fresh[0]), "--out", fresh[1])
+        procs = [cli_forked("calibrate", "--flight", str(flight), "--out", out_path) for (flight, out_path), _ in forked]
+        procs.append(in_fresh.result())
     for proc, (_, needle) in zip(procs, cases, strict=True):
         _one_line_error(proc, needle)
     assert not (tmp_path / "p.toml").exists()

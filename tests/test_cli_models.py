@@ -1,7 +1,8 @@
 """The model commands as a user runs them: real ``trajcast`` subprocesses on small data in tmp_path.
 
 simulate -> train (dataset, flight) -> models list/show -> finetune -> predict -> evaluate, bad
-arguments (one line on stderr, exit code != 0, no traceback), and ``reproduce --quick``: that run
+arguments (one line on stderr, exit code != 0, no traceback; processes forked from a warm interpreter,
+``cli_forked`` in tests/conftest.py), and ``reproduce --quick``: that run
 takes about a minute, so tests/conftest.py starts it in the background right after collection and
 the last test here checks what it wrote.
 """
@@ -12,7 +13,6 @@ import json
 import shutil
 import subprocess
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -204,8 +204,10 @@ BAD_CASES = {
 
 
 @pytest.fixture(scope="module")
-def bad_runs(ws: Workspace, cli: Callable[..., Run]) -> dict[str, Run]:
-    """Every bad command run once, two at a time (each is a fresh interpreter importing torch)."""
+def bad_runs(ws: Workspace, cli_forked: Callable[..., Run]) -> dict[str, Run]:
+    """Every bad command run once, each in its own process forked from a warm interpreter (conftest's
+    ForkServer: a fresh interpreter would spend seconds importing torch first; the happy paths above
+    run every one of these commands in one)."""
     text = ws.flight.read_text().splitlines()
     fields = text[5].split(",")
     fields[6] = "1.2.3"
@@ -222,10 +224,9 @@ def bad_runs(ws: Workspace, cli: Callable[..., Run]) -> dict[str, Run]:
         args = [a.format(**subst) for a in BAD_CASES[case][0]]
         if "--registry" not in args:
             args += ws.reg()
-        return cli(*args, cwd=ws.root)
+        return cli_forked(*args, cwd=ws.root)
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(zip(BAD_CASES, pool.map(run, BAD_CASES), strict=True))
+    return {case: run(case) for case in BAD_CASES}
 
 
 @pytest.mark.parametrize("case", list(BAD_CASES))

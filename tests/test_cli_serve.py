@@ -1,4 +1,5 @@
-"""`trajcast serve`: bad settings end with one line and exit 2; it serves, and stops on SIGTERM."""
+"""`trajcast serve`: bad settings end with one line and exit 2 (processes forked from a warm interpreter,
+``cli_forked`` in tests/conftest.py); it serves, and stops on SIGTERM (a fresh interpreter)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import httpx
+import pytest
 
 CLI = [sys.executable, "-m", "trajcast.cli"]
 
@@ -20,21 +23,22 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *args], check=False, capture_output=True, text=True, timeout=60, env={**os.environ, **(env or {})})
+Run = subprocess.CompletedProcess[str]
 
 
-def test_auth_on_without_credentials_is_refused_at_start_up() -> None:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("TRAJCAST_")}
-    r = subprocess.run([*CLI, "serve", "--port", "0"], check=False, capture_output=True, text=True, timeout=60, env=env)
+def test_auth_on_without_credentials_is_refused_at_start_up(cli_forked: Callable[..., Run], monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in [k for k in os.environ if k.startswith("TRAJCAST_")]:
+        monkeypatch.delenv(name)
+    r = cli_forked("serve", "--port", "0", timeout_s=60)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "auth is on but no JWKS" in r.stderr
 
 
-def test_bad_settings_name_the_field() -> None:
-    r = _run("serve", "--no-auth", "--mavlink", "tcp:1.2.3.4:5")
+def test_bad_settings_name_the_field(cli_forked: Callable[..., Run], monkeypatch: pytest.MonkeyPatch) -> None:
+    r = cli_forked("serve", "--no-auth", "--mavlink", "tcp:1.2.3.4:5", timeout_s=60)
     assert r.returncode == 2 and "mavlink" in r.stderr and r.stderr.count("\n") == 1
-    r = _run("serve", "--no-auth", env={"TRAJCAST_MAX_HORIZON_S": "-5"})
+    monkeypatch.setenv("TRAJCAST_MAX_HORIZON_S", "-5")
+    r = cli_forked("serve", "--no-auth", timeout_s=60)
     assert r.returncode == 2 and "max_horizon_s" in r.stderr
 
 
