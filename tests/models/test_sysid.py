@@ -63,6 +63,24 @@ def test_pack_equals_the_kernels_packing_of_the_profile(quad: VehicleParams) -> 
         assert sysid.theta_of(sysid.apply(quad, th)) == pytest.approx(th)
 
 
+@pytest.mark.parametrize("n", [1, 2, 7, 2000])
+def test_delayed_references_are_the_rows_interpolated_bit_for_bit(n: int) -> None:
+    """delay_refs against the interpolation written out in numpy: the same bits, for delays of none,
+    a fraction of a row, whole rows, and longer than the flight (the first row held)."""
+    rng = np.random.default_rng(n)
+    refs = rng.normal(scale=50.0, size=(n, 11))
+    latency = np.array([0.0, 0.004, 0.01, 0.0137, 0.15, 0.2999, 5.0 * n * sysid.SIM_DT_S, *rng.uniform(0.0, 0.4, size=20)])
+    pos = np.clip(np.arange(n)[None, :] - latency[:, None] / sysid.SIM_DT_S, 0.0, n - 1)
+    i0 = np.minimum(np.floor(pos).astype(np.intp), max(n - 2, 0))
+    w = (pos - i0)[..., None]
+    expected = refs[i0] * (1.0 - w) + refs[np.minimum(i0 + 1, n - 1)] * w
+    got = sysid.delay_refs(refs, latency, sysid.SIM_DT_S)
+    assert got.shape == (latency.size, n, 11)
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(got[0], refs)  # no delay: the references as they are
+    np.testing.assert_array_equal(got[6], np.broadcast_to(refs[0], refs.shape))  # longer than the flight: the first row
+
+
 def test_calibration_recovers_the_parameters_that_flew_the_flights(flown: list[Flight], table1: VehicleParams) -> None:
     cal = sysid.calibrate(flown, table1, name="found", seed=1)  # started from another profile's gains
     for name, value in TRUE_THETA.items():
