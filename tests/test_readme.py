@@ -87,6 +87,13 @@ def test_readme_snippets_run(tmp_path: Path) -> None:
         assert forecast["model"].startswith("paper-quadrotor@") and len(forecast["positions_m"]) == 4
         job = _json_documents(outputs[2])[0]
         assert job["state"] in ("queued", "running", "succeeded"), job
+        # "then GET /v1/jobs/{id} until succeeded": the demo's process ends only once its running job
+        # has (training cannot be interrupted), so it is waited for here, not in the stop's timeout
+        deadline = time.monotonic() + SNIPPET_TIMEOUT_S
+        while job["state"] in ("queued", "running") and time.monotonic() < deadline:
+            time.sleep(0.5)
+            job = httpx.get(f"{base}/v1/jobs/{job['id']}", timeout=10).json()
+        assert job["state"] == "succeeded", job
     finally:
         demo.send_signal(signal.SIGTERM)
         try:
