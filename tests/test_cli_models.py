@@ -13,6 +13,7 @@ import json
 import shutil
 import subprocess
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,21 +65,32 @@ class Workspace:
 
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory: pytest.TempPathFactory, cli: Callable[..., Run]) -> Workspace:
+    """Each command once, two at a time (each a fresh interpreter, most of it single-threaded), every
+    one as soon as what it reads has been written: the simulations, then both trainings, the
+    fine-tune once its base is saved."""
     root = tmp_path_factory.mktemp("cli-models")
     w = Workspace(root, root / "reg", root / "ds", root / "flight" / "flight_0000.csv", root / "field" / "flight_0000.csv")
     sim = ("simulate", "--no-progress", "--flights")
-    w.runs["simulate"] = cli(*sim, "4", "--duration", "2", "--seed", "0", "--out", str(w.dataset))
-    w.runs["simulate flight"] = cli(*sim, "1", "--duration", "2", "--seed", "5", "--format", "csv", "--out", str(w.flight.parent))
     field1 = ("--profile", "bebop-like", "--scenario", "paper-field1")
-    w.runs["simulate field"] = cli(*sim, "1", *field1, "--duration", "3", "--seed", "2", "--format", "csv", "--out", str(w.field.parent))
-    for name in ("simulate", "simulate flight", "simulate field"):
-        _ok(w.runs[name])
     quick = ("--preset", "quick", "--no-progress", *w.reg())
-    w.runs["train dataset"] = cli("train", "--vehicle-type", "cli-quad", "--dataset", str(w.dataset), *quick)
-    w.runs["train flight"] = cli("train", "--vehicle-type", "cli-csv", "--flight", str(w.flight), "--arch", "mlp", *quick)
-    w.runs["finetune"] = cli("finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--method", "paper", "--flight", str(w.field), *quick)
-    for name in ("train dataset", "train flight", "finetune"):
-        _ok(w.runs[name])
+    with ThreadPoolExecutor(max_workers=2) as pool:
+
+        def start(name: str, *args: str) -> Future[Run]:
+            return pool.submit(lambda: w.runs.setdefault(name, _ok(cli(*args))))
+
+        simulations = [
+            start("simulate", *sim, "4", "--duration", "2", "--seed", "0", "--out", str(w.dataset)),
+            start("simulate flight", *sim, "1", "--duration", "2", "--seed", "5", "--format", "csv", "--out", str(w.flight.parent)),
+            start("simulate field", *sim, "1", *field1, "--duration", "3", "--seed", "2", "--format", "csv", "--out", str(w.field.parent)),
+        ]
+        for done in simulations:
+            done.result()
+        base = start("train dataset", "train", "--vehicle-type", "cli-quad", "--dataset", str(w.dataset), *quick)
+        other = start("train flight", "train", "--vehicle-type", "cli-csv", "--flight", str(w.flight), "--arch", "mlp", *quick)
+        base.result()
+        tuned = start("finetune", "finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--method", "paper", "--flight", str(w.field), *quick)
+        other.result()
+        tuned.result()
     return w
 
 
