@@ -16,11 +16,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sim import dynamics, kernel
 from sim.dataset import flight_rngs, generate
 from sim.mobility import SmoothTurnConfig, smooth_turn
-from sim.params import load_profile
+from sim.params import VehicleParams, load_profile
 from sim.simulator import CHUNK_STEPS, DT_S, initial_states
 from sim.wind import DrydenConfig, DrydenWind
 from trajcast.bench.common import print_table
@@ -50,13 +51,28 @@ def _traced_peak(fn: Callable[[], object]) -> int:
         tracemalloc.stop()
 
 
-def _batched(b: int, steps: int, profile: str) -> BenchRow:
-    p = load_profile(profile)
-    rngs = flight_rngs(1, b)
-    traj = smooth_turn(SmoothTurnConfig(), CHUNK_STEPS * DT_S, DT_S, rngs)
-    wind = DrydenWind.draw(DrydenConfig(), rngs)
-    refs = traj.as_refs()
-    state = initial_states(traj, [p] * b)
+@dataclass
+class _Batch:
+    """What a row of B vehicles flies: CHUNK_STEPS smooth-turn setpoints each, their Dryden winds and
+    initial states, drawn from the same seeds for the batched and the reference row of that B."""
+
+    params: VehicleParams
+    refs: NDArray[np.float64]  # (B, CHUNK_STEPS, 11)
+    wind: DrydenWind
+    state: NDArray[np.float64]  # (B, 16); the rows fly copies
+
+    @staticmethod
+    def draw(b: int, profile: str) -> _Batch:
+        p = load_profile(profile)
+        rngs = flight_rngs(1, b)
+        traj = smooth_turn(SmoothTurnConfig(), CHUNK_STEPS * DT_S, DT_S, rngs)
+        wind = DrydenWind.draw(DrydenConfig(), rngs)
+        return _Batch(p, traj.as_refs(), wind, initial_states(traj, [p] * b))
+
+
+def _batched(batch: _Batch, steps: int) -> BenchRow:
+    b, p, refs, wind = batch.refs.shape[0], batch.params, batch.refs, batch.wind
+    state = batch.state.copy()
     packed = kernel.pack_params([p] * b, DT_S)
     kernel.run(state.copy(), refs[:, :2], packed, wind, 0.0, DT_S)  # compile / warm up
     # Throughput only: the same CHUNK_STEPS setpoints are replayed while time advances.
@@ -73,14 +89,11 @@ def _batched(b: int, steps: int, profile: str) -> BenchRow:
     return BenchRow(f"step B={b} (best of {REPEATS})", "batched kernel", b, done, el, b * done / el, (peak + refs.nbytes + state.nbytes) / 2**20)
 
 
-def _reference(b: int, steps: int, profile: str) -> BenchRow:
-    p = load_profile(profile)
-    rngs = flight_rngs(1, b)
-    traj = smooth_turn(SmoothTurnConfig(), CHUNK_STEPS * DT_S, DT_S, rngs)
-    wind = DrydenWind.draw(DrydenConfig(), rngs)
-    refs = traj.as_refs().tolist()
-    states = initial_states(traj, [p] * b).tolist()
-    winds = [wind.select(slice(i, i + 1)) for i in range(b)]
+def _reference(batch: _Batch, steps: int) -> BenchRow:
+    b, p = batch.refs.shape[0], batch.params
+    refs = batch.refs.tolist()
+    states = batch.state.tolist()
+    winds = [batch.wind.select(slice(i, i + 1)) for i in range(b)]
 
     def advance(k: int) -> None:
         t = k * DT_S
@@ -124,9 +137,11 @@ def run_bench(quick: bool = False, profile: str = DEFAULT_VEHICLE_TYPE) -> list[
     rows.append(BenchRow("compile or cache load", "batched kernel", 1, 1, time.perf_counter() - t0, 0.0, 0.0))
     # All batched rows run first, then the reference rows, so the kernel rows see the same process
     # state in every run; run-to-run spread on the shared cores is still about +-20 %.
-    batched = [_batched(b, max(CHUNK_STEPS, int(n * scale)), profile) for b, n, _ in cases]
+    # The batches are drawn once (drawing 10,000 smooth-turn paths takes seconds) and flown by both.
+    batches = [_Batch.draw(b, profile) for b, _, _ in cases]
+    batched = [_batched(batch, max(CHUNK_STEPS, int(n * scale))) for batch, (_, n, _) in zip(batches, cases, strict=True)]
     batched.append(_paper_dataset(1 if quick else 5))
-    reference = [_reference(b, max(1, int(n * scale)), profile) for b, _, n in cases]
+    reference = [_reference(batches.pop(0), max(1, int(n * scale))) for _, _, n in cases]  # each batch released after its last row
     for i in range(len(cases)):
         rows += [batched[i], reference[i]]
     rows.append(batched[-1])
