@@ -123,15 +123,20 @@ def test_unknown_family_and_hyperparameter_are_model_errors() -> None:
         families.build("paper-lstm", {"window": 0})
 
 
-@pytest.mark.parametrize("family", FAMILY_NAMES)
+INVARIANT = [f for f in FAMILY_NAMES if getattr(FAMILIES[f][0], "TRANSLATION_INVARIANT", False)]
+
+
+def test_the_scaled_paper_families_do_not_claim_translation_invariance() -> None:
+    assert sorted(set(FAMILY_NAMES) - set(INVARIANT)) == ["paper-lstm", "paper-mlp"]  # min-max scaled absolute positions
+
+
+@pytest.mark.parametrize("family", INVARIANT)
 def test_a_family_that_claims_translation_invariance_has_it(family: str) -> None:
     """The forecast engine runs TRANSLATION_INVARIANT models relative to the vehicle's last position
     (float64 to the model's edge): the claim must hold, the same motion 150 m away."""
     from models.base import predict_open_loop
 
     model = families.build(family)
-    if not getattr(model, "TRANSLATION_INVARIANT", False):
-        pytest.skip(f"{family} works on absolute positions (scaled): not claimed")
     model.eval()
     x = _raw_windows(3, int(getattr(model, "history", 1)) + 5)  # a few steps: an untrained model may grow fast
     offset = torch.tensor([150.0, -90.0, 30.0])
