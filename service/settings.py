@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 BRIDGE_SETTING_NAMES = {
     "listen": "mavlink",
     "reference": "reference",
+    "geoid_undulation_m": "geoid_undulation_m",
     "vehicle_types": "vehicle_types",
     "type_rules": "vehicle_type_rules",
     "drop_after_s": "vehicle_drop_after_s",
@@ -66,7 +67,12 @@ class ServiceSettings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     mavlink: list[str] = Field(default_factory=list, description="bridge listen addresses, udpin:HOST:PORT")
-    reference: tuple[float, float, float] | None = Field(None, description="lat_deg, lon_deg, alt_m of the shared ENU frame")
+    reference: tuple[float, float, float] | None = Field(None, description="lat_deg, lon_deg, alt_m (AMSL) of the shared ENU frame")
+    geoid_undulation_m: float | None = Field(
+        None,
+        description="WGS-84 ellipsoid height minus AMSL over the service's area (EGM96's N, -107..86 m); None: taken from the first "
+        "vehicle whose GPS_RAW_INT carries alt_ellipsoid. WGS-84 altitudes (F3548's W84) need it",
+    )
     registry: Path | None = Field(None, description="model registry (default: $TRAJCAST_REGISTRY or the user data dir)")
     flights_db: Path | None = Field(None, description="SQLite file of recorded flights (None: no recording)")
     jobs_db: Path | None = Field(None, description="SQLite file of fine-tune job records (default: jobs.sqlite in the registry's root)")
@@ -221,6 +227,7 @@ class ServiceSettings(BaseSettings):
         return BridgeSettings.from_values(
             listen=self.mavlink,
             reference=self.reference,
+            geoid_undulation_m=self.geoid_undulation_m,
             vehicle_types=self.vehicle_types,
             type_rules=self.vehicle_type_rules,
             default_vehicle_type=self.default_vehicle_type,

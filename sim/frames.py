@@ -11,9 +11,11 @@ Anything that converts feet, knots, or swaps ENU and NED does it through this mo
 
 from __future__ import annotations
 
+import enum
 import math
 
 import numpy as np
+import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
 M_PER_FT = 0.3048  # exact, international foot
@@ -97,56 +99,31 @@ def attitude_enu_to_ned_rad(roll_rad: ArrayLike, pitch_rad: ArrayLike, yaw_rad: 
 
 
 # --- geodetic (WGS-84) <-> ECEF <-> local ENU -------------------------------------------------------
+# pymap3d does the geodesy, on its exact WGS-84 ellipsoid (no flat-earth shortcut anywhere).
 
-WGS84_A_M = 6378137.0  # semi-major axis
-WGS84_F = 1.0 / 298.257223563  # flattening
-WGS84_E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
-WGS84_B_M = WGS84_A_M * (1.0 - WGS84_F)
-_EP2 = WGS84_E2 / (1.0 - WGS84_E2)  # second eccentricity squared
+WGS84 = pymap3d.Ellipsoid.from_name("wgs84")
+WGS84_A_M = float(WGS84.semimajor_axis)  # 6378137 m
+WGS84_B_M = float(WGS84.semiminor_axis)
 
 
 def geodetic_to_ecef_m(lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> NDArray[np.float64]:
     """WGS-84 latitude, longitude (degrees) and height above the ellipsoid (m) -> ECEF (..., 3) m."""
-    lat = np.radians(np.asarray(lat_deg, dtype=float))
-    lon = np.radians(np.asarray(lon_deg, dtype=float))
-    h = np.asarray(alt_m, dtype=float)
-    sin_lat = np.sin(lat)
-    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * sin_lat**2)  # prime vertical radius of curvature
-    x = (n + h) * np.cos(lat) * np.cos(lon)
-    y = (n + h) * np.cos(lat) * np.sin(lon)
-    z = (n * (1.0 - WGS84_E2) + h) * sin_lat
-    return np.stack(np.broadcast_arrays(x, y, z), axis=-1)
+    lat, lon, h = np.broadcast_arrays(np.asarray(lat_deg, dtype=float), np.asarray(lon_deg, dtype=float), np.asarray(alt_m, dtype=float))
+    x, y, z = pymap3d.geodetic2ecef(lat, lon, h, ell=WGS84, deg=True)
+    return np.stack([np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(z, dtype=float)], axis=-1)
 
 
 def ecef_to_geodetic(ecef_m: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """ECEF (..., 3) m -> (lat_deg, lon_deg, alt_m) on WGS-84; Bowring's closed form refined by two
-    fixed-point iterations (far below a millimetre from the ground to orbit)."""
-    p_ecef = np.asarray(ecef_m, dtype=float)
-    x, y, z = p_ecef[..., 0], p_ecef[..., 1], p_ecef[..., 2]
-    lon = np.arctan2(y, x)
-    p = np.hypot(x, y)
-    theta = np.arctan2(z * WGS84_A_M, p * WGS84_B_M)
-    lat = np.arctan2(z + _EP2 * WGS84_B_M * np.sin(theta) ** 3, p - WGS84_E2 * WGS84_A_M * np.cos(theta) ** 3)
-    for _ in range(2):
-        h = _height_m(p, z, lat)
-        n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
-        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
-    h = _height_m(p, z, lat)
-    return np.degrees(lat), np.degrees(lon), h
-
-
-def _height_m(p: NDArray[np.float64], z: NDArray[np.float64], lat: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Height above the ellipsoid of a point at distance p from the axis and z from the equator,
-    at latitude lat; well conditioned at every latitude, the poles included."""
-    s, c = np.sin(lat), np.cos(lat)
-    return p * c + z * s - WGS84_A_M * np.sqrt(1.0 - WGS84_E2 * s**2)
+    """ECEF (..., 3) m -> (lat_deg, lon_deg, alt_m) on WGS-84, alt_m above the ellipsoid."""
+    p = np.asarray(ecef_m, dtype=float)
+    lat, lon, h = pymap3d.ecef2geodetic(p[..., 0], p[..., 1], p[..., 2], ell=WGS84, deg=True)
+    return np.asarray(lat, dtype=float), np.asarray(lon, dtype=float), np.asarray(h, dtype=float)
 
 
 def enu_rotation(lat0_deg: float, lon0_deg: float) -> NDArray[np.float64]:
-    """(3, 3) rows: the east, north and up unit vectors at (lat0, lon0) in ECEF."""
-    lat, lon = math.radians(lat0_deg), math.radians(lon0_deg)
-    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+    """(3, 3) rows: the east, north and up unit vectors at (lat0, lon0) in ECEF (pymap3d's)."""
+    rows = [pymap3d.enu2uvw(*axis, lat0_deg, lon0_deg, deg=True) for axis in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+    return np.array(rows, dtype=float)
 
 
 # A latitude and longitude both within this of zero: what ArduPilot and PX4 send before a GPS fix.
@@ -187,3 +164,95 @@ class LocalFrame:
 
     def __repr__(self) -> str:
         return f"LocalFrame(lat_deg={self.lat_deg}, lon_deg={self.lon_deg}, alt_m={self.alt_m})"
+
+
+# --- altitude references and the service's geodetic reference ------------------------------------
+
+
+class AltitudeReference(enum.StrEnum):
+    """What an altitude is measured from. Only these two convert exactly; trajcast has no terrain
+    model and no vehicle's home, so "above terrain" or "relative" altitudes are refused where a
+    geodetic altitude is asked for."""
+
+    WGS84 = "wgs84"  # height above the WGS-84 ellipsoid: F3548's "W84", GPS_RAW_INT.alt_ellipsoid
+    AMSL = "amsl"  # above mean sea level (the geoid): GLOBAL_POSITION_INT.alt, HOME_POSITION.altitude
+
+
+class GeoReferenceError(ValueError):
+    """A geodetic conversion the reference cannot make (an ellipsoid height with no known geoid
+    undulation)."""
+
+
+class GeoReference:
+    """The service's geodetic reference: a local ENU frame at a WGS-84 point, exact both ways.
+
+    MAVLink's positions are AMSL; F3548's are WGS-84 ellipsoid heights. They differ by the geoid
+    undulation N (ellipsoid height = AMSL + N), which only a model of the geoid or the GPS receiver
+    knows: trajcast takes it from the settings or from the first vehicle whose GPS_RAW_INT carries
+    ``alt_ellipsoid``, and treats it as constant over the service's area (the geoid's slope is a few
+    centimetres a kilometre). Until it is known, ellipsoid heights are refused (GeoReferenceError).
+
+    The ENU frame is the tangent frame at the reference's ellipsoid point, so its heights are exact
+    ellipsoidal geometry when N was known as the reference was made; N learned later (:meth:`learn`)
+    serves the WGS-84 heights, while the frame's geometry keeps the N it was made with (off by at most
+    N * d / R horizontally, 1 cm at 1.4 km for N = 47 m).
+    """
+
+    def __init__(self, lat_deg: float, lon_deg: float, alt_amsl_m: float, geoid_undulation_m: float | None = None, source: str = "settings") -> None:
+        if geoid_undulation_m is not None and not (math.isfinite(geoid_undulation_m) and abs(geoid_undulation_m) <= GEOID_UNDULATION_MAX_M):
+            raise ValueError(f"geoid undulation {geoid_undulation_m} m is not one (the geoid lies within {GEOID_UNDULATION_MAX_M:g} m of the ellipsoid)")
+        self._frame_n_m = 0.0 if geoid_undulation_m is None else float(geoid_undulation_m)
+        self.frame = LocalFrame(lat_deg, lon_deg, alt_amsl_m + self._frame_n_m)  # ValueError when out of range
+        self.lat_deg, self.lon_deg, self.alt_m = float(lat_deg), float(lon_deg), float(alt_amsl_m)  # alt_m: AMSL
+        self.geoid_undulation_m = None if geoid_undulation_m is None else float(geoid_undulation_m)
+        self.geoid_source = source if geoid_undulation_m is not None else None
+
+    @property
+    def alt_amsl_m(self) -> float:
+        return self.alt_m
+
+    @property
+    def alt_wgs84_m(self) -> float | None:
+        return None if self.geoid_undulation_m is None else self.alt_m + self.geoid_undulation_m
+
+    def learn(self, geoid_undulation_m: float, source: str) -> bool:
+        """Take a geoid undulation if none is known yet (True when taken)."""
+        if self.geoid_undulation_m is not None or not (math.isfinite(geoid_undulation_m) and abs(geoid_undulation_m) <= GEOID_UNDULATION_MAX_M):
+            return False
+        self.geoid_undulation_m, self.geoid_source = float(geoid_undulation_m), source
+        return True
+
+    def _undulation(self) -> float:
+        if self.geoid_undulation_m is None:
+            raise GeoReferenceError(
+                "WGS-84 ellipsoid heights need the geoid undulation, which is not known yet: set the service's "
+                "geoid_undulation_m, or let a vehicle send GPS_RAW_INT with alt_ellipsoid"
+            )
+        return self.geoid_undulation_m
+
+    def to_enu_m(self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike, reference: AltitudeReference = AltitudeReference.AMSL) -> NDArray[np.float64]:
+        """Geodetic (altitude per ``reference``) -> (..., 3) ENU metres from the reference point."""
+        alt = np.asarray(alt_m, dtype=float)
+        h_m = alt + self._frame_n_m if reference is AltitudeReference.AMSL else alt - self._undulation() + self._frame_n_m
+        return self.frame.to_enu_m(lat_deg, lon_deg, h_m)
+
+    def to_geodetic(
+        self, pos_enu_m: ArrayLike, reference: AltitudeReference = AltitudeReference.AMSL
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(..., 3) ENU metres -> (lat_deg, lon_deg, alt_m), alt_m per ``reference``."""
+        lat, lon, h_m = self.frame.to_geodetic(pos_enu_m)
+        amsl = h_m - self._frame_n_m
+        return lat, lon, amsl if reference is AltitudeReference.AMSL else amsl + self._undulation()
+
+    def convert_altitude(self, alt_m: ArrayLike, source: AltitudeReference, target: AltitudeReference) -> NDArray[np.float64]:
+        """An altitude from one reference to the other (the constant undulation)."""
+        alt = np.asarray(alt_m, dtype=float)
+        if source is target:
+            return alt
+        return alt + self._undulation() if target is AltitudeReference.WGS84 else alt - self._undulation()
+
+    def __repr__(self) -> str:
+        return f"GeoReference(lat_deg={self.lat_deg}, lon_deg={self.lon_deg}, alt_amsl_m={self.alt_m}, geoid_undulation_m={self.geoid_undulation_m})"
+
+
+GEOID_UNDULATION_MAX_M = 120.0  # EGM96 spans -107 m .. +86 m

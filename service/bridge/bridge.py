@@ -54,7 +54,7 @@ from service.bridge.sources import SourceTable
 from service.bridge.udp import UdpListeners
 from service.bridge.vehicles import MIN_STORE_SLOTS, Track, TrackTable
 from service.bridge.view import LinkState, TrackView, VehicleHistory, VehicleInfo, resample
-from sim.frames import LocalFrame
+from sim.frames import GeoReference
 from trajcast.errors import BridgeError, UnknownVehicleError, VehicleDataError
 
 log = logging.getLogger(__name__)
@@ -553,7 +553,7 @@ class Bridge:
     # --- reading -------------------------------------------------------------------------------------
 
     @property
-    def frame(self) -> LocalFrame | None:
+    def frame(self) -> GeoReference | None:
         """The shared ENU frame (None until a reference point is known)."""
         return self.view.frame
 

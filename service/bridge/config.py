@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from service.bridge.signing import SigningMode, SigningSettings
 from sim.fleet.px4 import FlightMode, split_custom_mode
+from sim.frames import GEOID_UNDULATION_MAX_M
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 from trajcast.errors import BridgeError
 
@@ -225,7 +226,8 @@ class BridgeSettings:
     listen: list[tuple[str, int]] = field(default_factory=lambda: [parse_listen(DEFAULT_LISTEN)])  # []: ingest() only, start() refuses
     stale_after_s: float = 3.0
     drop_after_s: float = 60.0
-    reference: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m; None: the first vehicle's home
+    reference: tuple[float, float, float] | None = None  # lat_deg, lon_deg, alt_m AMSL; None: the first vehicle's home
+    geoid_undulation_m: float | None = None  # WGS-84 ellipsoid height - AMSL over the area; None: from a vehicle's GPS_RAW_INT
     type_map: VehicleTypeMap = field(default_factory=VehicleTypeMap)
     request_streams: bool = False
     rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES
@@ -250,6 +252,8 @@ class BridgeSettings:
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
                 point = ",".join(f"{v:g}" for v in self.reference)
                 raise SettingError("reference", f"out of range (latitude -90..90, longitude -180..180, a finite altitude): {point}")
+        if self.geoid_undulation_m is not None and not (math.isfinite(self.geoid_undulation_m) and abs(self.geoid_undulation_m) <= GEOID_UNDULATION_MAX_M):
+            raise SettingError("geoid_undulation_m", f"must be within +-{GEOID_UNDULATION_MAX_M:g} m (the geoid's span), got {self.geoid_undulation_m}")
         if not 1 <= self.receivers <= 16:
             raise SettingError("receivers", f"must be in 1..16, got {self.receivers}")
         with _about("signing_keys"):
@@ -286,6 +290,7 @@ class BridgeSettings:
         limits: Mapping[str, float] | None = None,
         max_sources: int | None = None,
         names: Mapping[str, str] | None = None,
+        geoid_undulation_m: float | None = None,
     ) -> BridgeSettings:
         """The settings from a front end's values as given: listen addresses and type rules as
         text, ``vehicle_types`` as system id -> type (these rules first), signing keys as
@@ -311,6 +316,7 @@ class BridgeSettings:
             return cls(
                 listen=addresses,
                 reference=reference,
+                geoid_undulation_m=geoid_undulation_m,
                 type_map=VehicleTypeMap((*by_sysid, *rules), default_vehicle_type),
                 drop_after_s=drop_after_s,
                 request_streams=request_streams,

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from service.bridge.config import Limits
 from service.bridge.decode import FIELDS, MAX_FIELDS, META_COMPID, META_MSGID, META_SOURCE, META_SYSID
+from sim.frames import GEOID_UNDULATION_MAX_M
 
 REBOOT_BACKSTEP_S = 2.0
 OFFSET_RELAX = 0.01  # how fast the boot offset follows a clock that runs slow (per message)
@@ -110,8 +111,13 @@ class Ring(enum.IntEnum):
     L_GPO_LAT,
     L_GPO_LON,
     L_GPO_ALT,  # m AMSL
-) = range(38)
-N_LATEST = 38
+    L_GEOID_M,  # GPS_RAW_INT's alt_ellipsoid - alt under a 3-D fix: the receiver's geoid undulation, m (NaN: not sent)
+    L_H_ACC_M,  # GPS_RAW_INT's h_acc, v_acc (m), vel_acc (m/s): the receiver's 1-sigma accuracies (NaN: not sent)
+    L_V_ACC_M,
+    L_VEL_ACC_M_S,
+) = range(42)
+N_LATEST = 42
+GEOID_MAX_M = GEOID_UNDULATION_MAX_M  # a larger alt_ellipsoid - alt is not a geoid undulation
 GPS_FIX_3D = 3  # GPS_FIX_TYPE_3D_FIX: from here on (DGPS, RTK, ...) a position can anchor a frame
 
 
@@ -170,7 +176,7 @@ C_SP = _cols(
 )
 C_W = _cols(WIND_COV, ("time_usec", "wind_x", "wind_y", "wind_z", "wind_alt"))
 C_HOME = _cols(HOME_POSITION, ("latitude", "longitude", "altitude", "x", "y", "z"))
-C_GPS = _cols(GPS_RAW_INT, ("fix_type",))
+C_GPS = _cols(GPS_RAW_INT, ("fix_type", "alt", "alt_ellipsoid", "h_acc", "v_acc", "vel_acc"))
 C_GPO = _cols(GPS_GLOBAL_ORIGIN, ("latitude", "longitude", "altitude"))
 C_AV = _cols(AUTOPILOT_VERSION, ("vendor_id", "product_id"))
 C_ESS = _cols(EXTENDED_SYS_STATE, ("landed_state",))
@@ -592,6 +598,13 @@ def _apply(
                 latest[s, L_FIX_SINCE] = np.nan
             elif np.isnan(latest[s, L_FIX_SINCE]):
                 latest[s, L_FIX_SINCE] = tr
+            # The MAVLink 2 extensions: 0 is what a sender without them (or a truncated payload) gives.
+            alt_ell = v[C_GPS[2]]
+            geoid_m = (alt_ell - v[C_GPS[1]]) * 1e-3
+            latest[s, L_GEOID_M] = geoid_m if fix >= GPS_FIX_3D and alt_ell != 0.0 and abs(geoid_m) <= GEOID_MAX_M else np.nan
+            latest[s, L_H_ACC_M] = v[C_GPS[3]] * 1e-3 if v[C_GPS[3]] > 0.0 else np.nan
+            latest[s, L_V_ACC_M] = v[C_GPS[4]] * 1e-3 if v[C_GPS[4]] > 0.0 else np.nan
+            latest[s, L_VEL_ACC_M_S] = v[C_GPS[5]] * 1e-3 if v[C_GPS[5]] > 0.0 else np.nan
         elif msgid == GPS_GLOBAL_ORIGIN:
             latest[s, L_GPO_T] = tr
             latest[s, L_GPO_LAT] = v[C_GPO[0]] * 1e-7

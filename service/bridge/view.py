@@ -40,7 +40,7 @@ from service.bridge.config import BridgeSettings, mode_name
 from service.bridge.missions import AMSL_FRAMES, POSITION_COMMANDS, RELATIVE_ALT_FRAMES, MissionItem
 from service.bridge.tracks import Ring, TrackStore
 from sim.fleet.px4 import LandedState
-from sim.frames import LocalFrame, ned_to_enu, yaw_ned_to_enu_rad
+from sim.frames import GeoReference, ned_to_enu, yaw_ned_to_enu_rad
 
 log = logging.getLogger(__name__)
 
@@ -136,17 +136,38 @@ class TrackView:
         self.store = store
         self.settings = settings
         self._tracks = tracks
-        self._frame: LocalFrame | None = LocalFrame(*settings.reference) if settings.reference else None
+        n_m = settings.geoid_undulation_m
+        self._frame: GeoReference | None = GeoReference(*settings.reference, n_m) if settings.reference else None
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): origin_enu
 
     # --- the frame and the origins -----------------------------------------------------------------
 
     @property
-    def frame(self) -> LocalFrame | None:
-        """The shared ENU frame (None until a reference point is known)."""
+    def frame(self) -> GeoReference | None:
+        """The shared ENU frame (None until a reference point is known); its geoid undulation is
+        learned from the vehicles' GPS_RAW_INT when the settings gave none."""
+        if self._frame is not None and self._frame.geoid_undulation_m is None:
+            self._learn_geoid(self._frame)
         return self._frame
 
-    def ensure_frame(self, s: int | None) -> LocalFrame | None:
+    def _learn_geoid(self, frame: GeoReference) -> None:
+        """The geoid undulation of the lowest system id whose GPS receiver reports one."""
+        latest = self.store.latest
+        for sysid, compid, slot in sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values()):
+            n_m = latest[slot, T.L_GEOID_M]
+            if np.isfinite(n_m) and frame.learn(float(n_m), f"GPS_RAW_INT of {sysid}:{compid}"):
+                log.info("geoid undulation %.2f m, from %s", n_m, frame.geoid_source)
+                return
+
+    def _geoid_at(self, slot: int) -> float | None:
+        """The undulation a new frame anchored by vehicle ``slot`` is made with: the settings', else
+        that vehicle's receiver's, else None (learned later)."""
+        if self.settings.geoid_undulation_m is not None:
+            return self.settings.geoid_undulation_m
+        n_m = self.store.latest[slot, T.L_GEOID_M]
+        return float(n_m) if np.isfinite(n_m) else None
+
+    def ensure_frame(self, s: int | None) -> GeoReference | None:
         """The shared frame, chosen on first need when no reference is configured: the home of the
         vehicle with the lowest system id that has sent HOME_POSITION; else the GPS_GLOBAL_ORIGIN of
         the lowest that has sent one; while none has, vehicle s's latest GLOBAL_POSITION_INT taken
@@ -158,7 +179,7 @@ class TrackView:
         # passed over, never adopted, and the next candidate tried.
         for t_col, lat, lon, alt in ((T.L_HOME_T, T.L_HOME_LAT, T.L_HOME_LON, T.L_HOME_ALT), (T.L_GPO_T, T.L_GPO_LAT, T.L_GPO_LON, T.L_GPO_ALT)):
             for _sysid, _compid, slot in sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, t_col])):
-                self._frame = _frame_or_none(latest[slot, lat], latest[slot, lon], latest[slot, alt])
+                self._frame = _frame_or_none(latest[slot, lat], latest[slot, lon], latest[slot, alt], self._geoid_at(slot))
                 if self._frame is not None:
                     break
             if self._frame is not None:
@@ -166,10 +187,10 @@ class TrackView:
         if self._frame is None and s is not None:
             gp = self._fixed_global(s)
             if gp.shape[0]:
-                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT])
+                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT], self._geoid_at(s))
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)
-        return self._frame
+        return self.frame
 
     def forget(self, slot: int) -> None:
         """Slot's vehicle is gone: its cached origin goes."""
@@ -467,9 +488,9 @@ def resample(uid: str, series: TrackSeries, duration_s: float, step_s: float) ->
     return VehicleHistory(uid, grid, out_pos, sp, spv, yaw, wnd, bool(w_t.size))
 
 
-def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame | None:
+def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float, geoid_undulation_m: float | None) -> GeoReference | None:
     try:
-        return LocalFrame(float(lat_deg), float(lon_deg), float(alt_m))
+        return GeoReference(float(lat_deg), float(lon_deg), float(alt_m), geoid_undulation_m)
     except ValueError as err:
         log.warning("not a frame reference: %s", err)
         return None

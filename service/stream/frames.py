@@ -27,7 +27,7 @@ from service.live.conflicts import LiveConflict
 from service.live.forecasts import LiveSnapshot
 from service.live.plans import DeclaredPlan, PlanStore
 from service.schemas.stream import StreamFilter
-from sim.frames import LocalFrame
+from sim.frames import GeoReference
 
 TRACK_S = 60.0  # how much of a vehicle's past track the stream shows
 TRACK_STEP_S = 1.0  # one track point about every second
@@ -95,10 +95,10 @@ def plan_dict(plan: DeclaredPlan) -> dict[str, Any]:
     return {"t_s": _arr(plan.t_s, TIME_DECIMALS), "positions_m": _arr(plan.pos_m, POS_DECIMALS)}
 
 
-def reference_dict(frame: LocalFrame | tuple[float, float, float] | None) -> dict[str, float] | None:
+def reference_dict(frame: GeoReference | tuple[float, float, float] | None) -> dict[str, float] | None:
     if frame is None:
         return None
-    lat, lon, alt = (frame.lat_deg, frame.lon_deg, frame.alt_m) if isinstance(frame, LocalFrame) else frame
+    lat, lon, alt = (frame.lat_deg, frame.lon_deg, frame.alt_m) if isinstance(frame, GeoReference) else frame
     return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt)}
 
 
@@ -287,7 +287,7 @@ class FrameBuilder:
         snap: LiveSnapshot,
         alerts: Sequence[tuple[LiveConflict, AlertLevel]] = (),
         plans: PlanStore | None = None,
-        reference: LocalFrame | tuple[float, float, float] | None = None,
+        reference: GeoReference | tuple[float, float, float] | None = None,
         *,
         serialise: bool = True,
     ) -> StreamFrame | None:

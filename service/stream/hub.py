@@ -24,7 +24,7 @@ from service.live.forecasts import LiveSnapshot
 from service.live.plans import PlanStore
 from service.schemas.stream import StreamFilter
 from service.stream.frames import FrameBuilder, StreamFrame, dumps
-from sim.frames import LocalFrame
+from sim.frames import GeoReference
 from trajcast.errors import UnavailableError
 
 CONTROL_QUEUE = 16  # control messages (hello, errors, acknowledgements) a client may have unsent
@@ -163,7 +163,7 @@ class StreamHub:
         snap: LiveSnapshot,
         alerts: Sequence[tuple[LiveConflict, AlertLevel]] = (),
         plans: PlanStore | None = None,
-        reference: LocalFrame | tuple[float, float, float] | None = None,
+        reference: GeoReference | tuple[float, float, float] | None = None,
         *,
         force: bool = False,
     ) -> StreamFrame | None:
@@ -183,7 +183,7 @@ class StreamHub:
         for client in self._clients.values():
             client.offer(frame)
 
-    async def publish_cycle(self, result: CycleResult, plans: PlanStore | None, reference: LocalFrame | tuple[float, float, float] | None) -> None:
+    async def publish_cycle(self, result: CycleResult, plans: PlanStore | None, reference: GeoReference | tuple[float, float, float] | None) -> None:
         """After a live cycle: build its frame (its forecasts, its alerts at their reported level) in a
         worker thread, then publish it."""
         self.publish(await asyncio.to_thread(self.build, result.snapshot, result.alerts(), plans, reference))

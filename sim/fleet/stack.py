@@ -78,10 +78,11 @@ class FleetVehicle:
     params: VehicleParams
     home_lat_deg: float
     home_lon_deg: float
-    home_alt_m: float  # AMSL (the simulator treats the geoid and the ellipsoid as one)
+    home_alt_m: float  # AMSL (the simulator's geometry treats the geoid and the ellipsoid as one)
     start_s: float = 0.0  # when a scripted vehicle arms and takes off
     mission: SetpointTable | None = None  # None: idle until a client flies it
     yaw0_rad: float = math.pi / 2  # ENU yaw on the ground (pi/2: facing north)
+    geoid_undulation_m: float = 0.0  # what its GPS receiver reports as ellipsoid height - AMSL (GPS_RAW_INT.alt_ellipsoid - alt)
 
 
 class Fleet:

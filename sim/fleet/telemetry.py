@@ -146,12 +146,32 @@ def _sys_status(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_me
     return mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 250, 16200, 1200 if s.f.armed[i] else 50, 95, 0, 0, 0, 0, 0, 0)
 
 
+# The receiver accuracies a u-blox M8/M9 class GPS reports in open sky (PX4 SITL sends similar ones).
+GPS_H_ACC_MM, GPS_V_ACC_MM, GPS_VEL_ACC_MM_S = 800, 1200, 200
+
+
 def _gps_raw_int(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:
     lat, lon, alt = s.geo
     v = s.vel_ned[i]
     speed = math.hypot(v[0], v[1])
     cog = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000 if speed > 0.1 else 65535
-    return mav.gps_raw_int_encode(s.link.time_usec(i), 3, round(lat[i] * 1e7), round(lon[i] * 1e7), round(alt[i] * 1000), 80, 120, round(speed * 100), cog, 12)
+    alt_ellipsoid_mm = round((alt[i] + s.f.vehicles[i].geoid_undulation_m) * 1000)
+    return mav.gps_raw_int_encode(
+        s.link.time_usec(i),
+        3,
+        round(lat[i] * 1e7),
+        round(lon[i] * 1e7),
+        round(alt[i] * 1000),
+        80,
+        120,
+        round(speed * 100),
+        cog,
+        12,
+        alt_ellipsoid_mm,
+        GPS_H_ACC_MM,
+        GPS_V_ACC_MM,
+        GPS_VEL_ACC_MM_S,
+    )
 
 
 def _attitude(s: Snapshot, i: int, mav: mavlink.MAVLink) -> mavlink.MAVLink_message:

@@ -330,3 +330,62 @@ def test_geodetic_problem_accepts_real_positions_on_the_equator_and_meridian() -
     assert fr.geodetic_problem(47.397742, 8.545594, 488.0) is None
     assert fr.geodetic_problem(0.0, 8.5, 0.0) is None  # on the equator, not 0/0
     assert fr.geodetic_problem(51.4779, 0.0, 45.0) is None  # Greenwich
+
+
+# --- published values and the altitude references --------------------------------------------------
+
+# EPSG Guidance Note 7-2, "Geographic/topocentric conversions" (EPSG method 9837), worked example on
+# WGS 84: topocentric origin 55 N, 5 E, 200 m ellipsoidal; point 53 48' 33.82" N, 2 07' 46.38" E, 73 m.
+EPSG_ORIGIN = (55.0, 5.0, 200.0)
+EPSG_POINT = (53.0 + 48.0 / 60.0 + 33.82 / 3600.0, 2.0 + 7.0 / 60.0 + 46.38 / 3600.0, 73.0)
+EPSG_ENU_M = (-189013.869, -128642.040, -4220.171)  # E, N, U as published, to the millimetre
+
+
+def test_local_frame_matches_the_epsg_topocentric_example_to_a_centimetre() -> None:
+    """A published value 230 km out (the 0.01 m asked for over 10 km, met over 23 times that)."""
+    f = fr.LocalFrame(*EPSG_ORIGIN)
+    np.testing.assert_allclose(f.to_enu_m(*EPSG_POINT), EPSG_ENU_M, rtol=0, atol=0.01)
+    lat, lon, h = f.to_geodetic(np.array(EPSG_ENU_M))
+    assert float(lat) == pytest.approx(EPSG_POINT[0], abs=1e-8) and float(lon) == pytest.approx(EPSG_POINT[1], abs=1e-8)
+    assert float(h) == pytest.approx(EPSG_POINT[2], abs=0.01)
+
+
+def test_geo_reference_places_ellipsoid_and_sea_level_heights_through_the_undulation() -> None:
+    n_m = 47.3
+    ref = fr.GeoReference(EPSG_ORIGIN[0], EPSG_ORIGIN[1], EPSG_ORIGIN[2] - n_m, n_m)  # the same point, its altitude AMSL
+    assert ref.alt_wgs84_m == pytest.approx(200.0)
+    np.testing.assert_allclose(ref.to_enu_m(*EPSG_POINT, reference=fr.AltitudeReference.WGS84), EPSG_ENU_M, rtol=0, atol=0.01)
+    amsl = (EPSG_POINT[0], EPSG_POINT[1], EPSG_POINT[2] - n_m)
+    np.testing.assert_allclose(ref.to_enu_m(*amsl), EPSG_ENU_M, rtol=0, atol=0.01)
+    _, _, h_wgs84 = ref.to_geodetic(np.array(EPSG_ENU_M), fr.AltitudeReference.WGS84)
+    _, _, h_amsl = ref.to_geodetic(np.array(EPSG_ENU_M))
+    assert float(h_wgs84) == pytest.approx(73.0, abs=0.01) and float(h_amsl) == pytest.approx(73.0 - n_m, abs=0.01)
+
+
+def test_geo_reference_refuses_ellipsoid_heights_until_it_knows_the_undulation() -> None:
+    ref = fr.GeoReference(47.397742, 8.545594, 488.0)
+    np.testing.assert_allclose(ref.to_enu_m(47.397742, 8.545594, 498.0), [0.0, 0.0, 10.0], atol=1e-6)
+    with pytest.raises(fr.GeoReferenceError, match="geoid undulation"):
+        ref.to_enu_m(47.397742, 8.545594, 498.0, reference=fr.AltitudeReference.WGS84)
+    with pytest.raises(fr.GeoReferenceError, match="geoid undulation"):
+        ref.to_geodetic([0.0, 0.0, 0.0], fr.AltitudeReference.WGS84)
+    assert ref.learn(48.0, "test") and not ref.learn(10.0, "later")  # the first one stays
+    assert ref.alt_wgs84_m == pytest.approx(536.0) and ref.geoid_source == "test"
+    assert float(ref.to_geodetic([0.0, 0.0, 0.0], fr.AltitudeReference.WGS84)[2]) == pytest.approx(536.0)
+
+
+@pytest.mark.parametrize("n_m", [math.nan, 150.0, -121.0])
+def test_geo_reference_rejects_an_undulation_the_geoid_cannot_have(n_m: float) -> None:
+    with pytest.raises(ValueError, match="undulation"):
+        fr.GeoReference(47.0, 8.0, 400.0, n_m)
+    assert not fr.GeoReference(47.0, 8.0, 400.0).learn(n_m, "x")
+
+
+def test_local_frame_over_10_km_agrees_with_pymap3d_enu_and_round_trips(rng: np.random.Generator) -> None:
+    import pymap3d
+
+    f = fr.LocalFrame(*EPSG_ORIGIN)
+    pts = rng.uniform(-10_000.0, 10_000.0, size=(200, 3)) * [1.0, 1.0, 0.2]
+    lat, lon, h = f.to_geodetic(pts)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, h, *EPSG_ORIGIN)
+    np.testing.assert_allclose(np.stack([e, n, u], -1), pts, rtol=0, atol=1e-6)

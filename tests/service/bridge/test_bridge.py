@@ -1122,3 +1122,36 @@ def test_power_on_without_fix_then_fix_flight_and_an_in_flight_reboot_track_the_
     info = only(bridge)
     assert info.reboots == 1 and info.position_enu_m is not None and info.position_source == "local"
     assert len(errors) >= 55 and max(errors) < 0.05, max(errors)
+
+
+def test_the_frame_learns_the_geoid_undulation_and_gps_accuracies_from_gps_raw_int(clock: FakeClock) -> None:
+    """PX4 sends GPS_RAW_INT's alt_ellipsoid (MAVLink 2 extension): alt_ellipsoid - alt is the
+    receiver's geoid undulation, which the frame needs for WGS-84 ellipsoid heights. Without a fix,
+    without the extension (0) or with an impossible value, none is taken; the settings' one wins."""
+    from service.bridge import tracks as T
+
+    bridge = Bridge(BridgeSettings(), clock=clock)
+    v = Vehicle(3)
+    alt_mm = round(REF[2] * 1000)
+
+    def gps(t_ms: int, fix: int, alt_ellipsoid_mm: int, h_acc_mm: int = 0) -> bytes:
+        return v.pack(v.mav.gps_raw_int_encode(t_ms * 1000, fix, e7(REF[0]), e7(REF[1]), alt_mm, 100, 100, 0, 0, 10, alt_ellipsoid_mm, h_acc_mm, 900, 150))
+
+    bridge.ingest([v.heartbeat(), gps(900, 1, alt_mm + 47_300)], [ADDR] * 2, now_s=1000.0)  # no fix: not taken
+    bridge.ingest([gps(950, 3, alt_mm + 500_000)], [ADDR], now_s=1000.05)  # 500 m: no geoid is that far off
+    bridge.ingest([gps(1000, 3, 0), v.global_int(1000, e7(REF[0]), e7(REF[1]), alt_mm, rel_alt_mm=0)], [ADDR] * 2, now_s=1000.1)  # no extension
+    assert only(bridge).position_enu_m is not None  # placed: the frame is chosen
+    frame = bridge.frame
+    assert frame is not None and frame.geoid_undulation_m is None and frame.alt_wgs84_m is None
+    bridge.ingest([gps(1100, 3, alt_mm + 47_300, 700)], [ADDR], now_s=1000.2)
+    frame = bridge.frame
+    assert frame is not None and frame.geoid_undulation_m == pytest.approx(47.3) and frame.alt_wgs84_m == pytest.approx(REF[2] + 47.3)
+    assert frame.geoid_source == "GPS_RAW_INT of 3:1"
+    slot = next(iter(bridge.tracks.by_key.values())).slot
+    row = bridge.store.latest[slot]
+    assert (row[T.L_H_ACC_M], row[T.L_V_ACC_M], row[T.L_VEL_ACC_M_S]) == pytest.approx((0.7, 0.9, 0.15))
+    configured = Bridge(BridgeSettings(reference=REF, geoid_undulation_m=46.0), clock=clock)
+    configured.ingest([v.heartbeat(), gps(1200, 3, alt_mm + 47_300)], [ADDR] * 2, now_s=1000.3)
+    assert configured.frame is not None and configured.frame.geoid_undulation_m == 46.0 and configured.frame.geoid_source == "settings"
+    with pytest.raises(BridgeError, match="geoid_undulation_m"):
+        BridgeSettings(geoid_undulation_m=200.0)
