@@ -1128,7 +1128,7 @@ def test_the_frame_learns_the_geoid_undulation_and_gps_accuracies_from_gps_raw_i
     """PX4 sends GPS_RAW_INT's alt_ellipsoid (MAVLink 2 extension): alt_ellipsoid - alt is the
     receiver's geoid undulation, which the frame needs for WGS-84 ellipsoid heights. Without a fix,
     without the extension (0) or with an impossible value, none is taken; the settings' one wins."""
-    from service.bridge import tracks as T
+    from service.bridge import tracks
 
     bridge = Bridge(BridgeSettings(), clock=clock)
     v = Vehicle(3)
@@ -1149,7 +1149,7 @@ def test_the_frame_learns_the_geoid_undulation_and_gps_accuracies_from_gps_raw_i
     assert frame.geoid_source == "GPS_RAW_INT of 3:1"
     slot = next(iter(bridge.tracks.by_key.values())).slot
     row = bridge.store.latest[slot]
-    assert (row[T.L_H_ACC_M], row[T.L_V_ACC_M], row[T.L_VEL_ACC_M_S]) == pytest.approx((0.7, 0.9, 0.15))
+    assert (row[tracks.L_H_ACC_M], row[tracks.L_V_ACC_M], row[tracks.L_VEL_ACC_M_S]) == pytest.approx((0.7, 0.9, 0.15))
     configured = Bridge(BridgeSettings(reference=REF, geoid_undulation_m=46.0), clock=clock)
     configured.ingest([v.heartbeat(), gps(1200, 3, alt_mm + 47_300)], [ADDR] * 2, now_s=1000.3)
     assert configured.frame is not None and configured.frame.geoid_undulation_m == 46.0 and configured.frame.geoid_source == "settings"
