@@ -21,7 +21,7 @@ import datetime
 import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -47,20 +47,28 @@ class Samples:
     cv_m: NDArray[np.float64]  # (S, M, 3) constant velocity from the last two history samples
     speed_m_s: NDArray[np.float64]  # (S,) horizontal speed over the last second of history
     lead_s: NDArray[np.float64]  # (M,)
+    keys: list[tuple[int, float]] = field(default_factory=list)  # per sample: (flight or vehicle index, the time it was made)
 
 
-def samples(n_flights: int, seed: int) -> Samples:
-    from service.forecast import ForecastInput
-    from service.intent import IntentSource, history_velocity_m_s
+def dataset(n_flights: int, seed: int) -> Any:
+    """The smooth-turn flights the samples are cut from (sim.dataset.Dataset)."""
     from sim.dataset import generate
     from sim.params import load_profile
 
-    profile = load_profile(DEFAULT_VEHICLE_TYPE)
-    ds = generate(profile, n_flights, duration_s=max(NOW_S) + HORIZON_S + 0.02, seed=seed)
+    return generate(load_profile(DEFAULT_VEHICLE_TYPE), n_flights, duration_s=max(NOW_S) + HORIZON_S + 0.02, seed=seed)
+
+
+def samples(n_flights: int, seed: int, ds: Any = None) -> Samples:
+    """Forecast inputs and truth at NOW_S of each flight (of ``ds``, else :func:`dataset`'s)."""
+    from service.forecast import ForecastInput
+    from service.intent import IntentSource, history_velocity_m_s
+
+    ds = dataset(n_flights, seed) if ds is None else ds
     dt = float(ds.metadata["dt_s"])
     lead = STEP_S * np.arange(1, math.floor(HORIZON_S / STEP_S + 1e-9) + 1)
     inputs: dict[str, list[Any]] = {s.value: [] for s in (IntentSource.DECLARED_PLAN, IntentSource.SETPOINTS, IntentSource.NONE)}
     truth, last_sp, cv, speed = [], [], [], []
+    keys: list[tuple[int, float]] = []
 
     def at(t: NDArray[np.float64]) -> NDArray[np.intp]:
         return np.rint(t / dt).astype(np.intp)
@@ -80,11 +88,12 @@ def samples(n_flights: int, seed: int) -> Samples:
             for src, inp in ((IntentSource.DECLARED_PLAN, plan), (IntentSource.SETPOINTS, streamed), (IntentSource.NONE, nothing)):
                 inputs[src.value].append(inp)
             truth.append(ds.pos_m[j, io])
+            keys.append((j, now))
             last_sp.append(sp[-1])
             v = (pos[-1] - pos[-2]) / (t_hist[-1] - t_hist[-2])
             cv.append(pos[-1] + lead[:, None] * v)
             speed.append(float(np.linalg.norm(history_velocity_m_s(t_hist, pos)[:2])))
-    return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead)
+    return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead, keys)
 
 
 def forecast_all(s: Samples, spread: Any) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:

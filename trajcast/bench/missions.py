@@ -107,18 +107,20 @@ def fly(n_vehicles: int, seed: int) -> dict[str, Any]:
     return out
 
 
-def samples(n_vehicles: int, seed: int) -> Samples:
+def samples(n_vehicles: int, seed: int, flown: dict[str, Any] | None = None) -> Samples:
+    """Forecast inputs and truth every EVERY_S of each mission (of ``flown``, else :func:`fly`'s)."""
     from service.forecast import ForecastInput
     from service.intent import IntentSource, history_velocity_m_s
     from service.live.missions import mission_params, mission_reference
 
-    f = fly(n_vehicles, seed)
+    f = fly(n_vehicles, seed) if flown is None else flown
     t, pos, ref, seq, in_mission = f["t"], f["pos"], f["ref"], f["seq"], f["mission"]
     n_hist = round(HISTORY_S * HISTORY_HZ) + 1
     lead = STEP_S * np.arange(1, math.floor(HORIZON_S / STEP_S + 1e-9) + 1)
     params = mission_params({})
     inputs: dict[str, list[Any]] = {s.value: [] for s in (IntentSource.MISSION, IntentSource.SETPOINTS, IntentSource.NONE)}
     truth, last_sp, cv, speed = [], [], [], []
+    keys: list[tuple[int, float]] = []
     for i, plan in enumerate(f["plans"]):
         items, enu = _as_mission_items(plan)
         for j in range(n_hist, t.size):
@@ -140,11 +142,12 @@ def samples(n_vehicles: int, seed: int) -> Samples:
             inputs[IntentSource.NONE.value].append(ForecastInput(th, ph, ph.copy(), intent=IntentSource.NONE, **common))
             idx = np.clip(np.searchsorted(t, now + lead - 1e-6), 0, t.size - 1)
             truth.append(pos[idx, i])
+            keys.append((i, float(now)))
             last_sp.append(sp[-1])
             v = (ph[-1] - ph[-2]) / (th[-1] - th[-2])
             cv.append(ph[-1] + lead[:, None] * v)
             speed.append(v_h)
-    return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead)
+    return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead, keys)
 
 
 def _fit_into(base: Any, fit: Samples, n_vehicles: int, fit_seed: int) -> Any:
