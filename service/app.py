@@ -25,11 +25,12 @@ from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
-from service.routers import components, conflicts, forecasts, health, jobs, models, stream, vehicles, web
+from service.routers import components, conflicts, conformance, forecasts, health, intents, jobs, models, stream, vehicles, web
 from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
 from service.stream.hub import StreamHub
+from service.utm.conformance import ConformanceMonitor
 from trajcast import __version__
 from trajcast.errors import TrajcastError
 
@@ -128,6 +129,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
                 limits=settings.live_limits(),
                 minima=settings.minima(),
                 max_conflicts=settings.max_conflicts,
+                conformance=ConformanceMonitor(services.intents),
             )
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
         else:  # no live cycle: the stream ticks on its own, with empty lists
@@ -166,6 +168,8 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
 
     add_error_handlers(app)  # domain errors by kind (service.errors_http), HTTPException, request validation
     for r in (health.router, forecasts.router, vehicles.router, components.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
+        app.include_router(r)
+    for r in (intents.router, conformance.router):
         app.include_router(r)
 
     def openapi() -> dict[str, Any]:

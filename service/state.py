@@ -1,4 +1,4 @@
-"""What the running service holds: settings, the bridge, engines, the live cycle and its latest result, metrics."""
+"""What the running service holds: settings, the bridge, engines, the live cycle and its latest result, metrics, declared intents."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.settings import ServiceSettings
 from service.stream.hub import StreamHub
+from service.utm.declared import IntentStore
 
 
 @dataclass
@@ -30,3 +31,4 @@ class Services:
     ready: bool = False
     notes: list[str] = field(default_factory=list)
     heavy: HeavyWork = field(default_factory=HeavyWork)  # conflict detection of requests: bounded threads, timeout
+    intents: IntentStore = field(default_factory=IntentStore)  # operational intents declared for live vehicles (conformance)

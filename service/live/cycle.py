@@ -1,8 +1,9 @@
 """The live cycle: every live vehicle of the bridge re-forecast (:mod:`service.live.forecasts`), the
 forecasts checked for conflicts at the configured minima (:mod:`service.live.conflicts`), and the
 alert level of every pair tracked from cycle to cycle (M of N, hysteresis:
-:class:`~service.conflicts.alerts.AlertTracker`), all in one :meth:`LiveCycle.run_once` that returns
-one :class:`CycleResult`.
+:class:`~service.conflicts.alerts.AlertTracker`), and each vehicle's conformance to its declared
+intent (:class:`~service.utm.conformance.ConformanceMonitor`), all in one :meth:`LiveCycle.run_once`
+that returns one :class:`CycleResult`.
 
 A cycle is numpy and torch work: the app's loop runs it in a worker thread and then publishes the
 result whole (to the routes and the stream), so a reader sees one cycle's forecasts, conflicts and
@@ -11,6 +12,7 @@ levels, never a mix. The app's loop only schedules, publishes and counts.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -23,6 +25,7 @@ from service.live.checks import LiveLimits
 from service.live.conflicts import ConflictMode, LiveConflict, LiveConflictSet, Minima, find_live_conflicts
 from service.live.forecasts import LiveSnapshot, forecast_vehicles
 from service.live.plans import PlanStore
+from service.utm.conformance import ConformanceMonitor, ConformanceStatus
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ class CycleResult:
     minima: Minima | None = None
     limit: int | None = None
     conflicts_s: float = 0.0  # how long the conflicts and the levels took
+    conformance: Mapping[str, ConformanceStatus] = field(default_factory=dict)  # vehicle id -> its conformance (those with a declared intent)
 
     def reported(self, a: str, b: str) -> AlertLevel | None:
         """The tracked level of a pair (None: not tracked)."""
@@ -96,6 +100,7 @@ class LiveCycle:
         minima: Minima = Minima(DEFAULT_H_SEP_M, DEFAULT_V_SEP_M),
         max_conflicts: int | None = None,
         tracker: AlertTracker[tuple[str, str]] | None = None,
+        conformance: ConformanceMonitor | None = None,
     ) -> None:
         self.bridge = bridge
         self.engine = engine
@@ -107,15 +112,18 @@ class LiveCycle:
         self.minima = minima
         self.max_conflicts = max_conflicts
         self.tracker: AlertTracker[tuple[str, str]] = tracker or AlertTracker()
+        self.conformance = conformance
         self.cycles = 0
 
     def run_once(self) -> CycleResult:
-        """One cycle: every vehicle's forecast (or why it has none), the conflicts, the alert levels."""
+        """One cycle: every vehicle's forecast (or why it has none), the conflicts, the alert levels, conformance."""
         t0 = time.perf_counter()
         now = self.clock()
         vehicles = self.bridge.vehicles()
         forecasts, errors = forecast_vehicles(self.bridge, self.engine, self.plans, vehicles, self.horizon_s, self.step_s, self.limits)
         snap = LiveSnapshot(now, forecasts, vehicles, time.perf_counter() - t0, errors)
         result = assess(snap, self.tracker, self.horizon_s, self.minima, self.max_conflicts)
+        if self.conformance is not None:
+            result = dataclasses.replace(result, conformance=self.conformance.update(now, vehicles, forecasts, self.plans, self.bridge))
         self.cycles += 1
         return result

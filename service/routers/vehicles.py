@@ -17,7 +17,7 @@ from service.bridge.components import enum_name
 from service.bridge.missions import AMSL_FRAMES, RELATIVE_ALT_FRAMES, VehicleMission
 from service.bridge.view import VehicleInfo
 from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
-from service.forecast import OverloadedError, validate_input
+from service.forecast import Forecast, ForecastInput, OverloadedError, validate_input
 from service.live.checks import VehicleState, check_forecast, check_input, check_vehicle
 from service.live.forecasts import forecast_input
 from service.live.plans import DeclaredPlan
@@ -39,7 +39,13 @@ def invalid_reason(services: ServicesDep, v: VehicleInfo) -> str | None:
     return why
 
 
-def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> VehicleOut:
+def conformance_of(services: ServicesDep, v: VehicleInfo) -> str | None:
+    """The vehicle's conformance state in the last live cycle (None: no declared intent)."""
+    status = services.last_cycle.conformance.get(v.uid)
+    return None if status is None else status.state.value
+
+
+def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None, conformance: str | None = None) -> VehicleOut:
     def vec(x: tuple[float, float, float] | None) -> list[float] | None:
         return None if x is None or not all(np.isfinite(x)) else [float(c) for c in x]
 
@@ -64,6 +70,7 @@ def vehicle_out(v: VehicleInfo, has_plan: bool, reason: str | None = None) -> Ve
         invalid_reason=reason,
         no_position_reason=v.position_reason,
         rejected=dict(v.rejected),
+        conformance=conformance,
     )
 
 
@@ -111,13 +118,14 @@ def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
 async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
     if services.bridge is None:
         return VehicleList(vehicles=[])
-    return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in services.bridge.vehicles()])
+    out = [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v), conformance_of(services, v)) for v in services.bridge.vehicles()]
+    return VehicleList(vehicles=out)
 
 
 @router.get("/{vehicle_id}", response_model=VehicleOut, responses=ONE_VEHICLE_ERRORS, summary="one live vehicle")
 async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
     v = find_vehicle(services, vehicle_id)
-    return vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v))
+    return vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v), conformance_of(services, v))
 
 
 @router.get("/{vehicle_id}/mission", response_model=MissionOut, responses=ONE_VEHICLE_ERRORS, summary="the vehicle's mission, as the bridge downloaded it")
@@ -161,6 +169,12 @@ async def vehicle_forecast(
 ) -> Response:
     from service.routers.forecasts import forecast_body, json_response
 
+    v, _, fc = await live_forecast(services, vehicle_id, horizon_s, step_s)
+    return json_response(forecast_body(v.vehicle_type, fc, 0.0))
+
+
+async def live_forecast(services: ServicesDep, vehicle_id: str, horizon_s: float, step_s: float) -> tuple[VehicleInfo, ForecastInput, Forecast]:
+    """A live vehicle's forecast now, as GET /v1/vehicles/{id}/forecast makes it (HTTP 404, 409, 422, 503 as it says)."""
     v = find_vehicle(services, vehicle_id)
     if services.bridge is None:
         raise HTTPException(404, detail="no MAVLink bridge is running")
@@ -187,4 +201,4 @@ async def vehicle_forecast(
     why = check_forecast(fc, inp, limits)
     if why is not None:
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
-    return json_response(forecast_body(v.vehicle_type, fc, 0.0))
+    return v, inp, fc

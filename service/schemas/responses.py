@@ -61,6 +61,9 @@ class VehicleOut(BaseModel):
         default_factory=dict,
         description="its MAVLink messages the bridge rejected, by reason (non_finite, out_of_range, zero_position, time); those never changed its state",
     )
+    conformance: Literal["conforming", "predicted_nonconforming", "nonconforming"] | None = Field(
+        None, description="to its declared intent (GET /v1/conformance says more); null: it declared none"
+    )
 
 
 class MissionItemOut(BaseModel):

@@ -18,9 +18,11 @@ Messages (JSON text; numbers finite, else null; positions to the mm, half-widths
   landed_state, position_enu_m, velocity_enu_m_s, setpoint_enu_m, data_age_s, state`` (ok, invalid: its data cannot be
   forecast; then no forecast) ``, invalid_reason, track_enu_m`` and its times ``track_t_s`` (service clock; about one
   point a second over the last TRACK_S, oldest first), ``plan`` (``{"t_s", "positions_m"}`` or null),
-  ``forecast`` (``{"model", "t_s", "positions_m", "half_width_m", "level"}`` or null); an alert: ``a, b,
+  ``forecast`` (``{"model", "t_s", "positions_m", "half_width_m", "level"}`` or null), ``conformance`` (its
+  entry of GET /v1/conformance, or null without a declared intent); an alert: ``a, b,
   level`` (advisory, caution, warning) ``, t_first_loss_s, t_last_loss_s, time_to_loss_s, t_cpa_s,
-  h_dist_cpa_m, v_dist_cpa_m, h_sep_m, v_sep_m``;
+  h_dist_cpa_m, v_dist_cpa_m, h_sep_m, v_sep_m``, or for a vehicle not conforming to its intent
+  ``kind: "conformance", vehicle, level`` (caution: predicted, warning: outside now) and its conformance entry;
 - ``{"type": "subscribed", "vehicles", "area_enu_m"}``: the filter now in force, after a subscribe;
 - ``{"type": "error", "message"}``: a client message was refused (the message names the field).
 """

@@ -12,7 +12,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +27,7 @@ from service.live.conflicts import LiveConflict
 from service.live.forecasts import LiveSnapshot
 from service.live.plans import DeclaredPlan, PlanStore
 from service.schemas.stream import StreamFilter
+from service.utm.conformance import ConformanceState, ConformanceStatus
 from sim.frames import GeoReference
 
 TRACK_S = 60.0  # how much of a vehicle's past track the stream shows
@@ -102,9 +103,10 @@ def reference_dict(frame: GeoReference | tuple[float, float, float] | None) -> d
     return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt)}
 
 
-def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dict[str, Any]:
+def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None, conformance: ConformanceStatus | None = None) -> dict[str, Any]:
     """A vehicle's state in the stream (names as in GET /v1/vehicles), without track, plan and forecast;
-    ``invalid_reason``: why the live cycle could not forecast it (the bridge's own reason otherwise)."""
+    ``invalid_reason``: why the live cycle could not forecast it (the bridge's own reason otherwise);
+    ``conformance``: to its declared intent (GET /v1/conformance's entry), None without one."""
     reason = invalid_reason if invalid_reason is not None else v.invalid_reason
     return {
         "id": v.uid,
@@ -120,13 +122,29 @@ def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dic
         "data_age_s": _num(v.data_age_s, TIME_DECIMALS),
         "state": (VehicleState.INVALID if reason is not None else VehicleState.OK).value,
         "invalid_reason": reason,
+        "conformance": None if conformance is None else _conformance_dict(conformance),
     }
 
 
-def vehicle_json(v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str, invalid_reason: str | None = None) -> str:
+def _conformance_dict(c: ConformanceStatus) -> dict[str, Any]:
+    return {k: round(v, TIME_DECIMALS) if isinstance(v, float) else v for k, v in c.as_dict().items() if k != "uid"}
+
+
+CONFORMANCE_LEVEL = {ConformanceState.PREDICTED_NONCONFORMING: AlertLevel.CAUTION, ConformanceState.NONCONFORMING: AlertLevel.WARNING}
+
+
+def conformance_alert_dict(c: ConformanceStatus) -> dict[str, Any]:
+    """A vehicle not conforming, as an alert of the stream: ``kind "conformance"``, its vehicle, a level
+    (caution: predicted, warning: outside now) and its conformance entry."""
+    return {"kind": "conformance", "vehicle": c.uid, "level": CONFORMANCE_LEVEL[c.state].name.lower(), **_conformance_dict(c)}
+
+
+def vehicle_json(
+    v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str, invalid_reason: str | None = None, conformance: ConformanceStatus | None = None
+) -> str:
     """A vehicle of a snapshot message, as JSON; its track (positions, times) and plan are given
     serialised (they change little from one cycle to the next, and are serialised once)."""
-    state = dumps(vehicle_state_dict(v, invalid_reason))
+    state = dumps(vehicle_state_dict(v, invalid_reason, conformance))
     fc_json = dumps(forecast_dict(fc)) if fc is not None else "null"
     return f'{state[:-1]},"track_enu_m":{track[0]},"track_t_s":{track[1]},"plan":{plan_json},"forecast":{fc_json}}}'
 
@@ -166,7 +184,8 @@ class StreamFrame:
     alert_pairs: tuple[tuple[int, int], ...]  # indices into ids (-1: not among the cycle's vehicles)
     points_xy: NDArray[np.float64]  # (N, 2) what the area filter looks at: positions and forecast points
     owner: NDArray[np.intp]  # (N,) index of the vehicle of each point
-    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]]  # per vehicle: state, forecast, track, plan JSON, invalid reason
+    # per vehicle: state, forecast, track, plan JSON, invalid reason, conformance
+    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None, ConformanceStatus | None]]
     _vehicle_json: list[str | None] = field(default_factory=list, repr=False)
     _bodies: dict[StreamFilter, str] = field(default_factory=dict, repr=False)
     _messages: dict[tuple[StreamFilter, int], str] = field(default_factory=dict, repr=False)
@@ -290,9 +309,11 @@ class FrameBuilder:
         reference: GeoReference | tuple[float, float, float] | None = None,
         *,
         serialise: bool = True,
+        conformance: Mapping[str, ConformanceStatus] | None = None,
     ) -> StreamFrame | None:
         """One cycle: the tracks updated and the frame counted, always; its frame when ``serialise``, else None
-        (nobody listens: no message is built)."""
+        (nobody listens: no message is built). ``conformance``: the cycle's, by vehicle id; each vehicle
+        not conforming adds an alert."""
         with self._lock:
             tracks = self._update_tracks(snap)
             self._seq += 1
@@ -300,13 +321,14 @@ class FrameBuilder:
                 return None
             ids: list[str] = []
             sysids: list[str] = []
-            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]] = []
+            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None, ConformanceStatus | None]] = []
+            conformance = conformance or {}
             points: list[NDArray[np.float64]] = []
             owners: list[NDArray[np.intp]] = []
             for k, v in enumerate(snap.vehicles):
                 reason = snap.errors.get(v.uid)
                 fc = snap.forecasts.get(v.uid) if reason is None else None  # an invalid vehicle has no forecast
-                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans), reason))
+                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans), reason, conformance.get(v.uid)))
                 ids.append(v.uid)
                 sysids.append(str(v.sysid))
                 xy = [np.asarray(v.position_enu_m, dtype=float)[None, :2]] if v.position_enu_m is not None else []
@@ -318,14 +340,15 @@ class FrameBuilder:
                     points.append(pts)
                     owners.append(np.full(len(pts), k, dtype=np.intp))
             index = {uid: k for k, uid in enumerate(ids)}
+            off = [c for c in conformance.values() if c.state is not ConformanceState.CONFORMING]
             return StreamFrame(
                 seq=self._seq,
                 t_s=_num(snap.t_s, TIME_DECIMALS),
                 reference=reference_dict(reference),
                 ids=tuple(ids),
                 sysids=tuple(sysids),
-                alert_json=tuple(dumps(alert_dict(c, level)) for c, level in alerts),
-                alert_pairs=tuple((index.get(c.a, -1), index.get(c.b, -1)) for c, _ in alerts),
+                alert_json=tuple(dumps(alert_dict(c, level)) for c, level in alerts) + tuple(dumps(conformance_alert_dict(c)) for c in off),
+                alert_pairs=tuple((index.get(c.a, -1), index.get(c.b, -1)) for c, _ in alerts) + tuple((index.get(c.uid, -1), -1) for c in off),
                 points_xy=np.concatenate(points) if points else np.empty((0, 2)),
                 owner=np.concatenate(owners) if owners else np.empty(0, dtype=np.intp),
                 parts=parts,

@@ -24,6 +24,7 @@ from service.live.forecasts import LiveSnapshot
 from service.live.plans import PlanStore
 from service.schemas.stream import StreamFilter
 from service.stream.frames import FrameBuilder, StreamFrame, dumps
+from service.utm.conformance import ConformanceStatus
 from sim.frames import GeoReference
 from trajcast.errors import UnavailableError
 
@@ -166,11 +167,12 @@ class StreamHub:
         reference: GeoReference | tuple[float, float, float] | None = None,
         *,
         force: bool = False,
+        conformance: Mapping[str, ConformanceStatus] | None = None,
     ) -> StreamFrame | None:
         """One cycle's frame. The tracks are updated whether or not anyone listens; the messages are
         only built when there are clients (or ``force``), otherwise None. The vehicles the clients'
         filters select are serialised here, before the frame is published."""
-        frame = self.frames.build(snap, alerts, plans, reference, serialise=force or bool(self._clients))
+        frame = self.frames.build(snap, alerts, plans, reference, serialise=force or bool(self._clients), conformance=conformance)
         if frame is not None:
             frame.prepare(c.filter for c in list(self._clients.values()))
         return frame
@@ -186,7 +188,7 @@ class StreamHub:
     async def publish_cycle(self, result: CycleResult, plans: PlanStore | None, reference: GeoReference | tuple[float, float, float] | None) -> None:
         """After a live cycle: build its frame (its forecasts, its alerts at their reported level) in a
         worker thread, then publish it."""
-        self.publish(await asyncio.to_thread(self.build, result.snapshot, result.alerts(), plans, reference))
+        self.publish(await asyncio.to_thread(self.build, result.snapshot, result.alerts(), plans, reference, conformance=result.conformance))
 
     async def run_idle(self, period_s: float, reference: tuple[float, float, float] | None = None) -> None:
         """Without a bridge: an empty frame every period_s, so that clients see the stream is alive."""

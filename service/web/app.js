@@ -212,7 +212,7 @@
   function worstAlertOf(id) {
     let worst = null;
     for (const a of state.alerts) {
-      if (String(a.a) !== id && String(a.b) !== id) continue;
+      if (String(a.a) !== id && String(a.b) !== id && String(a.vehicle) !== id) continue;
       if (!worst || (LEVEL_RANK[a.level] || 0) > (LEVEL_RANK[worst.level] || 0)) worst = a;
     }
     return worst;
@@ -251,7 +251,9 @@
       if (worst) child(name, "span", `badge ${worst.level}`, worst.level);
       child(li, "span", "alt", v.position_enu_m ? `z ${fmt(v.position_enu_m[2])} m` : "no position");
       const age = Number(v.data_age_s);
-      child(li, "span", "sub", `${v.mode}${v.armed ? " · armed" : ""} · ${v.link_state} · age ${fmt(age)} s · ${id}`);
+      const conf = v.conformance ? ` · ${v.conformance.state.replace(/_/g, " ")}` : "";
+      child(li, "span", "sub", `${v.mode}${v.armed ? " · armed" : ""} · ${v.link_state}${conf} · age ${fmt(age)} s · ${id}`);
+      li.dataset.conformance = v.conformance ? v.conformance.state : "";
       li.classList.toggle("selected", id === state.selected);
       li.classList.toggle("stale", v.link_state !== "live");
       if (el.vehicles.children[index] !== li) el.vehicles.insertBefore(li, el.vehicles.children[index] || null);
@@ -271,6 +273,17 @@
     el.alerts.replaceChildren();
     for (const a of state.alerts) {
       const li = document.createElement("li");
+      if (a.kind === "conformance") {  // a vehicle leaving (or predicted to leave) its declared intent
+        li.dataset.vehicle = String(a.vehicle);
+        li.dataset.level = a.level;
+        li.dataset.conformance = a.state;
+        child(li, "span", "pair", `${nameOf(a.vehicle)} intent`);
+        child(li, "span", "level", a.state.replace(/_/g, " "));
+        child(li, "span", "ttl", a.reason);
+        li.addEventListener("click", () => select(String(a.vehicle)));
+        el.alerts.appendChild(li);
+        continue;
+      }
       li.dataset.pair = `${a.a}-${a.b}`;
       li.dataset.level = a.level;
       const t = ttl(a);
@@ -307,7 +320,8 @@
     } else {
       const fc = v.forecast;
       const model = fc ? `forecast ${fc.model}${fc.level ? `, ${Math.round(fc.level * 100)} % interval` : ", no interval"}` : "no forecast";
-      el.selectedInfo.textContent = `${shortName(v)} · ${v.vehicle_type} · ${v.mode} · ${model}${v.plan ? " · plan declared" : ""}`;
+      const conf = v.conformance ? ` · intent: ${v.conformance.state.replace(/_/g, " ")} (${v.conformance.reason})` : "";
+      el.selectedInfo.textContent = `${shortName(v)} · ${v.vehicle_type} · ${v.mode} · ${model}${v.plan ? " · plan declared" : ""}${conf}`;
     }
     el.selectedInfo.classList.toggle("empty", !v);
     drawAltitude();

@@ -1,0 +1,130 @@
+"""Operational intents (ASTM F3548-21 Volume4D): drawn from a live vehicle's forecast or from a submitted
+history and plan, and declared for a live vehicle (what its conformance is checked against).
+
+Drawn intents cover the forecast's interval tube at the asked confidence in as few volumes as the
+over-approximation allows (:mod:`service.utm.intents`), in WGS-84 through the service's reference
+(:mod:`service.utm.f3548`): 409 while the service has no reference or no geoid undulation (the
+message says how to set them)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Query, Response
+from implicitdict import ImplicitDict
+from uas_standards.astm.f3548.v21.api import Volume4D
+
+from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.forecast import Forecast, OverloadedError, validate_input
+from service.routers.forecasts import forecast_limits, json_response, to_input
+from service.routers.vehicles import find_vehicle, live_forecast
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, error_responses
+from service.schemas.utm import OperationalIntentOut, OperationalIntentPut, OperationalIntentPutOut, OperationalIntentRequest
+from service.utm.f3548 import from_volume4d, to_volume4d
+from service.utm.intents import DEFAULT_MAX_ADDED_SHARE, MAX_CONFIDENCE, MIN_CONFIDENCE, Intent, confidence_scale, forecast_intent
+from service.utm.reference import UtcClock, service_reference
+from service.utm.volumes import time_span_s
+
+router = APIRouter(prefix="/v1", tags=["operational-intents"], responses=error_responses(*AUTH_ERRORS))
+INTENT_ERRORS = error_responses(404, 409, 422)
+
+
+class _UnixClock(UtcClock):
+    """UNIX seconds as they are (POST's time_base "unix")."""
+
+    def __init__(self) -> None:
+        self.offset_s = 0.0
+
+
+def intent_body(
+    fc: Forecast, t_now_s: float, pos_now: Any, confidence: float, max_added_share: float, clock: UtcClock, services: ServicesDep
+) -> dict[str, Any]:
+    """The OperationalIntentOut fields of a forecast's intent (IntentError 422, NoReferenceError and GeoidUnknownError 409)."""
+    ref = service_reference(services)  # before the work: 409 without a reference
+    intent: Intent = forecast_intent(t_now_s, pos_now, fc.t_s, fc.pos_m, fc.half_width_m, fc.level, confidence, max_added_share)
+    volumes = to_volume4d(intent.volumes, ref, clock)
+    return {
+        "volumes": [dict(v) for v in volumes],
+        "confidence": confidence,
+        "interval_level": fc.level,
+        "scale": confidence_scale(confidence, float(fc.level or 0.0)),
+        "horizon_s": float(fc.t_s[-1] - t_now_s),
+        "t_now_s": t_now_s,
+        "model": fc.model,
+        "intent": fc.intent.value,
+        "status": fc.status.value,
+        "slices": intent.slices,
+        "tube_area_m2": intent.tube_area_m2,
+        "added_area_m2": intent.added_area_m2,
+        "tube_m3s": intent.tube_m3s,
+        "added_m3s": intent.added_m3s,
+        "added_m3s_share": intent.added_share,
+        "max_added_share": intent.max_added_share,
+    }
+
+
+@router.get(
+    "/vehicles/{vehicle_id}/operational-intent",
+    response_model=OperationalIntentOut,
+    responses=INTENT_ERRORS,
+    summary="an F3548 operational intent drawn from a live vehicle's forecast at a confidence",
+)
+async def vehicle_intent(
+    vehicle_id: str,
+    services: ServicesDep,
+    _: ReadPrincipal,
+    confidence: float = Query(0.95, ge=MIN_CONFIDENCE, le=MAX_CONFIDENCE, allow_inf_nan=False),
+    horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
+    step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
+    max_added_share: float = Query(DEFAULT_MAX_ADDED_SHARE, ge=0.0, le=10.0, allow_inf_nan=False),
+) -> Response:
+    service_reference(services)  # 409 before a forecast is spent
+    v, inp, fc = await live_forecast(services, vehicle_id, horizon_s, step_s)
+    body = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], confidence, max_added_share, UtcClock(), services)
+    return json_response({**body, "vehicle_id": v.uid})
+
+
+@router.post(
+    "/operational-intents",
+    response_model=OperationalIntentOut,
+    responses={**INTENT_ERRORS, **error_responses(*JSON_BODY_ERRORS)},
+    summary="an F3548 operational intent drawn from a submitted history, plan and vehicle type",
+)
+async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
+    service_reference(services)
+    forecast_limits([req], services.settings, "single")
+    inp = to_input(req)
+    validate_input(inp, services.settings.max_horizon_s)
+    spec = services.engine.resolve_spec(req.vehicle_type, req.version)
+    try:
+        [fc] = await services.batcher.submit(spec, [inp])
+    except OverloadedError:
+        services.metrics.rejected.labels("overload").inc()
+        raise
+    clock = _UnixClock() if req.time_base == "unix" else UtcClock()
+    body = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], req.confidence, req.max_added_share, clock, services)
+    return json_response({**body, "vehicle_id": None})
+
+
+@router.put(
+    "/vehicles/{vehicle_id}/operational-intent",
+    response_model=OperationalIntentPutOut,
+    responses={**INTENT_ERRORS, **error_responses(*JSON_BODY_ERRORS)},
+    summary="declare the volumes (F3548 Volume4D) a live vehicle will stay in: its conformance is checked against them",
+)
+async def put_intent(vehicle_id: str, req: OperationalIntentPut, services: ServicesDep, _: WritePrincipal) -> OperationalIntentPutOut:
+    ref = service_reference(services)
+    parsed = [ImplicitDict.parse(vol.model_dump(mode="json", exclude_none=True), Volume4D) for vol in req.volumes]
+    volumes = from_volume4d(parsed, ref, UtcClock())  # 422 naming the volume's field (the body first, as its schema is)
+    v = find_vehicle(services, vehicle_id)
+    declared = services.intents.put(v.uid, volumes, time.monotonic())
+    t0, t1 = time_span_s(declared.volumes)
+    return OperationalIntentPutOut(id=v.uid, volumes=len(volumes), t_start_s=t0, t_end_s=t1)
+
+
+@router.delete("/vehicles/{vehicle_id}/operational-intent", status_code=204, responses=INTENT_ERRORS, summary="forget the vehicle's declared volumes")
+async def delete_intent(vehicle_id: str, services: ServicesDep, _: WritePrincipal) -> None:
+    v = find_vehicle(services, vehicle_id)
+    if not services.intents.delete(v.uid):
+        raise HTTPException(404, detail=f"vehicle {v.uid!r} has no declared operational intent")
