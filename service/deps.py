@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Query, Request
 
 from service.auth import Principal, Scope, require
 from service.state import Services
+from service.utm.reference import Frame
+from sim.frames import AltitudeReference
 
 
 def get_services(request: Request) -> Services:
@@ -18,3 +20,9 @@ ServicesDep = Annotated[Services, Depends(get_services)]
 ReadPrincipal = Annotated[Principal, Depends(require(Scope.READ))]
 WritePrincipal = Annotated[Principal, Depends(require(Scope.WRITE))]
 AdminPrincipal = Annotated[Principal, Depends(require(Scope.ADMIN))]
+
+# Where a route answers with positions: the frame, and with frame wgs84 the altitude reference.
+FrameQuery = Annotated[Frame, Query(description="enu: metres of the service's ENU frame; wgs84: [lat_deg, lng_deg, alt_m]")]
+AltReferenceQuery = Annotated[
+    AltitudeReference, Query(description="with frame wgs84: what altitudes are measured from (wgs84: the ellipsoid, as F3548; amsl: mean sea level)")
+]

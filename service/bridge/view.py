@@ -137,7 +137,7 @@ class TrackView:
         self.settings = settings
         self._tracks = tracks
         n_m = settings.geoid_undulation_m
-        self._frame: GeoReference | None = GeoReference(*settings.reference, n_m) if settings.reference else None
+        self._frame: GeoReference | None = GeoReference(*settings.reference, n_m) if settings.reference else None  # n_m from the settings
         self._origins: dict[int, tuple[tuple[float, ...], NDArray[np.float64]]] = {}  # slot -> (home key, origin): origin_enu
 
     # --- the frame and the origins -----------------------------------------------------------------
@@ -159,13 +159,15 @@ class TrackView:
                 log.info("geoid undulation %.2f m, from %s", n_m, frame.geoid_source)
                 return
 
-    def _geoid_at(self, slot: int) -> float | None:
-        """The undulation a new frame anchored by vehicle ``slot`` is made with: the settings', else
-        that vehicle's receiver's, else None (learned later)."""
+    def _geoid_at(self, slot: int) -> tuple[float | None, str]:
+        """The undulation a new frame anchored by vehicle ``slot`` is made with, and its source: the
+        settings', else that vehicle's receiver's, else None (learned later)."""
         if self.settings.geoid_undulation_m is not None:
-            return self.settings.geoid_undulation_m
+            return self.settings.geoid_undulation_m, "settings"
         n_m = self.store.latest[slot, T.L_GEOID_M]
-        return float(n_m) if np.isfinite(n_m) else None
+        track = next((t for t in self._tracks.values() if t.slot == slot), None)
+        source = f"GPS_RAW_INT of {track.sysid}:{track.compid}" if track is not None else "GPS_RAW_INT"
+        return (float(n_m), source) if np.isfinite(n_m) else (None, source)
 
     def ensure_frame(self, s: int | None) -> GeoReference | None:
         """The shared frame, chosen on first need when no reference is configured: the home of the
@@ -179,7 +181,7 @@ class TrackView:
         # passed over, never adopted, and the next candidate tried.
         for t_col, lat, lon, alt in ((T.L_HOME_T, T.L_HOME_LAT, T.L_HOME_LON, T.L_HOME_ALT), (T.L_GPO_T, T.L_GPO_LAT, T.L_GPO_LON, T.L_GPO_ALT)):
             for _sysid, _compid, slot in sorted((t.sysid, t.compid, t.slot) for t in self._tracks.values() if not np.isnan(latest[t.slot, t_col])):
-                self._frame = _frame_or_none(latest[slot, lat], latest[slot, lon], latest[slot, alt], self._geoid_at(slot))
+                self._frame = _frame_or_none(latest[slot, lat], latest[slot, lon], latest[slot, alt], *self._geoid_at(slot))
                 if self._frame is not None:
                     break
             if self._frame is not None:
@@ -187,7 +189,7 @@ class TrackView:
         if self._frame is None and s is not None:
             gp = self._fixed_global(s)
             if gp.shape[0]:
-                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT], self._geoid_at(s))
+                self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT], *self._geoid_at(s))
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)
         return self.frame
@@ -488,9 +490,9 @@ def resample(uid: str, series: TrackSeries, duration_s: float, step_s: float) ->
     return VehicleHistory(uid, grid, out_pos, sp, spv, yaw, wnd, bool(w_t.size))
 
 
-def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float, geoid_undulation_m: float | None) -> GeoReference | None:
+def _frame_or_none(lat_deg: float, lon_deg: float, alt_m: float, geoid_undulation_m: float | None, source: str) -> GeoReference | None:
     try:
-        return GeoReference(float(lat_deg), float(lon_deg), float(alt_m), geoid_undulation_m)
+        return GeoReference(float(lat_deg), float(lon_deg), float(alt_m), geoid_undulation_m, source)
     except ValueError as err:
         log.warning("not a frame reference: %s", err)
         return None

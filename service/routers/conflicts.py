@@ -26,6 +26,7 @@ from service.live.conflicts import ConflictMode, LiveConflictSet, Minima, find_l
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
 from service.settings import ServiceSettings
+from service.utm.edge import conflict_request_to_enu
 from trajcast.errors import TooLargeError
 
 router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"], responses=error_responses(*AUTH_ERRORS, 422))
@@ -156,8 +157,9 @@ async def check(req: ConflictCheckRequest, services: ServicesDep, _: WritePrinci
     k = _cap(services, limit)
 
     def work() -> ConflictList:
+        enu = conflict_request_to_enu(services, req)  # frame wgs84: through the service's reference
         t = np.asarray(req.t_s, dtype=float)
-        pos = np.array([tr.positions_m for tr in req.trajectories], dtype=float)
+        pos = np.array([tr.positions_m for tr in enu.trajectories], dtype=float)
         widen_h = widen_v = None
         if req.uncertainty:
             hw = np.array([tr.half_width_m if tr.half_width_m is not None else np.zeros((t.size, 3)) for tr in req.trajectories], dtype=float)

@@ -21,13 +21,16 @@ from service.intent import IntentSource
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
 from service.settings import ServiceSettings
+from service.utm.edge import EdgeFrame, forecast_body_to_geo, forecast_request_to_enu
 from trajcast.errors import TooLargeError, TrajcastError
 
 router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"], responses=error_responses(*AUTH_ERRORS, *JSON_BODY_ERRORS, 404, 422))
 
 
 def to_input(req: ForecastRequest) -> ForecastInput:
+    """An ENU request (service.utm.edge.forecast_request_to_enu converts a WGS-84 one) as the engine's input."""
     h = req.history
+    assert h.positions_m is not None and h.setpoints_m is not None
     inp = ForecastInput(
         t_s=np.asarray(h.t_s, dtype=float),
         pos_m=np.asarray(h.positions_m, dtype=float),
@@ -67,6 +70,7 @@ def forecast_body(vehicle_type: str, fc: Forecast, latency_ms: float) -> dict[st
     return {
         "vehicle_type": vehicle_type,
         "model": fc.model,
+        "frame": "enu",
         "t_s": fc.t_s,
         "positions_m": fc.pos_m,
         "interval_level": fc.level if with_interval else None,
@@ -76,6 +80,10 @@ def forecast_body(vehicle_type: str, fc: Forecast, latency_ms: float) -> dict[st
         "status": fc.status.value,
         "intent": fc.intent.value,
         "latency_ms": latency_ms,
+        "positions_geo": None,  # frame wgs84: service.utm.edge.forecast_body_to_geo
+        "baseline_tracking_geo": None,
+        "half_width_m": None,
+        "alt_reference": None,
     }
 
 
@@ -111,9 +119,12 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     forecast_limits(reqs, settings, kind)
     prepared = []
     specs: dict[tuple[str, int | None], str] = {}  # resolved once per request and type (it lists the registry)
+    frames: list[EdgeFrame | None] = []
     for k, req in enumerate(reqs):
         try:
-            inp = to_input(req)
+            enu_req, frame = forecast_request_to_enu(services, req)
+            frames.append(frame)
+            inp = to_input(enu_req)
             validate_input(inp, settings.max_horizon_s)
             key = (req.vehicle_type, req.version)
             spec = specs.get(key) or specs.setdefault(key, services.engine.resolve_spec(req.vehicle_type, req.version))
@@ -137,7 +148,12 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     latency_ms = (time.perf_counter() - t0) * 1000.0
     services.metrics.forecast_latency.labels(kind).observe(latency_ms / 1000.0)
     services.metrics.forecasts.labels(kind).inc(len(reqs))
-    return [forecast_body(req.vehicle_type, fc, latency_ms) for req, fc in zip(reqs, results, strict=True) if fc is not None]
+    bodies = []
+    for req, fc, frame in zip(reqs, results, frames, strict=True):
+        if fc is not None:
+            body = forecast_body(req.vehicle_type, fc, latency_ms)
+            bodies.append(body if frame is None else forecast_body_to_geo(body, frame))
+    return bodies
 
 
 @router.post("", response_model=ForecastOut, summary="forecast one vehicle from its history and plan")

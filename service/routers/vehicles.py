@@ -16,13 +16,27 @@ from numpy.typing import NDArray
 from service.bridge.components import enum_name
 from service.bridge.missions import AMSL_FRAMES, RELATIVE_ALT_FRAMES, VehicleMission
 from service.bridge.view import VehicleInfo
-from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.deps import AltReferenceQuery, FrameQuery, ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import OverloadedError, validate_input
 from service.live.checks import VehicleState, check_forecast, check_input, check_vehicle
 from service.live.forecasts import forecast_input
 from service.live.plans import DeclaredPlan
 from service.schemas.requests import PlanRequest
-from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ForecastOut, MissionItemOut, MissionOut, PlanOut, VehicleList, VehicleOut, error_responses
+from service.schemas.responses import (
+    AUTH_ERRORS,
+    JSON_BODY_ERRORS,
+    ForecastOut,
+    GeoPointOut,
+    MissionItemOut,
+    MissionOut,
+    PlanOut,
+    VehicleList,
+    VehicleOut,
+    error_responses,
+)
+from service.utm.edge import edge_frame, forecast_body_to_geo, plan_request_to_enu
+from service.utm.reference import Frame
+from sim.frames import AltitudeReference
 from trajcast.errors import UnknownVehicleError
 
 log = logging.getLogger(__name__)
@@ -107,17 +121,41 @@ def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
     return matches[0]
 
 
-@router.get("", response_model=VehicleList, summary="live vehicles from the bridge")
-async def list_vehicles(services: ServicesDep, _: ReadPrincipal) -> VehicleList:
+def in_frame(services: ServicesDep, out: list[VehicleOut], frame: Frame, alt_reference: AltitudeReference) -> list[VehicleOut]:
+    """The vehicles with their positions and setpoints in ``frame`` (one conversion for all)."""
+    if frame is Frame.ENU or not out:
+        return out
+    edge = edge_frame(services, alt_reference)  # NoReferenceError 409, AltitudeReferenceError 422
+    nan3 = [math.nan] * 3
+    enu = np.array([[*(o.position_enu_m or nan3), *(o.setpoint_enu_m or nan3)] for o in out], dtype=float).reshape(-1, 3)
+    geo = edge.to_geo(enu).reshape(len(out), 2, 3)
+
+    def point(g: NDArray[np.float64]) -> GeoPointOut | None:
+        ok = bool(np.isfinite(g).all())
+        return GeoPointOut(lat_deg=float(g[0]), lng_deg=float(g[1]), alt_m=float(g[2]), alt_reference=alt_reference.value) if ok else None
+
+    return [
+        o.model_copy(update={"position_geo": point(g[0]), "setpoint_geo": point(g[1]), "position_enu_m": None, "setpoint_enu_m": None})
+        for o, g in zip(out, geo, strict=True)
+    ]
+
+
+@router.get("", response_model=VehicleList, responses=error_responses(409, 422), summary="live vehicles from the bridge")
+async def list_vehicles(
+    services: ServicesDep, _: ReadPrincipal, frame: FrameQuery = Frame.ENU, alt_reference: AltReferenceQuery = AltitudeReference.WGS84
+) -> VehicleList:
     if services.bridge is None:
         return VehicleList(vehicles=[])
-    return VehicleList(vehicles=[vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in services.bridge.vehicles()])
+    out = [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in services.bridge.vehicles()]
+    return VehicleList(vehicles=in_frame(services, out, frame, alt_reference))
 
 
 @router.get("/{vehicle_id}", response_model=VehicleOut, responses=ONE_VEHICLE_ERRORS, summary="one live vehicle")
-async def get_vehicle(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) -> VehicleOut:
+async def get_vehicle(
+    vehicle_id: str, services: ServicesDep, _: ReadPrincipal, frame: FrameQuery = Frame.ENU, alt_reference: AltReferenceQuery = AltitudeReference.WGS84
+) -> VehicleOut:
     v = find_vehicle(services, vehicle_id)
-    return vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v))
+    return in_frame(services, [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v))], frame, alt_reference)[0]
 
 
 @router.get("/{vehicle_id}/mission", response_model=MissionOut, responses=ONE_VEHICLE_ERRORS, summary="the vehicle's mission, as the bridge downloaded it")
@@ -137,6 +175,7 @@ async def get_mission(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) 
 )
 async def put_plan(vehicle_id: str, req: PlanRequest, services: ServicesDep, _: WritePrincipal) -> PlanOut:
     v = find_vehicle(services, vehicle_id)
+    req = plan_request_to_enu(services, req)  # frame wgs84: through the service's reference (409 without one)
     t = np.array([w.t_s for w in req.waypoints])
     pos = np.array([w.position_m for w in req.waypoints], dtype=float).reshape(-1, 3)
     yaw = np.array([w.yaw_rad for w in req.waypoints], dtype=float) if all(w.yaw_rad is not None for w in req.waypoints) else None
@@ -158,6 +197,8 @@ async def vehicle_forecast(
     _: ReadPrincipal,
     horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
     step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
+    frame: FrameQuery = Frame.ENU,
+    alt_reference: AltReferenceQuery = AltitudeReference.WGS84,
 ) -> Response:
     from service.routers.forecasts import forecast_body, json_response
 
@@ -187,4 +228,7 @@ async def vehicle_forecast(
     why = check_forecast(fc, inp, limits)
     if why is not None:
         raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast: {why}")
-    return json_response(forecast_body(v.vehicle_type, fc, 0.0))
+    body = forecast_body(v.vehicle_type, fc, 0.0)
+    if frame is Frame.WGS84:
+        body = forecast_body_to_geo(body, edge_frame(services, alt_reference))
+    return json_response(body)

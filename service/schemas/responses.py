@@ -8,14 +8,23 @@ from pydantic import BaseModel, Field
 
 
 class ForecastOut(BaseModel):
+    """A forecast in the request's frame: ENU (``positions_m``, ``lower_m``, ``upper_m``,
+    ``baseline_tracking_m``) or WGS-84 (``positions_geo``, ``baseline_tracking_geo`` as [lat_deg, lng_deg,
+    alt_m] per ``alt_reference``, the interval as ``half_width_m``); the other frame's fields are null."""
+
     vehicle_type: str
     model: str  # vehicle_type@version
+    frame: Literal["enu", "wgs84"] = "enu"
     t_s: list[float]
-    positions_m: list[list[float]]
+    positions_m: list[list[float]] | None
     interval_level: float | None
     lower_m: list[list[float]] | None  # the interval's bounds, per time
     upper_m: list[list[float]] | None
-    baseline_tracking_m: list[list[float]]  # the plain-tracking baseline: prediction = setpoint
+    baseline_tracking_m: list[list[float]] | None  # the plain-tracking baseline: prediction = setpoint
+    positions_geo: list[list[float]] | None = None
+    baseline_tracking_geo: list[list[float]] | None = None
+    half_width_m: list[list[float]] | None = Field(None, description="with frame wgs84: the interval's half-widths along east, north, up (m)")
+    alt_reference: Literal["wgs84", "amsl"] | None = Field(None, description="with frame wgs84: what the altitudes are measured from")
     status: Literal["model", "outside_envelope", "fallback"] = Field(
         description="model: the model's forecast; outside_envelope: inputs beyond what it was trained on, interval widened; "
         "fallback: the model diverged, the rest is the delayed setpoint"
@@ -31,6 +40,13 @@ class BatchForecastOut(BaseModel):
     forecasts: list[ForecastOut]
 
 
+class GeoPointOut(BaseModel):
+    lat_deg: float = Field(description="WGS-84")
+    lng_deg: float
+    alt_m: float = Field(description="per alt_reference")
+    alt_reference: Literal["wgs84", "amsl"] = Field(description="wgs84: height above the WGS-84 ellipsoid (F3548's W84); amsl: above mean sea level")
+
+
 class VehicleOut(BaseModel):
     id: str
     sysid: int
@@ -41,9 +57,11 @@ class VehicleOut(BaseModel):
     armed: bool
     mode: str = Field(description='PX4 or ArduPilot flight mode name (HOLD, MISSION, OFFBOARD, POSCTL, GUIDED, ...), "custom:<n>" or "unknown"')
     landed_state: Literal["undefined", "on_ground", "in_air", "takeoff", "landing"] = Field(description="EXTENDED_SYS_STATE's; undefined until one arrives")
-    position_enu_m: list[float] | None
-    velocity_enu_m_s: list[float] | None
+    position_enu_m: list[float] | None = Field(description="null with frame wgs84 (see position_geo)")
+    velocity_enu_m_s: list[float] | None = Field(description="east, north, up components in either frame")
     setpoint_enu_m: list[float] | None
+    position_geo: GeoPointOut | None = Field(None, description="with frame wgs84")
+    setpoint_geo: GeoPointOut | None = Field(None, description="with frame wgs84")
     wind_enu_m_s: list[float] | None
     data_age_s: float
     last_heartbeat_age_s: float | None
@@ -226,3 +244,23 @@ class JobOut(BaseModel):
 
 class JobList(BaseModel):
     jobs: list[JobOut]
+
+
+class FrameOut(BaseModel):
+    """The service's geodetic reference: the origin of its local ENU frame (x east, y north, z up,
+    metres), and how its altitudes relate."""
+
+    known: bool = Field(description="false until a reference is configured or a vehicle's home sets it (then the rest is null)")
+    reason: str | None = Field(None, description="why it is not known yet")
+    lat_deg: float | None = Field(None, description="WGS-84 latitude of the origin")
+    lng_deg: float | None = None
+    alt_amsl_m: float | None = Field(None, description="the origin's altitude above mean sea level: ENU z = 0")
+    alt_wgs84_m: float | None = Field(None, description="the origin's height above the WGS-84 ellipsoid (null: geoid undulation unknown)")
+    geoid_undulation_m: float | None = Field(None, description="ellipsoid height - AMSL, taken as constant over the area")
+    geoid_source: str | None = Field(None, description="settings, or the vehicle whose GPS_RAW_INT gave it")
+    axes: str = "x east, y north, z up; metres; a tangent frame of the WGS-84 ellipsoid (exact geodesy, pymap3d)"
+    altitude_references: list[Literal["wgs84", "amsl"]] = Field(description="what frame=wgs84 requests can use as alt_reference now")
+
+
+class EnuPointOut(BaseModel):
+    position_enu_m: list[float]

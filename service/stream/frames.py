@@ -95,11 +95,14 @@ def plan_dict(plan: DeclaredPlan) -> dict[str, Any]:
     return {"t_s": _arr(plan.t_s, TIME_DECIMALS), "positions_m": _arr(plan.pos_m, POS_DECIMALS)}
 
 
-def reference_dict(frame: GeoReference | tuple[float, float, float] | None) -> dict[str, float] | None:
+def reference_dict(frame: GeoReference | tuple[float, float, float] | None) -> dict[str, float | None] | None:
+    """The frame's origin (alt_m: AMSL), with its ellipsoid height when the geoid undulation is known."""
     if frame is None:
         return None
-    lat, lon, alt = (frame.lat_deg, frame.lon_deg, frame.alt_m) if isinstance(frame, GeoReference) else frame
-    return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt)}
+    if isinstance(frame, GeoReference):
+        return {"lat_deg": frame.lat_deg, "lon_deg": frame.lon_deg, "alt_m": frame.alt_m, "alt_wgs84_m": frame.alt_wgs84_m}
+    lat, lon, alt = frame
+    return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt), "alt_wgs84_m": None}
 
 
 def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dict[str, Any]:

@@ -112,6 +112,10 @@ def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
     increasing times, one kind of plan, the horizon the service allows) and for a known vehicle type:
     extreme but valid values that reach the forecast engine."""
     h = body["history"]
+    body["frame"] = "enu"  # the ENU fields (a generated WGS-84 position is a valid ENU one too)
+    for enu, geo in (("positions_m", "positions_geo"), ("setpoints_m", "setpoints_geo")):
+        h[enu] = h.get(enu) or [list(p) for p in h.get(geo) or [[0.0, 0.0, 0.0]]]
+        h.pop(geo, None)
     t = spaced(h["t_s"])
     n = min(len(t), len(h["positions_m"]), len(h["setpoints_m"]))
     h.update(t_s=t[:n], positions_m=h["positions_m"][:n], setpoints_m=h["setpoints_m"][:n])
@@ -123,6 +127,9 @@ def consistent_forecast(body: dict[str, Any]) -> dict[str, Any]:
     horizon = min(body.get("horizon_s", 60.0), MAX_HORIZON_S)
     body.update(horizon_s=horizon, step_s=min(max(body.get("step_s", 1.0), horizon / MAX_OUTPUT_POINTS), horizon))
     plan = body.get("plan")
+    for w in (plan or {}).get("waypoints") or (plan or {}).get("speed_waypoints") or ():
+        w["position_m"] = w.get("position_m") or list(w.pop("position_geo", None) or [0.0, 0.0, 0.0])
+        w.pop("position_geo", None)
     if plan is not None:
         if plan.get("waypoints") is not None:
             times = spaced([w["t_s"] for w in plan["waypoints"] if w["t_s"] > t[n - 1]])
@@ -141,8 +148,11 @@ def consistent_conflict_check(body: dict[str, Any]) -> dict[str, Any]:
         t[k] = max(t[k], t[k - 1] + 0.0011)
     n = len(t)
     body["t_s"] = t
+    body["frame"] = "enu"
     for k, tr in enumerate(body["trajectories"]):
         tr["id"] = f"{k}:{tr['id']}"[:128]
+        tr["positions_m"] = tr.get("positions_m") or [list(p) for p in tr.pop("positions_geo", None) or [[0.0, 0.0, 0.0]]]
+        tr.pop("positions_geo", None)
         for name in ("positions_m", "half_width_m"):
             if tr.get(name) is not None:
                 values = tr[name][:n]
@@ -214,7 +224,7 @@ def test_every_operation_answers_as_documented_with_and_without_credentials(serv
                 operation_test(op, name, strategy, s.base, session, statuses)()
             except (Exception, FailureGroup) as err:  # a FailureGroup is a BaseExceptionGroup
                 failures.append(f"{op.label} [{name}]: {err}")
-    assert len(operations) == 20 and runs == 40, (len(operations), runs)
+    assert len(operations) >= 23 and runs == 2 * len(operations), (len(operations), runs)  # every operation, both passes
     assert not failures, "\n\n".join(failures)
     for label in CONSISTENT:  # the repaired requests do reach the engines
         assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted((k, v) for k, v in statuses.items() if k[1] == "consistent")

@@ -35,7 +35,7 @@ from service.schemas.stream import AuthMessage, StreamFilter, StreamInputError, 
 from service.stream.frames import TRACK_MAX_POINTS, TRACK_S
 from service.stream.hub import CONTROL_QUEUE, HubFullError, StreamHub
 from sim.fleet.px4 import LandedState
-from sim.frames import LocalFrame
+from sim.frames import GeoReference
 from tests.conftest import free_udp_port
 from tests.service.conftest import FLEET_START_S, READ_KEY, WRITE_KEY, Running, start_converging_fleet
 
@@ -208,11 +208,11 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     plans.put(b, DeclaredPlan(np.array([110.0, 120.0]), np.array([[900.0, 0.0, 10.0], [800.0, 0.0, 20.0]]), None))
     found = [conflict(a, b, 12.0, AlertLevel.WARNING), conflict(a, c, 70.0, AlertLevel.NONE)]
     hub = StreamHub()
-    frame = hub.build(snap, tracked_alerts(found, {}), plans, LocalFrame(47.397742, 8.545594, 488.0), force=True)
+    frame = hub.build(snap, tracked_alerts(found, {}), plans, GeoReference(47.397742, 8.545594, 488.0), force=True)
     assert frame is not None
     msg = strict_json(frame.render(StreamFilter(), skipped=3))
     assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped")} == {"type": "snapshot", "seq": 1, "t_s": 100.0, "skipped": 3}
-    assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
+    assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0, "alt_wgs84_m": None}
     va, vb, vc = msg["vehicles"]
     expected_keys = {"id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
     assert expected_keys | {"data_age_s", "state", "invalid_reason", "track_enu_m", "track_t_s", "plan", "forecast"} == set(va)
