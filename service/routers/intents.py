@@ -21,6 +21,7 @@ from service.routers.forecasts import forecast_limits, json_response, to_input
 from service.routers.vehicles import find_vehicle, live_forecast
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, error_responses
 from service.schemas.utm import OperationalIntentOut, OperationalIntentPut, OperationalIntentPutOut, OperationalIntentRequest
+from service.utm.edge import forecast_request_to_enu
 from service.utm.f3548 import from_volume4d, to_volume4d
 from service.utm.intents import DEFAULT_MAX_ADDED_SHARE, MAX_CONFIDENCE, MIN_CONFIDENCE, Intent, confidence_scale, forecast_intent
 from service.utm.reference import UtcClock, service_reference
@@ -94,7 +95,8 @@ async def vehicle_intent(
 async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
     service_reference(services)
     forecast_limits([req], services.settings, "single")
-    inp = to_input(req)
+    enu_req, _ = forecast_request_to_enu(services, req)  # a WGS-84 request (frame "wgs84") to the service's frame
+    inp = to_input(enu_req)
     validate_input(inp, services.settings.max_horizon_s)
     spec = services.engine.resolve_spec(req.vehicle_type, req.version)
     try:

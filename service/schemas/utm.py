@@ -109,8 +109,8 @@ class OperationalIntentPut(_Strict):
 
 class OperationalIntentRequest(ForecastRequest):
     """POST /v1/operational-intents: a forecast request (history, plan, vehicle type, horizon, step;
-    positions in the service's ENU frame) with the intent's confidence. ``time_base`` says what the
-    times are: UNIX seconds (UTC) or the service clock."""
+    positions in its ``frame``, as POST /v1/forecasts takes them) with the intent's confidence.
+    ``time_base`` says what the times are: UNIX seconds (UTC) or the service clock."""
 
     confidence: Confidence = 0.95
     max_added_share: AddedShare = 0.25
