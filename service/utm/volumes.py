@@ -51,10 +51,10 @@ def polygon_problem(vertices_xy: ArrayLike) -> str | None:
         if failed:
             return why
     ring = shapely.LinearRing(v)
+    if shapely.MultiPoint(v).convex_hull.area <= 0.0:
+        return "it has no area (its vertices are on one line)"
     if not ring.is_simple:
         return "its edges cross (the polygon intersects itself)"
-    if shapely.Polygon(ring).area <= 0.0:
-        return "it has no area (its vertices are on one line)"
     return None
 
 

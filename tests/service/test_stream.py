@@ -215,7 +215,7 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0, "alt_wgs84_m": None}
     va, vb, vc = msg["vehicles"]
     expected_keys = {"id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
-    assert expected_keys | {"data_age_s", "state", "invalid_reason", "track_enu_m", "track_t_s", "plan", "forecast"} == set(va)
+    assert expected_keys | {"data_age_s", "state", "invalid_reason", "track_enu_m", "track_t_s", "plan", "forecast", "conformance"} == set(va)
     assert (va["id"], va["sysid"], va["link_state"], va["mode"], va["armed"], va["landed_state"]) == (a, 1, "live", "MISSION", True, "in_air")
     assert va["position_enu_m"] == [0.0, 0.0, 10.0]  # mm
     assert va["setpoint_enu_m"] is None  # not finite

@@ -15,7 +15,9 @@ is checked against it:
 - **m^3 s**: what the intent reserves (area x height x duration, summed over its volumes), beside a
   **fixed-buffer** intent around the same forecast path (a constant horizontal buffer and a vertical
   one in the ratio of the forecast's mean half-widths, merged the same way) whose buffer is tuned by
-  bisection to the same coverage.
+  bisection to the same coverage; **last 10 s**: the coverage of each over the last 10 s of the
+  horizon (a constant buffer reaches the pooled coverage by covering near leads fully and far ones
+  less).
 
 The conformance rows (:mod:`trajcast.bench.conformance`) follow the table.
 """
@@ -34,6 +36,7 @@ from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 CONFIDENCES = (0.9, 0.95, 0.99)
 TRUTH_STEP_S = 0.1
 BISECTIONS = 14
+FAR_LEAD_S = 50.0  # the last 10 s of the horizon: where a constant buffer is thinnest for the errors
 # seeds of neither the intent spread's fit (11, 21) nor its checks (12, 22), where the confidence scaling was chosen
 SMOOTH_SEED = 13
 MISSION_SEED = 23
@@ -46,6 +49,7 @@ class Traffic:
     truth_t_s: list[NDArray[np.float64]]  # per sample: flown times in (now, now + horizon]
     truth_m: list[NDArray[np.float64]]  # per sample: flown positions then
     at_steps_m: NDArray[np.float64]  # (S, M, 3) flown positions at the forecast times
+    now_s: list[float]  # per sample: when the forecast was made
 
 
 def smooth_turn_traffic(n_flights: int, seed: int) -> Traffic:
@@ -59,7 +63,7 @@ def smooth_turn_traffic(n_flights: int, seed: int) -> Traffic:
         t = now + TRUTH_STEP_S * np.arange(1, round(HORIZON_S / TRUTH_STEP_S) + 1)
         tt.append(t)
         pp.append(ds.pos_m[j, np.rint(t / dt).astype(np.intp)])
-    return Traffic("smooth turns", s.inputs, tt, pp, s.truth_m)
+    return Traffic("smooth turns", s.inputs, tt, pp, s.truth_m, [now for _, now in s.keys])
 
 
 def mission_traffic(n_vehicles: int, seed: int) -> Traffic:
@@ -73,7 +77,7 @@ def mission_traffic(n_vehicles: int, seed: int) -> Traffic:
         on = (t_all > now + 1e-9) & (t_all <= now + HORIZON_S + 1e-9)
         tt.append(t_all[on])
         pp.append(pos[on, i])
-    return Traffic("missions", s.inputs, tt, pp, s.truth_m)
+    return Traffic("missions", s.inputs, tt, pp, s.truth_m, [now for _, now in s.keys])
 
 
 def _forecasts(inputs: list[Any]) -> list[Any]:
@@ -86,11 +90,16 @@ def _forecasts(inputs: list[Any]) -> list[Any]:
     return engine.forecast_many(engine.resolve_spec(DEFAULT_VEHICLE_TYPE), inputs)
 
 
-def _coverage(intents: list[Any], tr: Traffic) -> float:
+def _coverage(intents: list[Any], tr: Traffic, from_lead_s: float = 0.0) -> float:
+    """The share of flown positions inside the intents (those ``from_lead_s`` or more after the forecast's now)."""
     from service.utm.volumes import contains
 
-    hit = sum(int(contains(it.volumes, t, p).sum()) for it, t, p in zip(intents, tr.truth_t_s, tr.truth_m, strict=True))
-    return hit / max(sum(t.size for t in tr.truth_t_s), 1)
+    hit = total = 0
+    for it, t, p, now in zip(intents, tr.truth_t_s, tr.truth_m, tr.now_s, strict=True):
+        late = t - now >= from_lead_s - 1e-9
+        hit += int(contains(it.volumes, t[late], p[late]).sum())
+        total += int(late.sum())
+    return hit / max(total, 1)
 
 
 def _buffered(paths: list[tuple[NDArray[np.float64], NDArray[np.float64]]], h_m: float, ratio: float) -> list[Any]:
@@ -144,6 +153,8 @@ def score(tr: Traffic, source: str) -> list[dict[str, Any]]:
                 "fixed_h_m": buffer_m,
                 "fixed_v_m": buffer_m * ratio,
                 "fixed_coverage": _coverage(fixed, tr),
+                "coverage_far": _coverage(intents, tr, FAR_LEAD_S),
+                "fixed_coverage_far": _coverage(fixed, tr, FAR_LEAD_S),
                 "fixed_m3s": theirs,
                 "ratio": ours / theirs if theirs > 0 else math.nan,
             }
@@ -151,7 +162,7 @@ def score(tr: Traffic, source: str) -> list[dict[str, Any]]:
     return rows
 
 
-def run(n_flights: int = 30, n_vehicles: int = 12, quick: bool = False) -> dict[str, Any]:
+def run(n_flights: int = 20, n_vehicles: int = 8, quick: bool = False) -> dict[str, Any]:
     from trajcast.bench.conformance import bench_conformance
 
     if quick:
@@ -171,8 +182,9 @@ def print_report(r: dict[str, Any]) -> None:
     from trajcast.bench.conformance import print_conformance
 
     print(f"operational intents from forecasts: {r['flights']} smooth-turn flights, {r['vehicles']} fleet vehicles on missions; 60 s ahead")
-    headers = ["traffic", "source", "n", "conf", "coverage", "box", "volumes", "+area", "+m3s", "intent m3s", "fixed h/v m", "fixed m3s", "intent/fixed"]
-    specs = ["<", "<", ">d", ">.2f", ">.3f", ">.3f", ">.1f", ">.1%", ">.1%", ">.3g", "<", ">.3g", ">.2f"]
+    headers = ["traffic", "source", "n", "conf", "coverage", "box", "last 10 s", "volumes", "+area", "+m3s", "intent m3s"]
+    headers += ["fixed h/v m", "fixed m3s", "fixed last 10 s", "intent/fixed"]
+    specs = ["<", "<", ">d", ">.2f", ">.3f", ">.3f", ">.3f", ">.1f", ">.1%", ">.1%", ">.3g", "<", ">.3g", ">.3f", ">.2f"]
     cells = [
         [
             x["traffic"],
@@ -181,12 +193,14 @@ def print_report(r: dict[str, Any]) -> None:
             x["confidence"],
             x["coverage"],
             x["box_coverage"],
+            x["coverage_far"],
             x["volumes"],
             x["added_area_share"],
             x["added_m3s_share"],
             x["m3s"],
             f"{x['fixed_h_m']:.1f}/{x['fixed_v_m']:.1f}",
             x["fixed_m3s"],
+            x["fixed_coverage_far"],
             x["ratio"],
         ]
         for x in r["rows"]

@@ -145,6 +145,25 @@ def run_forecast_http(args: argparse.Namespace) -> int:
     return 0
 
 
+def _intents_arguments(p: argparse.ArgumentParser) -> None:
+    _json_and_quick("6 flights and 4 vehicles, conformance from setpoints only (a smoke run)")(p)
+    p.add_argument("--flights", type=int, default=20, help="smooth-turn flights, 3 forecasts each (default: 20)")
+    p.add_argument("--vehicles", type=int, default=8, help="fleet vehicles flying random missions (default: 8)")
+
+
+def run_intents(args: argparse.Namespace) -> int:
+    from trajcast.bench.intents import print_report, run
+
+    if args.flights < 1 or args.vehicles < 1:
+        raise ConfigError(f"--flights and --vehicles must be at least 1, got {args.flights} and {args.vehicles}")
+    report = run(args.flights, args.vehicles, quick=args.quick)
+    if args.json:
+        _print_json(report)
+    else:
+        print_report(report)
+    return 0
+
+
 def _real_flights_arguments(p: argparse.ArgumentParser) -> None:
     default = Path(__file__).resolve().parents[3] / "shared" / "flights" / "nanobench"
     p.add_argument("--flights", type=Path, default=default, help="folder of real flight CSVs (default: ../shared/flights/nanobench beside the checkout)")
@@ -215,6 +234,13 @@ BENCHES: tuple[BenchCommand, ...] = (
         "forecasts of simulated vehicles flying missions: the mission known (intent: mission) or not, beside the baselines, with interval coverage",
         _fit_arguments("vehicles", 24, "simulated vehicles per half (fit, test), each flying its own mission", "store the mission rows of the intent spread"),
         _run_fit("missions", "vehicles", 2, "n_vehicles"),
+        needs_torch=True,
+    ),
+    BenchCommand(
+        "intents",
+        "operational intents drawn from forecasts: coverage at 0.9/0.95/0.99 beside fixed-buffer intents, and conformance warnings before exits",
+        _intents_arguments,
+        run_intents,
         needs_torch=True,
     ),
     BenchCommand("fleet", "simulated vehicles in one process: can they keep real time at PX4's default rates?", _fleet_arguments, run_fleet),
