@@ -105,6 +105,27 @@ def reference_dict(frame: GeoReference | tuple[float, float, float] | None) -> d
     return {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt), "alt_wgs84_m": None}
 
 
+GEO_DECIMALS = 7  # degrees: 1e-7 deg is 1.1 cm, MAVLink's own resolution
+
+
+def geo_positions(vehicles: Sequence[VehicleInfo], reference: GeoReference | tuple[float, float, float] | None) -> list[dict[str, Any] | None]:
+    """Each vehicle's position in WGS-84 (one conversion for all; None without a position or a
+    reference): lat_deg, lng_deg, alt_amsl_m, and alt_wgs84_m when the geoid undulation is known."""
+    if not isinstance(reference, GeoReference) or not vehicles:
+        return [None] * len(vehicles)
+    pos = np.array([v.position_enu_m if v.position_enu_m is not None else (np.nan,) * 3 for v in vehicles], dtype=float).reshape(-1, 3)
+    lat, lon, alt = reference.to_geodetic(pos)
+    n_m = reference.geoid_undulation_m
+    out: list[dict[str, Any] | None] = []
+    for a, b, c in zip(lat.tolist(), lon.tolist(), alt.tolist(), strict=True):
+        if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
+            out.append(None)
+            continue
+        h = None if n_m is None else round(c + n_m, POS_DECIMALS)
+        out.append({"lat_deg": round(a, GEO_DECIMALS), "lng_deg": round(b, GEO_DECIMALS), "alt_amsl_m": round(c, POS_DECIMALS), "alt_wgs84_m": h})
+    return out
+
+
 def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dict[str, Any]:
     """A vehicle's state in the stream (names as in GET /v1/vehicles), without track, plan and forecast;
     ``invalid_reason``: why the live cycle could not forecast it (the bridge's own reason otherwise)."""
@@ -126,12 +147,16 @@ def vehicle_state_dict(v: VehicleInfo, invalid_reason: str | None = None) -> dic
     }
 
 
-def vehicle_json(v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str, invalid_reason: str | None = None) -> str:
+def vehicle_json(
+    v: VehicleInfo, fc: Forecast | None, track: tuple[str, str], plan_json: str, invalid_reason: str | None = None, geo: dict[str, Any] | None = None
+) -> str:
     """A vehicle of a snapshot message, as JSON; its track (positions, times) and plan are given
-    serialised (they change little from one cycle to the next, and are serialised once)."""
+    serialised (they change little from one cycle to the next, and are serialised once); ``geo``: its
+    position in WGS-84 (:func:`geo_positions`)."""
     state = dumps(vehicle_state_dict(v, invalid_reason))
     fc_json = dumps(forecast_dict(fc)) if fc is not None else "null"
-    return f'{state[:-1]},"track_enu_m":{track[0]},"track_t_s":{track[1]},"plan":{plan_json},"forecast":{fc_json}}}'
+    geo_json = dumps(geo) if geo is not None else "null"
+    return f'{state[:-1]},"position_geo":{geo_json},"track_enu_m":{track[0]},"track_t_s":{track[1]},"plan":{plan_json},"forecast":{fc_json}}}'
 
 
 def alert_dict(c: LiveConflict, level: AlertLevel) -> dict[str, Any]:
@@ -169,7 +194,8 @@ class StreamFrame:
     alert_pairs: tuple[tuple[int, int], ...]  # indices into ids (-1: not among the cycle's vehicles)
     points_xy: NDArray[np.float64]  # (N, 2) what the area filter looks at: positions and forecast points
     owner: NDArray[np.intp]  # (N,) index of the vehicle of each point
-    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]]  # per vehicle: state, forecast, track, plan JSON, invalid reason
+    # per vehicle: state, forecast, track, plan JSON, invalid reason, WGS-84 position
+    parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None, dict[str, Any] | None]]
     _vehicle_json: list[str | None] = field(default_factory=list, repr=False)
     _bodies: dict[StreamFilter, str] = field(default_factory=dict, repr=False)
     _messages: dict[tuple[StreamFilter, int], str] = field(default_factory=dict, repr=False)
@@ -303,13 +329,14 @@ class FrameBuilder:
                 return None
             ids: list[str] = []
             sysids: list[str] = []
-            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None]] = []
+            parts: list[tuple[VehicleInfo, Forecast | None, tuple[str, str], str, str | None, dict[str, Any] | None]] = []
+            geo = geo_positions(snap.vehicles, reference)
             points: list[NDArray[np.float64]] = []
             owners: list[NDArray[np.intp]] = []
             for k, v in enumerate(snap.vehicles):
                 reason = snap.errors.get(v.uid)
                 fc = snap.forecasts.get(v.uid) if reason is None else None  # an invalid vehicle has no forecast
-                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans), reason))
+                parts.append((v, fc, tracks.get(v.uid, ("[]", "[]")), self._plan(v.uid, plans), reason, geo[k]))
                 ids.append(v.uid)
                 sysids.append(str(v.sysid))
                 xy = [np.asarray(v.position_enu_m, dtype=float)[None, :2]] if v.position_enu_m is not None else []

@@ -9,7 +9,7 @@
 "use strict";
 
 (() => {
-  const EARTH_RADIUS_M = 6378137.0; // WGS-84 equatorial radius, for the flat-earth readout
+  const GEO_MIN_INTERVAL_MS = 150; // the pointer's WGS-84 read-out asks the service at most this often
   const LEVEL_COLOUR = { advisory: "#d4b000", caution: "#ff8c00", warning: "#e0201b" };
   const LEVEL_RANK = { advisory: 1, caution: 2, warning: 3 };
   const PALETTE = ["#3b6fd8", "#16a394", "#9b4dca", "#c2572b", "#2a8f2a", "#c23b7a", "#4a5a7a", "#8a7a1a"];
@@ -250,6 +250,13 @@
       const worst = worstAlertOf(id);
       if (worst) child(name, "span", `badge ${worst.level}`, worst.level);
       child(li, "span", "alt", v.position_enu_m ? `z ${fmt(v.position_enu_m[2])} m` : "no position");
+      if (v.position_geo) {
+        const g = v.position_geo;
+        const alt = g.alt_wgs84_m !== null ? `${fmt(g.alt_wgs84_m, 1)} m WGS-84` : `${fmt(g.alt_amsl_m, 1)} m AMSL`;
+        child(li, "span", "geo", `${latLonText(g.lat_deg, g.lng_deg)} · ${alt}`);
+        li.dataset.lat = String(g.lat_deg);
+        li.dataset.lon = String(g.lng_deg);
+      }
       const age = Number(v.data_age_s);
       child(li, "span", "sub", `${v.mode}${v.armed ? " · armed" : ""} · ${v.link_state} · age ${fmt(age)} s · ${id}`);
       li.classList.toggle("selected", id === state.selected);
@@ -577,17 +584,56 @@
     updateReadout();
   }
 
+  // The service converts (GET /v1/frame/geodetic, exact on the WGS-84 ellipsoid): the page does no
+  // geodesy of its own. One request at a time; the read-out shows the last answer for where it was.
+  const geo = { key: null, inFlight: false, lastAt: 0, answer: null, error: null };
+
+  function authHeaders() {
+    const jwt = fragment.get("access_token") || query.get("access_token");
+    const key = fragment.get("api_key") || query.get("api_key");
+    if (jwt) return { Authorization: `Bearer ${jwt}` };
+    return key ? { "X-API-Key": key } : {};
+  }
+
+  function requestGeodetic(x, y) {
+    const key = `${x.toFixed(1)},${y.toFixed(1)}`;
+    const now = performance.now();
+    if (key === geo.key || geo.inFlight || now - geo.lastAt < GEO_MIN_INTERVAL_MS) {
+      if (key !== geo.key && !geo.inFlight) setTimeout(updateReadout, GEO_MIN_INTERVAL_MS);
+      return;
+    }
+    geo.inFlight = true;
+    geo.lastAt = now;
+    const url = new URL("v1/frame/geodetic", window.location.href);
+    url.search = "";
+    url.hash = "";
+    url.searchParams.set("east_m", x.toFixed(2));
+    url.searchParams.set("north_m", y.toFixed(2));
+    url.searchParams.set("alt_reference", "amsl");
+    fetch(url, { headers: authHeaders() })
+      .then((r) => (r.ok ? r.json() : r.json().then((b) => Promise.reject(new Error(b.detail || `HTTP ${r.status}`)))))
+      .then((p) => { geo.answer = { key, lat: p.lat_deg, lon: p.lng_deg }; geo.error = null; })
+      .catch((err) => { geo.error = err.message; })
+      .finally(() => { geo.key = key; geo.inFlight = false; updateReadout(); });
+  }
+
+  function latLonText(lat, lon) {
+    return `${Math.abs(lat).toFixed(6)}° ${lat >= 0 ? "N" : "S"}, ${Math.abs(lon).toFixed(6)}° ${lon >= 0 ? "E" : "W"}`;
+  }
+
   function updateReadout() {
     const hovering = pointer.x !== null;
     const [x, y] = hovering ? toWorld(pointer.x, pointer.y) : [view.cx, view.cy];
     let text = `${hovering ? "pointer" : "view centre"}: x ${x.toFixed(1)} m east, y ${y.toFixed(1)} m north`;
-    const ref = state.reference;
-    if (ref) {
-      const lat = ref.lat_deg + (y / EARTH_RADIUS_M) * (180 / Math.PI);
-      const lon = ref.lon_deg + (x / (EARTH_RADIUS_M * Math.cos((ref.lat_deg * Math.PI) / 180))) * (180 / Math.PI);
-      text += ` · ${Math.abs(lat).toFixed(6)}° ${lat >= 0 ? "N" : "S"}, ${Math.abs(lon).toFixed(6)}° ${lon >= 0 ? "E" : "W"} (flat-earth approx.)`;
-      el.latlon.dataset.lat = lat.toFixed(7);
-      el.latlon.dataset.lon = lon.toFixed(7);
+    if (state.reference) {
+      requestGeodetic(x, y);
+      if (geo.answer) {
+        text += ` · ${latLonText(geo.answer.lat, geo.answer.lon)} (WGS-84${geo.answer.key === `${x.toFixed(1)},${y.toFixed(1)}` ? "" : ", updating"})`;
+        el.latlon.dataset.lat = geo.answer.lat.toFixed(7);
+        el.latlon.dataset.lon = geo.answer.lon.toFixed(7);
+      } else if (geo.error) {
+        text += ` · no latitude/longitude: ${geo.error}`;
+      }
     } else {
       text += " · no geodetic reference yet";
     }

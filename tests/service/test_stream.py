@@ -208,14 +208,17 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     plans.put(b, DeclaredPlan(np.array([110.0, 120.0]), np.array([[900.0, 0.0, 10.0], [800.0, 0.0, 20.0]]), None))
     found = [conflict(a, b, 12.0, AlertLevel.WARNING), conflict(a, c, 70.0, AlertLevel.NONE)]
     hub = StreamHub()
-    frame = hub.build(snap, tracked_alerts(found, {}), plans, GeoReference(47.397742, 8.545594, 488.0), force=True)
+    reference = GeoReference(47.397742, 8.545594, 488.0)
+    frame = hub.build(snap, tracked_alerts(found, {}), plans, reference, force=True)
     assert frame is not None
     msg = strict_json(frame.render(StreamFilter(), skipped=3))
     assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped")} == {"type": "snapshot", "seq": 1, "t_s": 100.0, "skipped": 3}
     assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0, "alt_wgs84_m": None}
     va, vb, vc = msg["vehicles"]
     expected_keys = {"id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
-    assert expected_keys | {"data_age_s", "state", "invalid_reason", "track_enu_m", "track_t_s", "plan", "forecast"} == set(va)
+    assert expected_keys | {"data_age_s", "state", "invalid_reason", "position_geo", "track_enu_m", "track_t_s", "plan", "forecast"} == set(va)
+    lat, lon, _ = reference.to_geodetic([0.0, 0.0, 10.0])
+    assert va["position_geo"] == {"lat_deg": round(float(lat), 7), "lng_deg": round(float(lon), 7), "alt_amsl_m": 498.0, "alt_wgs84_m": None}
     assert (va["id"], va["sysid"], va["link_state"], va["mode"], va["armed"], va["landed_state"]) == (a, 1, "live", "MISSION", True, "in_air")
     assert va["position_enu_m"] == [0.0, 0.0, 10.0]  # mm
     assert va["setpoint_enu_m"] is None  # not finite
@@ -231,6 +234,7 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     assert fa["positions_m"][2] == [3.0, None, 10.0]  # NaN -> null
     assert fa["half_width_m"][0] == [0.12, 0.12, 0.12]  # cm
     assert (vc["link_state"], vc["position_enu_m"], vc["velocity_enu_m_s"], vc["forecast"], vc["track_enu_m"]) == ("no_heartbeat", None, None, None, [])
+    assert vc["position_geo"] is None
     # the raw NONE pair is left out; the warning is there with its geometry
     [alert] = msg["alerts"]
     assert alert == {

@@ -225,11 +225,16 @@ def test_live_view_of_the_converging_pair(serve: Callable[..., Running], browser
         x, y = browser.execute_script("return window.trajcast.screenOf(arguments[0])", ids[1])
         ActionChains(browser).move_to_element_with_offset(canvas, int(x - size["width"] / 2), int(y - size["height"] / 2)).click().perform()
         wait_for(browser, lambda d: d.find_element("id", "selected").text == ids[1], "vehicle 2 selected from the map")
+        # the pointer's latitude and longitude come from the service (GET /v1/frame/geodetic), exact
+        wait_for(browser, lambda d: "WGS-84" in d.find_element("id", "latlon").text, "the pointer's WGS-84 read-out")
         readout = browser.find_element("id", "latlon")
-        assert readout.text.startswith("pointer:") and "flat-earth" in readout.text, readout.text
+        assert readout.text.startswith("pointer:") and "flat-earth" not in readout.text, readout.text
         # the fleet flies within a few hundred metres of its reference (47.397742 N, 8.545594 E)
         assert abs(float(readout.get_attribute("data-lat")) - 47.397742) < 0.01, readout.text
         assert abs(float(readout.get_attribute("data-lon")) - 8.545594) < 0.01, readout.text
+        # each listed vehicle shows its own position in WGS-84, as the stream gave it
+        li = browser.find_element("css selector", f'#vehicles li[data-vehicle-id="{ids[1]}"]')
+        assert abs(float(li.get_attribute("data-lat")) - 47.397742) < 0.01 and "°" in li.text, li.text
         browser.find_element("css selector", f'#vehicles li[data-vehicle-id="{ids[0]}"]').click()
         wait_for(browser, lambda d: d.find_element("id", "selected").text == ids[0], "vehicle 1 selected from the list")
         chart = "#altitude"
