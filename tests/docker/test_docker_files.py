@@ -542,7 +542,9 @@ def test_fleet_target_may_be_a_host_name(tmp_path: Path) -> None:
         sock.settimeout(0.2)
         port = sock.getsockname()[1]
         env = dict(os.environ, PYTHONPATH=str(REPO), NUMBA_NUM_THREADS="1")
-        argv = [sys.executable, "-m", "trajcast.cli", "fleet", "--vehicles", "1", "--target", f"udp:localhost:{port}", "--duration", "3", "--bind", "127.0.0.1"]
+        # 3 s of fleet time (three heartbeats) in one of wall time: what is checked is where it sends
+        fleet = ("fleet", "--vehicles", "1", "--target", f"udp:localhost:{port}", "--duration", "3", "--speedup", "3", "--bind", "127.0.0.1")
+        argv = [sys.executable, "-m", "trajcast.cli", *fleet]
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
         parser = mavlink.MAVLink(None)
         heartbeat = None
