@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import select
 import shutil
 import signal
@@ -308,33 +309,242 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order is kept
 
 
-# --- `trajcast reproduce --quick`, started as soon as the tests are collected -----------------------
+# --- long runs started as soon as the tests are collected -------------------------------------------
 #
-# It takes about a minute (tests/test_cli_models.py checks what it writes). Started right after
-# collection, and only when a selected test uses the ``reproduce_quick`` fixture, it runs beside the
-# other tests instead of after them. Under pytest-xdist every worker collects every test, so the
-# first worker to claim the run's folder (one folder per test run, shared by its workers) starts it,
-# the worker that runs the test waits for it through the exit code the run leaves in that folder,
-# and the last worker to finish stops what is left and removes the folder.
+# Runs that their tests check late in the session and that depend on no other test: `trajcast
+# reproduce --quick` (about a minute; tests/test_cli_models.py checks what it writes), the model
+# commands' workspace (six fresh interpreters; tests/test_cli_models.py) and the README's shell
+# snippets (a fine-tune and five more; tests/test_readme.py). Started right after collection, only
+# those a selected test needs (by its fixture), one after the other in one background process
+# (tests/background_runs.py), they run on the core a serial session leaves idle instead of on its
+# critical path; their tests wait for them and check the same exit codes and output. Under
+# pytest-xdist every worker collects every test, so the first worker to claim the run's folder (one
+# folder per test run, shared by its workers) starts them, the worker that runs a test waits for its
+# run through the files the runner leaves in that folder, and the last worker to finish stops what is
+# left and removes the folder.
+
+BACKGROUND_RUNNER = Path(__file__).with_name("background_runs.py")
+README = REPO / "README.md"
+README_BLOCK = re.compile(r"<!-- readme-test: (shell|demo) -->\n```sh\n(.*?)```", re.S)
+README_SNIPPET_TIMEOUT_S = 300.0
+CLI_TIMEOUT_S = 300.0  # as run_cli's
+REPRODUCE_TIMEOUT_S = 900.0
+
+
+def readme_snippets(kind: str) -> list[str]:
+    """The README's snippets marked ``<!-- readme-test: KIND -->`` (shell or demo), in order."""
+    return [body for k, body in README_BLOCK.findall(README.read_text(encoding="utf-8")) if k == kind]
+
+
+def readme_env() -> dict[str, str]:
+    """The environment a README reader's shell has: this venv's ``trajcast`` and ``python3`` on PATH
+    (running this checkout), no registry chosen."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.pop("TRAJCAST_REGISTRY", None)
+    return env
+
+
+@dataclass(frozen=True)
+class Command:
+    name: str
+    argv: list[str]
+    cwd: Path
+    env: dict[str, str]
+    timeout_s: float
+
+
+def _cli(name: str, *args: str, timeout_s: float = CLI_TIMEOUT_S) -> Command:
+    """``trajcast ARGS`` as :func:`run_cli` runs it."""
+    return Command(name, [sys.executable, "-m", "trajcast.cli", *args], REPO, dict(os.environ, PYTHONPATH=str(REPO)), timeout_s)
+
+
+def _reproduce_commands(folder: Path) -> list[Command]:
+    """``--real-flights`` names an empty folder: the real-data stage is skipped with a note, here as on
+    any machine without ../shared/flights (with them it adds about 25 s)."""
+    no_real = folder / "no-real-flights"
+    no_real.mkdir(parents=True)
+    args = ("reproduce", "--out", str(folder / "out"), "--quick", "--real-flights", str(no_real), "--no-progress")
+    return [_cli("reproduce", *args, timeout_s=REPRODUCE_TIMEOUT_S)]
+
+
+# tests/test_cli_models.py's workspace, under its run's folder
+CLI_MODELS_REGISTRY, CLI_MODELS_DATASET = Path("reg"), Path("ds")
+CLI_MODELS_FLIGHT = Path("flight", "flight_0000.csv")  # a 2 s paper-quadrotor flight at 100 Hz
+CLI_MODELS_FIELD = Path("field", "flight_0000.csv")  # a 3 s bebop-like flight of field trajectory 1
+
+
+def _cli_models_commands(folder: Path) -> list[Command]:
+    """A small dataset, two flight CSVs, and three models trained through the CLI, in this order."""
+    sim = ("simulate", "--no-progress", "--flights")
+    field1 = ("--profile", "bebop-like", "--scenario", "paper-field1")
+    quick = ("--preset", "quick", "--no-progress", "--registry", str(folder / CLI_MODELS_REGISTRY))
+    dataset, flight, field = (str(folder / p) for p in (CLI_MODELS_DATASET, CLI_MODELS_FLIGHT, CLI_MODELS_FIELD))
+    return [
+        _cli("simulate", *sim, "4", "--duration", "2", "--seed", "0", "--out", dataset),
+        _cli("simulate flight", *sim, "1", "--duration", "2", "--seed", "5", "--format", "csv", "--out", str(Path(flight).parent)),
+        _cli("simulate field", *sim, "1", *field1, "--duration", "3", "--seed", "2", "--format", "csv", "--out", str(Path(field).parent)),
+        _cli("train dataset", "train", "--vehicle-type", "cli-quad", "--dataset", dataset, *quick),
+        _cli("train flight", "train", "--vehicle-type", "cli-csv", "--flight", flight, "--arch", "mlp", *quick),
+        _cli("finetune", "finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--method", "paper", "--flight", field, *quick),
+    ]
+
+
+def _readme_commands(folder: Path) -> list[Command]:
+    """Each shell snippet as a reader runs it, in order, in the scratch directory ``folder``."""
+    env = readme_env()
+    argv = ["bash", "-euo", "pipefail", "-c"]
+    return [Command(f"shell snippet {k + 1}", [*argv, script], folder, env, README_SNIPPET_TIMEOUT_S) for k, script in enumerate(readme_snippets("shell"))]
+
+
+# by the fixture that a test needs them through, in the order they run
+BACKGROUND: dict[str, Callable[[Path], list[Command]]] = {
+    "reproduce_quick": _reproduce_commands,
+    "cli_models_runs": _cli_models_commands,
+    "readme_shell_runs": _readme_commands,
+}
+
+_RUN_ID = uuid.uuid4().hex  # this process's, when it is not an xdist worker
+_STARTED: list[subprocess.Popen[bytes]] = []  # the runner, in the process that started it
+
+
+def _background_root() -> Path:
+    """The run's folder: one per test run (xdist's run id is shared by its workers)."""
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or _RUN_ID
+    return Path(tempfile.gettempdir()) / f"trajcast-background-{run_id}"
+
+
+def _step(folder: Path, commands: list[Command]) -> dict[str, object]:
+    """A step of tests/background_runs.py's plan."""
+    return {"dir": str(folder), "commands": [{"argv": c.argv, "cwd": str(c.cwd), "env": c.env, "timeout_s": c.timeout_s} for c in commands]}
+
+
+def _start_background(root: Path, names: list[str]) -> None:
+    """Starts the runs ``names`` (fixtures of BACKGROUND) unless another worker of this test run
+    claimed the folder first; the runner in its own session, so that a stop kills all it started."""
+    try:
+        root.mkdir()  # the claim: atomic, so exactly one worker starts the runs
+    except FileExistsError:
+        return
+    plan = []
+    for name in names:
+        folder = root / name
+        folder.mkdir()
+        commands = BACKGROUND[name](folder)
+        (folder / "names.json").write_text(json.dumps([c.name for c in commands]))
+        plan.append(_step(folder, commands))
+    (root / "plan.json").write_text(json.dumps(plan))
+    with (root / "runner.log").open("wb") as log:
+        proc = subprocess.Popen([sys.executable, str(BACKGROUND_RUNNER), str(root / "plan.json")], stdout=log, stderr=log, cwd=REPO, start_new_session=True)
+    (root / "pgid").write_text(str(proc.pid))
+    _STARTED.append(proc)
+
+
+class BackgroundRun:
+    """One of the runs of BACKGROUND, as tests/background_runs.py leaves it in its folder, from any worker."""
+
+    def __init__(self, name: str) -> None:
+        root = _background_root()
+        if not root.is_dir():  # not started at collection (no selected test needed it then): now
+            _start_background(root, [name])
+        self.root, self.name, self.folder = root, name, root / name
+        if not self.folder.is_dir():  # the folder was claimed for other runs: this one in the foreground
+            from tests.background_runs import run_step
+
+            self.folder.mkdir()
+            commands = BACKGROUND[name](self.folder)
+            (self.folder / "names.json").write_text(json.dumps([c.name for c in commands]))
+            run_step(_step(self.folder, commands))
+
+    def returncode(self, k: int = 0) -> int | None:
+        """Command k's exit code once it has ended (TimeoutExpired if it was killed after its timeout)."""
+        rc = self.folder / f"{k}.rc"
+        if not rc.is_file():
+            return None
+        text = rc.read_text()
+        if text == "timeout":
+            raise subprocess.TimeoutExpired(f"{self.name} command {k}", 0.0)
+        return int(text)
+
+    def wait(self, timeout_s: float) -> dict[str, subprocess.CompletedProcess[str]]:
+        """Once the run has ended: {command name: its exit code and output} for the commands that ran
+        (they stop at the first that fails). Fails after timeout_s, or at once if the runner died."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.folder / "done").is_file():
+            if not self.folder.is_dir():
+                pytest.fail(f"the background run {self.name} was not started (its folder {self.folder} is missing)")
+            if time.monotonic() > deadline or not _runner_alive(self.root):
+                if (self.folder / "done").is_file():
+                    break
+                log = (self.root / "runner.log").read_text(errors="replace") if (self.root / "runner.log").is_file() else ""
+                pytest.fail(f"the background run {self.name} did not end within {timeout_s:g} s (runner alive: {_runner_alive(self.root)})\n{log}")
+            time.sleep(0.2)
+        names = json.loads((self.folder / "names.json").read_text())
+        done: dict[str, subprocess.CompletedProcess[str]] = {}
+        for k, name in enumerate(names):
+            if (code := self.returncode(k)) is None:
+                break
+            out, err = ((self.folder / f"{k}.{kind}").read_text(errors="replace") for kind in ("stdout", "stderr"))
+            done[name] = subprocess.CompletedProcess(name, code, out, err)
+        return done
+
+
+def _runner_alive(root: Path) -> bool:
+    try:
+        os.kill(int((root / "pgid").read_text()), 0)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+def _stop_background(root: Path) -> None:
+    """Kills what is still running (a test failed first, or the session was cut short) and removes the folder."""
+    pgid = root / "pgid"
+    unfinished = [d for d in root.iterdir() if d.is_dir() and (d / "names.json").is_file() and not (d / "done").is_file()]
+    if pgid.is_file() and unfinished:
+        with contextlib.suppress(ProcessLookupError, ValueError):
+            os.killpg(int(pgid.read_text()), signal.SIGKILL)
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    if session.config.option.collectonly:
+        return
+    needed = [name for name in BACKGROUND if any(name in getattr(item, "fixturenames", ()) for item in session.items)]
+    if needed:
+        _start_background(_background_root(), needed)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    for proc in _STARTED:
+        proc.poll()  # reaped if it has ended; left running if a test of another worker still waits for it
+    root = _background_root()
+    if not root.is_dir():
+        return
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is not None:  # the last worker to finish cleans up
+        (root / f"done-{worker}").touch()
+        if len(list(root.glob("done-*"))) < int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")):
+            return
+    _stop_background(root)
+    for proc in _STARTED:
+        proc.wait()
 
 
 class ReproduceProcess:
-    """The reproduce run as a process of any worker: its exit code is read from the file its shell
-    wrapper writes when it ends, so a worker that did not start it can wait for it too."""
+    """The reproduce run's process as seen from any worker: its exit code, from the runner's files."""
 
-    def __init__(self, root: Path) -> None:
-        self.root = root
+    def __init__(self, run: BackgroundRun) -> None:
+        self.run = run
 
     def returncode(self) -> int | None:
-        rc = self.root / "rc"
-        return int(rc.read_text()) if rc.is_file() else None
+        return self.run.returncode(0)
 
     def wait(self, timeout: float | None = None) -> int:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while (code := self.returncode()) is None:
-            if deadline is not None and time.monotonic() > deadline:
-                raise subprocess.TimeoutExpired("trajcast reproduce --quick", timeout or 0.0)
-            time.sleep(0.2)
+        self.run.wait(REPRODUCE_TIMEOUT_S if timeout is None else timeout)
+        code = self.returncode()
+        if code is None:
+            pytest.fail(f"the reproduce run ended without an exit code\n{(self.run.root / 'runner.log').read_text(errors='replace')}")
         return code
 
 
@@ -347,79 +557,20 @@ class ReproduceRun:
     stderr: Path
 
 
-_RUN_ID = uuid.uuid4().hex  # this process's, when it is not an xdist worker
-
-
-def _reproduce_root() -> Path:
-    """The run's folder: one per test run (xdist's run id is shared by its workers)."""
-    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or _RUN_ID
-    return Path(tempfile.gettempdir()) / f"trajcast-reproduce-{run_id}"
-
-
-def _reproduce_run(root: Path) -> ReproduceRun:
-    return ReproduceRun(ReproduceProcess(root), root, root / "out", root / "stdout", root / "stderr")
-
-
-_STARTED: list[subprocess.Popen[bytes]] = []  # the wrapper, in the process that started it
-
-
-def _start_reproduce(root: Path) -> ReproduceRun:
-    """Starts the run unless another worker of this test run claimed it first. ``--real-flights``
-    names an empty folder: the real-data stage is skipped with a note, here as on any machine
-    without ../shared/flights (with them it adds about 25 s)."""
-    run = _reproduce_run(root)
-    try:
-        root.mkdir()  # the claim: atomic, so exactly one worker starts the run
-    except FileExistsError:
-        return run
-    no_real = root / "no-real-flights"
-    no_real.mkdir()
-    args = ("reproduce", "--out", str(run.out), "--quick", "--real-flights", str(no_real), "--no-progress")
-    # sh writes the exit code atomically once the run ends; its own session, so a stop kills the group
-    wrapper = ["sh", "-c", '"$@"; echo $? > "$0.tmp" && mv "$0.tmp" "$0"', str(root / "rc"), sys.executable, "-m", "trajcast.cli", *args]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    with run.stdout.open("wb") as out, run.stderr.open("wb") as err:
-        proc = subprocess.Popen(wrapper, stdout=out, stderr=err, cwd=REPO, env=env, start_new_session=True)
-    (root / "pgid").write_text(str(proc.pid))
-    _STARTED.append(proc)
-    return run
-
-
-def _stop_reproduce(root: Path) -> None:
-    """Kills the run if it is still going (a test failed first, or the session was cut short) and
-    removes its folder."""
-    pgid = root / "pgid"
-    if pgid.is_file() and not (root / "rc").is_file():
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(int(pgid.read_text()), signal.SIGKILL)
-    shutil.rmtree(root, ignore_errors=True)
-
-
-def pytest_collection_finish(session: pytest.Session) -> None:
-    if session.config.option.collectonly:
-        return
-    if any("reproduce_quick" in getattr(item, "fixturenames", ()) for item in session.items):
-        _start_reproduce(_reproduce_root())
-
-
-def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
-    for proc in _STARTED:
-        proc.poll()  # reaped if it has ended; left running if a test of another worker still waits for it
-    root = _reproduce_root()
-    if not root.is_dir():
-        return
-    worker = os.environ.get("PYTEST_XDIST_WORKER")
-    if worker is not None:  # the last worker to finish cleans up
-        (root / f"done-{worker}").touch()
-        if len(list(root.glob("done-*"))) < int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")):
-            return
-    _stop_reproduce(root)
-    for proc in _STARTED:
-        proc.wait()
-
-
 @pytest.fixture(scope="session")
 def reproduce_quick() -> ReproduceRun:
     """The ``trajcast reproduce --out DIR --quick`` run of this session, started at collection."""
-    root = _reproduce_root()
-    return _reproduce_run(root) if root.is_dir() else _start_reproduce(root)
+    run = BackgroundRun("reproduce_quick")
+    return ReproduceRun(ReproduceProcess(run), run.folder, run.folder / "out", run.folder / "0.stdout", run.folder / "0.stderr")
+
+
+@pytest.fixture(scope="session")
+def cli_models_runs() -> BackgroundRun:
+    """tests/test_cli_models.py's workspace commands (_cli_models_commands), started at collection."""
+    return BackgroundRun("cli_models_runs")
+
+
+@pytest.fixture(scope="session")
+def readme_shell_runs() -> BackgroundRun:
+    """The README's shell snippets, run in order in a scratch directory (its folder), started at collection."""
+    return BackgroundRun("readme_shell_runs")

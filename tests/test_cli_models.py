@@ -1,10 +1,11 @@
-"""The model commands as a user runs them: real ``trajcast`` subprocesses on small data in tmp_path.
+"""The model commands as a user runs them: real ``trajcast`` subprocesses on small data.
 
 simulate -> train (dataset, flight) -> models list/show -> finetune -> predict -> evaluate, bad
 arguments (one line on stderr, exit code != 0, no traceback; processes forked from a warm interpreter,
-``cli_forked`` in tests/conftest.py), and ``reproduce --quick``: that run
-takes about a minute, so tests/conftest.py starts it in the background right after collection and
-the last test here checks what it wrote.
+``cli_forked`` in tests/conftest.py), and ``reproduce --quick``. The workspace's commands (simulate,
+train, finetune: about 25 s) and the reproduce run (about a minute) do not depend on any other test:
+tests/conftest.py starts them in the background right after collection, and the tests here check
+what they printed and wrote.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import json
 import shutil
 import subprocess
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,13 +22,15 @@ import numpy as np
 import pytest
 
 from sim.flight import Flight
+from tests.conftest import CLI_MODELS_DATASET, CLI_MODELS_FIELD, CLI_MODELS_FLIGHT, CLI_MODELS_REGISTRY, REPRODUCE_TIMEOUT_S, BackgroundRun
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 PRED_HEADER = "t,x,y,z,x_lo,x_hi,y_lo,y_hi,z_lo,z_hi"
 MODE_KEYS = ("one-step", "open-loop")
 BASELINE_KEYS = ("tracking", "persistence", "constant-velocity", "delayed-setpoint")
 STAT_KEYS = ("rmse_m", "mean_m", "max_m", "mse_m2", "n")
-REPRODUCE_TIMEOUT_S = 900.0
+WORKSPACE_COMMANDS = ["simulate", "simulate flight", "simulate field", "train dataset", "train flight", "finetune"]
+WORKSPACE_TIMEOUT_S = 2 * REPRODUCE_TIMEOUT_S  # it runs after the reproduce run
 
 Run = subprocess.CompletedProcess[str]
 
@@ -64,33 +66,15 @@ class Workspace:
 
 
 @pytest.fixture(scope="module")
-def ws(tmp_path_factory: pytest.TempPathFactory, cli: Callable[..., Run]) -> Workspace:
-    """Each command once, two at a time (each a fresh interpreter, most of it single-threaded), every
-    one as soon as what it reads has been written: the simulations, then both trainings, the
-    fine-tune once its base is saved."""
-    root = tmp_path_factory.mktemp("cli-models")
-    w = Workspace(root, root / "reg", root / "ds", root / "flight" / "flight_0000.csv", root / "field" / "flight_0000.csv")
-    sim = ("simulate", "--no-progress", "--flights")
-    field1 = ("--profile", "bebop-like", "--scenario", "paper-field1")
-    quick = ("--preset", "quick", "--no-progress", *w.reg())
-    with ThreadPoolExecutor(max_workers=2) as pool:
-
-        def start(name: str, *args: str) -> Future[Run]:
-            return pool.submit(lambda: w.runs.setdefault(name, _ok(cli(*args))))
-
-        simulations = [
-            start("simulate", *sim, "4", "--duration", "2", "--seed", "0", "--out", str(w.dataset)),
-            start("simulate flight", *sim, "1", "--duration", "2", "--seed", "5", "--format", "csv", "--out", str(w.flight.parent)),
-            start("simulate field", *sim, "1", *field1, "--duration", "3", "--seed", "2", "--format", "csv", "--out", str(w.field.parent)),
-        ]
-        for done in simulations:
-            done.result()
-        base = start("train dataset", "train", "--vehicle-type", "cli-quad", "--dataset", str(w.dataset), *quick)
-        other = start("train flight", "train", "--vehicle-type", "cli-csv", "--flight", str(w.flight), "--arch", "mlp", *quick)
-        base.result()
-        tuned = start("finetune", "finetune", "--vehicle-type", "cli-bebop", "--base", "cli-quad", "--method", "paper", "--flight", str(w.field), *quick)
-        other.result()
-        tuned.result()
+def ws(cli_models_runs: BackgroundRun) -> Workspace:
+    """The workspace's six commands (tests/conftest.py: _cli_models_commands), each a fresh interpreter,
+    run one after the other in the background since collection: all must have succeeded."""
+    root = cli_models_runs.folder
+    w = Workspace(root, root / CLI_MODELS_REGISTRY, root / CLI_MODELS_DATASET, root / CLI_MODELS_FLIGHT, root / CLI_MODELS_FIELD)
+    w.runs = cli_models_runs.wait(WORKSPACE_TIMEOUT_S)
+    assert list(w.runs) == WORKSPACE_COMMANDS, {name: (run.returncode, run.stderr[-2000:]) for name, run in w.runs.items()}
+    for run in w.runs.values():
+        _ok(run)
     return w
 
 

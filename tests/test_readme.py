@@ -1,12 +1,14 @@
 """The README's shell snippets, run as a reader would: those marked ``<!-- readme-test: shell -->``
 in order in a scratch directory, then those marked ``<!-- readme-test: demo -->`` against a real
 ``trajcast demo`` (the same commands, ``localhost:8000`` pointed at the demo's port, and curl made to
-fail on an HTTP error so that a wrong example cannot pass)."""
+fail on an HTTP error so that a wrong example cannot pass). The shell snippets (a fine-tune, two
+evaluations: about 35 s) depend on no other test: tests/conftest.py runs them in the background from
+the start of the session (readme_shell_runs), and the test checks what they did, then goes on in
+their directory."""
 
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import subprocess
@@ -17,41 +19,37 @@ from pathlib import Path
 import httpx
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-README = ROOT / "README.md"
-BLOCK = re.compile(r"<!-- readme-test: (shell|demo) -->\n```sh\n(.*?)```", re.S)
+from tests.conftest import README, README_SNIPPET_TIMEOUT_S, REPRODUCE_TIMEOUT_S, BackgroundRun, readme_env, readme_snippets
+
 DEMO_START_S = 90.0
-SNIPPET_TIMEOUT_S = 300.0
-
-
-def snippets(kind: str) -> list[str]:
-    return [body for k, body in BLOCK.findall(README.read_text(encoding="utf-8")) if k == kind]
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"  # trajcast and python3 of this venv
-    env.pop("TRAJCAST_REGISTRY", None)
-    return env
+SNIPPET_TIMEOUT_S = README_SNIPPET_TIMEOUT_S
+SHELL_TIMEOUT_S = 3 * REPRODUCE_TIMEOUT_S  # the snippets run after the other background runs
 
 
 def _run(script: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     argv = ["bash", "-euo", "pipefail", "-c", script]
-    done = subprocess.run(argv, cwd=cwd, env=_env(), capture_output=True, text=True, timeout=SNIPPET_TIMEOUT_S, check=False)
-    assert done.returncode == 0, f"README snippet failed ({done.returncode}):\n{script}\n--- stdout\n{done.stdout[-3000:]}\n--- stderr\n{done.stderr[-3000:]}"
+    done = subprocess.run(argv, cwd=cwd, env=readme_env(), capture_output=True, text=True, timeout=SNIPPET_TIMEOUT_S, check=False)
+    _check_snippet(script, done)
     return done
 
 
+def _check_snippet(script: str, done: subprocess.CompletedProcess[str]) -> None:
+    assert done.returncode == 0, f"README snippet failed ({done.returncode}):\n{script}\n--- stdout\n{done.stdout[-3000:]}\n--- stderr\n{done.stderr[-3000:]}"
+
+
 def test_the_readme_marks_snippets_of_both_kinds() -> None:
-    assert len(snippets("shell")) >= 1 and len(snippets("demo")) >= 3
+    assert len(readme_snippets("shell")) >= 1 and len(readme_snippets("demo")) >= 3
     text = README.read_text(encoding="utf-8")
     quickstart = text[text.index("## Quickstart") :].split("\n## ")[0]
     assert "make demo" in quickstart and "make test" in quickstart
 
 
-def test_readme_snippets_run(tmp_path: Path) -> None:
-    for script in snippets("shell"):
-        _run(script, tmp_path)
+def test_readme_snippets_run(readme_shell_runs: BackgroundRun) -> None:
+    scripts, runs = readme_snippets("shell"), readme_shell_runs.wait(SHELL_TIMEOUT_S)
+    for k, script in enumerate(scripts):
+        assert k < len(runs), f"README snippet {k + 1} did not run: an earlier one failed"
+        _check_snippet(script, runs[f"shell snippet {k + 1}"])
+    tmp_path = readme_shell_runs.folder  # their scratch directory: the demo's snippets read what they wrote
     model_list = _run("trajcast models list --registry out/registry", tmp_path).stdout
     assert "my-quad" in model_list
 
@@ -60,7 +58,7 @@ def test_readme_snippets_run(tmp_path: Path) -> None:
         demo = subprocess.Popen(
             [sys.executable, "-m", "trajcast.cli", "demo", "--port", "0", "--dir", str(tmp_path / "demo")],
             cwd=tmp_path,
-            env=_env(),
+            env=readme_env(),
             stdout=log,
             stderr=subprocess.STDOUT,
             text=True,
@@ -78,7 +76,7 @@ def test_readme_snippets_run(tmp_path: Path) -> None:
             pytest.fail("the demo's vehicles did not appear")
         host = base.removeprefix("http://")
         outputs = []
-        for snippet in snippets("demo"):
+        for snippet in readme_snippets("demo"):
             script = snippet.replace("localhost:8000", host).replace("curl -s ", "curl -s --fail-with-body ")
             outputs.append(_run(script, tmp_path).stdout)
         first = _json_documents(outputs[0])  # curl prints the bodies back to back
