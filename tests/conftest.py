@@ -313,8 +313,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 #
 # Runs that their tests check late in the session and that depend on no other test: `trajcast
 # reproduce --quick` (about a minute; tests/test_cli_models.py checks what it writes), the model
-# commands' workspace (six fresh interpreters; tests/test_cli_models.py) and the README's shell
-# snippets (a fine-tune and five more; tests/test_readme.py). Started right after collection, only
+# commands' workspace (six fresh interpreters; tests/test_cli_models.py), the README's shell
+# snippets (a fine-tune and five more; tests/test_readme.py) and `trajcast bench sim --quick`
+# (tests/test_cli.py; no figure of it is checked, so it may share the machine). Started right after collection, only
 # those a selected test needs (by its fixture), one after the other in one background process
 # (tests/background_runs.py), they run on the core a serial session leaves idle instead of on its
 # critical path; their tests wait for them and check the same exit codes and output. Under
@@ -397,11 +398,17 @@ def _readme_commands(folder: Path) -> list[Command]:
     return [Command(f"shell snippet {k + 1}", [*argv, script], folder, env, README_SNIPPET_TIMEOUT_S) for k, script in enumerate(readme_snippets("shell"))]
 
 
+def _bench_sim_commands(folder: Path) -> list[Command]:
+    """tests/test_cli.py's run of the simulator benchmark (it checks the rows, not the figures)."""
+    return [_cli("bench sim", "bench", "sim", "--quick", "--json")]
+
+
 # by the fixture that a test needs them through, in the order they run
 BACKGROUND: dict[str, Callable[[Path], list[Command]]] = {
     "reproduce_quick": _reproduce_commands,
     "cli_models_runs": _cli_models_commands,
     "readme_shell_runs": _readme_commands,
+    "bench_sim_run": _bench_sim_commands,
 }
 
 _RUN_ID = uuid.uuid4().hex  # this process's, when it is not an xdist worker
@@ -568,6 +575,12 @@ def reproduce_quick() -> ReproduceRun:
 def cli_models_runs() -> BackgroundRun:
     """tests/test_cli_models.py's workspace commands (_cli_models_commands), started at collection."""
     return BackgroundRun("cli_models_runs")
+
+
+@pytest.fixture(scope="session")
+def bench_sim_run() -> BackgroundRun:
+    """``trajcast bench sim --quick --json``, started at collection."""
+    return BackgroundRun("bench_sim_run")
 
 
 @pytest.fixture(scope="session")

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from sim.dataset import Dataset
+from tests.conftest import BackgroundRun
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 BASE = Path(__file__).resolve().parents[1] / "sim" / "profiles" / "paper-quadrotor.toml"
+BENCH_SIM_TIMEOUT_S = 3000.0  # it runs after the other background runs (tests/conftest.py)
 
 
 def _one_line_error(proc: subprocess.CompletedProcess[str], needle: str) -> None:
@@ -76,8 +78,9 @@ def test_bad_profile_file_is_one_line_and_nonzero(tmp_path: Path, edit, needle: 
     assert not (tmp_path / "o").exists()
 
 
-def test_bench_sim_reports_both_implementations(cli) -> None:
-    proc = cli("bench", "sim", "--quick", "--json")
+def test_bench_sim_reports_both_implementations(bench_sim_run: BackgroundRun) -> None:
+    """``trajcast bench sim --quick --json``, run in the background since collection (tests/conftest.py)."""
+    (proc,) = bench_sim_run.wait(BENCH_SIM_TIMEOUT_S).values()
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     rows = report["rows"]
