@@ -20,7 +20,8 @@ from numpy.typing import ArrayLike, NDArray
 
 M_PER_FT = 0.3048  # exact, international foot
 FT_PER_M = 1.0 / M_PER_FT
-M_S_PER_KNOT = 1852.0 / 3600.0  # exact, international knot
+M_PER_NMI = 1852.0  # exact, international nautical mile
+M_S_PER_KNOT = M_PER_NMI / 3600.0  # exact, international knot
 KNOT_PER_M_S = 1.0 / M_S_PER_KNOT
 
 
