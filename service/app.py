@@ -25,7 +25,7 @@ from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
-from service.routers import components, conflicts, forecasts, health, jobs, models, stream, vehicles, web
+from service.routers import components, conflicts, forecasts, health, jobs, models, rid, stream, vehicles, web
 from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
@@ -165,7 +165,18 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     app.state.settings = settings
 
     add_error_handlers(app)  # domain errors by kind (service.errors_http), HTTPException, request validation
-    for r in (health.router, forecasts.router, vehicles.router, components.router, conflicts.router, models.router, jobs.router, stream.router, web.router):
+    for r in (
+        health.router,
+        forecasts.router,
+        vehicles.router,
+        components.router,
+        conflicts.router,
+        models.router,
+        jobs.router,
+        rid.router,
+        stream.router,
+        web.router,
+    ):
         app.include_router(r)
 
     def openapi() -> dict[str, Any]:

@@ -82,6 +82,11 @@ class VehicleInfo:
     position_reason: str | None = None  # why there is no position (position_source "none"); None when there is one
     rejected: dict[str, int] = field(default_factory=dict)  # messages rejected by RejectReason value (those that occurred)
     invalid_reason: str | None = None  # set when the vehicle's state could not be read (then no position is given)
+    gps_h_acc_m: float | None = None  # its GPS receiver's 1-sigma accuracies (GPS_RAW_INT h_acc, v_acc, vel_acc); None: not sent
+    gps_v_acc_m: float | None = None
+    gps_vel_acc_m_s: float | None = None
+    home_alt_amsl_m: float | None = None  # HOME_POSITION's altitude (None: no home yet)
+    system_status: int | None = None  # HEARTBEAT's MAV_STATE (None: no HEARTBEAT yet)
 
 
 @dataclass(frozen=True)
@@ -400,6 +405,12 @@ class TrackView:
             return (float(v[0]), float(v[1]), float(v[2]))
 
         hb = lt[T.L_LAST_HB]
+
+        def opt(col: int) -> float | None:
+            return None if np.isnan(lt[col]) else float(lt[col])
+
+        home_alt = None if np.isnan(lt[T.L_HOME_T]) else opt(T.L_HOME_ALT)
+        status = opt(T.L_SYSTEM_STATUS)
         return VehicleInfo(
             uid=track.uid,
             sysid=track.sysid,
@@ -427,6 +438,11 @@ class TrackView:
             position_source=pos[3] if pos else "none",
             position_reason=None if pos else self.position_problem(track),
             rejected=self.store.rejected_of(s),
+            gps_h_acc_m=opt(T.L_H_ACC_M),
+            gps_v_acc_m=opt(T.L_V_ACC_M),
+            gps_vel_acc_m_s=opt(T.L_VEL_ACC_M_S),
+            home_alt_amsl_m=home_alt,
+            system_status=None if status is None else int(status),
         )
 
     def invalid_info(self, track: TrackRef, now: float, reason: str) -> VehicleInfo:

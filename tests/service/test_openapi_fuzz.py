@@ -214,7 +214,7 @@ def test_every_operation_answers_as_documented_with_and_without_credentials(serv
                 operation_test(op, name, strategy, s.base, session, statuses)()
             except (Exception, FailureGroup) as err:  # a FailureGroup is a BaseExceptionGroup
                 failures.append(f"{op.label} [{name}]: {err}")
-    assert len(operations) == 20 and runs == 40, (len(operations), runs)
+    assert len(operations) == 21 and runs == 42, (len(operations), runs)
     assert not failures, "\n\n".join(failures)
     for label in CONSISTENT:  # the repaired requests do reach the engines
         assert statuses[(label, "consistent", 200)] >= EXAMPLES["consistent"] // 2, sorted((k, v) for k, v in statuses.items() if k[1] == "consistent")
