@@ -145,7 +145,7 @@ class GeoPolygon:
         return near & np.asarray(shapely.intersects_xy(self.plane, enu[..., 0], enu[..., 1]), dtype=bool)
 
 
-def _tangent_frame(lat_deg: NDArray[np.float64], lng_deg: NDArray[np.float64]) -> LocalFrame:
+def tangent_frame(lat_deg: NDArray[np.float64], lng_deg: NDArray[np.float64]) -> LocalFrame:
     """The tangent frame at the point of the ellipsoid under the points' ECEF centroid."""
     c = geodetic_to_ecef_m(lat_deg, lng_deg, np.zeros_like(lat_deg)).mean(axis=0)
     lat0, lng0, _ = ecef_to_geodetic(c)
@@ -164,7 +164,7 @@ def polygon_from_vertices(lat_deg: ArrayLike, lng_deg: ArrayLike, field: str) ->
         raise AreaError(f"{n} vertices: at most {MAX_VERTICES}", field=field)
     diameter_m = _diameter_m(lat, lng)
     _check_size(diameter_m, "the polygon", field)
-    frame = _tangent_frame(lat, lng)
+    frame = tangent_frame(lat, lng)
     enu = frame.to_enu_m(lat, lng, np.zeros(n))
     en = enu[:, :2]
     gap = np.linalg.norm(en[:, None, :] - en[None, :, :], axis=-1)
