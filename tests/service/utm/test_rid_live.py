@@ -45,7 +45,11 @@ class LiveFleet:
             return self.t_mono_s[-1] - self.t_mono_s[0] if self.t_mono_s else 0.0
 
     def true_wgs84(self, t_s: float) -> np.ndarray:
-        """(B, 3) each vehicle's latitude, longitude (degrees) and height above the ellipsoid (m) at service time t_s."""
+        """(B, 3) each vehicle's latitude, longitude (degrees) and height above the ellipsoid (m) at service
+        time t_s (waiting for the period after it: a time stamp may run a millisecond ahead of the send)."""
+        deadline = time.monotonic() + 1.0
+        while self.t_mono_s[-1] < t_s and time.monotonic() < deadline:
+            time.sleep(0.005)
         with self.lock:
             t = np.array(self.t_mono_s)
             pos = np.array(self.pos_enu_m)
