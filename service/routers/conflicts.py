@@ -14,19 +14,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 
 from service.conflicts.alerts import AlertLevel, level_for
 from service.conflicts.engine import Conflict, detect_worst
-from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.deps import GeoJSONWanted, ReadPrincipal, ServicesDep, WritePrincipal
 from service.heavy import BusyError, WorkTimeoutError
 from service.live.conflicts import ConflictMode, LiveConflictSet, Minima, find_live_conflicts
+from service.schemas.geojson import GEOJSON_RESPONSES, geojson_response
 from service.schemas.requests import ConflictCheckRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
 from service.settings import ServiceSettings
 from service.utm.edge import conflict_request_to_enu
+from service.utm.geojson_views import check_conflicts_geojson, live_conflicts_geojson
 from trajcast.errors import TooLargeError
 
 router = APIRouter(prefix="/v1/conflicts", tags=["conflicts"], responses=error_responses(*AUTH_ERRORS, 422))
@@ -84,21 +87,25 @@ async def _heavy(services: ServicesDep, fn: Callable[[], ConflictList], what: st
         raise
 
 
-@router.get("", response_model=ConflictList, responses=error_responses(503), summary="pairs of live vehicles whose forecasts lose separation")
+@router.get(
+    "", response_model=ConflictList, responses={**error_responses(503), **GEOJSON_RESPONSES}, summary="pairs of live vehicles whose forecasts lose separation"
+)
 async def get_conflicts(
     services: ServicesDep,
     _: ReadPrincipal,
+    geojson: GeoJSONWanted,
     horizon_s: float = Query(60.0, gt=0, le=600, allow_inf_nan=False),
     h_sep_m: float | None = Query(None, gt=0, le=100_000, allow_inf_nan=False),
     v_sep_m: float | None = Query(None, gt=0, le=100_000, allow_inf_nan=False),
     mode: ConflictMode = ConflictMode.FORECAST,
     limit: int | None = LIMIT_QUERY,
     vehicles: str | None = VEHICLES_QUERY,
-) -> ConflictList:
+) -> Any:
     s = services.settings
     wanted = parse_vehicles(vehicles)
     if services.live is None:
-        return ConflictList(t_now_s=0.0, horizon_s=horizon_s, mode=mode.value, conflicts=[])
+        none = ConflictList(t_now_s=0.0, horizon_s=horizon_s, mode=mode.value, conflicts=[])
+        return geojson_response(live_conflicts_geojson(services, None, none)) if geojson else none
     if horizon_s > s.live_horizon_s:
         raise HTTPException(422, detail=f"horizon_s: live forecasts reach {s.live_horizon_s:g} s")
     cycle = services.last_cycle  # the live loop's latest result: one cycle's forecasts, conflicts and levels
@@ -126,13 +133,12 @@ async def get_conflicts(
 
     # the live loop's own answer (forecast mode, its horizon and minima, this cycle): no work again
     cached = cycle.cached(horizon_s, minima, k) if mode is ConflictMode.FORECAST and wanted is None else None
-    if cached is not None:
-        return answer(cached)
 
     def work() -> ConflictList:
         return answer(find_live_conflicts(snap, mode, horizon_s, minima, k, involving))
 
-    return await _heavy(services, work, "the live conflicts")
+    result = answer(cached) if cached is not None else await _heavy(services, work, "the live conflicts")
+    return geojson_response(live_conflicts_geojson(services, snap, result)) if geojson else result
 
 
 def check_limits(req: ConflictCheckRequest, settings: ServiceSettings) -> None:
@@ -149,10 +155,10 @@ def check_limits(req: ConflictCheckRequest, settings: ServiceSettings) -> None:
 @router.post(
     "/check",
     response_model=ConflictList,
-    responses=error_responses(*JSON_BODY_ERRORS, *HEAVY_ERRORS),
+    responses={**error_responses(*JSON_BODY_ERRORS, *HEAVY_ERRORS), **GEOJSON_RESPONSES},
     summary="conflicts among submitted trajectories (the worst first, at most limit)",
 )
-async def check(req: ConflictCheckRequest, services: ServicesDep, _: WritePrincipal, limit: int | None = LIMIT_QUERY) -> ConflictList:
+async def check(req: ConflictCheckRequest, services: ServicesDep, _: WritePrincipal, geojson: GeoJSONWanted, limit: int | None = LIMIT_QUERY) -> Any:
     check_limits(req, services.settings)
     k = _cap(services, limit)
 
@@ -178,4 +184,5 @@ async def check(req: ConflictCheckRequest, services: ServicesDep, _: WritePrinci
             total_at_least=found.total_at_least,
         )
 
-    return await _heavy(services, work, "the conflict check")
+    result = await _heavy(services, work, "the conflict check")
+    return geojson_response(check_conflicts_geojson(services, req, result)) if geojson else result

@@ -15,13 +15,15 @@ import numpy as np
 import orjson
 from fastapi import APIRouter, Response
 
-from service.deps import ReadPrincipal, ServicesDep
+from service.deps import GeoJSONWanted, ReadPrincipal, ServicesDep
 from service.forecast import Forecast, ForecastInput, OverloadedError, validate_input
 from service.intent import IntentSource
+from service.schemas.geojson import GEOJSON_RESPONSES, geojson_response
 from service.schemas.requests import BatchForecastRequest, ForecastRequest
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, BatchForecastOut, ForecastOut, error_responses
 from service.settings import ServiceSettings
 from service.utm.edge import EdgeFrame, forecast_body_to_geo, forecast_request_to_enu
+from service.utm.geojson_views import forecasts_geojson
 from trajcast.errors import TooLargeError, TrajcastError
 
 router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"], responses=error_responses(*AUTH_ERRORS, *JSON_BODY_ERRORS, 404, 422))
@@ -156,13 +158,15 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
     return bodies
 
 
-@router.post("", response_model=ForecastOut, summary="forecast one vehicle from its history and plan")
-async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
-    return json_response((await run_forecasts(services, [req], "single"))[0])
+@router.post("", response_model=ForecastOut, responses=GEOJSON_RESPONSES, summary="forecast one vehicle from its history and plan")
+async def forecast(req: ForecastRequest, services: ServicesDep, _: ReadPrincipal, geojson: GeoJSONWanted) -> Response:
+    bodies = await run_forecasts(services, [req], "single")
+    return geojson_response(forecasts_geojson(services, bodies)) if geojson else json_response(bodies[0])
 
 
-@router.post("/batch", response_model=BatchForecastOut, summary="forecast many vehicles in one call")
-async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
+@router.post("/batch", response_model=BatchForecastOut, responses=GEOJSON_RESPONSES, summary="forecast many vehicles in one call")
+async def forecast_batch(req: BatchForecastRequest, services: ServicesDep, _: ReadPrincipal, geojson: GeoJSONWanted) -> Response:
     if len(req.vehicles) > services.settings.max_vehicles_per_request:
         raise TooLargeError(f"vehicles: at most {services.settings.max_vehicles_per_request} per request")
-    return json_response({"forecasts": await run_forecasts(services, req.vehicles, "batch")})
+    bodies = await run_forecasts(services, req.vehicles, "batch")
+    return geojson_response(forecasts_geojson(services, bodies)) if geojson else json_response({"forecasts": bodies})

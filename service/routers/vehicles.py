@@ -16,11 +16,12 @@ from numpy.typing import NDArray
 from service.bridge.components import enum_name
 from service.bridge.missions import AMSL_FRAMES, RELATIVE_ALT_FRAMES, VehicleMission
 from service.bridge.view import VehicleInfo
-from service.deps import AltReferenceQuery, FrameQuery, ReadPrincipal, ServicesDep, WritePrincipal
+from service.deps import AltReferenceQuery, FrameQuery, GeoJSONWanted, ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import OverloadedError, validate_input
 from service.live.checks import VehicleState, check_forecast, check_input, check_vehicle
 from service.live.forecasts import forecast_input
 from service.live.plans import DeclaredPlan
+from service.schemas.geojson import GEOJSON_RESPONSES, geojson_response
 from service.schemas.requests import PlanRequest
 from service.schemas.responses import (
     AUTH_ERRORS,
@@ -35,6 +36,7 @@ from service.schemas.responses import (
     error_responses,
 )
 from service.utm.edge import edge_frame, forecast_body_to_geo, plan_request_to_enu
+from service.utm.geojson_views import forecasts_geojson, vehicles_geojson
 from service.utm.reference import Frame
 from sim.frames import AltitudeReference
 from trajcast.errors import UnknownVehicleError
@@ -140,13 +142,18 @@ def in_frame(services: ServicesDep, out: list[VehicleOut], frame: Frame, alt_ref
     ]
 
 
-@router.get("", response_model=VehicleList, responses=error_responses(409, 422), summary="live vehicles from the bridge")
+@router.get("", response_model=VehicleList, responses={**error_responses(409, 422), **GEOJSON_RESPONSES}, summary="live vehicles from the bridge")
 async def list_vehicles(
-    services: ServicesDep, _: ReadPrincipal, frame: FrameQuery = Frame.ENU, alt_reference: AltReferenceQuery = AltitudeReference.WGS84
-) -> VehicleList:
-    if services.bridge is None:
-        return VehicleList(vehicles=[])
-    out = [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in services.bridge.vehicles()]
+    services: ServicesDep,
+    _: ReadPrincipal,
+    geojson: GeoJSONWanted,
+    frame: FrameQuery = Frame.ENU,
+    alt_reference: AltReferenceQuery = AltitudeReference.WGS84,
+) -> VehicleList | Response:
+    vehicles = services.bridge.vehicles() if services.bridge is not None else []
+    if geojson:  # where each is now, and its track
+        return geojson_response(vehicles_geojson(services, vehicles))
+    out = [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v)) for v in vehicles]
     return VehicleList(vehicles=in_frame(services, out, frame, alt_reference))
 
 
@@ -190,11 +197,12 @@ async def delete_plan(vehicle_id: str, services: ServicesDep, _: WritePrincipal)
         raise HTTPException(404, detail=f"vehicle {v.uid!r} has no plan")
 
 
-@router.get("/{vehicle_id}/forecast", response_model=ForecastOut, responses=ONE_VEHICLE_ERRORS, summary="live forecast of one vehicle")
+@router.get("/{vehicle_id}/forecast", response_model=ForecastOut, responses={**ONE_VEHICLE_ERRORS, **GEOJSON_RESPONSES}, summary="live forecast of one vehicle")
 async def vehicle_forecast(
     vehicle_id: str,
     services: ServicesDep,
     _: ReadPrincipal,
+    geojson: GeoJSONWanted,
     horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
     step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
     frame: FrameQuery = Frame.ENU,
@@ -231,4 +239,4 @@ async def vehicle_forecast(
     body = forecast_body(v.vehicle_type, fc, 0.0)
     if frame is Frame.WGS84:
         body = forecast_body_to_geo(body, edge_frame(services, alt_reference))
-    return json_response(body)
+    return geojson_response(forecasts_geojson(services, [body], live=True)) if geojson else json_response(body)

@@ -133,10 +133,15 @@ def _position(lng: float, lat: float, alt: float | None = None) -> list[float]:
     return p if alt is None else [*p, round(float(alt), ALT_DECIMALS)]
 
 
+def rfc3339(clock: UtcClock, t_s: float) -> str:
+    """A service-clock time as RFC 3339 UTC ("...Z")."""
+    return clock.utc(float(t_s)).isoformat().replace("+00:00", "Z")
+
+
 def _times(t_s: NDArray[np.float64], clock: UtcClock | None) -> dict[str, Any]:
     out: dict[str, Any] = {"t_s": [float(t) for t in t_s]}
     if clock is not None:
-        out["times"] = [clock.utc(float(t)).isoformat().replace("+00:00", "Z") for t in t_s]
+        out["times"] = [rfc3339(clock, t) for t in t_s]
     return out
 
 

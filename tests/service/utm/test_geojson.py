@@ -4,14 +4,11 @@ what each shape covers checked in the tangent plane; the antimeridian cut, poles
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
-import geojson
 import numpy as np
 import pytest
 import shapely
-from shapely.geometry import shape
 
 from service.errors_http import http_status
 from service.utm.geojson import (
@@ -28,31 +25,11 @@ from service.utm.geojson import (
 )
 from service.utm.reference import UtcClock
 from sim.frames import AltitudeReference, GeoReference, LocalFrame
+from tests.service.utm.conftest import valid_geojson
 
 W84, AMSL = AltitudeReference.WGS84, AltitudeReference.AMSL
 REF = GeoReference(47.397742, 8.545594, 488.0, geoid_undulation_m=47.4)
 CLOCK = UtcClock(monotonic=lambda: 0.0, wall=lambda: 1_750_000_000.0)
-
-
-def checked(obj: dict[str, Any]) -> dict[str, Any]:
-    """Through JSON text, validated by the geojson library; each geometry by shapely, with its rings'
-    winding (exterior anticlockwise, holes clockwise) and closure."""
-    text = json.dumps(obj, allow_nan=False)
-    parsed = geojson.loads(text)
-    assert parsed.is_valid, parsed.errors()
-    for f in obj["features"] if obj["type"] == "FeatureCollection" else [obj]:
-        geoms = f["geometry"]["geometries"] if f["geometry"]["type"] == "GeometryCollection" else [f["geometry"]]
-        for g in geoms:
-            s = shape(g)
-            assert s.is_valid, shapely.validation.explain_validity(s)
-            polygons = g["coordinates"] if g["type"] == "MultiPolygon" else [g["coordinates"]] if g["type"] == "Polygon" else []
-            for rings in polygons:
-                assert all(r[0] == r[-1] and len(r) >= 4 for r in rings)
-                assert shapely.LinearRing(rings[0]).is_ccw, "exterior not anticlockwise"
-                assert not any(shapely.LinearRing(r).is_ccw for r in rings[1:]), "a hole not clockwise"
-            for p in g["coordinates"] if g["type"] in ("LineString", "MultiPoint") else [g["coordinates"]] if g["type"] == "Point" else []:
-                assert -180 <= p[0] <= 180 and -90 <= p[1] <= 90
-    return json.loads(text)
 
 
 def straight(n: int = 31, east_m_s: float = 5.0, north_m_s: float = 0.0, ref: GeoReference = REF) -> GeoPath:
@@ -74,7 +51,7 @@ def footprint_m(feature: dict[str, Any], frame: LocalFrame) -> shapely.Geometry:
 
 def test_a_path_is_a_line_string_in_lng_lat_alt_with_its_times() -> None:
     path = straight()
-    f = checked(path_feature(path, {"vehicle": "1"}, clock=CLOCK, feature_id="fc-1"))
+    f = valid_geojson(path_feature(path, {"vehicle": "1"}, clock=CLOCK, feature_id="fc-1"))
     c = np.array(f["geometry"]["coordinates"])
     assert f["geometry"]["type"] == "LineString" and f["id"] == "fc-1" and f["properties"]["vehicle"] == "1"
     np.testing.assert_allclose(c[:, 0], path.lng_deg, atol=1e-7)  # longitude first
@@ -83,13 +60,13 @@ def test_a_path_is_a_line_string_in_lng_lat_alt_with_its_times() -> None:
     assert f["properties"]["altitude_reference"] == "wgs84" and f["properties"]["t_s"] == list(path.t_s)
     assert f["properties"]["times"][0] == "2025-06-15T15:08:20Z"  # 1_750_000_100 s
     no_geoid = GeoReference(47.397742, 8.545594, 488.0)  # undulation unknown: AMSL, and said so
-    amsl = checked(path_feature(GeoPath.from_enu(no_geoid, path.t_s, np.column_stack([5.0 * np.arange(31), np.zeros(31), np.zeros(31)]))))
+    amsl = valid_geojson(path_feature(GeoPath.from_enu(no_geoid, path.t_s, np.column_stack([5.0 * np.arange(31), np.zeros(31), np.zeros(31)]))))
     assert amsl["properties"]["altitude_reference"] == "amsl" and amsl["geometry"]["coordinates"][0][2] == 488.0
 
 
 def test_a_box_tube_covers_every_box_and_its_sweep_and_little_more() -> None:
     path = straight()  # 150 m east, boxes 4 m east-west by 6 m north-south
-    f = checked(tube_feature(path, half_width_east_m=2.0, half_width_north_m=3.0, half_width_up_m=1.5, clock=CLOCK))
+    f = valid_geojson(tube_feature(path, half_width_east_m=2.0, half_width_north_m=3.0, half_width_up_m=1.5, clock=CLOCK))
     assert f["geometry"]["type"] == "Polygon" and len(f["geometry"]["coordinates"]) == 1
     frame = LocalFrame(REF.lat_deg, REF.lon_deg, REF.alt_wgs84_m)
     area = footprint_m(f, frame)
@@ -108,7 +85,7 @@ def test_a_disc_tube_around_a_circle_has_a_clockwise_hole() -> None:
     a = np.linspace(0.0, 2.0 * np.pi, 73)
     pos = np.column_stack([100.0 * np.cos(a), 100.0 * np.sin(a), np.full_like(a, 30.0)])
     centre = GeoPath.from_enu(REF, np.arange(a.size, dtype=float), pos)
-    f = checked(tube_feature(centre, radius_m=10.0))
+    f = valid_geojson(tube_feature(centre, radius_m=10.0))
     rings = f["geometry"]["coordinates"]
     assert f["geometry"]["type"] == "Polygon" and len(rings) == 2
     frame = LocalFrame(REF.lat_deg, REF.lon_deg, REF.alt_wgs84_m)
@@ -122,7 +99,7 @@ def test_a_volume_is_a_right_hand_polygon_whatever_the_winding_given() -> None:
     lat = np.array([47.39, 47.39, 47.40, 47.40])
     lng = np.array([8.54, 8.55, 8.55, 8.54])
     for la, lo in ((lat, lng), (lat[::-1], lng[::-1]), (np.append(lat, lat[0]), np.append(lng, lng[0]))):
-        f = checked(volume_feature(la, lo, 500.0, 560.0, 10.0, 70.0, W84, {"volume": 0}, clock=CLOCK))
+        f = valid_geojson(volume_feature(la, lo, 500.0, 560.0, 10.0, 70.0, W84, {"volume": 0}, clock=CLOCK))
         assert len(f["geometry"]["coordinates"][0]) == 5
         expected = {"alt_lower_m": 500.0, "alt_upper_m": 560.0, "t_start_s": 10.0, "t_end_s": 70.0, "altitude_reference": "wgs84", "volume": 0}
         assert f["properties"].items() >= expected.items()
@@ -133,18 +110,18 @@ def test_a_volume_is_a_right_hand_polygon_whatever_the_winding_given() -> None:
 def test_across_the_antimeridian_lines_and_polygons_are_cut_there() -> None:
     fiji = GeoReference(-16.79, 179.999, 10.0, geoid_undulation_m=50.0)
     path = straight(ref=fiji)  # 150 m east across 180 degrees
-    f = checked(path_feature(path, clock=CLOCK))
+    f = valid_geojson(path_feature(path, clock=CLOCK))
     assert f["geometry"]["type"] == "MultiLineString"
     west, east = f["geometry"]["coordinates"]
     assert west[-1][0] == 180.0 and east[0][0] == -180.0 and west[-1][1] == east[0][1]
     t_w, t_e = f["properties"]["t_s"]
     assert t_w[-1] == t_e[0] and t_w[0] == 100.0 and t_e[-1] == 130.0 and len(f["properties"]["times"][1]) == len(east)
     assert len(west) + len(east) == 31 + 2  # every position, and the crossing point twice
-    tube = checked(tube_feature(path, half_width_east_m=2.0, half_width_north_m=3.0))
+    tube = valid_geojson(tube_feature(path, half_width_east_m=2.0, half_width_north_m=3.0))
     assert tube["geometry"]["type"] == "MultiPolygon" and len(tube["geometry"]["coordinates"]) == 2
     frame = LocalFrame(fiji.lat_deg, fiji.lon_deg, fiji.alt_wgs84_m)
     assert footprint_m(tube, frame).area == pytest.approx(154.0 * 6.0, rel=0.01)  # the two halves make the whole
-    vol = checked(volume_feature([-16.80, -16.80, -16.78, -16.78], [179.99, -179.99, -179.99, 179.99], 0.0, 100.0, 0.0, 60.0, W84))
+    vol = valid_geojson(volume_feature([-16.80, -16.80, -16.78, -16.78], [179.99, -179.99, -179.99, 179.99], 0.0, 100.0, 0.0, 60.0, W84))
     assert vol["geometry"]["type"] == "MultiPolygon"
     assert {max(abs(p[0]) for p in poly[0]) for poly in vol["geometry"]["coordinates"]} == {180.0}
 
@@ -154,14 +131,14 @@ def test_a_polygon_around_a_pole_is_refused() -> None:
     with pytest.raises(GeoJSONError, match="pole") as err:
         volume_feature([89.99, 89.99, 89.99], [0.0, 120.0, -120.0], 0.0, 100.0, 0.0, 60.0, W84)
     assert http_status(err.value)[0] == 409
-    near_pole = checked(volume_feature([89.99, 89.99, 89.995], [0.0, 10.0, 5.0], 0.0, 100.0, 0.0, 60.0, W84))  # beside it: fine
+    near_pole = valid_geojson(volume_feature([89.99, 89.99, 89.995], [0.0, 10.0, 5.0], 0.0, 100.0, 0.0, 60.0, W84))  # beside it: fine
     assert near_pole["geometry"]["type"] == "Polygon"
 
 
 def test_a_conflict_holds_both_paths_to_the_cpa_and_the_cpa_points() -> None:
     a = straight(east_m_s=5.0)
     b = GeoPath.from_enu(REF, a.t_s, np.column_stack([150.0 - 5.0 * np.arange(31.0), np.full(31, 10.0), np.full(31, 35.0)]))
-    f = checked(feature_collection([conflict_feature(a, b, 115.5, {"pair": ["1", "2"], "h_dist_cpa_m": 10.0}, clock=CLOCK)]))["features"][0]
+    f = valid_geojson(feature_collection([conflict_feature(a, b, 115.5, {"pair": ["1", "2"], "h_dist_cpa_m": 10.0}, clock=CLOCK)]))["features"][0]
     path_a, path_b, cpa_a, cpa_b = f["geometry"]["geometries"]
     assert [g["type"] for g in (path_a, path_b, cpa_a, cpa_b)] == ["LineString", "LineString", "Point", "Point"]
     assert path_a["coordinates"][-1] == cpa_a["coordinates"] and path_b["coordinates"][-1] == cpa_b["coordinates"]
@@ -174,7 +151,7 @@ def test_a_conflict_holds_both_paths_to_the_cpa_and_the_cpa_points() -> None:
 
 
 def test_points_and_a_collection() -> None:
-    fc = checked(feature_collection([point_feature(47.3977, 8.5456, 540.0, AMSL, {"id": "1"}), point_feature(47.3978, 8.5457, None, W84)]))
+    fc = valid_geojson(feature_collection([point_feature(47.3977, 8.5456, 540.0, AMSL, {"id": "1"}), point_feature(47.3978, 8.5457, None, W84)]))
     assert fc["features"][0]["geometry"]["coordinates"] == [8.5456, 47.3977, 540.0] and len(fc["features"][1]["geometry"]["coordinates"]) == 2
 
 

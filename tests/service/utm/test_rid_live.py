@@ -5,11 +5,8 @@ time stamp, and the area filter against where the vehicles are."""
 
 from __future__ import annotations
 
-import dataclasses
-import threading
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import httpx
 import numpy as np
@@ -19,84 +16,12 @@ from uas_standards.astm.f3411.v22a.api import GetFlightsResponse, RIDAircraftPos
 
 from service.utm.reference import UtcClock
 from service.utm.rid import rid_flight_id
-from sim.fleet.link import FleetLink, run
-from sim.fleet.scenario import load_scenario
-from sim.fleet.stack import Fleet
 from sim.frames import LocalFrame
 from tests.conftest import free_udp_port
 from tests.service.conftest import FLEET_START_S, READ_KEY, Running
-from tests.service.utm.conftest import limit_of
+from tests.service.utm.conftest import N_M, LiveFleet, limit_of
 
-N_M = 47.4  # the geoid undulation the fleet's GPS receivers report (alt_ellipsoid - alt)
-SKIP_S = 40.0  # both vehicles in the air, 250 m apart, flying head-on at 5 m/s
 SETTLE_S = 8.0  # flown before the checks: 5 s of recent positions, and the bridge's clock mapping past the fleet's start-up slip
-
-
-@dataclass
-class LiveFleet:
-    fleet: Fleet
-    link: FleetLink
-    t_mono_s: list[float]  # when each period's telemetry left (this process's time.monotonic, the service clock)
-    pos_enu_m: list[np.ndarray]  # (B, 3) the vehicles' positions then, each from its own home
-    lock: threading.Lock
-
-    def flown_s(self) -> float:
-        with self.lock:
-            return self.t_mono_s[-1] - self.t_mono_s[0] if self.t_mono_s else 0.0
-
-    def true_wgs84(self, t_s: float) -> np.ndarray:
-        """(B, 3) each vehicle's latitude, longitude (degrees) and height above the ellipsoid (m) at service
-        time t_s (waiting for the period after it: a time stamp may run a millisecond ahead of the send)."""
-        deadline = time.monotonic() + 1.0
-        while self.t_mono_s[-1] < t_s and time.monotonic() < deadline:
-            time.sleep(0.005)
-        with self.lock:
-            t = np.array(self.t_mono_s)
-            pos = np.array(self.pos_enu_m)
-        assert t[0] <= t_s <= t[-1], (t_s, t[0], t[-1])
-        at = np.array([[np.interp(t_s, t, pos[:, b, k]) for k in range(3)] for b in range(pos.shape[1])])
-        lat, lon, amsl = self.link.home_geodetic(at)
-        return np.column_stack([lat, lon, amsl + N_M])
-
-
-@pytest.fixture
-def live_fleet() -> Iterator[Callable[[int], LiveFleet]]:
-    stop = threading.Event()
-    threads: list[threading.Thread] = []
-
-    def start(port: int) -> LiveFleet:
-        scenario = load_scenario("converging", None, "paper-quadrotor")
-        vehicles = [dataclasses.replace(v, geoid_undulation_m=N_M) for v in scenario.vehicles]
-        fleet = Fleet(vehicles, scenario.wind, seed=0)
-        link = FleetLink(fleet, [("127.0.0.1", port)] * fleet.n, bind_host="127.0.0.1")
-        while fleet.t_s < SKIP_S - 1e-9:  # fast-forward, nothing sent
-            fleet.step()
-        live = LiveFleet(fleet, link, [], [], threading.Lock())
-        step = fleet.step
-
-        def recorded_step() -> None:  # run() sends each period's telemetry right after its step
-            step()
-            with live.lock:
-                live.t_mono_s.append(time.monotonic())
-                live.pos_enu_m.append(fleet.pos_m.copy())
-
-        fleet.step = recorded_step  # type: ignore[method-assign]
-
-        def fly() -> None:
-            try:
-                run(fleet, link, should_stop=stop.is_set)
-            finally:
-                link.close()
-
-        thread = threading.Thread(target=fly, name="fleet", daemon=True)
-        thread.start()
-        threads.append(thread)
-        return live
-
-    yield start
-    stop.set()
-    for t in threads:
-        t.join(timeout=10)
 
 
 def get_flights(s: Running, **params: str | float) -> httpx.Response:
