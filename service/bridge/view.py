@@ -411,8 +411,6 @@ class TrackView:
         def opt(col: int) -> float | None:
             return None if np.isnan(lt[col]) else float(lt[col])
 
-        home_alt = None if np.isnan(lt[T.L_HOME_T]) else opt(T.L_HOME_ALT)
-        status = opt(T.L_SYSTEM_STATUS)
         return VehicleInfo(
             uid=track.uid,
             sysid=track.sysid,
@@ -443,8 +441,8 @@ class TrackView:
             gps_h_acc_m=opt(T.L_H_ACC_M),
             gps_v_acc_m=opt(T.L_V_ACC_M),
             gps_vel_acc_m_s=opt(T.L_VEL_ACC_M_S),
-            home_alt_amsl_m=home_alt,
-            system_status=None if status is None else int(status),
+            home_alt_amsl_m=None if np.isnan(lt[T.L_HOME_T]) else opt(T.L_HOME_ALT),
+            system_status=None if np.isnan(lt[T.L_SYSTEM_STATUS]) else int(lt[T.L_SYSTEM_STATUS]),
         )
 
     def invalid_info(self, track: TrackRef, now: float, reason: str) -> VehicleInfo:
