@@ -25,7 +25,7 @@ from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
-from service.routers import components, conflicts, conformance, forecasts, frame, health, intents, jobs, models, stream, vehicles, web
+from service.routers import components, conflicts, conformance, forecasts, frame, health, intents, jobs, models, rid, stream, vehicles, web
 from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
@@ -167,7 +167,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     app.state.settings = settings
 
     add_error_handlers(app)  # domain errors by kind (service.errors_http), HTTPException, request validation
-    routers = (health, frame, forecasts, vehicles, intents, conformance, components, conflicts, models, jobs, stream, web)
+    routers = (health, frame, forecasts, vehicles, intents, conformance, components, conflicts, models, jobs, rid, stream, web)
     for r in (m.router for m in routers):
         app.include_router(r)
 
