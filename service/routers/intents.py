@@ -4,10 +4,12 @@ history and plan, and declared for a live vehicle (what its conformance is check
 Drawn intents cover the forecast's interval tube at the asked confidence in as few volumes as the
 over-approximation allows (:mod:`service.utm.intents`), in WGS-84 through the service's reference
 (:mod:`service.utm.f3548`): 409 while the service has no reference or no geoid undulation (the
-message says how to set them)."""
+message says how to set them). With ``format=geojson`` (or ``Accept: application/geo+json``) the
+same volumes come as an RFC 7946 FeatureCollection."""
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
@@ -15,17 +17,20 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from implicitdict import ImplicitDict
 from uas_standards.astm.f3548.v21.api import Volume4D
 
-from service.deps import ReadPrincipal, ServicesDep, WritePrincipal
+from service.deps import GeoJSONWanted, ReadPrincipal, ServicesDep, WritePrincipal
 from service.forecast import Forecast, OverloadedError, validate_input
 from service.routers.forecasts import forecast_limits, json_response, to_input
 from service.routers.vehicles import find_vehicle, live_forecast
+from service.schemas.geojson import GEOJSON_RESPONSES, geojson_response
 from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, error_responses
 from service.schemas.utm import OperationalIntentOut, OperationalIntentPut, OperationalIntentPutOut, OperationalIntentRequest
 from service.utm.edge import forecast_request_to_enu
 from service.utm.f3548 import from_volume4d, to_volume4d
+from service.utm.geojson import feature_collection, volume_feature
 from service.utm.intents import DEFAULT_MAX_ADDED_SHARE, MAX_CONFIDENCE, MIN_CONFIDENCE, Intent, confidence_scale, forecast_intent
 from service.utm.reference import UtcClock, service_reference
 from service.utm.volumes import time_span_s
+from sim.frames import AltitudeReference
 
 router = APIRouter(prefix="/v1", tags=["operational-intents"], responses=error_responses(*AUTH_ERRORS))
 INTENT_ERRORS = error_responses(404, 409, 422)
@@ -38,15 +43,30 @@ class _UnixClock(UtcClock):
         self.offset_s = 0.0
 
 
+def intent_geojson(body: dict[str, Any], intent: Intent) -> dict[str, Any]:
+    """An intent's volumes as an RFC 7946 FeatureCollection: one Polygon a volume, its W84 bounds, its
+    times (``t_start_s``, ``t_end_s`` on the request's clock; ``time_start``, ``time_end`` UTC) and the
+    intent's own fields in ``properties``."""
+    meta = {k: v for k, v in body.items() if k != "volumes"}
+    features = []
+    for k, (v4, vol) in enumerate(zip(body["volumes"], intent.volumes, strict=True)):
+        v3, ring = v4["volume"], v4["volume"]["outline_polygon"]["vertices"]
+        props = {"time_start": v4["time_start"]["value"], "time_end": v4["time_end"]["value"], "volume": k, **meta}
+        lat, lng = [p["lat"] for p in ring], [p["lng"] for p in ring]
+        lo, hi = v3["altitude_lower"]["value"], v3["altitude_upper"]["value"]
+        features.append(volume_feature(lat, lng, lo, hi, vol.t_start_s, vol.t_end_s, AltitudeReference.WGS84, props))
+    return feature_collection(features)
+
+
 def intent_body(
     fc: Forecast, t_now_s: float, pos_now: Any, confidence: float, max_added_share: float, clock: UtcClock, services: ServicesDep
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], Intent]:
     """The OperationalIntentOut fields of a forecast's intent (IntentError 422, NoReferenceError and GeoidUnknownError 409)."""
     ref = service_reference(services)  # before the work: 409 without a reference
     intent: Intent = forecast_intent(t_now_s, pos_now, fc.t_s, fc.pos_m, fc.half_width_m, fc.level, confidence, max_added_share)
     volumes = to_volume4d(intent.volumes, ref, clock)
     return {
-        "volumes": [dict(v) for v in volumes],
+        "volumes": [json.loads(json.dumps(v)) for v in volumes],
         "confidence": confidence,
         "interval_level": fc.level,
         "scale": confidence_scale(confidence, float(fc.level or 0.0)),
@@ -62,19 +82,20 @@ def intent_body(
         "added_m3s": intent.added_m3s,
         "added_m3s_share": intent.added_share,
         "max_added_share": intent.max_added_share,
-    }
+    }, intent
 
 
 @router.get(
     "/vehicles/{vehicle_id}/operational-intent",
     response_model=OperationalIntentOut,
-    responses=INTENT_ERRORS,
+    responses={**INTENT_ERRORS, **GEOJSON_RESPONSES},
     summary="an F3548 operational intent drawn from a live vehicle's forecast at a confidence",
 )
 async def vehicle_intent(
     vehicle_id: str,
     services: ServicesDep,
     _: ReadPrincipal,
+    geojson: GeoJSONWanted,
     confidence: float = Query(0.95, ge=MIN_CONFIDENCE, le=MAX_CONFIDENCE, allow_inf_nan=False),
     horizon_s: float = Query(60.0, gt=0, allow_inf_nan=False),
     step_s: float = Query(1.0, gt=0, allow_inf_nan=False),
@@ -82,17 +103,18 @@ async def vehicle_intent(
 ) -> Response:
     service_reference(services)  # 409 before a forecast is spent
     v, inp, fc = await live_forecast(services, vehicle_id, horizon_s, step_s)
-    body = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], confidence, max_added_share, UtcClock(), services)
-    return json_response({**body, "vehicle_id": v.uid})
+    body, intent = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], confidence, max_added_share, UtcClock(), services)
+    body["vehicle_id"] = v.uid
+    return geojson_response(intent_geojson(body, intent)) if geojson else json_response(body)
 
 
 @router.post(
     "/operational-intents",
     response_model=OperationalIntentOut,
-    responses={**INTENT_ERRORS, **error_responses(*JSON_BODY_ERRORS)},
+    responses={**INTENT_ERRORS, **error_responses(*JSON_BODY_ERRORS), **GEOJSON_RESPONSES},
     summary="an F3548 operational intent drawn from a submitted history, plan and vehicle type",
 )
-async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: ReadPrincipal) -> Response:
+async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: ReadPrincipal, geojson: GeoJSONWanted) -> Response:
     service_reference(services)
     forecast_limits([req], services.settings, "single")
     enu_req, _ = forecast_request_to_enu(services, req)  # a WGS-84 request (frame "wgs84") to the service's frame
@@ -105,8 +127,9 @@ async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: R
         services.metrics.rejected.labels("overload").inc()
         raise
     clock = _UnixClock() if req.time_base == "unix" else UtcClock()
-    body = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], req.confidence, req.max_added_share, clock, services)
-    return json_response({**body, "vehicle_id": None})
+    body, intent = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], req.confidence, req.max_added_share, clock, services)
+    body["vehicle_id"] = None
+    return geojson_response(intent_geojson(body, intent)) if geojson else json_response(body)
 
 
 @router.put(

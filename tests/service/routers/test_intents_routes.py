@@ -159,3 +159,23 @@ def test_declared_volumes_need_a_convertible_altitude_and_a_vehicle(serve: Calla
     assert httpx.put(f"{s.base}/v1/vehicles/1/operational-intent", json=ok, headers=s.headers(READ_KEY), timeout=TIMEOUT).status_code == 403
     c = httpx.get(f"{s.base}/v1/conformance", headers=s.headers(READ_KEY), timeout=TIMEOUT)
     assert c.status_code == 200 and c.json()["vehicles"] == [] and c.json()["t_s"] is None
+
+
+def test_an_intent_as_geojson_is_valid_rfc_7946_with_the_same_volumes(serve: Callable[..., Running]) -> None:
+    import geojson
+    from shapely.geometry import shape
+
+    s = serve(reference=REF, geoid_undulation_m=N_M)
+    vols = parsed(post(s, "/v1/operational-intents", request()))
+    r = post(s, "/v1/operational-intents?format=geojson", request())
+    assert r.status_code == 200 and r.headers["content-type"] == "application/geo+json", r.text
+    fc = geojson.loads(r.text)
+    assert fc.is_valid and fc["type"] == "FeatureCollection" and len(fc["features"]) == len(vols)
+    for f, v in zip(fc["features"], vols, strict=True):
+        assert f.is_valid and f["geometry"]["type"] == "Polygon"
+        p = f["properties"]
+        assert p["altitude_reference"] == "wgs84" and p["confidence"] == 0.95
+        assert (p["alt_lower_m"], p["alt_upper_m"]) == (v.volume.altitude_lower.value, v.volume.altitude_upper.value)
+        assert (p["time_start"], p["time_end"]) == (v.time_start.value, v.time_end.value)
+        ring = shapely.Polygon([(q.lng, q.lat) for q in v.volume.outline_polygon.vertices])
+        assert shape(f["geometry"]).hausdorff_distance(ring) < 1e-6  # degrees, the 1e-7 rounding
