@@ -23,7 +23,7 @@ boxes, their height band, their time span) while what the volume reserves (area 
 duration, m^3 s) exceeds the slices' own by at most ``max_added_share`` (25 %). The measure is in
 space-time, not in area alone: a tube that widens ahead has a last slice holding nearly all the
 others, so by area alone the whole horizon would merge into one volume reserving the widest area
-for the whole minute (measured: 30 times the space-time of a fixed buffer of the same coverage).
+for the whole minute (measured: 17 to 29 times the space-time of a fixed buffer of the same coverage).
 :class:`Intent` reports what merging added, in space-time and as area (hull minus the union of the
 slices it replaces, m^2).
 """
