@@ -144,8 +144,7 @@ class ConformanceMonitor:
         present = {v.uid for v in vehicles}
         for v in vehicles:
             pos = None if v.position_enu_m is None or not all(math.isfinite(c) for c in v.position_enu_m) else np.array(v.position_enu_m, dtype=float)
-            mission = bridge.mission_enu(v.uid) if bridge is not None else None
-            intent = self.declared.resolve(v.uid, now_s, pos, plans.get(v.uid), mission)
+            intent = self.declared.resolve(v.uid, now_s, pos, plans.get(v.uid), bridge)
             if intent is None or not intent.volumes:
                 self._tracks.pop(v.uid, None)
                 continue

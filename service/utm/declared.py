@@ -25,6 +25,7 @@ import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -117,6 +118,14 @@ def mission_volumes(items: Sequence[MissionItem], items_enu_m: NDArray[np.float6
     return tuple(out)
 
 
+class MissionSource(Protocol):
+    """Where missions are read from (the bridge)."""
+
+    def mission(self, uid: str) -> VehicleMission: ...
+
+    def mission_enu(self, uid: str) -> tuple[VehicleMission, NDArray[np.float64]]: ...
+
+
 class DeclaredIntents:
     """Each vehicle's declared intent, from the three sources in order (see the module); the plan and
     mission ones built once per plan and per downloaded mission. Used by one thread (the live cycle)."""
@@ -127,8 +136,10 @@ class DeclaredIntents:
         self._missions: dict[str, tuple[tuple[float | None, int], DeclaredIntent]] = {}
 
     def resolve(
-        self, uid: str, now_s: float, pos_m: NDArray[np.float64] | None, plan: DeclaredPlan | None, mission: tuple[VehicleMission, NDArray[np.float64]] | None
+        self, uid: str, now_s: float, pos_m: NDArray[np.float64] | None, plan: DeclaredPlan | None, missions: MissionSource | None
     ) -> DeclaredIntent | None:
+        """The vehicle's intent now (None: it declared none); ``missions`` is read only when the first two
+        sources have nothing, its items placed only when the download is new."""
         submitted = self.store.get(uid)
         if submitted is not None:
             return submitted
@@ -139,13 +150,14 @@ class DeclaredIntents:
             if cached is None or cached[0] is not plan:
                 cached = self._plans[uid] = (plan, DeclaredIntent(DeclaredSource.PLAN, plan_volumes(plan, now_s, pos_m), now_s))
             return cached[1]
-        if mission is None or mission[0].state is not MissionState.KNOWN or not mission[0].items:
+        m = missions.mission(uid) if missions is not None else None
+        if m is None or m.state is not MissionState.KNOWN or not m.items:
             self._missions.pop(uid, None)
             return None
-        m, enu = mission
         key = (m.downloaded_at_s, len(m.items))
         got = self._missions.get(uid)
-        if (got is None or got[0] != key) and pos_m is not None:
+        if (got is None or got[0] != key) and pos_m is not None and missions is not None:
+            m, enu = missions.mission_enu(uid)
             vols = mission_volumes(m.items, enu, pos_m)
             got = self._missions[uid] = (key, DeclaredIntent(DeclaredSource.MISSION, vols, now_s))
         return got[1] if got is not None and got[1].volumes else None
