@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -52,18 +53,24 @@ def test_the_vehicles_own_speed_and_a_change_speed_item_are_flown() -> None:
     assert np.interp(30.0, t2, pos2[:, 0]) == pytest.approx(2.0 * 30.0 - 2.0**2 / (2 * MISSION_DEFAULTS["MPC_ACC_HOR"]), abs=0.5)
 
 
-def test_a_live_vehicle_in_its_mission_is_forecast_along_the_rest_of_it() -> None:
+def with_mission(points: list[tuple[float, float, float]]) -> tuple[Bridge, Any]:
+    """A bridge (fake clock at 1000 s) with one homed vehicle whose mission (waypoints at these ENU
+    points, relative altitudes) it has downloaded; the bridge and the test vehicle."""
     bridge = Bridge(BridgeSettings(reference=REF), clock=FakeClock(1000.0))
     v = homed(bridge)  # home = the reference, local (0, 0, 0)
     gcs = (GCS_SYSID, GCS_COMPID)
     frame = LocalFrame(*REF)
-    points = [(100.0, 0.0, 20.0), (100.0, 100.0, 20.0)]
     mission = [v.pack(v.mav.mission_count_encode(*gcs, len(points), 0))]
     for seq, enu in enumerate(points):
         lat, lon, _alt = frame.to_geodetic(np.array(enu))
         x, y = round(float(lat) * 1e7), round(float(lon) * 1e7)
         mission.append(v.pack(v.mav.mission_item_int_encode(*gcs, seq, REL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, math.nan, x, y, enu[2], 0)))
     bridge.ingest(mission, [ADDR] * len(mission), now_s=999.0)  # as answers to the bridge's requests
+    return bridge, v
+
+
+def test_a_live_vehicle_in_its_mission_is_forecast_along_the_rest_of_it() -> None:
+    bridge, v = with_mission([(100.0, 0.0, 20.0), (100.0, 100.0, 20.0)])
     for k in range(21):  # heading east at 5 m/s, 20 m up, in Mission mode (the test vehicle's heartbeat)
         bridge.ingest([v.heartbeat(), v.local(1000 + 100 * k, (0.0, 0.5 * k, -20.0), (0.0, 5.0, 0.0))], [ADDR] * 2, now_s=1000.0 + 0.1 * k)
     bridge.ingest([v.pack(v.mav.mission_current_encode(0, 2))], [ADDR], now_s=1002.0)

@@ -143,25 +143,11 @@ def test_the_stream_frame_carries_each_vehicles_conformance_and_an_alert_for_tho
 def test_the_live_cycles_monitor_takes_the_submitted_volumes_then_the_plan_then_the_mission() -> None:
     """A bridge vehicle (MAVLink frames ingested) with a downloaded mission: its mission is its intent
     until a plan is declared, and submitted volumes win over both."""
-    from service.bridge.bridge import Bridge
-    from service.bridge.commands import GCS_COMPID, GCS_SYSID
-    from service.bridge.config import BridgeSettings
     from service.live.plans import PlanStore
-    from sim.frames import LocalFrame
-    from tests.service.bridge.test_bridge import ADDR, REF, FakeClock, homed
+    from tests.service.bridge.test_bridge import ADDR
+    from tests.service.test_live_missions import with_mission
 
-    bridge = Bridge(BridgeSettings(reference=REF), clock=FakeClock(1000.0))
-    v = homed(bridge)
-    gcs = (GCS_SYSID, GCS_COMPID)
-    frame = LocalFrame(*REF)
-    rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-    points = [(100.0, 0.0, 20.0), (100.0, 100.0, 20.0)]
-    mission = [v.pack(v.mav.mission_count_encode(*gcs, len(points), 0))]
-    for seq, enu in enumerate(points):
-        lat, lon, _alt = frame.to_geodetic(np.array(enu))
-        x, y = round(float(lat) * 1e7), round(float(lon) * 1e7)
-        mission.append(v.pack(v.mav.mission_item_int_encode(*gcs, seq, rel, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, math.nan, x, y, enu[2], 0)))
-    bridge.ingest(mission, [ADDR] * len(mission), now_s=999.0)
+    bridge, v = with_mission([(100.0, 0.0, 20.0), (100.0, 100.0, 20.0)])
     for k in range(11):  # east at 5 m/s, 20 m up, 40 m north: the corridor starts where it is when first seen
         bridge.ingest([v.heartbeat(), v.local(1000 + 100 * k, (40.0, 0.5 * k, -20.0), (0.0, 5.0, 0.0))], [ADDR] * 2, now_s=1000.0 + 0.1 * k)
     plans = PlanStore()
