@@ -100,7 +100,11 @@ def test_a_vehicle_drifting_off_its_declared_intent_is_warned_before_it_leaves(
         out = None
         while out is None:
             assert time.monotonic() - started < 60.0 and fleet.poll() is None, seen
-            [c] = httpx.get(f"{s.base}/v1/conformance", headers=read, timeout=TIMEOUT).json()["vehicles"]
+            got = httpx.get(f"{s.base}/v1/conformance", headers=read, timeout=TIMEOUT).json()["vehicles"]
+            if not got:  # no live cycle since the intent was declared
+                time.sleep(0.1)
+                continue
+            [c] = got
             assert c["id"] == uid and c["source"] == "operational_intent"
             seen.setdefault(c["state"], c)
             if c["state"] == "nonconforming":
