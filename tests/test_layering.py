@@ -4,8 +4,8 @@
   (``trajcast.cli``, ``trajcast.bench``);
 - what every package shares (``trajcast/__init__.py``, ``errors.py``, ``defaults.py``) imports none
   of ``sim``, ``models``, ``service``, ``trajcast.cli``, ``trajcast.bench``;
-- the simulated fleet (``sim/fleet/``) is used by no other core module, except the bridge's use of
-  its PX4 flight-mode names (``sim.fleet.px4``).
+- the simulated fleet (``sim/fleet/``) is used by no other core module, except its PX4 flight-mode and
+  landed-state names (``sim.fleet.px4``), which the bridge, the live cycle and the UTM views read.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ CORE = ("sim", "models", "service")
 SHELL = ("trajcast.cli", "trajcast.bench")
 SHARED = ("trajcast/__init__.py", "trajcast/errors.py", "trajcast/defaults.py")
 FLEET = "sim.fleet"
-FLEET_ALLOWED = {("service/bridge/", "sim.fleet.px4"), ("service/live/", "sim.fleet.px4")}  # (a folder of importers, the module they may import)
+FLEET_ALLOWED = {("service/bridge/", "sim.fleet.px4"), ("service/live/", "sim.fleet.px4"), ("service/utm/", "sim.fleet.px4")}  # (a folder of importers, the module they may import)
 
 
 def imports(source: str, module: str) -> Iterator[tuple[int, list[str]]]:
