@@ -30,14 +30,14 @@ figure4: setup
 	$(BIN)/trajcast simulate --profile paper-quadrotor --scenario paper-fig4 --flights 1 --seed 4 --format csv --out $(OUT)/paper-fig4
 	$(BIN)/trajcast plot flight $(OUT)/paper-fig4/flight_0000.csv --out $(OUT)/figure4.png
 
-# pytest in one process. `pytest -n 3 --dist loadfile --no-loadscope-reorder` (pytest-xdist, longest
-# files first: tests/conftest.py) takes about 8.5 instead of 13 minutes here, but on 2 cores its load
-# (about 7) made end-to-end tests whose vehicles fly in real time miss their moment (measured: one
-# failure in 1,057 tests), so CI stays serial.
+# pytest on two workers (pytest-xdist, a file to a worker, longest files first: tests/conftest.py):
+# 7-8 minutes here instead of 14 in one process (measured 2026-12-18 on a fresh clone: 479 s and 431 s
+# against 856 s). Three workers put a load of about 7 on these 2 cores and made end-to-end tests whose
+# vehicles fly in real time miss their moment (one failure in 1,057 tests); two keep it near 2.
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: setup
 	$(BIN)/trajcast bench sim

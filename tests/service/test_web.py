@@ -222,9 +222,18 @@ def test_live_view_of_the_converging_pair(serve: Callable[..., Running], browser
         # select vehicle 2 on the map, then vehicle 1 in the list
         canvas = browser.find_element("id", "map")
         size = canvas.size
-        x, y = browser.execute_script("return window.trajcast.screenOf(arguments[0])", ids[1])
-        ActionChains(browser).move_to_element_with_offset(canvas, int(x - size["width"] / 2), int(y - size["height"] / 2)).click().perform()
-        wait_for(browser, lambda d: d.find_element("id", "selected").text == ids[1], "vehicle 2 selected from the map")
+        # the pair is converging and the view follows it: where the vehicle was drawn when asked may
+        # be a few pixels off by the time the click lands on a loaded machine, so click again, as a
+        # user would, up to three times
+        for attempt in range(3):
+            x, y = browser.execute_script("return window.trajcast.screenOf(arguments[0])", ids[1])
+            ActionChains(browser).move_to_element_with_offset(canvas, int(x - size["width"] / 2), int(y - size["height"] / 2)).click().perform()
+            try:
+                wait_for(browser, lambda d: d.find_element("id", "selected").text == ids[1], "vehicle 2 selected from the map", timeout_s=5.0)
+                break
+            except AssertionError:
+                if attempt == 2:
+                    raise
         # the pointer's latitude and longitude come from the service (GET /v1/frame/geodetic), exact
         wait_for(browser, lambda d: "WGS-84" in d.find_element("id", "latlon").text, "the pointer's WGS-84 read-out")
         readout = browser.find_element("id", "latlon")
