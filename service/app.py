@@ -30,7 +30,7 @@ from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
 from service.stream.hub import StreamHub
-from service.utm.conformance import ConformanceMonitor
+from service.utm.conformance import ConformanceMonitor, ConformanceState
 from trajcast import __version__
 from trajcast.errors import TrajcastError
 
@@ -129,7 +129,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
                 limits=settings.live_limits(),
                 minima=settings.minima(),
                 max_conflicts=settings.max_conflicts,
-                conformance=ConformanceMonitor(services.intents),
+                conformance=ConformanceMonitor(services.intents, settings.conformance_policy()),
             )
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
         else:  # no live cycle: the stream ticks on its own, with empty lists
@@ -217,4 +217,6 @@ def _count_cycle(metrics: Metrics, result: CycleResult) -> None:
     for level in ("none", "advisory", "caution", "warning"):
         n = sum(1 for p, lv in result.levels.items() if lv.name.lower() == level and p)
         metrics.conflicts.labels(level).set(n)
+    for state in ConformanceState:
+        metrics.conformance.labels(state.value).set(sum(1 for c in result.conformance.values() if c.state is state))
     log.debug("live cycle: %d forecasts, %d conflicts in %.3f s", len(snap.forecasts), len(result.conflicts.conflicts), snap.duration_s)

@@ -20,6 +20,7 @@ class Metrics:
         self.forecasts = Counter("trajcast_forecasts_total", "forecasts computed", ["kind"], registry=r)
         self.rejected = Counter("trajcast_requests_rejected_total", "requests shed or refused", ["reason"], registry=r)
         self.conflicts = Gauge("trajcast_conflicts", "conflicting pairs in the last live cycle", ["alert"], registry=r)
+        self.conformance = Gauge("trajcast_conformance_vehicles", "vehicles with a declared intent, by conformance state", ["state"], registry=r)
         self.live_cycle = Histogram("trajcast_live_cycle_seconds", "duration of a live forecast + conflict cycle", buckets=LATENCY_BUCKETS_S, registry=r)
         self.vehicles = Gauge("trajcast_vehicles", "tracked vehicles", ["link_state"], registry=r)
         self.ingest = Gauge("trajcast_ingest_total", "bridge ingest counters (monotonic)", ["counter"], registry=r)

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from service.bridge.config import BridgeSettings
     from service.live.checks import LiveLimits
     from service.live.conflicts import Minima
+    from service.utm.conformance import ConformancePolicy
 
 
 # The setting behind each value of BridgeSettings.from_values: what a bridge error names.
@@ -148,6 +149,11 @@ class ServiceSettings(BaseSettings):
     max_response_bytes: int = Field(64 << 20, ge=1 << 16, description="estimated from the points an answer would hold, before it is built: 413 beyond")
     heavy_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="conflict checks in a worker thread: 503 (Retry-After) after this long")
     heavy_max_concurrent: int = Field(2, ge=1, le=64, description="conflict checks running at once (threads included whose request timed out); 503 beyond")
+    conformance_enter_out_m: float = Field(1.0, ge=0.0, le=1_000.0, description="a vehicle this far outside every active volume is nonconforming")
+    conformance_leave_in_m: float = Field(1.0, ge=0.0, le=1_000.0, description="nonconforming until this deep inside again ...")
+    conformance_leave_s: float = Field(3.0, ge=0.0, le=600.0, description="... for this long without a break (and predicted_nonconforming left after as long)")
+    conformance_lookahead_s: float = Field(30.0, gt=0.0, le=600.0, description="predicted_nonconforming: its forecast leaves its volumes within this")
+    conformance_confirm_cycles: int = Field(2, ge=1, le=100, description="... in this many live cycles in a row")
     live_max_range_m: float = Field(1_000_000.0, gt=0.0, description="a live vehicle farther from the reference (horizontally) is invalid")
     live_min_z_m: float = Field(-1_000.0, description="a live vehicle lower than this (ENU up, from the reference altitude) is invalid")
     live_max_z_m: float = Field(20_000.0, gt=0.0, description="a live vehicle higher than this is invalid")
@@ -250,6 +256,14 @@ class ServiceSettings(BaseSettings):
         from service.live.conflicts import Minima
 
         return Minima(self.h_sep_m, self.v_sep_m, {t: (m.h_sep_m, m.v_sep_m) for t, m in self.separation_by_type.items()})
+
+    def conformance_policy(self) -> ConformancePolicy:
+        """The conformance thresholds these settings declare."""
+        from service.utm.conformance import ConformancePolicy
+
+        return ConformancePolicy(
+            self.conformance_enter_out_m, self.conformance_leave_in_m, self.conformance_leave_s, self.conformance_lookahead_s, self.conformance_confirm_cycles
+        )
 
     def live_limits(self) -> LiveLimits:
         """The plausible values of live vehicles these settings declare."""

@@ -125,6 +125,8 @@ def test_a_vehicle_drifting_off_its_declared_intent_is_warned_before_it_leaves(
         assert out["distance_m"] > 1.0 and "outside its volumes" in out["reason"]
         listed = httpx.get(f"{s.base}/v1/vehicles", headers=read, timeout=TIMEOUT).json()["vehicles"]
         assert listed[0]["conformance"] == "nonconforming"
+        metrics = httpx.get(f"{s.base}/metrics", headers=read, timeout=TIMEOUT).text
+        assert 'trajcast_conformance_vehicles{state="nonconforming"} 1.0' in metrics, metrics[-2000:]
         with connect(ws_url(s, f"api_key={READ_KEY}")) as ws:
             snap = next_of(ws, "snapshot")
         [v] = snap["vehicles"]

@@ -166,3 +166,17 @@ def test_the_live_cycles_monitor_takes_the_submitted_volumes_then_the_plan_then_
     [st] = monitor.update(1002.0, [info], {}, plans, bridge).values()
     assert st.source is DeclaredSource.OPERATIONAL_INTENT and st.state is ConformanceState.NONCONFORMING  # 40 m north of the strip
     assert monitor.store.delete(info.uid) and not monitor.store.delete(info.uid)
+
+
+def test_the_thresholds_are_settings_checked_at_start_up() -> None:
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+
+    base = {"auth": False}
+    policy = ServiceSettings(**base, conformance_lookahead_s=12.0, conformance_enter_out_m=2.5, conformance_confirm_cycles=3).conformance_policy()
+    assert (policy.lookahead_s, policy.enter_out_m, policy.confirm_cycles) == (12.0, 2.5, 3)
+    assert ServiceSettings(**base).conformance_policy() == ConformancePolicy()  # the defaults are the policy's own
+    for name, bad in (("conformance_lookahead_s", 0.0), ("conformance_leave_s", -1.0), ("conformance_confirm_cycles", 0)):
+        with pytest.raises(ValidationError, match=name):
+            ServiceSettings(**base, **{name: bad})
