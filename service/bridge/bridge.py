@@ -392,6 +392,7 @@ class Bridge:
         with self._lock:
             if self.view.frame is None:
                 self.view.ensure_frame(None)  # from a home, if one has arrived
+            self.view.learn_geoid()  # the geoid undulation, from a GPS_RAW_INT, if the frame has none yet
 
     def _upkeep_drop(self, now: float) -> None:
         with self._lock:

@@ -149,11 +149,15 @@ class TrackView:
 
     @property
     def frame(self) -> GeoReference | None:
-        """The shared ENU frame (None until a reference point is known); its geoid undulation is
-        learned from the vehicles' GPS_RAW_INT when the settings gave none."""
+        """The shared ENU frame (None until a reference point is known)."""
+        return self._frame
+
+    def learn_geoid(self) -> None:
+        """The frame's geoid undulation from the vehicles' GPS_RAW_INT, when neither the settings nor
+        the vehicle that anchored the frame gave one (the bridge's upkeep: a scan of the vehicles, not
+        on the read path)."""
         if self._frame is not None and self._frame.geoid_undulation_m is None:
             self._learn_geoid(self._frame)
-        return self._frame
 
     def _learn_geoid(self, frame: GeoReference) -> None:
         """The geoid undulation of the lowest system id whose GPS receiver reports one."""
@@ -197,7 +201,7 @@ class TrackView:
                 self._frame = _frame_or_none(gp[-1, T.GP_LAT], gp[-1, T.GP_LON], gp[-1, T.GP_ALT] - gp[-1, T.GP_RELALT], *self._geoid_at(s))
         if self._frame is not None:
             log.info("shared ENU frame: %r", self._frame)
-        return self.frame
+        return self._frame
 
     def forget(self, slot: int) -> None:
         """Slot's vehicle is gone: its cached origin goes."""

@@ -132,7 +132,7 @@ async def run_forecasts(services: ServicesDep, reqs: list[ForecastRequest], kind
             spec = specs.get(key) or specs.setdefault(key, services.engine.resolve_spec(req.vehicle_type, req.version))
         except TrajcastError as err:  # ForecastError 422, UnknownModelError 404: in a batch, naming the vehicle
             if kind == "batch":
-                err.in_field(f"vehicles[{k}]")
+                err.in_field(f"vehicles[{k}].{err.field}" if err.field else f"vehicles[{k}]")
             raise
         prepared.append((spec, inp))
     by_spec: dict[str, list[int]] = {}

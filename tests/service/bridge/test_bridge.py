@@ -1145,6 +1145,9 @@ def test_the_frame_learns_the_geoid_undulation_and_gps_accuracies_from_gps_raw_i
     assert frame is not None and frame.geoid_undulation_m is None and frame.alt_wgs84_m is None
     bridge.ingest([gps(1100, 3, alt_mm + 47_300, 700)], [ADDR], now_s=1000.2)
     frame = bridge.frame
+    assert frame is not None and frame.geoid_undulation_m is None  # learned in upkeep, not on the read path
+    bridge.upkeep()
+    frame = bridge.frame
     assert frame is not None and frame.geoid_undulation_m == pytest.approx(47.3) and frame.alt_wgs84_m == pytest.approx(REF[2] + 47.3)
     assert frame.geoid_source == "GPS_RAW_INT of 3:1"
     slot = next(iter(bridge.tracks.by_key.values())).slot

@@ -141,6 +141,8 @@ def test_ellipsoid_heights_without_a_known_undulation_are_a_422_on_alt_reference
     assert r.status_code == 422 and "alt_reference" in r.text and "geoid undulation" in r.text, r.text
     amsl = post(s, "/v1/forecasts", {**body, "alt_reference": "amsl"})
     assert amsl.status_code == 200, amsl.text
+    batch = post(s, "/v1/forecasts/batch", {"vehicles": [{**body, "alt_reference": "amsl"}, body]})
+    assert batch.status_code == 422 and "vehicles[1].alt_reference" in batch.text, batch.text
     assert get(s, "/v1/frame").json()["altitude_references"] == ["amsl"]
     bad = get(s, "/v1/frame/enu", lat_deg=91.0, lng_deg=0.0)
     assert bad.status_code == 422 and "lat_deg" in bad.text
