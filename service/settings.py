@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationInfo, field_validator, model_validator
 from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from service.bridge.config import BridgeSettings
     from service.live.checks import LiveLimits
     from service.live.conflicts import Minima
+    from service.scale.config import ScaleConfig
     from service.utm.conformance import ConformancePolicy
 
 
@@ -159,6 +160,27 @@ class ServiceSettings(BaseSettings):
     live_max_z_m: float = Field(20_000.0, gt=0.0, description="a live vehicle higher than this is invalid")
     live_max_speed_m_s: float = Field(150.0, gt=0.0, description="a live vehicle, setpoint velocity, wind or forecast faster than this is invalid")
 
+    # scale-out on Redis (docs/scale.md): without redis_url, one process as always
+    redis_url: str | None = Field(
+        None, description="redis://HOST:PORT[/DB], rediss://... (TLS) or unix:///PATH: replicas share the live picture through it", repr=False
+    )
+    redis_cluster: bool = Field(False, description="redis_url is a node of a Redis Cluster")
+    redis_key_prefix: str = Field("trajcast", description="first part of every Redis key (A-Z a-z 0-9 _ . -): one deployment's namespace")
+    redis_username: str | None = Field(None, description="Redis ACL user (default: the URL's, else Redis's default user)")
+    redis_password: SecretStr | None = Field(None, description="Redis password (default: the URL's)", repr=False)
+    redis_tls_ca_file: Path | None = Field(None, description="CA certificates that verify the Redis server (rediss:// only)")
+    redis_tls_cert_file: Path | None = Field(None, description="client certificate for Redis (rediss:// only, with redis_tls_key_file)")
+    redis_tls_key_file: Path | None = Field(None, description="its private key", repr=False)
+    redis_timeout_s: float = Field(2.0, gt=0.0, le=60.0, description="every Redis command and connection attempt, at most")
+    replica_id: str | None = Field(None, description="this replica's name among the others (default: HOST-PID)")
+    scale_cell_size_m: float = Field(3000.0, ge=10.0, le=1e6, allow_inf_nan=False, description="side of the square cells that split the live work")
+    scale_max_speed_m_s: float = Field(
+        20.0, gt=0.0, le=1000.0, allow_inf_nan=False, description="the fastest vehicle the cells are sized for (scale_cell_size_m is checked against it)"
+    )
+    scale_lease_s: float = Field(2.0, ge=0.2, le=60.0, description="a cell's lease: a replica silent this long loses its cells")
+    scale_state_ttl_s: float = Field(10.0, ge=1.0, le=3600.0, description="how long shared live state outlives its last writer (results, the cell map)")
+    scale_track_keep_s: float = Field(10.0, ge=2.0, le=600.0, description="how much of each cell's sample stream Redis keeps")
+
     @field_validator("allowed_hosts", "allowed_origins")
     @classmethod
     def _web_names(cls, value: list[str], info: ValidationInfo) -> list[str]:
@@ -194,6 +216,59 @@ class ServiceSettings(BaseSettings):
         if self.live_step_s > self.live_horizon_s:
             raise ValueError("live_step_s must not exceed live_horizon_s")
         return self
+
+    @model_validator(mode="after")
+    def _scale(self) -> ServiceSettings:
+        """The Redis settings, checked like the bridge's (the error names the setting)."""
+        from service.scale.config import ScaleSettingError
+
+        if self.redis_url is None:
+            return self
+        try:
+            self.scale_config()
+        except ScaleSettingError as err:
+            reason = PydanticCustomError("value_error", "Value error, {reason}", {"reason": err.reason})
+            line = InitErrorDetails(type=reason, loc=(err.name,), input=None)
+            raise ValidationError.from_exception_data(type(self).__name__, [line], hide_input=True) from err
+        return self
+
+    def scale_config(self) -> ScaleConfig:
+        """This replica's part in a Redis deployment (ScaleSettingError naming a bad setting)."""
+        from service.scale.cells import min_cell_size_m
+        from service.scale.config import ScaleConfig, ScaleSettingError, check_scale_config, default_replica_id
+
+        if self.redis_url is None:
+            raise ScaleSettingError("redis_url", "not set: this service runs as one process")
+        if not self.mavlink:
+            raise ScaleSettingError("mavlink", "a replica needs a bridge (mavlink listen addresses): it takes part in the live cycle")
+        if self.reference is None:
+            raise ScaleSettingError("reference", "replicas share one ENU frame: give lat_deg, lon_deg, alt_m (AMSL) of its origin")
+        h_sep = max([self.h_sep_m, *(m.h_sep_m for m in self.separation_by_type.values())])
+        need = min_cell_size_m(self.scale_max_speed_m_s, self.live_horizon_s, h_sep)
+        if self.scale_cell_size_m < need:
+            raise ScaleSettingError(
+                "scale_cell_size_m",
+                f"{self.scale_cell_size_m:g} m is narrower than two vehicles at scale_max_speed_m_s close in within live_horizon_s plus h_sep_m "
+                f"({need:g} m): a conflict across two cells would be missed",
+            )
+        return check_scale_config(
+            ScaleConfig(
+                url=self.redis_url,
+                cluster=self.redis_cluster,
+                key_prefix=self.redis_key_prefix,
+                username=self.redis_username,
+                password=self.redis_password.get_secret_value() if self.redis_password is not None else None,
+                tls_ca_file=self.redis_tls_ca_file,
+                tls_cert_file=self.redis_tls_cert_file,
+                tls_key_file=self.redis_tls_key_file,
+                replica_id=self.replica_id or default_replica_id(),
+                cell_size_m=self.scale_cell_size_m,
+                lease_s=self.scale_lease_s,
+                state_ttl_s=self.scale_state_ttl_s,
+                track_keep_s=self.scale_track_keep_s,
+                timeout_s=self.redis_timeout_s,
+            )
+        )
 
     def auth_config(self) -> AuthConfig:
         """The authentication settings these settings declare (mode off when auth is)."""

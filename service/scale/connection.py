@@ -1,0 +1,64 @@
+"""The Redis client of a replica: plain Redis (``redis://``, ``rediss://``, ``unix://``) or a Redis
+Cluster, with the password and TLS files of the settings, every command bounded by a timeout. redis-py's
+asyncio client does the protocol (with hiredis's parser when installed)."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import redis.asyncio as aioredis
+from redis.asyncio.cluster import RedisCluster
+from redis.exceptions import RedisError
+
+from service.scale.config import ScaleConfig
+from trajcast.errors import UnavailableError
+
+log = logging.getLogger(__name__)
+
+Client = aioredis.Redis | RedisCluster
+
+
+class RedisUnavailableError(UnavailableError):
+    """Redis cannot be reached or answered with an error; the same request may succeed later (503)."""
+
+    retry_after_s = 2
+
+
+def client_options(cfg: ScaleConfig) -> dict[str, Any]:
+    """What redis-py is given besides the URL."""
+    opts: dict[str, Any] = {
+        "socket_timeout": cfg.timeout_s,
+        "socket_connect_timeout": cfg.timeout_s,
+        "health_check_interval": 5,
+        "client_name": f"trajcast-{cfg.replica_id}",
+    }
+    if cfg.username is not None:
+        opts["username"] = cfg.username
+    if cfg.password is not None:
+        opts["password"] = cfg.password
+    if cfg.tls:
+        opts["ssl_cert_reqs"] = "required"
+        if cfg.tls_ca_file is not None:
+            opts["ssl_ca_certs"] = str(cfg.tls_ca_file)
+        if cfg.tls_cert_file is not None and cfg.tls_key_file is not None:
+            opts["ssl_certfile"] = str(cfg.tls_cert_file)
+            opts["ssl_keyfile"] = str(cfg.tls_key_file)
+    return opts
+
+
+def make_client(cfg: ScaleConfig) -> Client:
+    """A client for the configured Redis (nothing is sent until it is used)."""
+    opts = client_options(cfg)
+    if cfg.cluster:
+        opts.pop("health_check_interval")
+        return RedisCluster.from_url(cfg.url, **opts)
+    return aioredis.Redis.from_url(cfg.url, **opts)
+
+
+async def check_reachable(client: Client, cfg: ScaleConfig) -> None:
+    """PING once; RedisUnavailableError naming the (redacted) URL and Redis's reason."""
+    try:
+        await client.ping()
+    except (RedisError, OSError) as err:
+        raise RedisUnavailableError(f"redis_url: cannot use Redis at {cfg.redacted_url}: {err}") from err
