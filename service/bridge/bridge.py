@@ -49,6 +49,7 @@ from service.bridge.decode import FIELDS, META_DATAGRAM, META_FRAME_LEN, META_FR
 from service.bridge.missions import MISSION_MESSAGE_IDS, MissionDownloads, VehicleMission
 from service.bridge.params import PARAM_VALUE, ParamReads
 from service.bridge.recorder import FlightRecorder
+from service.bridge.relay import FrameScreen, FrameSink, accepted_frames
 from service.bridge.signing import SignatureScreen, SigningCounters
 from service.bridge.sources import SourceTable
 from service.bridge.udp import UdpListeners
@@ -118,6 +119,9 @@ class Bridge:
         self._mission_ids = np.array(MISSION_MESSAGE_IDS, dtype=np.int64)
         self.params = ParamReads()  # the autopilot parameters a mission forecast needs
         self.recorder: FlightRecorder | None = None
+        # one of several replicas (service.scale.ingest): duplicates screened out, accepted frames handed on
+        self.screen: FrameScreen | None = None
+        self.relay: FrameSink | None = None
 
     # --- life cycle ------------------------------------------------------------------------------------
 
@@ -192,8 +196,9 @@ class Bridge:
                 self.counters.sources_refused += 1
             return src
 
-    def ingest(self, datagrams: Sequence[bytes], addresses: Sequence[tuple[str, int]], now_s: float | None = None) -> None:
-        """Ingest datagrams as if received now from the given addresses (tests, replays)."""
+    def ingest(self, datagrams: Sequence[bytes], addresses: Sequence[tuple[str, int]], now_s: float | None = None, *, relay: bool = True) -> None:
+        """Ingest datagrams as if received now from the given addresses (tests, replays, and the frames
+        other replicas accepted: those with ``relay=False``, so that they are not handed on again)."""
         if len(datagrams) != len(addresses):
             raise ValueError("one address per datagram")
         if not datagrams:
@@ -209,7 +214,7 @@ class Bridge:
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         buf = np.frombuffer(bytearray(b"".join(datagrams)), dtype=np.uint8)  # writable, as in the receive loop: one compiled variant
         with self._lock:
-            self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s, self.decoder)
+            self._ingest_arrays(buf, offsets, sizes, sources, self.clock() if now_s is None else now_s, self.decoder, relay=relay)
 
     def _ingest_arrays(
         self,
@@ -220,10 +225,16 @@ class Bridge:
         now_s: float,
         decoder: FrameDecoder,
         listener: int = -1,  # the listen address index the datagrams came in on; -1: ingest()
+        *,
+        relay: bool = True,  # hand accepted frames to self.relay (not those that came from it)
     ) -> None:
         batch = decoder.decode(buf, offsets, sizes, sources)  # outside the lock: receivers decode in parallel
         if self._signing is not None:
             batch = self._signing.screen(buf, batch, listener)  # drops what fails the signing policy before it is applied
+        if self.screen is not None and batch.n:
+            keep_rows = self.screen(buf, batch.meta, now_s)
+            if not keep_rows.all():
+                batch = dataclasses.replace(batch, n=int(keep_rows.sum()), meta=batch.meta[keep_rows], values=batch.values[keep_rows])
         with self._lock:
             self.counters.datagrams += len(offsets)
             self.counters.batches += 1
@@ -261,6 +272,10 @@ class Bridge:
                 ok = slots >= 0
                 meta, values, slots = meta[ok], values[ok], slots[ok]
             self.store.apply(meta, values, slots, np.full(slots.size, now_s))
+            if self.relay is not None and relay and slots.size:
+                ok = self.store.value_checks(meta, values) == T.R_OK
+                if ok.any():
+                    self.relay(accepted_frames(buf, meta[ok], self.tracks.by_key, now_s))
             mission_rows = np.flatnonzero(np.isin(meta[:, META_MSGID], self._mission_ids))  # rare: Python per message is fine
             outgoing = self._on_mission_messages(meta, values, slots, mission_rows, now_s) if mission_rows.size else []
             param_rows = np.flatnonzero(meta[:, META_MSGID] == PARAM_VALUE)

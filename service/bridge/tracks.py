@@ -404,6 +404,14 @@ def _reject_reason(msgid: int, v: NDArray[np.float64], lim: NDArray[np.float64])
     return R_OK  # HEARTBEAT, EXTENDED_SYS_STATE, AUTOPILOT_VERSION, COMMAND_ACK: integers used as they are
 
 
+@numba.njit(cache=True)
+def _reject_reasons(meta: NDArray[np.int64], values: NDArray[np.float64], lim: NDArray[np.float64]) -> NDArray[np.int64]:  # pragma: no cover - compiled
+    out = np.empty(meta.shape[0], dtype=np.int64)
+    for j in range(meta.shape[0]):
+        out[j] = _reject_reason(meta[j, META_MSGID], values[j], lim)
+    return out
+
+
 @numba.njit(cache=True, inline="always")
 def _boot_time_s(msgid: int, v: NDArray[np.float64]) -> float:
     """A message's own time stamp (the vehicle's boot clock), s; NaN for messages without one."""
@@ -751,6 +759,12 @@ class TrackStore:
         )
         h[:, 0], h[:, 1], h[:, 2], h[:, 3] = lp_h, gp_h, sp_h, wd_h
         c[:, 0], c[:, 1], c[:, 2], c[:, 3] = lp_c, gp_c, sp_c, wd_c
+
+    def value_checks(self, meta: NDArray[np.int64], values: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Each message's reason to be refused on its values alone (R_OK: none), as :meth:`apply` judges them."""
+        if meta.shape[0] == 0:
+            return np.empty(0, dtype=np.int64)
+        return _reject_reasons(meta, values, self._lim)
 
     def rejected_of(self, s: int) -> dict[str, int]:
         """Vehicle s's rejected messages by reason (only the reasons that occurred)."""

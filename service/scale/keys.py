@@ -5,6 +5,8 @@ stay on one shard and the deployment-wide keys on another.
 ``PREFIX:{cell:IX:IY}:in``      the cell's stream of accepted MAVLink frames (Redis Stream)
 ``PREFIX:{cell:IX:IY}:lease``   which replica owns the cell (string, expires)
 ``PREFIX:{cell:IX:IY}:result``  the owner's latest cycle result for the cell (string, expires)
+``PREFIX:{lobby}:in``           frames of vehicles not yet placed in a cell (Redis Stream)
+``PREFIX:{g}:cells``            the cells whose streams exist (set)
 ``PREFIX:{g}:cell-of``          vehicle id -> the cell that owns its work (hash)
 ``PREFIX:{g}:replicas``         replica id -> last heartbeat, wall clock (sorted set)
 ``PREFIX:{g}:plans``            vehicle id -> its declared plan (hash; each plan carries its end time)
@@ -31,6 +33,18 @@ class Keys:
 
     def cell_result(self, cell: Cell) -> str:
         return f"{self.prefix}:{{{cell.tag}}}:result"
+
+    @property
+    def lobby_stream(self) -> str:
+        return f"{self.prefix}:{{lobby}}:in"
+
+    def stream(self, cell: Cell | None) -> str:
+        """The stream of a cell's frames (None: the lobby's)."""
+        return self.lobby_stream if cell is None else self.cell_stream(cell)
+
+    @property
+    def cells(self) -> str:
+        return f"{self.prefix}:{{g}}:cells"
 
     @property
     def cell_of(self) -> str:

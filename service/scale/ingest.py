@@ -1,0 +1,265 @@
+"""Samples between replicas: what one replica's bridge accepted goes to the per-cell Redis Streams
+(:class:`Relay`), and every replica's bridge is fed from them (:class:`Mirror`), so each holds every
+vehicle's recent track and answers any GET with the same picture.
+
+A stream entry is one batch of one replica's accepted frames for the vehicles of one cell::
+
+    r  the replica that heard them     t  when (wall clock, s)
+    d  the frames, one after another   s  each frame's length (uint16, little-endian)
+    v  each frame's vehicle (uint16)   a  the vehicles' addresses, JSON [[host, port], ...]
+
+Only frames the bridge accepted go in (valid MAVLink of a tracked vehicle, values within its checks;
+:class:`service.bridge.relay.AcceptedFrames`): a hostile sender's garbage stops at the replica that
+heard it. Entries older than ``track_keep_s`` are trimmed, and a stream nobody writes expires.
+
+Each replica reads every stream through a consumer group of its own (``mirror:REPLICA``): every group
+gets every entry (the fan-out a shared picture needs), and a replica restarted under the same id goes
+on from the last entry it acknowledged. Its own entries it skips (its bridge applied them when it
+heard them); the duplicates of a vehicle heard by two replicas are dropped by
+:class:`service.scale.dedup.FrameDedup` in the bridge.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from redis.exceptions import RedisError, ResponseError
+
+from service.bridge.bridge import Bridge
+from service.bridge.relay import AcceptedFrames
+from service.scale.cells import Cell
+from service.scale.config import ScaleConfig
+from service.scale.connection import Client
+from service.scale.keys import Keys
+
+log = logging.getLogger(__name__)
+
+FLUSH_S = 0.02  # how often the relay writes what its bridge accepted
+READ_S = 0.02  # how often the mirror reads when a read found nothing
+READ_COUNT = 500  # entries per stream per read
+MAX_QUEUED = 20_000  # accepted batches waiting for Redis; beyond, the oldest go (counted)
+CELLS_REFRESH_S = 1.0  # how often the mirror looks for new cell streams
+MAX_ENTRY_FRAMES = 65_535
+
+
+@dataclass
+class IngestCounters:
+    relayed_frames: int = 0
+    relay_dropped_batches: int = 0  # queued while Redis was away, beyond MAX_QUEUED
+    relay_errors: int = 0
+    mirrored_frames: int = 0
+    mirrored_entries: int = 0
+    bad_entries: int = 0  # entries that are not what a replica writes: skipped
+    read_errors: int = 0
+
+
+def encode_entry(replica: str, frames: AcceptedFrames, rows: np.ndarray) -> dict[str, bytes | str]:
+    """The stream entry of ``frames``' rows (one cell's)."""
+    sizes = frames.sizes
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    data = b"".join(frames.data[a:b] for a, b in zip(starts[rows].tolist(), ends[rows].tolist(), strict=True))
+    used, local = np.unique(frames.vehicle[rows], return_inverse=True)
+    addresses = [list(frames.addresses[k]) for k in used.tolist()]
+    return {
+        "r": replica,
+        "t": repr(frames.t_s),
+        "d": data,
+        "s": sizes[rows].astype("<u2").tobytes(),
+        "v": local.astype("<u2").tobytes(),
+        "a": json.dumps(addresses),
+    }
+
+
+def decode_entry(fields: dict[bytes, bytes]) -> tuple[str, float, list[bytes], list[tuple[str, int]]]:
+    """(replica, t_s, frames, each frame's address) of an entry; ValueError when it is not one."""
+    try:
+        replica = fields[b"r"].decode()
+        t_s = float(fields[b"t"])
+        data, sizes_raw, veh_raw = fields[b"d"], fields[b"s"], fields[b"v"]
+        table = json.loads(fields[b"a"])
+    except (KeyError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"not a frames entry: {err}") from err
+    if not math.isfinite(t_s) or len(sizes_raw) % 2 or len(sizes_raw) != len(veh_raw) or len(sizes_raw) // 2 > MAX_ENTRY_FRAMES:
+        raise ValueError("frames entry: bad time or sizes")
+    sizes = np.frombuffer(sizes_raw, dtype="<u2").astype(np.int64)
+    veh = np.frombuffer(veh_raw, dtype="<u2").astype(np.int64)
+    if int(sizes.sum()) != len(data) or not isinstance(table, list):
+        raise ValueError("frames entry: sizes do not add up to its data")
+    addresses: list[tuple[str, int]] = []
+    for item in table:
+        if not (isinstance(item, list) and len(item) == 2 and isinstance(item[0], str) and isinstance(item[1], int) and 0 <= item[1] < 65536):
+            raise ValueError("frames entry: bad address")
+        addresses.append((item[0], item[1]))
+    if veh.size and int(veh.max()) >= len(addresses):
+        raise ValueError("frames entry: a frame of no address")
+    ends = np.cumsum(sizes).tolist()
+    starts = [0, *ends[:-1]]
+    frames = [data[a:b] for a, b in zip(starts, ends, strict=True)]
+    return replica, t_s, frames, [addresses[k] for k in veh.tolist()]
+
+
+class Relay:
+    """The bridge's sink (:attr:`Bridge.relay`): accepted frames queued from the receive threads,
+    written to their cells' streams by :meth:`run` every FLUSH_S."""
+
+    def __init__(self, client: Client, keys: Keys, cfg: ScaleConfig, cell_for: Callable[[str], Cell | None], counters: IngestCounters) -> None:
+        self.client = client
+        self.keys = keys
+        self.cfg = cfg
+        self.cell_for = cell_for
+        self.counters = counters
+        self._queue: collections.deque[AcceptedFrames] = collections.deque()
+        self._lock = threading.Lock()
+        self._announced: dict[str, float] = {}  # stream key -> when it was last added to the cells set
+
+    def __call__(self, frames: AcceptedFrames) -> None:
+        with self._lock:
+            self._queue.append(frames)
+            if len(self._queue) > MAX_QUEUED:
+                self._queue.popleft()
+                self.counters.relay_dropped_batches += 1
+
+    def _take(self) -> list[AcceptedFrames]:
+        with self._lock:
+            out = list(self._queue)
+            self._queue.clear()
+        return out
+
+    async def flush(self) -> int:
+        """Write what is queued; returns the frames written."""
+        batches = self._take()
+        if not batches:
+            return 0
+        keep_ms = int(self.cfg.track_keep_s * 1000)
+        min_id = f"{max(int(time.time() * 1000) - keep_ms, 0)}-0"
+        ttl_ms = int(self.cfg.state_ttl_s * 1000)
+        pipe = self.client.pipeline(transaction=False)
+        now = time.monotonic()
+        n = 0
+        for frames in batches:
+            index: dict[Cell | None, int] = {}
+            of_vehicle = np.array([index.setdefault(self.cell_for(uid), len(index)) for uid in frames.uids], dtype=np.int64)
+            per_frame = of_vehicle[frames.vehicle]
+            for k, cell in enumerate(index):
+                rows = np.flatnonzero(per_frame == k)
+                key = self.keys.stream(cell)
+                pipe.xadd(key, encode_entry(self.cfg.replica_id, frames, rows), minid=min_id, approximate=True)
+                pipe.pexpire(key, ttl_ms)
+                if now - self._announced.get(key, -math.inf) > CELLS_REFRESH_S * 5:
+                    self._announced[key] = now
+                    pipe.sadd(self.keys.cells, key)
+                n += int(rows.size)
+        try:
+            await pipe.execute()
+        except (RedisError, OSError) as err:
+            self.counters.relay_errors += 1
+            self._announced.clear()  # Redis may have lost the cells set: announce again
+            log.debug("relay: %s", err)
+            raise
+        self.counters.relayed_frames += n
+        return n
+
+    async def run(self) -> None:
+        """Flush every FLUSH_S until cancelled; while Redis is away, what is queued waits (bounded)."""
+        while True:
+            try:
+                await self.flush()
+            except (RedisError, OSError):
+                await asyncio.sleep(0.5)
+            await asyncio.sleep(FLUSH_S)
+
+
+class Mirror:
+    """Feeds every cell stream's entries of other replicas into this replica's bridge."""
+
+    def __init__(self, client: Client, keys: Keys, cfg: ScaleConfig, bridge: Bridge, counters: IngestCounters) -> None:
+        self.client = client
+        self.keys = keys
+        self.cfg = cfg
+        self.bridge = bridge
+        self.counters = counters
+        self.group = f"mirror:{cfg.replica_id}"
+        self._streams: set[str] = {keys.lobby_stream}
+        self._joined: set[str] = set()
+        self._refreshed_s = -math.inf
+
+    async def _refresh_streams(self) -> None:
+        members = await self.client.smembers(self.keys.cells)
+        prefix = f"{self.keys.prefix}:{{cell:"
+        self._streams = {self.keys.lobby_stream} | {m.decode() for m in members if m.startswith(prefix.encode())}
+        self._refreshed_s = time.monotonic()
+
+    async def _join(self, key: str) -> None:
+        """This replica's group on a stream, from its first retained entry (the stream made if need be)."""
+        with contextlib.suppress(ResponseError):  # BUSYGROUP: it exists (a restart under the same id)
+            await self.client.xgroup_create(key, self.group, id="0", mkstream=True)
+        self._joined.add(key)
+
+    async def read_once(self) -> int:
+        """One read of every stream; returns the frames applied."""
+        if time.monotonic() - self._refreshed_s >= CELLS_REFRESH_S:
+            await self._refresh_streams()
+        for key in self._streams - self._joined:
+            await self._join(key)
+        keys = sorted(self._streams)
+        pipe = self.client.pipeline(transaction=False)
+        for key in keys:
+            pipe.xreadgroup(self.group, self.cfg.replica_id, {key: ">"}, count=READ_COUNT)
+        replies = await pipe.execute(raise_on_error=False)
+        frames: list[bytes] = []
+        addrs: list[tuple[str, int]] = []
+        acks: dict[str, list[bytes]] = {}
+        for key, reply in zip(keys, replies, strict=True):
+            if isinstance(reply, ResponseError):  # NOGROUP: the stream expired or Redis restarted
+                self._joined.discard(key)
+                continue
+            if isinstance(reply, Exception):
+                raise reply
+            for _stream, entries in reply or []:
+                for entry_id, fields in entries:
+                    acks.setdefault(key, []).append(entry_id)
+                    try:
+                        replica, _t, fr, ad = decode_entry(fields)
+                    except ValueError as err:
+                        self.counters.bad_entries += 1
+                        log.debug("%s %s: %s", key, entry_id, err)
+                        continue
+                    self.counters.mirrored_entries += 1
+                    if replica == self.cfg.replica_id:
+                        continue
+                    frames += fr
+                    addrs += ad
+        if acks:
+            pipe = self.client.pipeline(transaction=False)
+            for key, ids in acks.items():
+                pipe.xack(key, self.group, *ids)
+            await pipe.execute(raise_on_error=False)
+        if frames:
+            await asyncio.to_thread(self.bridge.ingest, frames, addrs, None, relay=False)
+            self.counters.mirrored_frames += len(frames)
+        return len(frames)
+
+    async def run(self) -> None:
+        """Read until cancelled; while Redis is away, try again every half second."""
+        while True:
+            try:
+                got = await self.read_once()
+            except (RedisError, OSError) as err:
+                self.counters.read_errors += 1
+                self._joined.clear()
+                log.debug("mirror: %s", err)
+                await asyncio.sleep(0.5)
+                continue
+            if not got:
+                await asyncio.sleep(READ_S)
