@@ -25,7 +25,11 @@ from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
 from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedHosts, send_json, service_hosts
-from service.routers import components, conflicts, conformance, forecasts, frame, health, intents, jobs, models, rid, stream, vehicles, web
+from service.routers import components, conflicts, conformance, deployment, forecasts, frame, health, intents, jobs, models, rid, stream, vehicles, web
+from service.scale.config import ScaleConfig
+from service.scale.connection import RedisUnavailableError, check_reachable, make_client
+from service.scale.node import ScaleNode
+from service.scale.shared import SharedIntents, SharedPlans
 from service.schemas.requests import schema_with_settings
 from service.settings import ServiceSettings
 from service.state import Services
@@ -102,24 +106,30 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
         active = ActiveVersions(registry.root / "active.json")  # unusable: logged, last good copy, never a failed start
         engine = ForecastEngine(registry, active)
         job_store = open_job_store(settings.jobs_db or registry.root / JOBS_DB_NAME)  # marks jobs a dead process left running failed
+        scale_cfg = settings.scale_config() if settings.redis_url is not None else None  # checked with the settings
         services = Services(
             settings=settings,
             engine=engine,
             batcher=MicroBatcher(engine, settings.batch_wait_s, max_pending=settings.max_concurrent_forecasts),
-            plans=PlanStore(),
+            plans=SharedPlans() if scale_cfg is not None else PlanStore(),
             metrics=Metrics(),
             jobs=JobManager(engine, job_store, preset=settings.finetune_preset),
             heavy=HeavyWork(settings.heavy_max_concurrent, settings.heavy_timeout_s),
         )
+        if scale_cfg is not None:
+            services.intents = SharedIntents()
         app.state.services = services
         services.stream = StreamHub(settings.stream_max_clients, clock=clock or time.monotonic, on_clients=services.metrics.stream_clients.set)
         if not settings.auth:
             log.warning(AUTH_OFF_NOTICE)
         tasks: list[asyncio.Task[None]] = []
         if settings.mavlink:
-            kwargs = {"clock": clock} if clock is not None else {}
+            # replicas share one clock: wall-clock seconds (a plan's times mean the same on every replica)
+            bridge_clock = clock if clock is not None else time.time if scale_cfg is not None else None
+            kwargs = {"clock": bridge_clock} if bridge_clock is not None else {}
             services.bridge = Bridge(settings.bridge_settings(), **kwargs)
             await asyncio.to_thread(services.bridge.start)
+            live_kwargs = {"clock": services.bridge.clock} if scale_cfg is not None else {}
             services.live = LiveCycle(
                 services.bridge,
                 engine,
@@ -130,7 +140,10 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
                 minima=settings.minima(),
                 max_conflicts=settings.max_conflicts,
                 conformance=ConformanceMonitor(services.intents, settings.conformance_policy()),
+                **live_kwargs,
             )
+            if scale_cfg is not None:
+                tasks += await _join_deployment(services, scale_cfg)
             tasks.append(asyncio.create_task(_live_loop(services), name="live-cycle"))
         else:  # no live cycle: the stream ticks on its own, with empty lists
             tasks.append(asyncio.create_task(services.stream.run_idle(settings.live_period_s, settings.reference), name="stream-idle"))
@@ -152,6 +165,8 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             for t in tasks:
                 with contextlib.suppress(asyncio.CancelledError):
                     await t
+            if services.scale is not None:
+                await services.scale.stop()
             services.jobs.shutdown()
             services.heavy.shutdown()
             if services.bridge is not None:
@@ -167,7 +182,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     app.state.settings = settings
 
     add_error_handlers(app)  # domain errors by kind (service.errors_http), HTTPException, request validation
-    routers = (health, frame, forecasts, vehicles, intents, conformance, components, conflicts, models, jobs, rid, stream, web)
+    routers = (health, frame, forecasts, vehicles, intents, conformance, components, conflicts, models, jobs, rid, deployment, stream, web)
     for r in (m.router for m in routers):
         app.include_router(r)
 
@@ -187,6 +202,22 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     return app
 
 
+async def _join_deployment(services: Services, cfg: ScaleConfig) -> list[asyncio.Task[None]]:
+    """This replica's part in a Redis deployment (service.scale.node); Redis out of reach at start-up is
+    logged, not fatal: the replica works alone until it answers."""
+    assert services.bridge is not None
+    client = make_client(cfg)
+    try:
+        await check_reachable(client, cfg)
+        log.info("replica %s of the deployment at %s (key prefix %s)", cfg.replica_id, cfg.redacted_url, cfg.key_prefix)
+    except RedisUnavailableError as err:
+        log.warning("%s; this replica works alone until it can", err)
+    plans, intents = services.plans, services.intents
+    assert isinstance(plans, SharedPlans) and isinstance(intents, SharedIntents)
+    services.scale = node = ScaleNode(cfg, client, services.bridge, plans, intents, services.settings.live_period_s)
+    return node.start()
+
+
 async def _live_loop(services: Services) -> None:
     """Every live_period_s: one live cycle in a worker thread, its result published (to the routes,
     then to the stream) and counted in the metrics; a cycle that fails is logged and the loop goes on.
@@ -198,7 +229,7 @@ async def _live_loop(services: Services) -> None:
     while True:
         started = loop.time()
         try:
-            result = await asyncio.to_thread(live.run_once)
+            result = await services.scale.cycle(live) if services.scale is not None else await asyncio.to_thread(live.run_once)
             services.last_cycle = result
             _count_cycle(services.metrics, result)
             if services.stream is not None:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from service.bridge.bridge import Bridge
 from service.forecast import ForecastEngine, MicroBatcher
@@ -32,3 +35,10 @@ class Services:
     notes: list[str] = field(default_factory=list)
     heavy: HeavyWork = field(default_factory=HeavyWork)  # conflict detection of requests: bounded threads, timeout
     intents: IntentStore = field(default_factory=IntentStore)  # operational intents declared for live vehicles (conformance)
+    scale: Any = None  # the replica's part in a Redis deployment (service.scale.node.ScaleNode), None in one process
+
+    @property
+    def clock(self) -> Callable[[], float]:
+        """The service clock: the bridge's (wall-clock seconds in a Redis deployment, so that every
+        replica reads a plan's times alike), else monotonic seconds."""
+        return self.bridge.clock if self.bridge is not None else time.monotonic

@@ -171,6 +171,15 @@ class AlertTracker(Generic[K]):
         state = self._pairs.get(key)
         return state.reported if state is not None else AlertLevel.NONE
 
+    def adopt(self, key: K, reported: AlertLevel, now_s: float) -> None:
+        """Track a pair from another tracker's reported level (a pair whose work moved here): as if its
+        last n raw levels had been that level, so it is neither raised again nor lowered before
+        hysteresis says so. A pair already tracked is left as it is."""
+        if key in self._pairs or reported <= AlertLevel.NONE:
+            return
+        now = _finite("now_s", now_s)
+        self._pairs[key] = _PairState(deque([reported] * self.policy.n, maxlen=self.policy.n), reported=reported, last_active_s=now)
+
     def update(self, raw: Mapping[K, AlertLevel], now_s: float | None = None) -> dict[K, AlertLevel]:
         """One detection cycle: the raw level of every pair in conflict now (absent pairs are NONE).
 

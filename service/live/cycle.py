@@ -73,12 +73,30 @@ def tracked_alerts(found: Iterable[LiveConflict], levels: Mapping[tuple[str, str
     return out
 
 
-def assess(snap: LiveSnapshot, tracker: AlertTracker[tuple[str, str]], horizon_s: float, minima: Minima, limit: int | None) -> CycleResult:
+@dataclass(frozen=True)
+class WorkScope:
+    """The part of the live picture a cycle works on, when replicas share it (service.scale): the
+    vehicles it answers for (``own``), and those around them it checks them against (``halo``). A
+    pair is its to report when its lower vehicle id is its own; the halo's forecasts are not its to publish."""
+
+    own: frozenset[str]
+    halo: frozenset[str] = frozenset()
+
+    def reports(self, a: str, b: str) -> bool:
+        return min(a, b) in self.own
+
+
+def assess(
+    snap: LiveSnapshot, tracker: AlertTracker[tuple[str, str]], horizon_s: float, minima: Minima, limit: int | None, scope: WorkScope | None = None
+) -> CycleResult:
     """A cycle's forecasts with their conflicts (forecast mode, the worst ``limit``) and the tracker
     updated with their raw levels. Only the worst ``limit`` pairs are tracked: a pair beyond them
-    counts as having no conflict in that cycle."""
+    counts as having no conflict in that cycle. With a ``scope``, only the pairs it reports."""
     t0 = time.perf_counter()
     found = find_live_conflicts(snap, ConflictMode.FORECAST, horizon_s, minima, limit)
+    if scope is not None:
+        mine = [c for c in found.conflicts if scope.reports(c.a, c.b)]
+        found = LiveConflictSet(mine, len(mine), found.truncated)
     levels = tracker.update({pair_key(c.a, c.b): c.alert for c in found.conflicts}, snap.t_s)
     return CycleResult(snap, found, levels, horizon_s, minima, limit, time.perf_counter() - t0)
 
@@ -115,15 +133,19 @@ class LiveCycle:
         self.conformance = conformance
         self.cycles = 0
 
-    def run_once(self) -> CycleResult:
-        """One cycle: every vehicle's forecast (or why it has none), the conflicts, the alert levels, conformance."""
+    def run_once(self, scope: WorkScope | None = None) -> CycleResult:
+        """One cycle: every vehicle's forecast (or why it has none), the conflicts, the alert levels,
+        conformance; with a ``scope``, of its vehicles only (conformance of its own)."""
         t0 = time.perf_counter()
         now = self.clock()
         vehicles = self.bridge.vehicles()
+        if scope is not None:
+            vehicles = [v for v in vehicles if v.uid in scope.own or v.uid in scope.halo]
         forecasts, errors = forecast_vehicles(self.bridge, self.engine, self.plans, vehicles, self.horizon_s, self.step_s, self.limits)
         snap = LiveSnapshot(now, forecasts, vehicles, time.perf_counter() - t0, errors)
-        result = assess(snap, self.tracker, self.horizon_s, self.minima, self.max_conflicts)
+        result = assess(snap, self.tracker, self.horizon_s, self.minima, self.max_conflicts, scope)
         if self.conformance is not None:
-            result = dataclasses.replace(result, conformance=self.conformance.update(now, vehicles, forecasts, self.plans, self.bridge))
+            own = vehicles if scope is None else [v for v in vehicles if v.uid in scope.own]
+            result = dataclasses.replace(result, conformance=self.conformance.update(now, own, forecasts, self.plans, self.bridge))
         self.cycles += 1
         return result

@@ -35,3 +35,10 @@ class PlanStore:
     def delete(self, uid: str) -> bool:
         with self._lock:
             return self._plans.pop(uid, None) is not None
+
+    # what the routes call: here the same as put and delete; shared (service.scale.shared) through Redis
+    async def aput(self, uid: str, plan: DeclaredPlan) -> None:
+        self.put(uid, plan)
+
+    async def adelete(self, uid: str) -> bool:
+        return self.delete(uid)

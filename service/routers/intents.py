@@ -10,7 +10,6 @@ same volumes come as an RFC 7946 FeatureCollection."""
 from __future__ import annotations
 
 import json
-import time
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -103,7 +102,7 @@ async def vehicle_intent(
 ) -> Response:
     service_reference(services)  # 409 before a forecast is spent
     v, inp, fc = await live_forecast(services, vehicle_id, horizon_s, step_s)
-    body, intent = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], confidence, max_added_share, UtcClock(), services)
+    body, intent = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], confidence, max_added_share, UtcClock(services.clock), services)
     body["vehicle_id"] = v.uid
     return geojson_response(intent_geojson(body, intent)) if geojson else json_response(body)
 
@@ -126,7 +125,7 @@ async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: R
     except OverloadedError:
         services.metrics.rejected.labels("overload").inc()
         raise
-    clock = _UnixClock() if req.time_base == "unix" else UtcClock()
+    clock = _UnixClock() if req.time_base == "unix" else UtcClock(services.clock)
     body, intent = intent_body(fc, float(inp.t_s[-1]), inp.pos_m[-1], req.confidence, req.max_added_share, clock, services)
     body["vehicle_id"] = None
     return geojson_response(intent_geojson(body, intent)) if geojson else json_response(body)
@@ -141,9 +140,9 @@ async def post_intent(req: OperationalIntentRequest, services: ServicesDep, _: R
 async def put_intent(vehicle_id: str, req: OperationalIntentPut, services: ServicesDep, _: WritePrincipal) -> OperationalIntentPutOut:
     ref = service_reference(services)
     parsed = [ImplicitDict.parse(vol.model_dump(mode="json", exclude_none=True), Volume4D) for vol in req.volumes]
-    volumes = from_volume4d(parsed, ref, UtcClock())  # 422 naming the volume's field (the body first, as its schema is)
+    volumes = from_volume4d(parsed, ref, UtcClock(services.clock))  # 422 naming the volume's field (the body first, as its schema is)
     v = find_vehicle(services, vehicle_id)
-    declared = services.intents.put(v.uid, volumes, time.monotonic())
+    declared = await services.intents.aput(v.uid, volumes, services.clock())
     t0, t1 = time_span_s(declared.volumes)
     return OperationalIntentPutOut(id=v.uid, volumes=len(volumes), t_start_s=t0, t_end_s=t1)
 
@@ -151,5 +150,5 @@ async def put_intent(vehicle_id: str, req: OperationalIntentPut, services: Servi
 @router.delete("/vehicles/{vehicle_id}/operational-intent", status_code=204, responses=INTENT_ERRORS, summary="forget the vehicle's declared volumes")
 async def delete_intent(vehicle_id: str, services: ServicesDep, _: WritePrincipal) -> None:
     v = find_vehicle(services, vehicle_id)
-    if not services.intents.delete(v.uid):
+    if not await services.intents.adelete(v.uid):
         raise HTTPException(404, detail=f"vehicle {v.uid!r} has no declared operational intent")

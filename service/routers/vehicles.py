@@ -194,14 +194,14 @@ async def put_plan(vehicle_id: str, req: PlanRequest, services: ServicesDep, _: 
     t = np.array([w.t_s for w in req.waypoints])
     pos = np.array([w.position_m for w in req.waypoints], dtype=float).reshape(-1, 3)
     yaw = np.array([w.yaw_rad for w in req.waypoints], dtype=float) if all(w.yaw_rad is not None for w in req.waypoints) else None
-    services.plans.put(v.uid, DeclaredPlan(t, pos, yaw))
+    await services.plans.aput(v.uid, DeclaredPlan(t, pos, yaw))  # shared: in Redis before the answer (503 when it cannot be)
     return PlanOut(id=v.uid, waypoints=len(req.waypoints), t_first_s=float(t[0]), t_last_s=float(t[-1]))
 
 
 @router.delete("/{vehicle_id}/plan", status_code=204, responses=ONE_VEHICLE_ERRORS, summary="forget the vehicle's plan")
 async def delete_plan(vehicle_id: str, services: ServicesDep, _: WritePrincipal) -> None:
     v = find_vehicle(services, vehicle_id)
-    if not services.plans.delete(v.uid):
+    if not await services.plans.adelete(v.uid):
         raise HTTPException(404, detail=f"vehicle {v.uid!r} has no plan")
 
 

@@ -195,15 +195,27 @@ class Mirror:
         self._refreshed_s = -math.inf
 
     async def _refresh_streams(self) -> None:
+        """The cells set read again; the streams in it that expired (nobody wrote them) taken out of it."""
         members = await self.client.smembers(self.keys.cells)
         prefix = f"{self.keys.prefix}:{{cell:"
-        self._streams = {self.keys.lobby_stream} | {m.decode() for m in members if m.startswith(prefix.encode())}
+        keys = sorted(m.decode() for m in members if m.startswith(prefix.encode()))
+        pipe = self.client.pipeline(transaction=False)
+        for key in keys:
+            pipe.exists(key)
+        exists = await pipe.execute() if keys else []
+        gone = [k for k, e in zip(keys, exists, strict=True) if not e]
+        if gone:
+            await self.client.srem(self.keys.cells, *gone)
+        self._streams = {self.keys.lobby_stream} | {k for k, e in zip(keys, exists, strict=True) if e}
+        self._joined &= self._streams
         self._refreshed_s = time.monotonic()
 
     async def _join(self, key: str) -> None:
-        """This replica's group on a stream, from its first retained entry (the stream made if need be)."""
+        """This replica's group on a stream, from its first retained entry (the stream made if need be,
+        then expiring as a stream nobody writes does)."""
         with contextlib.suppress(ResponseError):  # BUSYGROUP: it exists (a restart under the same id)
             await self.client.xgroup_create(key, self.group, id="0", mkstream=True)
+        await self.client.pexpire(key, int(self.cfg.state_ttl_s * 1000), nx=True)
         self._joined.add(key)
 
     async def read_once(self) -> int:

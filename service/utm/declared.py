@@ -86,6 +86,13 @@ class IntentStore:
         with self._lock:
             return self._intents.pop(uid, None) is not None
 
+    # what the routes call: here the same as put and delete; shared (service.scale.shared) through Redis
+    async def aput(self, uid: str, volumes: Sequence[Volume], now_s: float) -> DeclaredIntent:
+        return self.put(uid, volumes, now_s)
+
+    async def adelete(self, uid: str) -> bool:
+        return self.delete(uid)
+
 
 def plan_volumes(plan: DeclaredPlan, start_t_s: float, start_m: NDArray[np.float64]) -> tuple[Volume, ...]:
     """A plan's volumes, flown from ``start_m`` at ``start_t_s`` (see the module)."""

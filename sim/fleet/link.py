@@ -18,7 +18,7 @@ import math
 import selectors
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numba
@@ -83,11 +83,19 @@ class FleetLink:
     :meth:`send_due` once per period after :meth:`Fleet.step`.
     """
 
-    def __init__(self, fleet: Fleet, targets: list[tuple[str, int]], bind_host: str = "0.0.0.0", boot_offset_ms: NDArray[np.int64] | None = None) -> None:
+    def __init__(
+        self,
+        fleet: Fleet,
+        targets: list[tuple[str, int]],
+        bind_host: str = "0.0.0.0",
+        boot_offset_ms: NDArray[np.int64] | None = None,
+        also: Sequence[tuple[str, int]] = (),
+    ) -> None:
         if len(targets) != fleet.n:
             raise ValueError(f"{len(targets)} targets for {fleet.n} vehicles")
         self.fleet = fleet
         self.targets = list(targets)
+        self.also = [a for a in dict.fromkeys(also)]  # more ground links every vehicle sends to (a MAVLink router's other outputs)
         self.stats = LinkStats()
         b = fleet.n
         self.mav = [mavlink.MAVLink(None, srcSystem=v.sysid, srcComponent=COMPONENT_ID) for v in fleet.vehicles]
@@ -149,7 +157,7 @@ class FleetLink:
                 self._on_datagram(i, data, addr)
 
     def _on_datagram(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
-        if addr != self.targets[i]:
+        if addr != self.targets[i] and addr not in self.also:
             peers = self.peers[i]
             if addr in peers or len(peers) < MAX_PEERS:
                 peers[addr] = time.monotonic()
@@ -372,6 +380,9 @@ class FleetLink:
         if not out:
             return
         self._sendto(i, out, self.targets[i])
+        for addr in self.also:
+            if addr != self.targets[i]:
+                self._sendto(i, out, addr)
         peers = self.peers[i]
         for addr, seen in list(peers.items()):
             if now - seen > PEER_TIMEOUT_S:

@@ -47,6 +47,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     fl.add_argument("--vehicles", type=_vehicles, default=None, help="number of vehicles (default: the scenario's, or 1)")
     fl.add_argument("--profile", default=DEFAULT_VEHICLE_TYPE, help="vehicle profile for vehicles that do not name one (default: %(default)s)")
     fl.add_argument("--target", type=_target, default=("127.0.0.1", 14550), help="where the vehicles send: udp:HOST:PORT (default: udp:127.0.0.1:14550)")
+    fl.add_argument(
+        "--also-target",
+        type=_target,
+        action="append",
+        default=[],
+        help="another ground link every vehicle also sends to, udp:HOST:PORT (repeatable): one vehicle heard by several replicas",
+    )
     fl.add_argument("--port-per-vehicle", action="store_true", help="the i-th vehicle (system i by default) sends to PORT + i - 1 (PX4 SITL: 14540, 14541 ...)")
     fl.add_argument("--scenario", default=None, help="a shipped scenario name (converging, smooth-turn) or a .toml file; default: idle vehicles")
     fl.add_argument("--speedup", type=_speedup, default=1.0, help="fleet time per wall-clock time (default: 1, real time)")
@@ -238,7 +245,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
         raise FleetError(f"--port-per-vehicle: port {targets[-1][1]} out of range")
     fleet = Fleet(scenario.vehicles, scenario.wind, seed=args.seed)
     try:
-        link = FleetLink(fleet, targets, bind_host=args.bind)
+        also = [(resolve_target(h, p), p) for h, p in args.also_target]
+        link = FleetLink(fleet, targets, bind_host=args.bind, also=also)
     except OSError as err:
         raise FleetError(f"cannot open the vehicles' UDP sockets on {args.bind}: {err}") from err
     while fleet.t_s < args.skip - 1e-9:  # fast-forward: physics only, nothing sent

@@ -1,0 +1,333 @@
+"""One replica's part in a Redis deployment, cycle by cycle (the app's live loop calls :meth:`ScaleNode.cycle`):
+
+1. the cell map (``cell-of``: vehicle id -> the cell whose owner does its work) read, new vehicles
+   placed by where they are (the first replica to place one wins), this replica's vehicles that left
+   their cell by more than a margin handed to the cell they are in, its vanished vehicles removed;
+2. (the leases are renewed and taken by a task of their own: :mod:`service.scale.leases`)
+3. the live cycle run over its own cells' vehicles, checked against the vehicles of the cells around
+   them (:class:`service.live.cycle.WorkScope`);
+4. its cells' results published, the shared plans and intents read back;
+5. every cell's result merged into the picture this replica's routes and stream show.
+
+Samples flow on their own, between cycles (:mod:`service.scale.ingest`). While Redis cannot be
+reached, the replica works alone: it forecasts every vehicle its bridge holds (those it hears, and
+what it had mirrored until they go stale), its writes of plans and intents answer 503, and it takes
+part again once Redis answers (its cells' leases are new ones then; the plans it holds are put back
+if Redis lost them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from redis.exceptions import RedisError
+
+from service.bridge.bridge import Bridge
+from service.conflicts.alerts import AlertLevel
+from service.forecast import Forecast
+from service.live.cycle import CycleResult, LiveCycle, WorkScope
+from service.live.forecasts import LiveSnapshot
+from service.scale.cells import Cell, cell_of, outside_by_m
+from service.scale.config import ScaleConfig
+from service.scale.connection import Client, RedisUnavailableError
+from service.scale.dedup import FrameDedup
+from service.scale.ingest import IngestCounters, Mirror, Relay
+from service.scale.keys import Keys
+from service.scale.leases import Leases
+from service.scale.results import CellResult, Merged, merge, pack, shifted, unpack
+from service.scale.shared import INTENTS, PLANS, SharedIntents, SharedPlans, SharedTable, listen
+
+log = logging.getLogger(__name__)
+
+HAND_OVER_SHARE = 0.02  # a vehicle is handed on once outside its cell by this share of a cell (10 m at least)
+# a cell's result outlives its cycle by its lease and two live periods: a dead owner's vehicles keep their
+# last forecasts until the cell's next owner (who takes it within a lease and a period) publishes its own
+RESULT_PERIODS = 2.0
+
+
+class RedisLink(enum.StrEnum):
+    UP = "up"
+    DOWN = "down"  # the last cycle could not reach Redis: working alone
+
+
+@dataclass
+class NodeStatus:
+    """What /v1/health and /metrics report of the replica's part."""
+
+    link: RedisLink = RedisLink.DOWN
+    cells_owned: int = 0
+    cells_active: int = 0
+    replicas: int = 0
+    vehicles_own: int = 0
+    vehicles_halo: int = 0
+    cycles: int = 0
+    alone_cycles: int = 0
+    held: int = 0  # forecasts shown from an earlier cycle while a vehicle's work passed between owners
+    redis_errors: int = 0
+    last_error: str | None = None
+    cycle_redis_s: float = 0.0  # the Redis part of the last cycle
+    owner_of: dict[str, str] = field(default_factory=dict)  # vehicle id -> replica, in the merged picture
+    worked_t_s: dict[str, float] = field(default_factory=dict)  # vehicle id -> when its owner last did its work
+
+
+class ScaleNode:
+    def __init__(self, cfg: ScaleConfig, client: Client, bridge: Bridge, plans: SharedPlans, intents: SharedIntents, period_s: float) -> None:
+        self.cfg = cfg
+        self.client = client
+        self.bridge = bridge
+        self.keys = Keys(cfg.key_prefix)
+        self.period_s = period_s
+        self.counters = IngestCounters()
+        self.status = NodeStatus()
+        self.cell_map: dict[str, Cell] = {}
+        self.leases = Leases(client, self.keys, cfg)
+        self.relay = Relay(client, self.keys, cfg, self.cell_for, self.counters)
+        self.mirror = Mirror(client, self.keys, cfg, bridge, self.counters)
+        clock: Callable[[], float] = bridge.clock
+        plans.table = SharedTable(client, self.keys.plans, self.keys.events, PLANS, plans._plans, cfg.state_ttl_s, clock)
+        intents.table = SharedTable(client, self.keys.intents, self.keys.events, INTENTS, intents._intents, cfg.state_ttl_s, clock)
+        self.tables = {PLANS.kind: plans.table, INTENTS.kind: intents.table}
+        self.event_handlers: dict[str, Callable[[str], None]] = {}  # other announcements, by kind
+        self.dedup = FrameDedup()
+        self.levels: dict[tuple[str, str], AlertLevel] = {}  # the merged picture's alert levels, last cycle
+        self.work_cell: dict[str, Cell] = {}  # vehicle id -> the cell whose result holds it this cycle
+        self._handing: dict[str, tuple[Cell, Cell, float]] = {}  # vehicle id -> (old cell, new cell, since): handed on, not yet taken
+        self._held: dict[str, tuple[float, Forecast, str]] = {}  # vehicle id -> (its now, its last merged forecast, owner)
+
+    # --- life cycle ------------------------------------------------------------------------------------
+
+    def start(self) -> list[asyncio.Task[None]]:
+        """Hook into the bridge and start the ingest and announcement tasks (cancel them on shutdown)."""
+        self.bridge.screen = self.dedup
+        self.bridge.relay = self.relay
+        return [
+            asyncio.create_task(self.relay.run(), name="scale-relay"),
+            asyncio.create_task(self.mirror.run(), name="scale-mirror"),
+            asyncio.create_task(listen(self.client, self.keys.events, self.tables, self._on_event), name="scale-events"),
+            asyncio.create_task(self.leases.keep(self.active_cells), name="scale-leases"),
+        ]
+
+    def active_cells(self) -> set[Cell]:
+        """The cells that have vehicles, by the last cycle's cell map."""
+        return set(self.cell_map.values())
+
+    async def stop(self) -> None:
+        """Give the cells back (the others take them at once) and close the client."""
+        self.bridge.relay = None
+        with contextlib.suppress(RedisError, OSError, asyncio.TimeoutError):
+            await asyncio.wait_for(self.leases.release_all(), self.cfg.timeout_s)
+        with contextlib.suppress(RedisError, OSError):
+            await self.client.aclose()
+
+    def _on_event(self, kind: str, rest: str) -> None:
+        handler = self.event_handlers.get(kind)
+        if handler is not None:
+            handler(rest)
+
+    async def lease_owners(self) -> dict[Cell, str | None]:
+        """Every active cell's owner now, from its lease (RedisUnavailableError when Redis cannot say)."""
+        cells = sorted(set(self.cell_map.values()) | self.leases.owned)
+        try:
+            pipe = self.client.pipeline(transaction=False)
+            for c in cells:
+                pipe.get(self.keys.cell_lease(c))
+            owners = await pipe.execute()
+        except (RedisError, OSError) as err:
+            raise RedisUnavailableError(f"cannot read the cells' leases from Redis: {err}") from err
+        return {c: (o.decode() if o is not None else None) for c, o in zip(cells, owners, strict=True)}
+
+    # --- where a vehicle's frames go ---------------------------------------------------------------------
+
+    def cell_for(self, uid: str) -> Cell | None:
+        """The cell whose stream a vehicle's frames go to: its cell in the map, else where it is, else None (the lobby)."""
+        cell = self.cell_map.get(uid)
+        if cell is not None:
+            return cell
+        with contextlib.suppress(Exception):  # a vehicle the bridge just dropped: the lobby
+            pos = self.bridge.vehicle(uid).position_enu_m
+            if pos is not None and all(math.isfinite(x) for x in pos):
+                return cell_of(np.asarray(pos), self.cfg.cell_size_m)
+        return None
+
+    # --- one cycle ------------------------------------------------------------------------------------------
+
+    async def _update_cell_map(self, positions: dict[str, tuple[float, float, float]]) -> dict[str, Cell]:
+        raw = await self.client.hgetall(self.keys.cell_of)
+        cmap: dict[str, Cell] = {}
+        for k, v in raw.items():
+            with contextlib.suppress(ValueError, UnicodeDecodeError):
+                cmap[k.decode()] = Cell.parse(v.decode())
+        owned = self.leases.owned
+        margin = max(10.0, HAND_OVER_SHARE * self.cfg.cell_size_m)
+        pipe = self.client.pipeline(transaction=False)
+        placed: list[tuple[str, Cell]] = []
+        for uid, pos in positions.items():
+            p = np.asarray(pos, dtype=float)
+            current = cmap.get(uid)
+            if current is None:
+                cell = cell_of(p, self.cfg.cell_size_m)
+                pipe.hsetnx(self.keys.cell_of, uid, cell.tag)
+                placed.append((uid, cell))
+            elif current in owned and outside_by_m(p, current, self.cfg.cell_size_m) > margin:
+                cell = cell_of(p, self.cfg.cell_size_m)
+                pipe.hset(self.keys.cell_of, uid, cell.tag)
+                cmap[uid] = cell
+                self._handing[uid] = (current, cell, time.monotonic())
+        gone = [uid for uid, c in cmap.items() if c in owned and uid not in positions]
+        if gone:
+            pipe.hdel(self.keys.cell_of, *gone)
+            for uid in gone:
+                cmap.pop(uid)
+        pipe.pexpire(self.keys.cell_of, int(self.cfg.state_ttl_s * 1000))
+        replies = await pipe.execute()
+        for (uid, cell), won in zip(placed, replies[: len(placed)], strict=True):
+            if won:
+                cmap[uid] = cell  # placed by this replica; otherwise another placed it first: read next cycle
+        return cmap
+
+    async def cycle(self, live: LiveCycle) -> CycleResult:
+        """One live cycle as one replica of several (see the module); never raises for Redis."""
+        self.status.cycles += 1
+        t0 = time.perf_counter()
+        try:
+            scope = await self._prepare()
+        except (RedisError, OSError) as err:
+            return await self._alone(live, err)
+        t_redis = time.perf_counter() - t0
+        self._adopt(live, scope)
+        result = await asyncio.to_thread(live.run_once, scope)
+        t1 = time.perf_counter()
+        try:
+            merged = await self._publish_and_merge(live, result)
+        except (RedisError, OSError) as err:
+            self._down(err)
+            return result
+        self.status.cycle_redis_s = t_redis + (time.perf_counter() - t1)
+        self.status.link = RedisLink.UP
+        return merged
+
+    async def _prepare(self) -> WorkScope:
+        vehicles = self.bridge.vehicles()
+        positions = {v.uid: v.position_enu_m for v in vehicles if v.position_enu_m is not None and all(math.isfinite(x) for x in v.position_enu_m)}
+        cmap = await self._update_cell_map(positions)
+        self.cell_map = cmap
+        owned = set(self.leases.owned)
+        work = dict(cmap)
+        hold_s = self.cfg.lease_s + RESULT_PERIODS * self.period_s
+        for uid, (old, _new, since) in list(self._handing.items()):
+            if old not in owned or uid not in positions or time.monotonic() - since > hold_s:
+                del self._handing[uid]
+            else:
+                work[uid] = old  # handed on, but worked here until the new cell's owner has published it
+        self.work_cell = work
+        around = {n for c in owned for n in c.neighbourhood()} - owned
+        own = frozenset(uid for uid, c in work.items() if c in owned and uid in positions)
+        halo = frozenset(uid for uid, c in cmap.items() if c in around and uid in positions)
+        st = self.status
+        st.cells_owned, st.cells_active, st.replicas = len(owned), len(set(cmap.values())), len(self.leases.replicas)
+        st.vehicles_own, st.vehicles_halo = len(own), len(halo)
+        return WorkScope(own, halo)
+
+    async def _publish_and_merge(self, live: LiveCycle, result: CycleResult) -> CycleResult:
+        snap = result.snapshot
+        owned = set(self.leases.owned)
+        by_cell: dict[Cell, CellResult] = {
+            c: CellResult(self.cfg.replica_id, snap.t_s, self.status.cycles, snap.duration_s + result.conflicts_s, cell=c.tag) for c in owned
+        }
+        for v in snap.vehicles:
+            cell = self.work_cell.get(v.uid)
+            if cell not in by_cell:
+                continue
+            r = by_cell[cell]
+            r.vehicles.append(v.uid)
+            if v.uid in snap.forecasts:
+                r.forecasts[v.uid] = snap.forecasts[v.uid]
+            if v.uid in snap.errors:
+                r.errors[v.uid] = snap.errors[v.uid]
+            if v.uid in result.conformance:
+                r.conformance[v.uid] = result.conformance[v.uid]
+        for c in result.conflicts.conflicts:
+            cell = self.work_cell.get(min(c.a, c.b))
+            if cell in by_cell:
+                by_cell[cell].conflicts.append(c)
+        for pair, level in result.levels.items():
+            cell = self.work_cell.get(min(pair))
+            if cell in by_cell:
+                by_cell[cell].levels[pair] = level
+        ttl_ms = int((self.cfg.lease_s + RESULT_PERIODS * self.period_s) * 1000)
+        pipe = self.client.pipeline(transaction=False)
+        for cell, r in by_cell.items():
+            pipe.set(self.keys.cell_result(cell), pack(r), px=ttl_ms)
+        await pipe.execute()
+        for table in self.tables.values():
+            await table.sync()
+        cells = sorted(set(self.cell_map.values()) | owned)
+        pipe = self.client.pipeline(transaction=False)
+        for cell in cells:
+            pipe.get(self.keys.cell_result(cell))
+        results = []
+        for cell, blob in zip(cells, await pipe.execute(), strict=True):
+            if blob is None:
+                continue
+            try:
+                results.append(unpack(blob))
+            except ValueError as err:
+                log.warning("result of %s cannot be read, left out: %s", cell.tag, err)
+        m = merge(results, live.max_conflicts, snap.t_s)
+        self._hold(m, snap.t_s)
+        for uid, (_old, new, _since) in list(self._handing.items()):
+            if m.worked_cell.get(uid) == new.tag:  # its new owner has published it: handed over
+                del self._handing[uid]
+        self.status.owner_of, self.status.worked_t_s = m.owner_of, m.worked_t_s
+        self.levels = dict(m.levels)
+        merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self.bridge.vehicles(), m.duration_s, m.errors)
+        return dataclasses.replace(result, snapshot=merged_snap, conflicts=m.conflicts, levels=m.levels, conformance=m.conformance)
+
+    def _hold(self, m: Merged, now_s: float) -> None:
+        """A vehicle of the cell map that no cell's result holds (its work is passing to another owner
+        between their cycles) keeps its last forecast, for as long as a cell's result would have."""
+        hold_s = self.cfg.lease_s + RESULT_PERIODS * self.period_s
+        fresh = dict(m.forecasts)
+        for uid in self.cell_map:
+            if uid in m.forecasts or uid in m.errors:
+                continue
+            held = self._held.get(uid)
+            if held is not None and now_s - held[0] <= hold_s:
+                t0, f, owner = held
+                m.forecasts[uid] = shifted(f, now_s - t0)
+                m.owner_of[uid], m.worked_t_s[uid] = owner, m.worked_t_s.get(uid, t0)
+                self.status.held += 1
+        for uid, f in fresh.items():
+            self._held[uid] = (now_s, f, m.owner_of.get(uid, ""))
+        for uid in [u for u, (t0, _, _) in self._held.items() if now_s - t0 > hold_s]:
+            del self._held[uid]
+
+    def _adopt(self, live: LiveCycle, scope: WorkScope) -> None:
+        """The alert levels of pairs this replica now reports, from the last merged picture: a cell
+        taken over goes on with the pair's level instead of raising it anew."""
+        for pair, level in self.levels.items():
+            if scope.reports(*pair):
+                live.tracker.adopt(pair, level, live.clock())
+
+    def _down(self, err: BaseException) -> None:
+        st = self.status
+        if st.link is RedisLink.UP:
+            log.warning("Redis cannot be reached (%s): this replica works alone until it can", err)
+        st.link = RedisLink.DOWN
+        st.redis_errors += 1
+        st.last_error = str(err)
+
+    async def _alone(self, live: LiveCycle, err: BaseException) -> CycleResult:
+        """Redis away: every vehicle this replica's bridge holds, forecast here."""
+        self._down(err)
+        self.status.alone_cycles += 1
+        return await asyncio.to_thread(live.run_once)

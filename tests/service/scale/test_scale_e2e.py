@@ -1,0 +1,206 @@
+"""Three replicas and two fleets on loopback, sharing a real redis-server: every vehicle forecast, each
+converging pair (one across a cell border, one inside a cell) alerted once and shown alike by every
+replica; then the owner of the border pair's cell is killed with SIGKILL: its cells are owned again
+within 3 s, the plan declared through it is still there, no vehicle leaves the picture and no alert
+is raised twice. Then Redis itself restarts: the replicas keep answering (503 with Retry-After where
+they must, never another 5xx), reconnect, and put back what Redis lost."""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+from tests.conftest import RedisServer
+from tests.service.scale.conftest import HEADERS, Deployment, Replica, wait_for
+
+DATA = Path(__file__).parent / "data"
+FLEET_A, FLEET_B = DATA / "fleet_a.toml", DATA / "fleet_b.toml"
+PAIRS = {(1, 2), (11, 12)}  # by system id: A's across the border x = 0, B's inside cell (1, 3)
+N_VEHICLES = 6
+LEASE_S = 1.5  # the replicas' scale_lease_s (conftest)
+PERIOD_S = 1.0  # their live period
+FAILOVER_LIMIT_S = 3.0  # the issue's bound on a lost replica's cells passing on
+FLEET_UP_S = 90.0  # fleets started until every replica forecasts every vehicle: interpreters, take-off, 2 s of history
+
+
+def sysid(uid: str) -> int:
+    return int(uid.split(":", 1)[0])
+
+
+@dataclass
+class Watch:
+    """What every replica showed, poll by poll."""
+
+    alerting: dict[str, dict[tuple[int, int], list[bool]]] = field(default_factory=lambda: defaultdict(lambda: defaultdict(list)))
+    pairs_seen: dict[str, set[tuple[int, int]]] = field(default_factory=lambda: defaultdict(set))
+    duplicates: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)  # a vehicle without a forecast in a replica's picture
+    max_age_s: float = 0.0  # the oldest forecast any replica showed (now - the cycle that made it)
+    errors: list[str] = field(default_factory=list)
+
+    def poll(self, r: Replica, check_vehicles: bool = True) -> None:
+        try:
+            conflicts = r.get("/v1/conflicts?horizon_s=10").json()["conflicts"]
+            dep = r.get("/v1/deployment").json()
+        except (httpx.HTTPError, KeyError, ValueError) as err:
+            self.errors.append(f"{r.name}: {err!r}")
+            return
+        now = time.time()
+        pairs = [tuple(sorted((sysid(c["a"]), sysid(c["b"])))) for c in conflicts]
+        if len(pairs) != len(set(pairs)):
+            self.duplicates.append(f"{r.name}: {pairs}")
+        self.pairs_seen[r.name].update(pairs)  # type: ignore[arg-type]
+        for p in PAIRS:
+            self.alerting[r.name][p].append(p in pairs)
+        if check_vehicles:
+            got = {sysid(v["id"]): v for v in dep["vehicles"]}
+            for sid, v in got.items():
+                if not v["forecast"]:
+                    self.missing.append(f"{r.name}: vehicle {sid} at {now:.1f}")
+                elif v["worked_t_s"] is not None:
+                    self.max_age_s = max(self.max_age_s, now - v["worked_t_s"])
+            if len(got) != N_VEHICLES:
+                self.missing.append(f"{r.name}: {len(got)} vehicles at {now:.1f}")
+
+    def runs(self, name: str, pair: tuple[int, int]) -> list[tuple[bool, int]]:
+        """The alert of a pair on a replica as runs (alerting?, polls)."""
+        out: list[tuple[bool, int]] = []
+        for on in self.alerting[name][pair]:
+            if out and out[-1][0] == on:
+                out[-1] = (on, out[-1][1] + 1)
+            else:
+                out.append((on, 1))
+        return out
+
+    def raised(self, name: str, pair: tuple[int, int]) -> int:
+        """How many times the pair's alert went up on that replica."""
+        seq = self.alerting[name][pair]
+        return sum(1 for k, on in enumerate(seq) if on and (k == 0 or not seq[k - 1]))
+
+
+def all_forecast(d: Deployment, n: int = N_VEHICLES) -> bool:
+    for r in d.survivors():
+        dep = r.get("/v1/deployment").json()
+        vs = dep.get("vehicles", [])
+        if dep.get("redis") != "up" or len(vs) != n or not all(v["forecast"] for v in vs):
+            return False
+    return True
+
+
+def alerting(r: Replica) -> set[tuple[int, int]]:
+    return {tuple(sorted((sysid(c["a"]), sysid(c["b"])))) for c in r.get("/v1/conflicts?horizon_s=10").json()["conflicts"]}  # type: ignore[misc]
+
+
+def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis_prefix: str, deployment) -> None:
+    d = deployment(redis_server.url, redis_prefix, 3, [(FLEET_A, [0, 1]), (FLEET_B, [1, 2])], skip_s=38.0)
+    wait_for("every vehicle forecast on every replica", lambda: all_forecast(d), FLEET_UP_S, 0.5)
+    watch = Watch()
+    deadline = time.monotonic() + 40.0
+    while not all(alerting(r) == PAIRS for r in d.replicas):
+        assert time.monotonic() < deadline, {r.name: alerting(r) for r in d.replicas}
+        for r in d.replicas:
+            watch.poll(r)
+        time.sleep(0.2)
+
+    # the victim: the owner of the cell of the border pair's lower id (vehicle 1): it reports that pair
+    dep = d.replicas[0].get("/v1/deployment").json()
+    cell_1 = next(v["cell"] for v in dep["vehicles"] if sysid(v["id"]) == 1)
+    owners = {c["cell"]: c["owner"] for c in dep["cells"]}
+    victim = next(r for r in d.replicas if r.name == owners[cell_1])
+    victim_cells = {c for c, o in owners.items() if o == victim.name}
+    vehicle_3 = next(v["id"] for v in dep["vehicles"] if sysid(v["id"]) == 3)
+    now = time.time()
+    plan = {"waypoints": [{"t_s": now + k * 10.0, "position_m": [-450.0, 400.0 + k, 25.0]} for k in range(8)]}
+    assert httpx.put(f"{victim.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=5).status_code == 200
+
+    victim.proc.send_signal(signal.SIGKILL)
+    killed = time.monotonic()
+    victim.proc.wait(timeout=10)
+    survivors = d.survivors()
+    taken_s = None
+    while taken_s is None:
+        now_cells = {c["cell"]: c["owner"] for c in survivors[0].get("/v1/deployment", timeout_s=2.0).json()["cells"]}
+        if all(now_cells.get(c) not in (None, victim.name) for c in victim_cells):
+            taken_s = time.monotonic() - killed
+        assert time.monotonic() - killed < 15.0, f"the victim's cells {victim_cells} are still {now_cells}"
+        time.sleep(0.05)
+    print(f"cells of {victim.name} ({sorted(victim_cells)}) owned again after {taken_s:.2f} s")
+    assert taken_s <= FAILOVER_LIMIT_S
+
+    for r in survivors:  # the plan declared through the victim outlives it
+        assert r.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"] is True
+    until = time.monotonic() + 25.0  # on past the border pair's loss (fleet time 61.8 s) and into its end
+    while time.monotonic() < until:
+        for r in survivors:
+            watch.poll(r)
+        time.sleep(0.25)
+
+    print(f"oldest forecast shown: {watch.max_age_s:.2f} s; polls with errors: {len(watch.errors)}")
+    assert not watch.errors, watch.errors[:5]
+    assert not watch.duplicates, watch.duplicates[:5]
+    assert not watch.missing, watch.missing[:5]
+    for r in d.replicas:
+        assert watch.pairs_seen[r.name] <= PAIRS, (r.name, watch.pairs_seen[r.name])
+    for r in survivors:
+        for p in PAIRS:
+            assert watch.raised(r.name, p) == 1, (r.name, p, watch.runs(r.name, p))
+    # the forecasts shown are never older than the lease and the results' life (a lost cell's vehicles
+    # keep their last forecast until the next owner's cycle)
+    assert watch.max_age_s <= LEASE_S + LEASE_S / 3 + 3 * PERIOD_S + 1.0
+
+
+def test_replicas_ride_out_a_redis_restart(tmp_path: Path, redis_prefix: str, deployment) -> None:
+    server = RedisServer(tmp_path).start()  # its own: this test restarts it
+    try:
+        d = deployment(server.url, redis_prefix, 2, [(FLEET_A, [0, 1])], skip_s=38.0)
+        wait_for("every vehicle forecast on both replicas", lambda: all_forecast(d, 3), FLEET_UP_S, 0.5)
+        r1, r2 = d.replicas
+        vehicle_3 = next(v["id"] for v in r1.get("/v1/deployment").json()["vehicles"] if sysid(v["id"]) == 3)
+        now = time.time()
+        plan = {"waypoints": [{"t_s": now + k * 10.0, "position_m": [-450.0, 400.0 + k, 25.0]} for k in range(8)]}
+        assert httpx.put(f"{r1.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=5).status_code == 200
+        wait_for("the plan on r2", lambda: r2.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"], 5.0, 0.1)
+
+        server.stop()
+        statuses: dict[str, list[int]] = defaultdict(list)
+        bad: list[str] = []
+        until = time.monotonic() + 5.0
+        while time.monotonic() < until:
+            for r in d.replicas:
+                for path in ("/v1/vehicles", "/v1/conflicts?horizon_s=10", f"/v1/vehicles/{vehicle_3}", "/v1/deployment", "/readyz"):
+                    resp = r.get(path, timeout_s=10.0)
+                    statuses[path].append(resp.status_code)
+                    if resp.status_code >= 500 and not (resp.status_code == 503 and "retry-after" in resp.headers):
+                        bad.append(f"{r.name} {path}: {resp.status_code} {resp.text[:200]}")
+                resp = httpx.put(f"{r.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=10)
+                statuses["PUT plan"].append(resp.status_code)
+                if resp.status_code != 503 or "retry-after" not in resp.headers or "Redis" not in resp.json()["detail"]:
+                    bad.append(f"{r.name} PUT plan while Redis is down: {resp.status_code} {resp.text[:200]}")
+            time.sleep(0.2)
+        assert not bad, bad[:5]
+        assert set(statuses["/v1/vehicles"]) == {200} and set(statuses["/v1/conflicts?horizon_s=10"]) == {200}
+        assert set(statuses["/v1/deployment"]) == {503}  # it reads the leases from Redis
+
+        server.start()  # the same port, empty: what the replicas held must come back
+        wait_for("both replicas back on Redis, every vehicle forecast", lambda: all_forecast(d, 3), 30.0, 0.5)
+        wait_for("the plan back in Redis", lambda: _plan_in_redis(server, redis_prefix, vehicle_3), 10.0, 0.2)
+        assert r2.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"] is True
+        owners = {c["owner"] for c in r1.get("/v1/deployment").json()["cells"]}
+        assert None not in owners and owners <= {"r1", "r2"}
+    finally:
+        server.stop()
+
+
+def _plan_in_redis(server: RedisServer, prefix: str, uid: str) -> bool:
+    import redis
+
+    client = redis.Redis.from_url(server.url)
+    try:
+        return client.hget(f"{prefix}:{{g}}:plans", uid) is not None
+    finally:
+        client.close()
