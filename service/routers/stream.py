@@ -1,6 +1,7 @@
 """``GET /v1/stream``: the live stream over a WebSocket (message format in :mod:`service.stream`).
 
-Connection: ``ws://HOST/v1/stream?vehicles=1,2&area=x_min,y_min,x_max,y_max``. The socket is accepted
+Connection: ``ws://HOST/v1/stream?vehicles=1,2&area=x_min,y_min,x_max,y_max&m_per_px=2&selected=1``
+(the client's view; ``max_detail`` too). The socket is accepted
 first, then checked, so that every refusal is a close frame with a code and a reason:
 
 - a browser page of another origin (``Origin`` not this service's own nor in ``allowed_origins``):
@@ -9,11 +10,12 @@ first, then checked, so that every refusal is a close frame with a code and a re
   ``?api_key=<key>`` (browsers cannot set headers); with none of them the server waits
   ``AUTH_WAIT_S`` for a first message ``{"type": "auth", "token": "<jwt or API key>"}``. Missing or bad
   credentials, or no ``trajcast.read``: close 1008 (policy violation); JWKS unreachable: 1013;
-- a bad ``vehicles`` or ``area``: close 1008, the reason naming the parameter;
+- a bad ``vehicles``, ``area``, ``m_per_px``, ``max_detail`` or ``selected``: close 1008, the reason
+  naming the parameter;
 - the hub full (``stream_max_clients``): close 1013 (try again later);
 - a token that expires while the stream runs: close 1008 ("token expired"), reconnect with a new one.
 
-Then ``hello``, a ``snapshot`` every live cycle, and replies to the client's ``subscribe`` messages
+Then ``hello``, a ``frame`` every live cycle (the first in full, then what changed), and replies to the client's ``subscribe`` messages
 (``subscribed``, or ``error`` naming the field; the stream goes on). One task sends (every send with
 the hub's timeout: a client whose send times out is dropped), one receives.
 """
@@ -43,7 +45,7 @@ from service.auth import (
     authenticator_from_state,
 )
 from service.request_guards import OriginPolicy
-from service.schemas.stream import AuthMessage, StreamInputError, filter_from_query, parse_client_message
+from service.schemas.stream import QUERY_PARAMETERS, AuthMessage, StreamInputError, filter_from_query, parse_client_message
 from service.state import Services
 from service.stream.frames import TRACK_S
 from service.stream.hub import HubFullError, StreamClient, StreamHub
@@ -241,7 +243,7 @@ async def stream(websocket: WebSocket) -> None:
     principal = await _authenticate(websocket)
     if principal is None:
         return
-    query = {name: websocket.query_params.getlist(name) for name in ("vehicles", "area")}
+    query = {name: websocket.query_params.getlist(name) for name in QUERY_PARAMETERS}
     try:
         flt = filter_from_query(query)
     except StreamInputError as err:

@@ -1,11 +1,18 @@
-"""The live stream's hub: its clients and the fan-out of one frame per live cycle to all of them
-(:meth:`StreamHub.publish_cycle`), or idle ticks with empty lists when there is no bridge
-(:meth:`StreamHub.run_idle`). The frames themselves are built by :mod:`service.stream.frames`.
+"""The live stream's hub: its clients and the fan-out of one frame per cycle to all of them
+(:meth:`StreamHub.publish_cycle`, from any :class:`StreamCycle`: the local live loop's result, or a
+picture merged from elsewhere), or idle ticks with empty lists while nothing feeds it
+(:meth:`StreamHub.run_idle`). The frames are built by :mod:`service.stream.frames`, a client's
+message from a frame by :mod:`service.stream.views`.
+
+Each client is sent what changed since the picture it last received (its ``have``): a new client
+starts from nothing (a full frame), a client that skipped frames gets the difference from the last
+one it was actually sent, so every client converges to the current picture of its view.
 
 Slow clients: each :class:`StreamClient` holds at most one pending frame (latest wins: a newer frame
 replaces an unsent one and counts as ``skipped``) and a short bounded queue of control messages, so a
-client that does not read costs the hub one frame reference whatever it falls behind by. The route
-(:mod:`service.routers.stream`) sends with a timeout and drops a client whose send times out.
+client that does not read costs the hub one frame reference (and the picture it last received)
+whatever it falls behind by. The route (:mod:`service.routers.stream`) sends with a timeout and drops
+a client whose send times out.
 """
 
 from __future__ import annotations
@@ -15,15 +22,16 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 from service.conflicts.alerts import AlertLevel
 from service.live.conflicts import LiveConflict
-from service.live.cycle import CycleResult
 from service.live.forecasts import LiveSnapshot
 from service.live.plans import PlanStore
 from service.schemas.stream import StreamFilter
-from service.stream.frames import FrameBuilder, StreamFrame, dumps
+from service.stream.encode import dumps
+from service.stream.frames import FrameBuilder, StreamFrame
+from service.stream.views import Picture, message_for
 from service.utm.conformance import ConformanceStatus
 from sim.frames import GeoReference
 from trajcast.errors import UnavailableError
@@ -31,16 +39,31 @@ from trajcast.errors import UnavailableError
 CONTROL_QUEUE = 16  # control messages (hello, errors, acknowledgements) a client may have unsent
 
 
+class StreamCycle(Protocol):
+    """What the hub streams from a cycle (a :class:`service.live.cycle.CycleResult` is one): its
+    snapshot (vehicles, forecasts, errors), its alerts at their reported level, its conformance."""
+
+    @property
+    def snapshot(self) -> LiveSnapshot: ...
+
+    @property
+    def conformance(self) -> Mapping[str, ConformanceStatus]: ...
+
+    def alerts(self) -> list[tuple[LiveConflict, AlertLevel]]: ...
+
+
 class HubFullError(UnavailableError):
     """The hub has as many clients as it may have (the route closes with 1013, try again later)."""
 
 
 class StreamClient:
-    """One connection's state in the hub: its filter, at most one pending frame, a few control messages."""
+    """One connection's state in the hub: its view (``filter``), the picture it was last sent, at most
+    one pending frame, a few control messages."""
 
     def __init__(self, cid: int, flt: StreamFilter, peer: str = "") -> None:
         self.id = cid
         self.filter = flt
+        self.have: Picture | None = None  # what the last frame message sent brought it to (None: nothing yet)
         self.peer = peer
         self.skipped = 0  # frames replaced before they were sent (cumulative)
         self.sent = 0  # messages the connection took (the route counts them)
@@ -84,7 +107,8 @@ class StreamClient:
             frame = self._pending
             if frame is not None:
                 self._pending = None
-                return frame.render(self.filter, self.skipped)
+                text, self.have = message_for(frame, self.filter, self.have, self.skipped)
+                return text
             self._wake.clear()
             await self._wake.wait()
 
@@ -117,6 +141,7 @@ class StreamHub:
         self.frames = FrameBuilder(clock)
         self.latest: StreamFrame | None = None
         self.closed = False
+        self.fed = False  # a cycle was published: the idle ticks stop
         self.dropped = 0  # clients dropped for a send timeout
 
     @property
@@ -170,11 +195,13 @@ class StreamHub:
         conformance: Mapping[str, ConformanceStatus] | None = None,
     ) -> StreamFrame | None:
         """One cycle's frame. The tracks are updated whether or not anyone listens; the messages are
-        only built when there are clients (or ``force``), otherwise None. The vehicles the clients'
-        filters select are serialised here, before the frame is published."""
+        only built when there are clients (or ``force``), otherwise None. The messages of the clients
+        as they are now are built here (in the caller's thread, before the frame is published); a
+        client whose state changes meanwhile gets its own on the event loop."""
         frame = self.frames.build(snap, alerts, plans, reference, serialise=force or bool(self._clients), conformance=conformance)
         if frame is not None:
-            frame.prepare(c.filter for c in list(self._clients.values()))
+            for c in list(self._clients.values()):
+                message_for(frame, c.filter, c.have, c.skipped + c.pending_snapshots)  # a pending frame will be skipped
         return frame
 
     def publish(self, frame: StreamFrame | None) -> None:
@@ -185,17 +212,20 @@ class StreamHub:
         for client in self._clients.values():
             client.offer(frame)
 
-    async def publish_cycle(self, result: CycleResult, plans: PlanStore | None, reference: GeoReference | tuple[float, float, float] | None) -> None:
-        """After a live cycle: build its frame (its forecasts, its alerts at their reported level) in a
-        worker thread, then publish it."""
+    async def publish_cycle(self, result: StreamCycle, plans: PlanStore | None, reference: GeoReference | tuple[float, float, float] | None) -> None:
+        """After a cycle (the live loop's, or one from elsewhere): build its frame (its forecasts, its
+        alerts at their reported level) in a worker thread, then publish it."""
+        self.fed = True
         self.publish(await asyncio.to_thread(self.build, result.snapshot, result.alerts(), plans, reference, conformance=result.conformance))
 
     async def run_idle(self, period_s: float, reference: tuple[float, float, float] | None = None) -> None:
-        """Without a bridge: an empty frame every period_s, so that clients see the stream is alive."""
+        """While no cycle was published: an empty frame every period_s, so that clients see the stream
+        is alive. Once cycles come (from anywhere) the ticks stop: an empty frame would remove every vehicle."""
         loop = asyncio.get_running_loop()
         while not self.closed:
             started = loop.time()
-            self.publish(self.build(LiveSnapshot(t_s=self.clock()), (), None, reference))
+            if not self.fed:
+                self.publish(self.build(LiveSnapshot(t_s=self.clock()), (), None, reference))
             await asyncio.sleep(max(0.0, period_s - (loop.time() - started)))
 
     def close(self) -> None:

@@ -1,7 +1,9 @@
 """GET /v1/stream: the message building and the filters on hand-made live snapshots, the hub's bounded
 per-client slot, and the real stream over uvicorn with a real WebSocket client (``websockets``): auth,
 idle ticks without a bridge, a simulated fleet (states, tracks, forecasts, the converging pair's alert,
-filters, subscribe), and slow clients (latest wins, skipped counted, dropped on a send timeout)."""
+filters, subscribe, each client's picture rebuilt from full then delta frames), and slow clients
+(latest wins, skipped counted, converging again, dropped on a send timeout). What views take from a
+frame and the deltas between frames are tested in tests/service/stream/test_views.py."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import asyncio
 import contextlib
 import itertools
 import json
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -32,8 +35,10 @@ from service.live.cycle import tracked_alerts
 from service.live.forecasts import LiveSnapshot
 from service.live.plans import DeclaredPlan, PlanStore
 from service.schemas.stream import AuthMessage, StreamFilter, StreamInputError, SubscribeMessage, filter_from_query, parse_client_message
-from service.stream.frames import TRACK_MAX_POINTS, TRACK_S
+from service.stream.frames import TRACK_MAX_POINTS, TRACK_S, StreamFrame
 from service.stream.hub import CONTROL_QUEUE, HubFullError, StreamHub
+from service.stream.mirror import StreamMirror
+from service.stream.views import message_for
 from sim.fleet.px4 import LandedState
 from sim.frames import GeoReference
 from tests.conftest import free_udp_port
@@ -107,6 +112,20 @@ def strict_json(text: str) -> dict[str, Any]:
     return json.loads(text, parse_constant=no_constant)
 
 
+def full_frame(frame: StreamFrame, flt: StreamFilter = StreamFilter(), skipped: int = 0) -> dict[str, Any]:
+    """The frame message a new client with this view gets."""
+    return strict_json(message_for(frame, flt, None, skipped)[0])
+
+
+def view_of(frame: StreamFrame, flt: StreamFilter = StreamFilter()) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """What a new client with this view holds after its first frame: each vehicle (its identity and
+    position, merged with its detail when it has one), in the cycle's order, and the alerts."""
+    mirror = StreamMirror()
+    mirror.apply(full_frame(frame, flt))
+    vehicles = [{**{k: v for k, v in m.items() if k != "detail"}, **(m["detail"] or {})} for m in mirror.vehicles.values()]
+    return vehicles, list(mirror.alerts.values())
+
+
 def ws_url(s: Running, query: str = "") -> str:
     return s.base.replace("http://", "ws://") + "/v1/stream" + (f"?{query}" if query else "")
 
@@ -122,6 +141,13 @@ def next_of(ws: ClientConnection, kind: str, timeout: float = RECV_S, limit: int
         if message["type"] == kind:
             return message
     raise AssertionError(f"no {kind!r} message in {limit} messages")
+
+
+def next_frame(ws: ClientConnection, mirror: StreamMirror, timeout: float = RECV_S) -> dict[str, Any]:
+    """The next frame message, applied to the client's mirror."""
+    msg = next_of(ws, "frame", timeout)
+    mirror.apply(msg)
+    return msg
 
 
 def closed_with(ws: ClientConnection, timeout: float = RECV_S) -> tuple[int | None, str]:
@@ -166,6 +192,8 @@ def test_query_and_subscribe_parsing_names_the_field() -> None:
     flt = filter_from_query({"vehicles": ["1, 2:1@127.0.0.1:5", "3"], "area": ["-10,-20.5,10,20"]})
     assert flt == StreamFilter(frozenset({"1", "2:1@127.0.0.1:5", "3"}), (-10.0, -20.5, 10.0, 20.0))
     assert filter_from_query({}) == StreamFilter()
+    view = filter_from_query({"m_per_px": ["2.5"], "max_detail": ["7"], "selected": ["1,4:1@x"]})
+    assert (view.m_per_px, view.max_detail, view.selected) == (2.5, 7, frozenset({"1", "4:1@x"}))
     for query, field in [
         ({"vehicles": [""]}, "vehicles"),
         ({"vehicles": [",,"]}, "vehicles"),
@@ -174,6 +202,12 @@ def test_query_and_subscribe_parsing_names_the_field() -> None:
         ({"area": ["0,0,x,1"]}, "area"),
         ({"area": ["5,0,1,1"]}, "area"),
         ({"area": ["0,0,1,1", "0,0,2,2"]}, "area"),
+        ({"m_per_px": ["0"]}, "m_per_px"),
+        ({"m_per_px": ["inf"]}, "m_per_px"),
+        ({"m_per_px": ["1", "2"]}, "m_per_px"),
+        ({"max_detail": ["-1"]}, "max_detail"),
+        ({"max_detail": ["1.5"]}, "max_detail"),
+        ({"selected": [",".join(str(k) for k in range(17))]}, "selected"),
     ]:
         with pytest.raises(StreamInputError, match=f"^{field}"):
             filter_from_query(query)
@@ -183,6 +217,10 @@ def test_query_and_subscribe_parsing_names_the_field() -> None:
     assert isinstance(msg, SubscribeMessage) and msg.filter == StreamFilter(frozenset({"2", "3"}), current.area_enu_m)  # area kept
     msg = parse_client_message('{"type": "subscribe", "vehicles": null, "area_enu_m": null}', current)
     assert isinstance(msg, SubscribeMessage) and msg.filter == StreamFilter()
+    msg = parse_client_message('{"type": "subscribe", "m_per_px": 0.5, "max_detail": 3, "selected": ["2"]}', current)
+    assert isinstance(msg, SubscribeMessage) and msg.filter == StreamFilter(current.vehicles, current.area_enu_m, 0.5, 3, frozenset({"2"}))
+    msg = parse_client_message('{"type": "subscribe", "m_per_px": null, "selected": null}', msg.filter)
+    assert isinstance(msg, SubscribeMessage) and (msg.filter.m_per_px, msg.filter.max_detail, msg.filter.selected) == (None, 3, frozenset())
     assert parse_client_message('{"type": "auth", "token": " k "}') == AuthMessage("k")
     for text, field in [
         ("not json", "message"),
@@ -196,6 +234,12 @@ def test_query_and_subscribe_parsing_names_the_field() -> None:
         ('{"type": "subscribe", "vehicles": "1"}', "vehicles"),
         ('{"type": "subscribe", "vehicles": [{"id": 1}]}', r"vehicles\[0\]"),
         ('{"type": "auth", "token": ""}', "token"),
+        ('{"type": "subscribe", "m_per_px": -1}', "m_per_px"),
+        ('{"type": "subscribe", "m_per_px": "near"}', "m_per_px"),
+        ('{"type": "subscribe", "max_detail": 1001}', "max_detail"),
+        ('{"type": "subscribe", "max_detail": true}', "max_detail"),
+        ('{"type": "subscribe", "selected": "1"}', "selected"),
+        ('{"type": "subscribe", "selected": [[1]]}', r"selected\[0\]"),
     ]:
         with pytest.raises(StreamInputError, match=f"^{field}"):
             parse_client_message(text)
@@ -211,11 +255,16 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     reference = GeoReference(47.397742, 8.545594, 488.0)
     frame = hub.build(snap, tracked_alerts(found, {}), plans, reference, force=True)
     assert frame is not None
-    msg = strict_json(frame.render(StreamFilter(), skipped=3))
-    assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped")} == {"type": "snapshot", "seq": 1, "t_s": 100.0, "skipped": 3}
+    msg = full_frame(frame, skipped=3)
+    assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped", "full", "q_m")} == {"type": "frame", "seq": 1, "t_s": 100.0, "skipped": 3, "full": True, "q_m": None}
     assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0, "alt_wgs84_m": None}
-    va, vb, vc = msg["vehicles"]
-    expected_keys = {"id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
+    assert [row[1:] for row in msg["vehicles"]] == [[a, 1, "live", "ok"], [b, 2, "live", "ok"], [c, 3, "no_heartbeat", "ok"]]
+    keys = [row[0] for row in msg["vehicles"]]
+    assert msg["positions"] == [[keys[0], 0.0, 0.0, 10.0, 90], [keys[1], 1000.0, 0.0, 10.0, 90], [keys[2], None, None, None, None]]  # mm; heading east
+    assert (msg["removed"], msg["details_removed"], msg["alerts_removed"]) == ([], [], [])
+    va, vb, vc = msg["details"]  # no zoom, three vehicles: every one in full
+    assert [va["k"], vb["k"], vc["k"]] == keys
+    expected_keys = {"k", "id", "sysid", "vehicle_type", "link_state", "mode", "armed", "landed_state", "position_enu_m", "velocity_enu_m_s", "setpoint_enu_m"}
     assert expected_keys | {"data_age_s", "state", "invalid_reason", "position_geo", "track_enu_m", "track_t_s", "plan", "forecast", "conformance"} == set(va)
     lat, lon, _ = reference.to_geodetic([0.0, 0.0, 10.0])
     assert va["position_geo"] == {"lat_deg": round(float(lat), 7), "lng_deg": round(float(lon), 7), "alt_amsl_m": 498.0, "alt_wgs84_m": None}
@@ -238,6 +287,7 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     # the raw NONE pair is left out; the warning is there with its geometry
     [alert] = msg["alerts"]
     assert alert == {
+        "id": f"{a}|{b}",
         "a": a,
         "b": b,
         "level": "warning",
@@ -265,7 +315,7 @@ def test_an_invalid_vehicle_is_shown_with_its_reason_and_no_forecast() -> None:
     snap.errors[b] = "forecast: moves faster than 150 m/s"  # its forecast is left out although the snapshot has one
     frame = StreamHub().build(snap, (), None, None, force=True)
     assert frame is not None
-    got = {v["id"]: v for v in strict_json(frame.render(StreamFilter(), skipped=0))["vehicles"]}
+    got = {v["id"]: v for v in view_of(frame)[0]}
     assert (got[a]["state"], got[a]["invalid_reason"]) == ("ok", None) and got[a]["forecast"] is not None
     assert (got[b]["state"], got[b]["invalid_reason"], got[b]["forecast"]) == ("invalid", "forecast: moves faster than 150 m/s", None)
     assert (got[hostile.uid]["state"], got[hostile.uid]["position_enu_m"]) == ("invalid", None)
@@ -289,8 +339,8 @@ def test_filters_by_vehicle_and_by_area() -> None:
     assert frame is not None
 
     def ids(flt: StreamFilter) -> tuple[list[str], list[tuple[str, str]]]:
-        msg = strict_json(frame.render(flt, 0))
-        return [v["id"] for v in msg["vehicles"]], [(x["a"], x["b"]) for x in msg["alerts"]]
+        vehicles, alerts = view_of(frame, flt)
+        return [v["id"] for v in vehicles], [(x["a"], x["b"]) for x in alerts]
 
     assert ids(StreamFilter()) == ([a, b, c], [(a, b)])
     assert ids(StreamFilter(vehicles=frozenset({"1"}))) == ([a], [(a, b)])  # a bare system id; the alert involves it
@@ -301,11 +351,13 @@ def test_filters_by_vehicle_and_by_area() -> None:
     assert ids(StreamFilter(area_enu_m=(994.0, -1.0, 996.0, 1.0))) == ([b], [(a, b)])  # B's forecast's last point
     assert ids(StreamFilter(area_enu_m=(5000.0, 5000.0, 6000.0, 6000.0))) == ([], [])  # C, without a position, is never in an area
     assert ids(StreamFilter(frozenset({"2"}), (-1.0, -1.0, 1.0, 1.0))) == ([], [])  # both filters apply
-    # a vehicle is serialised when some client's filter needs it, in the worker thread before publishing
-    hub.register(StreamFilter(vehicles=frozenset({"1"})))
-    hub.register(StreamFilter(area_enu_m=(994.0, -1.0, 996.0, 1.0)))
+    # a vehicle's detail is serialised when some client's view needs it, and the clients' messages are
+    # built in the worker thread before publishing
+    only_a, only_b = hub.register(StreamFilter(vehicles=frozenset({"1"}))), hub.register(StreamFilter(area_enu_m=(994.0, -1.0, 996.0, 1.0)))
     frame = hub.build(snap)
-    assert frame is not None and [text is not None for text in frame._vehicle_json] == [True, True, False]
+    assert frame is not None and sorted(i for i, _ in frame._details) == [0, 1]
+    built = {key[1] for key in frame.cache if key[0] == "message"}
+    assert built == {only_a.filter, only_b.filter}
 
 
 def test_tracks_keep_about_the_last_minute_at_one_hertz() -> None:
@@ -327,7 +379,7 @@ def test_tracks_keep_about_the_last_minute_at_one_hertz() -> None:
     assert track[-1][1] == 299.0 or track[-1][1] == 298.0
     frame = hub.build(LiveSnapshot(t_s=t, vehicles=[vehicle(uid, 1, (299.0, 0.0, 10.0), position_t_s=t - 0.05)]), force=True)
     assert frame is not None
-    [v] = strict_json(frame.render(StreamFilter(), skipped=0))["vehicles"]
+    [v] = view_of(frame)[0]
     assert len(v["track_t_s"]) == len(v["track_enu_m"]) == len(hub.track(uid))
     assert v["track_t_s"] == [round(p[0], 3) for p in hub.track(uid)]  # the times of the positions
     hub.build(LiveSnapshot(t_s=2000.0, vehicles=[]))  # the vehicle is gone: so is its track
@@ -352,13 +404,15 @@ def test_a_client_that_does_not_read_holds_one_frame_and_counts_what_it_missed()
         for _ in range(CONTROL_QUEUE):
             assert json.loads(await client.next_message() or "")["type"] == "error"
         msg = strict_json(await client.next_message() or "")
-        assert (msg["seq"], msg["skipped"], [v["sysid"] for v in msg["vehicles"]]) == (50, 49, [2])
+        assert (msg["seq"], msg["skipped"], msg["full"], [v[2] for v in msg["vehicles"]]) == (50, 49, True, [2])
         assert client.pending_snapshots == 0
         waiting = asyncio.ensure_future(client.next_message())
         await asyncio.sleep(0.01)
         assert not waiting.done()
         hub.publish(hub.build(snap))
-        assert strict_json(await asyncio.wait_for(waiting, RECV_S))["seq"] == 51
+        delta = strict_json(await asyncio.wait_for(waiting, RECV_S))
+        assert (delta["seq"], delta["full"]) == (51, False)
+        assert delta["vehicles"] == delta["positions"] == delta["removed"] == []  # the same cycle again: nothing moved
         hub.unregister(client)
         assert hub.clients == (other,)
         assert await client.next_message() is None  # closed: its sender ends
@@ -421,9 +475,10 @@ def test_stream_authentication(serve: Callable[..., Running], tmp_path: Path) ->
                 ws.send(json.dumps(first))
             hello = recv(ws)
             assert hello["type"] == "hello" and hello["auth"] == method, (query, hello)
-            assert next_of(ws, "snapshot")["vehicles"] == []
+            assert next_of(ws, "frame")["vehicles"] == []
     # bad filters: closed, the reason naming the parameter
-    for query, field in [("vehicles=", "vehicles"), ("area=1,2,3", "area"), ("area=0,0,1,1&area=0,0,2,2", "area")]:
+    bad = [("vehicles=", "vehicles"), ("area=1,2,3", "area"), ("area=0,0,1,1&area=0,0,2,2", "area"), ("m_per_px=-2", "m_per_px"), ("selected=", "selected")]
+    for query, field in bad:
         with connect(ws_url(s, f"{query}&api_key={READ_KEY}")) as ws:
             code, why = closed_with(ws)
         assert code == 1008 and why.startswith(field), (query, code, why)
@@ -433,23 +488,25 @@ def test_auth_off_no_bridge_snapshots_every_second_and_the_client_cap(serve: Cal
     s = serve(auth=False, api_keys={}, stream_max_clients=2)
     with connect(ws_url(s)) as ws, connect(ws_url(s)) as second:
         hello = recv(ws)
-        assert hello == {"type": "hello", "auth": "off", "period_s": 1.0, "version": hello["version"], "track_s": TRACK_S, "vehicles": None, "area_enu_m": None}
+        view = {"vehicles": None, "area_enu_m": None, "m_per_px": None, "max_detail": 100, "selected": []}
+        assert hello == {"type": "hello", "auth": "off", "period_s": 1.0, "version": hello["version"], "track_s": TRACK_S, **view}
         assert recv(second)["type"] == "hello"
         with connect(ws_url(s)) as third:
             code, why = closed_with(third)
         assert code == 1013 and "too many" in why
-        snaps = [next_of(ws, "snapshot") for _ in range(4)]
+        snaps = [next_of(ws, "frame") for _ in range(4)]
         seqs, times = [m["seq"] for m in snaps], [m["t_s"] for m in snaps]
         assert all(b > a for a, b in itertools.pairwise(seqs)), seqs
         assert all(0.5 < b - a < 2.5 for a, b in itertools.pairwise(times)), times  # about once a second
         assert all(m["vehicles"] == [] and m["alerts"] == [] and m["skipped"] == 0 and m["reference"] is None for m in snaps)
+        assert [m["full"] for m in snaps] == [True, False, False, False]
         assert "trajcast_stream_clients 2.0" in httpx.get(f"{s.base}/metrics").text
         # a bad subscribe: an error naming the field, and the stream goes on
         ws.send(json.dumps({"type": "subscribe", "area_enu_m": [0, 0, 1]}))
         assert "area_enu_m" in next_of(ws, "error")["message"]
         ws.send("{")
         assert next_of(ws, "error")["message"].startswith("message: not JSON")
-        assert next_of(ws, "snapshot")["seq"] > seqs[-1]
+        assert next_of(ws, "frame")["seq"] > seqs[-1]
     wait_until(lambda: not hub_of(s).clients, 10.0, "the hub to forget closed clients")  # disconnects clean up
     with connect(ws_url(s)) as ws:
         assert recv(ws)["type"] == "hello"
@@ -461,9 +518,15 @@ def test_auth_off_no_bridge_snapshots_every_second_and_the_client_cap(serve: Cal
 # ------------------------------------------------------------------------------------------ fleet
 
 
+def detailed(mirror: StreamMirror) -> list[dict[str, Any]]:
+    """A client's vehicles that have their detail, by system id."""
+    return sorted((v["detail"] for v in mirror.vehicles.values() if v["detail"] is not None), key=lambda d: d["sysid"])
+
+
 def test_live_fleet_in_the_stream(serve: Callable[..., Running]) -> None:
     """The converging pair in the stream: states, tracks, forecasts, the alert; filters by vehicle and
-    area, subscribe; then slow clients (one fleet for both: it takes 20 s and more to start)."""
+    area, subscribe; each client's picture rebuilt from its frames, full then deltas; then slow
+    clients (one fleet for both: it takes 20 s and more to start)."""
     port = free_udp_port()
     s = serve(mavlink=[f"udpin:127.0.0.1:{port}"], live_period_s=0.5)
     with contextlib.ExitStack() as stack:
@@ -471,20 +534,22 @@ def test_live_fleet_in_the_stream(serve: Callable[..., Running]) -> None:
         everything, only_1, far = (
             stack.enter_context(connect(ws_url(s, f"api_key={READ_KEY}{q}"), max_queue=None)) for q in ("", "&vehicles=1", "&area=100000,100000,100100,100100")
         )
+        mirrors = {ws: StreamMirror() for ws in (everything, only_1, far)}
         assert recv(everything)["period_s"] == 0.5
         assert recv(only_1)["vehicles"] == ["1"]
         assert recv(far)["area_enu_m"] == [100000.0, 100000.0, 100100.0, 100100.0]
         stack.enter_context(converging_fleet(port))
         deadline = time.monotonic() + FLEET_START_S
+        mirror = mirrors[everything]
         msg: dict[str, Any] = {}
         while time.monotonic() < deadline:
-            msg = next_of(everything, "snapshot")
-            if len(msg["vehicles"]) == 2 and all(v["position_enu_m"] and v["forecast"] for v in msg["vehicles"]):
+            msg = next_frame(everything, mirror)
+            if len(mirror.vehicles) == 2 and all(v["position_enu_m"] and v["detail"]["forecast"] for v in mirror.vehicles.values()):
                 break
         else:
-            raise AssertionError(f"no snapshot with both vehicles and their forecasts: {msg}")
-        assert msg["reference"] is not None
-        v1, v2 = sorted(msg["vehicles"], key=lambda v: v["sysid"])
+            raise AssertionError(f"no frame with both vehicles and their forecasts: {msg}")
+        assert msg["reference"] is not None and msg["full"] is False  # the first came before the fleet
+        v1, v2 = detailed(mirror)
         assert (v1["sysid"], v2["sysid"], v1["mode"], v1["link_state"], v1["vehicle_type"]) == (1, 2, "MISSION", "live", "paper-quadrotor")
         fc = v1["forecast"]
         assert fc["model"] == "paper-quadrotor@1" and len(fc["t_s"]) == len(fc["positions_m"]) == 60
@@ -492,95 +557,145 @@ def test_live_fleet_in_the_stream(serve: Callable[..., Running]) -> None:
         assert fc["level"] == 0.9 and len(fc["half_width_m"]) == 60
         first_track = len(v1["track_enu_m"])
         # the converging pair's alert, and tracks growing meanwhile
-        alert = None
-        while time.monotonic() < deadline + 20.0 and alert is None:
-            msg = next_of(everything, "snapshot")
-            alert = msg["alerts"][0] if msg["alerts"] else None
-        assert alert is not None, "no alert in the stream"
-        assert {alert["a"], alert["b"]} == {v1["id"], v2["id"]}
+        while time.monotonic() < deadline + 20.0 and not mirror.alerts:
+            msg = next_frame(everything, mirror)
+        assert mirror.alerts, "no alert in the stream"
+        [alert] = mirror.alerts.values()
+        assert {alert["a"], alert["b"]} == {v1["id"], v2["id"]} and alert["id"] == f"{alert['a']}|{alert['b']}"
         assert alert["level"] in ("advisory", "caution", "warning")
         assert 0.0 < alert["time_to_loss_s"] < 60.0 and alert["t_first_loss_s"] > msg["t_s"]
         assert (alert["h_sep_m"], alert["v_sep_m"]) == (50.0, 15.0)
         rest = httpx.get(f"{s.base}/v1/conflicts", headers=s.headers(READ_KEY)).json()["conflicts"]
         assert [(c["a"], c["b"]) for c in rest] == [(alert["a"], alert["b"])]
         for _ in range(4):
-            msg = next_of(everything, "snapshot")
-        track = next(v for v in msg["vehicles"] if v["sysid"] == 1)["track_enu_m"]
-        assert len(track) > first_track
-        assert np.linalg.norm(np.array(track[-1]) - np.array(next(v for v in msg["vehicles"] if v["sysid"] == 1)["position_enu_m"])) < 15.0
+            msg = next_frame(everything, mirror)
+            assert msg["vehicles"] == [] and len(msg["positions"]) == 2  # the identities unchanged, the positions moved
+        d1 = detailed(mirror)[0]
+        assert len(d1["track_enu_m"]) > first_track
+        assert np.linalg.norm(np.array(d1["track_enu_m"][-1]) - np.array(d1["position_enu_m"])) < 15.0
+        # the mirror holds what a new client gets in full
+        with connect(ws_url(s, f"api_key={READ_KEY}"), max_queue=None) as fresh:
+            fresh_mirror = StreamMirror()
+            assert next_frame(fresh, fresh_mirror)["full"] is True
+            for _ in range(20):  # the two at the same frame
+                if fresh_mirror.seq == mirror.seq:
+                    break
+                next_frame(*((fresh, fresh_mirror) if (fresh_mirror.seq or 0) < (mirror.seq or 0) else (everything, mirror)))
+            assert fresh_mirror.seq == mirror.seq and fresh_mirror.state() == mirror.state()
 
         # the filtered clients: vehicle 1 (and its alert) only; nothing far away
-        seen_1 = [next_of(only_1, "snapshot") for _ in range(6)]
-        while not seen_1[-1]["alerts"] and time.monotonic() < deadline + 40.0:
-            seen_1.append(next_of(only_1, "snapshot"))
-        assert all([v["sysid"] for v in m["vehicles"]] in ([], [1]) for m in seen_1)
-        assert [v["sysid"] for v in seen_1[-1]["vehicles"]] == [1] and seen_1[-1]["alerts"][0]["a"] in (v1["id"], v2["id"])
+        m1 = mirrors[only_1]
+        seen_1 = [next_frame(only_1, m1) for _ in range(6)]
+        while not m1.alerts and time.monotonic() < deadline + 40.0:
+            seen_1.append(next_frame(only_1, m1))
+        assert all(row[2] == 1 for m in seen_1 for row in m["vehicles"])
+        assert [d["sysid"] for d in detailed(m1)] == [1] and next(iter(m1.alerts.values()))["a"] in (v1["id"], v2["id"])
         for _ in range(6):
-            m = next_of(far, "snapshot")
-            assert m["vehicles"] == [] and m["alerts"] == []
-        # subscribe: vehicle 2 anywhere
-        far.send(json.dumps({"type": "subscribe", "vehicles": ["2"], "area_enu_m": None}))
-        assert next_of(far, "subscribed") == {"type": "subscribed", "vehicles": ["2"], "area_enu_m": None}
-        m = next_of(far, "snapshot")
-        assert [v["sysid"] for v in m["vehicles"]] == [2] and m["vehicles"][0]["forecast"] is not None
+            m = next_frame(far, mirrors[far])
+            assert m["vehicles"] == m["positions"] == m["alerts"] == []
+        # subscribe: vehicle 2 anywhere, zoomed out
+        far.send(json.dumps({"type": "subscribe", "vehicles": ["2"], "area_enu_m": None, "m_per_px": 5.0}))
+        view = {"type": "subscribed", "vehicles": ["2"], "area_enu_m": None, "m_per_px": 5.0, "max_detail": 100, "selected": []}
+        assert next_of(far, "subscribed") == view
+        m = next_frame(far, mirrors[far])
+        assert m["q_m"] == 4.0 and [row[2] for row in m["vehicles"]] == [2]
+        [d2] = detailed(mirrors[far])
+        assert d2["forecast"] is not None and 2 <= len(d2["forecast"]["positions_m"]) < 60  # decimated to the zoom
+        assert all(c % 4 == 0 for p in d2["forecast"]["positions_m"] for c in p)  # quantised: multiples of 4 m
         # a bad one: an error naming the field, the filter unchanged, the stream goes on
         far.send(json.dumps({"type": "subscribe", "area_enu_m": [1, 2]}))
         error = next_of(far, "error")
         assert error["message"].startswith("area_enu_m")
         for _ in range(2):
-            assert [v["sysid"] for v in next_of(far, "snapshot")["vehicles"]] == [2]
+            next_frame(far, mirrors[far])
+            assert [v["sysid"] for v in mirrors[far].vehicles.values()] == [2]
         for ws in (everything, only_1, far):
             ws.close()
         slow_clients_skip_then_get_dropped(s, v1["id"])
 
 
+def _plan(n: int, shift_m: float) -> dict[str, Any]:
+    """A long declared plan, in the past (the forecasts ignore it)."""
+    return {"waypoints": [{"t_s": -30_000.0 + k, "position_m": [k % 1000 + 0.123 + shift_m, -(k % 777) - 0.456, 50.0 + k % 13]} for k in range(n)]}
+
+
 def slow_clients_skip_then_get_dropped(s: Running, v1_id: str) -> None:
-    """A client that does not read: its slot holds one frame, ``skipped`` counts what it missed, and
-    after a send blocked for the hub's timeout it is dropped. Vehicle 1 gets a long declared plan (in
-    the past: the forecasts ignore it) so that snapshots are large and the socket buffers fill in
-    seconds, not minutes."""
+    """A client that does not read: its slot holds one frame, ``skipped`` counts what it missed, its
+    next frame brings it to the current picture, and after a send blocked for the hub's timeout it
+    is dropped. Vehicle 1's long declared plan changes all the while (in the past: the forecasts
+    ignore it), so that every frame carries it and the socket buffers fill in seconds, not minutes."""
     n = 20_000
-    plan = {"waypoints": [{"t_s": -30_000.0 + k, "position_m": [k % 1000 + 0.123, -(k % 777) - 0.456, 50.0 + k % 13]} for k in range(n)]}
-    assert httpx.put(f"{s.base}/v1/vehicles/{v1_id}/plan", json=plan, headers=s.headers(WRITE_KEY), timeout=30.0).status_code == 200
+    plans = [_plan(n, 0.0), _plan(n, 0.5)]
+    url_plan = f"{s.base}/v1/vehicles/{v1_id}/plan"
+    assert httpx.put(url_plan, json=plans[0], headers=s.headers(WRITE_KEY), timeout=30.0).status_code == 200
+    stop = threading.Event()
+
+    def change_the_plan() -> None:
+        with httpx.Client(headers=s.headers(WRITE_KEY), timeout=30.0) as http:
+            for k in itertools.count(1):
+                if stop.is_set():
+                    return
+                http.put(url_plan, json=plans[k % 2])
+                time.sleep(0.2)
+
+    changer = threading.Thread(target=change_the_plan, daemon=True)
+    changer.start()
     hub = hub_of(s)
     url = ws_url(s, f"api_key={READ_KEY}")
     # max_queue=1: the client stops reading its socket once one message waits; no compression, so
-    # that the snapshots' bytes are what fills the buffers
+    # that the frames' bytes are what fills the buffers
     # close_timeout: the client does not wait long for a close frame behind data it will not read
     options: dict[str, Any] = {"max_queue": 1, "compression": None, "max_size": None, "close_timeout": 1.0}
-    with connect(url, **options) as slow, connect(url, **options) as stalled:
-        assert recv(slow)["type"] == recv(stalled)["type"] == "hello"
-        peers = {f"{ws.socket.getsockname()[0]}:{ws.socket.getsockname()[1]}": ws for ws in (slow, stalled)}
-        wait_until(lambda: {c.peer for c in hub.clients} >= set(peers), 10.0, "both clients in the hub")
-        mine = {c.peer: c for c in hub.clients if c.peer in peers}
-        slow_c = mine[next(p for p, ws in peers.items() if ws is slow)]
-        stalled_c = mine[next(p for p, ws in peers.items() if ws is stalled)]
+    try:
+        with connect(url, **options) as slow, connect(url, **options) as stalled:
+            assert recv(slow)["type"] == recv(stalled)["type"] == "hello"
+            peers = {f"{ws.socket.getsockname()[0]}:{ws.socket.getsockname()[1]}": ws for ws in (slow, stalled)}
+            wait_until(lambda: {c.peer for c in hub.clients} >= set(peers), 10.0, "both clients in the hub")
+            mine = {c.peer: c for c in hub.clients if c.peer in peers}
+            slow_c = mine[next(p for p, ws in peers.items() if ws is slow)]
+            stalled_c = mine[next(p for p, ws in peers.items() if ws is stalled)]
 
-        def skipping() -> bool:
-            assert slow_c.pending_snapshots <= 1 and stalled_c.pending_snapshots <= 1  # never more than one frame held
-            return slow_c.skipped > 0
+            def skipping() -> bool:
+                assert slow_c.pending_snapshots <= 1 and stalled_c.pending_snapshots <= 1  # never more than one frame held
+                return slow_c.skipped > 0
 
-        wait_until(skipping, 60.0, "the slow client to skip a snapshot")
-        # it reads again: what was buffered, then a snapshot that says what it missed
-        msgs = [next_of(slow, "snapshot")]
-        while msgs[-1]["skipped"] == 0:
-            assert len(msgs) < 200, "no snapshot reported skipped > 0"
-            msgs.append(next_of(slow, "snapshot"))
-        assert len(msgs) >= 2 and msgs[-1]["seq"] - msgs[-2]["seq"] > 1  # the skipped ones are not sent later
-        assert len(next(v for v in msgs[-1]["vehicles"] if v["sysid"] == 1)["plan"]["t_s"]) == n
-        # the other never reads again: dropped after a send blocked for send_timeout_s, removed from the hub
-        wait_until(lambda: stalled_c not in hub.clients, 60.0, "the stalled client to be dropped")
-        assert hub.dropped >= 1 and stalled_c.closed
-        # it gets what the kernel had taken, then the connection ends without a close frame: aborted,
-        # what the server still buffered is lost (a polite close would have waited for it to read all)
-        received = 1  # hello
-        with pytest.raises(ConnectionClosed) as info:
-            for _ in range(stalled_c.sent + 1):
-                stalled.recv(timeout=RECV_S)
-                received += 1
-        assert info.value.rcvd is None
-        assert received < stalled_c.sent, (received, stalled_c.sent)
-        # the slow one, reading again, is still served
-        assert next_of(slow, "snapshot")["seq"] > msgs[-1]["seq"]
-        assert slow_c in hub.clients
+            wait_until(skipping, 60.0, "the slow client to skip a frame")
+            # it reads again: what was buffered, then a frame that says what it missed
+            mirror = StreamMirror()
+            msgs = [next_frame(slow, mirror)]
+            while msgs[-1]["skipped"] == 0:
+                assert len(msgs) < 200, "no frame reported skipped > 0"
+                msgs.append(next_frame(slow, mirror))
+            assert msgs[0]["full"] is True and not any(m["full"] for m in msgs[1:])
+            assert len(msgs) >= 2 and msgs[-1]["seq"] - msgs[-2]["seq"] > 1  # the skipped ones are not sent later
+            # its picture is the current one, as a new client gets it
+            for _ in range(100):  # a frame read while it is still the hub's latest
+                frame = hub.latest
+                if frame is not None and frame.seq == mirror.seq:
+                    break
+                next_frame(slow, mirror)
+            assert frame is not None and frame.seq == mirror.seq
+            expected = StreamMirror()
+            expected.apply(full_frame(frame))
+            assert mirror.state() == expected.state()
+            plan = mirror.by_id()[v1_id]["detail"]["plan"]
+            assert len(plan["t_s"]) == n
+            # the other never reads again: dropped after a send blocked for send_timeout_s, removed from the hub
+            wait_until(lambda: stalled_c not in hub.clients, 60.0, "the stalled client to be dropped")
+            assert hub.dropped >= 1 and stalled_c.closed
+            # it gets what the kernel had taken, then the connection ends without a close frame: aborted,
+            # what the server still buffered is lost (a polite close would have waited for it to read all)
+            received = 1  # hello
+            with pytest.raises(ConnectionClosed) as info:
+                for _ in range(stalled_c.sent + 1):
+                    stalled.recv(timeout=RECV_S)
+                    received += 1
+            assert info.value.rcvd is None
+            assert received < stalled_c.sent, (received, stalled_c.sent)
+            # the slow one, reading again, is still served
+            assert next_of(slow, "frame")["seq"] > msgs[-1]["seq"]
+            assert slow_c in hub.clients
+    finally:
+        stop.set()
+        changer.join(timeout=40)
     wait_until(lambda: not hub.clients, 10.0, "the hub to forget closed clients")
