@@ -6,6 +6,13 @@
 // #access_token=... or #api_key=... (a fragment: never sent to the server, so never in its logs)
 // are sent as the stream's first message instead. ?vehicles=1,2 and ?area=x_min,y_min,x_max,y_max
 // are passed on as the stream's filter; ?select=<vehicle id> selects a vehicle from the start.
+//
+// The stream sends a full frame first, then what changed (service/stream/__init__.py has the
+// format): the page keeps its picture (vehicles by key, alerts by id) and applies each frame. It
+// tells the stream what it shows: the map's area (with a margin; none while it fits the view to the
+// vehicles) and metres per pixel whenever the map pans or zooms, and the selected vehicle, which
+// alone gets its full detail. Many vehicles are drawn as dots; tracks, forecasts and labels only for
+// those the stream gave details (a view with few vehicles, and the selected one).
 "use strict";
 
 (() => {
@@ -20,6 +27,11 @@
   const TUBE_SUBSTEPS = 4; // ellipses drawn between two forecast points, so that the band is continuous
   const PICK_RADIUS_PX = 16;
   const TRACK_STEP_S = 1.0; // the stream's nominal spacing of track points
+  const VIEW_SEND_MS = 250; // the map's view is sent to the stream at most this often
+  const VIEW_MARGIN = 0.5; // the area asked for: the visible one, widened by this share of its size each side
+  const MAX_LISTED = 200; // vehicles in the side list at most (the selected first, then those with details)
+  const MAX_ALERTS_LISTED = 100;
+  const LABELS_UP_TO = 300; // vehicles drawn with their name and altitude when no more are shown
 
   const $ = (id) => document.getElementById(id);
   const el = {
@@ -44,12 +56,16 @@
     skipped: 0,
     receivedAt: 0, // performance.now() of the last snapshot
     reference: null,
-    vehicles: new Map(), // id -> vehicle of the last snapshot
-    alerts: [],
-    colours: new Map(), // id -> colour, stable while the page lives
-    history: new Map(), // id -> [[t_s, z_m], ...] as seen by this page
+    vehicles: new Map(), // key -> {k, id, sysid, link_state, state, pos, heading, detail}
+    byId: new Map(), // id -> key
+    alerts: new Map(), // alert id -> alert
+    sortedAlerts: [],
+    history: new Map(), // id -> [[t_s, z_m], ...] as seen by this page (vehicles with details)
     selected: query.get("select"),
     message: "",
+    bytes: 0, // characters of the stream's messages received since the page loaded (ASCII JSON: bytes)
+    frames: 0,
+    sentView: "",
   };
 
   const view = { cx: 0, cy: 0, scale: 1, auto: true, w: 0, h: 0, dpr: 1, fitted: false };
@@ -63,6 +79,7 @@
     url.protocol = window.location.protocol === "https:" ? "wss:" : "ws:";
     url.hash = "";
     url.search = "";
+    if (state.selected) url.searchParams.set("selected", state.selected);
     for (const name of ["access_token", "api_key", "vehicles", "area"]) {
       const value = query.get(name);
       if (value) url.searchParams.set(name, value);
@@ -88,6 +105,7 @@
       updateStatus();
     });
     socket.addEventListener("message", (event) => {
+      state.bytes += typeof event.data === "string" ? event.data.length : 0;
       let msg;
       try {
         msg = JSON.parse(event.data);
@@ -102,7 +120,7 @@
       state.socket = null;
       if (event.code === CLOSE_POLICY) {
         // the same code refuses a bad filter in the page's URL; its reason starts with the parameter's name
-        state.phase = /^(vehicles|area)\b/.test(event.reason || "") ? "refused" : "auth-failed";
+        state.phase = /^(vehicles|area|selected|m_per_px|max_detail)\b/.test(event.reason || "") ? "refused" : "auth-failed";
         state.message = event.reason || "the service refused the credentials";
         updateStatus();
         return; // retrying would fail the same way
@@ -130,11 +148,13 @@
         state.authMode = msg.auth;
         state.periodS = Number(msg.period_s) > 0 ? Number(msg.period_s) : 1.0;
         state.version = msg.version || null;
+        state.sentView = "";
+        sendView();
         updateStatus();
         break;
-      case "snapshot":
+      case "frame":
         state.phase = "connected";
-        onSnapshot(msg);
+        onFrame(msg);
         break;
       case "error":
         state.message = `service: ${msg.message}`;
@@ -145,34 +165,97 @@
     }
   }
 
-  function onSnapshot(msg) {
+  function colourOf(v) {
+    return PALETTE[v.k % PALETTE.length];
+  }
+
+  function vehicleOf(id) {
+    const k = state.byId.get(String(id));
+    return k === undefined ? null : state.vehicles.get(k);
+  }
+
+  function applyFrame(msg) {
+    if (msg.full) { state.vehicles.clear(); state.byId.clear(); state.alerts.clear(); }
+    for (const k of msg.removed) {
+      const v = state.vehicles.get(k);
+      if (v) { state.byId.delete(v.id); state.history.delete(v.id); state.vehicles.delete(k); }
+    }
+    for (const [k, id, sysid, linkState, vstate] of msg.vehicles) {
+      let v = state.vehicles.get(k);
+      if (!v) { v = { k, pos: null, heading: null, detail: null }; state.vehicles.set(k, v); }
+      Object.assign(v, { id: String(id), sysid, link_state: linkState, state: vstate });
+      state.byId.set(v.id, k);
+    }
+    for (const [k, x, y, z, heading] of msg.positions) {
+      const v = state.vehicles.get(k);
+      if (v) { v.pos = x === null ? null : [x, y, z]; v.heading = heading; }
+    }
+    for (const k of msg.details_removed) {
+      const v = state.vehicles.get(k);
+      if (v) { v.detail = null; state.history.delete(v.id); }
+    }
+    for (const d of msg.details) {
+      const v = state.vehicles.get(d.k);
+      if (v) v.detail = d;
+    }
+    for (const id of msg.alerts_removed) state.alerts.delete(id);
+    for (const a of msg.alerts) state.alerts.set(a.id, a);
+  }
+
+  function onFrame(msg) {
     state.seq = msg.seq;
     state.tS = msg.t_s;
     state.skipped = msg.skipped || 0;
     state.reference = msg.reference || null;
     state.receivedAt = performance.now();
-    const next = new Map();
-    for (const v of msg.vehicles || []) {
-      const id = String(v.id);
-      next.set(id, v);
-      if (!state.colours.has(id)) state.colours.set(id, PALETTE[state.colours.size % PALETTE.length]);
-      if (v.position_enu_m) {
-        const t = msg.t_s - (Number(v.data_age_s) || 0);
-        const h = state.history.get(id) || [];
-        if (!h.length || t > h[h.length - 1][0] + 1e-6) h.push([t, v.position_enu_m[2]]);
-        while (h.length && h[0][0] < msg.t_s - HISTORY_KEEP_S) h.shift();
-        state.history.set(id, h);
-      }
+    state.frames += 1;
+    applyFrame(msg);
+    for (const v of state.vehicles.values()) {
+      const d = v.detail;
+      if (!d || !d.position_enu_m) continue;
+      const t = msg.t_s - (Number(d.data_age_s) || 0);
+      const h = state.history.get(v.id) || [];
+      if (!h.length || t > h[h.length - 1][0] + 1e-6) h.push([t, d.position_enu_m[2]]);
+      while (h.length && h[0][0] < msg.t_s - HISTORY_KEEP_S) h.shift();
+      state.history.set(v.id, h);
     }
-    for (const id of state.history.keys()) if (!next.has(id)) state.history.delete(id);
-    state.vehicles = next;
-    state.alerts = (msg.alerts || []).slice().sort(
+    state.sortedAlerts = [...state.alerts.values()].sort(
       (p, q) => (LEVEL_RANK[q.level] || 0) - (LEVEL_RANK[p.level] || 0) || ttl(p) - ttl(q));
     if (view.auto) fitView();
     renderVehicles();
     renderAlerts();
     updateStatus();
     requestDraw();
+  }
+
+  // what the map shows, for the stream: its area (none while fitting the view to the vehicles) and its
+  // metres per pixel; and the selected vehicle. Sent when it changed, at most every VIEW_SEND_MS.
+  let viewTimer = null;
+  function sendView() {
+    if (viewTimer !== null) return;
+    viewTimer = window.setTimeout(() => {
+      viewTimer = null;
+      const socket = state.socket;
+      if (!socket || socket.readyState !== WebSocket.OPEN || state.phase !== "connected" || view.w < 10) return;
+      // metres per pixel rounded down to a power of two (what the stream's quantum takes from it), and
+      // the area on a grid of half the view's size: the view is sent again only when that changes
+      const mPerPx = 2 ** Math.floor(Math.log2(1 / view.scale));
+      const msg = { type: "subscribe", m_per_px: Math.min(1e5, Math.max(1e-3, mPerPx)), selected: state.selected ? [state.selected] : [] };
+      if (!query.get("area")) {
+        if (view.auto) {
+          msg.area_enu_m = null;
+        } else {
+          const [x0, y1] = toWorld(0, 0), [x1, y0] = toWorld(view.w, view.h);
+          const mx = (x1 - x0) * VIEW_MARGIN, my = (y1 - y0) * VIEW_MARGIN;
+          const g = niceStep(Math.max(x1 - x0, y1 - y0) / 2);
+          msg.area_enu_m = [Math.floor((x0 - mx) / g) * g, Math.floor((y0 - my) / g) * g, Math.ceil((x1 + mx) / g) * g, Math.ceil((y1 + my) / g) * g];
+        }
+      }
+      const text = JSON.stringify(msg);
+      if (text === state.sentView) return;
+      state.sentView = text;
+      socket.send(text);
+    }, VIEW_SEND_MS);
   }
 
   function ttl(alert) {
@@ -209,11 +292,13 @@
     return `#${v.sysid}`;
   }
 
-  function worstAlertOf(id) {
-    let worst = null;
-    for (const a of state.alerts) {
-      if (String(a.a) !== id && String(a.b) !== id && String(a.vehicle) !== id) continue;
-      if (!worst || (LEVEL_RANK[a.level] || 0) > (LEVEL_RANK[worst.level] || 0)) worst = a;
+  function worstAlerts() {
+    const worst = new Map(); // vehicle id -> its worst alert
+    for (const a of state.alerts.values()) {
+      for (const id of a.kind === "conformance" ? [a.vehicle] : [a.a, a.b]) {
+        const w = worst.get(String(id));
+        if (!w || (LEVEL_RANK[a.level] || 0) > (LEVEL_RANK[w.level] || 0)) worst.set(String(id), a);
+      }
     }
     return worst;
   }
@@ -230,11 +315,16 @@
     return x === null || x === undefined || !Number.isFinite(Number(x)) ? "–" : Number(x).toFixed(digits);
   }
 
+  // the side list: the vehicles the stream gave details (a view with few vehicles; the selected one),
+  // at most MAX_LISTED; the others are dots on the map
   function renderVehicles() {
-    const ids = [...state.vehicles.keys()].sort((p, q) => state.vehicles.get(p).sysid - state.vehicles.get(q).sysid || (p < q ? -1 : 1));
+    const listed = [...state.vehicles.values()].filter((v) => v.detail).sort((p, q) =>
+      (q.id === state.selected) - (p.id === state.selected) || p.sysid - q.sysid || (p.id < q.id ? -1 : 1)).slice(0, MAX_LISTED);
+    listed.sort((p, q) => p.sysid - q.sysid || (p.id < q.id ? -1 : 1));
     const existing = new Map([...el.vehicles.children].map((li) => [li.dataset.vehicleId, li]));
-    ids.forEach((id, index) => {
-      const v = state.vehicles.get(id);
+    const worstOf = worstAlerts();
+    listed.forEach((vehicle, index) => {
+      const id = vehicle.id, v = vehicle.detail;
       let li = existing.get(id);
       if (!li) {
         li = document.createElement("li");
@@ -244,10 +334,10 @@
       existing.delete(id);
       li.replaceChildren();
       const swatch = child(li, "span", "swatch");
-      swatch.style.background = state.colours.get(id);
+      swatch.style.background = colourOf(vehicle);
       const name = child(li, "span", "name", shortName(v));
       child(name, "span", "type", ` ${v.vehicle_type}`).style.fontWeight = "400";
-      const worst = worstAlertOf(id);
+      const worst = worstOf.get(id);
       if (worst) child(name, "span", `badge ${worst.level}`, worst.level);
       child(li, "span", "alt", v.position_enu_m ? `z ${fmt(v.position_enu_m[2])} m` : "no position");
       if (v.position_geo) {
@@ -266,19 +356,21 @@
       if (el.vehicles.children[index] !== li) el.vehicles.insertBefore(li, el.vehicles.children[index] || null);
     });
     for (const li of existing.values()) li.remove();
-    el.vehicleCount.textContent = `(${ids.length})`;
-    el.noVehicles.hidden = ids.length > 0;
+    const n = state.vehicles.size;
+    el.vehicleCount.textContent = listed.length < n ? `(${n}, ${listed.length} listed)` : `(${n})`;
+    el.noVehicles.hidden = listed.length === n && n > 0;
+    el.noVehicles.textContent = n === 0 ? "no vehicles yet" : `${n - listed.length} more on the map: zoom in, or click one, to list it`;
     renderSelected();
   }
 
   function nameOf(id) {
-    const v = state.vehicles.get(String(id));
+    const v = vehicleOf(id);
     return v ? shortName(v) : String(id);
   }
 
   function renderAlerts() {
     el.alerts.replaceChildren();
-    for (const a of state.alerts) {
+    for (const a of state.sortedAlerts.slice(0, MAX_ALERTS_LISTED)) {
       const li = document.createElement("li");
       if (a.kind === "conformance") {  // a vehicle leaving (or predicted to leave) its declared intent
         li.dataset.vehicle = String(a.vehicle);
@@ -305,13 +397,15 @@
       li.addEventListener("click", () => select(String(a.a)));
       el.alerts.appendChild(li);
     }
-    el.alertCount.textContent = `(${state.alerts.length})`;
-    el.noAlerts.hidden = state.alerts.length > 0;
+    const n = state.alerts.size;
+    el.alertCount.textContent = n > MAX_ALERTS_LISTED ? `(${n}, ${MAX_ALERTS_LISTED} listed)` : `(${n})`;
+    el.noAlerts.hidden = n > 0;
   }
 
   function select(id) {
     state.selected = id;
     for (const li of el.vehicles.children) li.classList.toggle("selected", li.dataset.vehicleId === id);
+    sendView(); // the stream sends its full detail from the next frame on
     renderSelected();
     requestDraw();
   }
@@ -319,11 +413,14 @@
   function renderSelected() {
     const id = state.selected;
     el.selected.textContent = id || "none";
-    const v = id ? state.vehicles.get(id) : null;
+    const vehicle = id ? vehicleOf(id) : null;
+    const v = vehicle ? vehicle.detail : null;
     if (!id) {
       el.selectedInfo.textContent = "click a vehicle on the map or in the list";
-    } else if (!v) {
+    } else if (!vehicle) {
       el.selectedInfo.textContent = "not in the stream (any more)";
+    } else if (!v) {
+      el.selectedInfo.textContent = `${shortName(vehicle)} · waiting for its detail`;
     } else {
       const fc = v.forecast;
       const model = fc ? `forecast ${fc.model}${fc.level ? `, ${Math.round(fc.level * 100)} % interval` : ", no interval"}` : "no forecast";
@@ -359,8 +456,10 @@
       x0 = Math.min(x0, p[0] - r); x1 = Math.max(x1, p[0] + r);
       y0 = Math.min(y0, p[1] - r); y1 = Math.max(y1, p[1] + r);
     };
-    for (const v of state.vehicles.values()) {
-      add(v.position_enu_m);
+    for (const vehicle of state.vehicles.values()) {
+      add(vehicle.pos);
+      const v = vehicle.detail;
+      if (!v) continue;
       for (const p of v.track_enu_m || []) add(p);
       if (v.forecast) v.forecast.positions_m.forEach((p, i) => add(p, v.forecast.half_width_m ? Math.max(v.forecast.half_width_m[i][0], v.forecast.half_width_m[i][1]) : 0));
       if (v.plan) for (const p of v.plan.positions_m) add(p);
@@ -507,12 +606,13 @@
     ctx.clearRect(0, 0, w, h);
     ctx.fillStyle = "#ffffff"; ctx.fillRect(0, 0, w, h);
     drawGrid(ctx);
-    const vehicles = [...state.vehicles.entries()];
-    for (const [id, v] of vehicles) if (v.forecast) drawTube(ctx, v.forecast, state.colours.get(id));
-    for (const [id, v] of vehicles) {
-      const colour = state.colours.get(id);
+    const vehicles = [...state.vehicles.values()];
+    const detailed = vehicles.filter((v) => v.detail);
+    for (const vehicle of detailed) if (vehicle.detail.forecast) drawTube(ctx, vehicle.detail.forecast, colourOf(vehicle));
+    for (const vehicle of detailed) {
+      const colour = colourOf(vehicle), v = vehicle.detail, here = vehicle.pos;
       if (v.plan && v.plan.positions_m.length) {
-        const pts = v.position_enu_m ? [v.position_enu_m, ...v.plan.positions_m] : v.plan.positions_m;
+        const pts = here ? [here, ...v.plan.positions_m] : v.plan.positions_m;
         ctx.setLineDash([7, 5]); ctx.strokeStyle = colour; ctx.lineWidth = 1.6;
         polyline(ctx, pts); ctx.stroke(); ctx.setLineDash([]);
         ctx.fillStyle = colour;
@@ -523,7 +623,7 @@
         polyline(ctx, v.track_enu_m); ctx.stroke(); ctx.globalAlpha = 1;
       }
       if (v.forecast && v.forecast.positions_m.length) {
-        const pts = v.position_enu_m ? [v.position_enu_m, ...v.forecast.positions_m] : v.forecast.positions_m;
+        const pts = here ? [here, ...v.forecast.positions_m] : v.forecast.positions_m;
         ctx.strokeStyle = colour; ctx.lineWidth = 2.2;
         polyline(ctx, pts); ctx.stroke();
         const fc = v.forecast, t0 = state.tS ?? fc.t_s[0];
@@ -543,20 +643,21 @@
       }
     }
     // conflicts: the pair joined in the alert's colour, the predicted closest approach, the time to loss
-    for (const a of [...state.alerts].reverse()) {
-      const va = state.vehicles.get(String(a.a)), vb = state.vehicles.get(String(a.b));
-      if (!va || !vb || !va.position_enu_m || !vb.position_enu_m) continue;
+    for (const a of [...state.sortedAlerts].reverse()) {
+      const va = vehicleOf(a.a), vb = vehicleOf(a.b);
+      if (!va || !vb || !va.pos || !vb.pos) continue;
       const colour = LEVEL_COLOUR[a.level] || LEVEL_COLOUR.advisory;
-      const [ax, ay] = toScreen(va.position_enu_m[0], va.position_enu_m[1]);
-      const [bx, by] = toScreen(vb.position_enu_m[0], vb.position_enu_m[1]);
+      const [ax, ay] = toScreen(va.pos[0], va.pos[1]);
+      const [bx, by] = toScreen(vb.pos[0], vb.pos[1]);
       ctx.strokeStyle = colour; ctx.lineWidth = 3; ctx.globalAlpha = 0.85;
       ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(bx, by); ctx.stroke();
       ctx.globalAlpha = 1;
       for (const [sx, sy] of [[ax, ay], [bx, by]]) {
         ctx.lineWidth = 3; ctx.beginPath(); ctx.arc(sx, sy, 13, 0, 2 * Math.PI); ctx.stroke();
       }
-      const pa = va.forecast && interpolate(va.forecast.t_s, va.forecast.positions_m, a.t_cpa_s);
-      const pb = vb.forecast && interpolate(vb.forecast.t_s, vb.forecast.positions_m, a.t_cpa_s);
+      const fa = va.detail && va.detail.forecast, fb = vb.detail && vb.detail.forecast;
+      const pa = fa && interpolate(fa.t_s, fa.positions_m, a.t_cpa_s);
+      const pb = fb && interpolate(fb.t_s, fb.positions_m, a.t_cpa_s);
       if (pa && pb) {
         ctx.lineWidth = 2;
         for (const p of [pa, pb]) {
@@ -568,25 +669,45 @@
       const text = `${a.level.toUpperCase()} · ${!Number.isFinite(t) ? "no loss in horizon" : t > 0 ? `loss in ${t.toFixed(0)} s` : "separation lost"}`;
       label(ctx, text, (ax + bx) / 2, (ay + by) / 2 - 22, colour);
     }
-    for (const [id, v] of vehicles) {
-      if (!v.position_enu_m) continue;
-      const colour = state.colours.get(id);
-      const [sx, sy] = toScreen(v.position_enu_m[0], v.position_enu_m[1]);
-      if (id === state.selected) {
+    // the vehicles on screen: markers with a heading and a label when few, dots (one path per colour) when many
+    const onScreen = [];
+    for (const v of vehicles) {
+      if (!v.pos) continue;
+      const [sx, sy] = toScreen(v.pos[0], v.pos[1]);
+      if (sx >= -20 && sy >= -20 && sx <= w + 20 && sy <= h + 20) onScreen.push([v, sx, sy]);
+    }
+    if (onScreen.length > LABELS_UP_TO) {
+      const byColour = new Map();
+      for (const item of onScreen) {
+        const c = colourOf(item[0]);
+        if (!byColour.has(c)) byColour.set(c, []);
+        byColour.get(c).push(item);
+      }
+      for (const [colour, items] of byColour) {
+        ctx.fillStyle = colour;
+        ctx.beginPath();
+        for (const [, sx, sy] of items) ctx.rect(sx - 2, sy - 2, 4, 4);
+        ctx.fill();
+      }
+    }
+    for (const [v, sx, sy] of onScreen) {
+      const many = onScreen.length > LABELS_UP_TO;
+      if (many && !v.detail && v.id !== state.selected) continue;
+      const colour = colourOf(v);
+      if (v.id === state.selected) {
         ctx.strokeStyle = "#1d2330"; ctx.lineWidth = 1.5; ctx.setLineDash([3, 3]);
         ctx.beginPath(); ctx.arc(sx, sy, 19, 0, 2 * Math.PI); ctx.stroke(); ctx.setLineDash([]);
       }
-      const vel = v.velocity_enu_m_s;
-      if (vel && Math.hypot(vel[0], vel[1]) > 0.3) {
-        const n = Math.hypot(vel[0], vel[1]);
+      if (v.heading !== null && v.heading !== undefined) {
+        const rad = (v.heading * Math.PI) / 180;
         ctx.strokeStyle = colour; ctx.lineWidth = 2;
-        ctx.beginPath(); ctx.moveTo(sx, sy); ctx.lineTo(sx + (vel[0] / n) * 16, sy - (vel[1] / n) * 16); ctx.stroke();
+        ctx.beginPath(); ctx.moveTo(sx, sy); ctx.lineTo(sx + Math.sin(rad) * 16, sy - Math.cos(rad) * 16); ctx.stroke();
       }
       ctx.beginPath(); ctx.arc(sx, sy, 7, 0, 2 * Math.PI);
       ctx.fillStyle = v.link_state === "live" ? colour : "#ffffff"; ctx.fill();
       ctx.strokeStyle = v.link_state === "live" ? "#ffffff" : colour; ctx.lineWidth = 2; ctx.stroke();
       ctx.font = "600 12px system-ui, sans-serif"; ctx.fillStyle = "#1d2330"; ctx.textAlign = "left"; ctx.textBaseline = "top";
-      ctx.fillText(`${shortName(v)}  z ${fmt(v.position_enu_m[2], 0)} m`, sx + 10, sy + 8);
+      ctx.fillText(`${shortName(v)}  z ${fmt(v.pos[2], 0)} m`, sx + 10, sy + 8);
     }
     drawScaleBar(ctx);
     if (!vehicles.length) {
@@ -594,8 +715,10 @@
       ctx.fillText(state.phase === "connected" ? "no vehicles in the stream" : "waiting for the stream…", w / 2, h / 2);
     }
     el.map.dataset.vehicles = String(vehicles.length);
-    el.map.dataset.alerts = String(state.alerts.length);
+    el.map.dataset.drawn = String(onScreen.length);
+    el.map.dataset.alerts = String(state.alerts.size);
     updateReadout();
+    sendView();
   }
 
   // The service converts (GET /v1/frame/geodetic, exact on the WGS-84 ellipsoid): the page does no
@@ -661,7 +784,8 @@
     ctx.clearRect(0, 0, w, h);
     ctx.fillStyle = "#ffffff"; ctx.fillRect(0, 0, w, h);
     const id = state.selected;
-    const v = id ? state.vehicles.get(id) : null;
+    const vehicle = id ? vehicleOf(id) : null;
+    const v = vehicle ? vehicle.detail : null; // the selected vehicle's detail, in full
     el.alt.dataset.vehicleId = v ? id : "";
     if (!v || state.tS === null) {
       el.alt.dataset.points = "0";
@@ -713,7 +837,7 @@
     ctx.textAlign = "right"; ctx.textBaseline = "bottom"; ctx.fillText("t − now, s", w - R, h - 1);
     ctx.save(); ctx.translate(10, T); ctx.rotate(-Math.PI / 2); ctx.textAlign = "right"; ctx.textBaseline = "top";
     ctx.fillText("z, m", 0, -8); ctx.restore();
-    const colour = state.colours.get(id);
+    const colour = colourOf(vehicle);
     let points = 0;
     ctx.save();
     ctx.beginPath(); ctx.rect(L, T, w - L - R, h - T - B); ctx.clip();
@@ -760,11 +884,11 @@
 
   function pick(px, py) {
     let best = null, bestD = PICK_RADIUS_PX;
-    for (const [id, v] of state.vehicles) {
-      if (!v.position_enu_m) continue;
-      const [sx, sy] = toScreen(v.position_enu_m[0], v.position_enu_m[1]);
+    for (const v of state.vehicles.values()) {
+      if (!v.pos) continue;
+      const [sx, sy] = toScreen(v.pos[0], v.pos[1]);
       const d = Math.hypot(sx - px, sy - py);
-      if (d <= bestD) { best = id; bestD = d; }
+      if (d <= bestD) { best = v.id; bestD = d; }
     }
     return best;
   }
@@ -842,11 +966,25 @@
   // for tests and the console: where a vehicle is drawn (CSS pixels from the map's top left corner)
   window.trajcast = Object.freeze({
     screenOf: (id) => {
-      const v = state.vehicles.get(String(id));
-      return v && v.position_enu_m ? toScreen(v.position_enu_m[0], v.position_enu_m[1]) : null;
+      const v = vehicleOf(id);
+      return v && v.pos ? toScreen(v.pos[0], v.pos[1]) : null;
     },
     selected: () => state.selected,
+    sentView: () => state.sentView, // the last subscribe message the page sent (its view), JSON
     view: () => ({ cx: view.cx, cy: view.cy, scale: view.scale, auto: view.auto }),
+    // what the page received from the stream: characters (bytes: the JSON is ASCII), frames, vehicles held
+    received: () => ({ bytes: state.bytes, frames: state.frames, seq: state.seq, vehicles: state.vehicles.size, detailed: [...state.vehicles.values()].filter((v) => v.detail).length }),
+    // the ids of the vehicles drawn within the map (CSS pixels), for tests
+    idsOnScreen: (limit) => {
+      const out = [];
+      for (const v of state.vehicles.values()) {
+        if (!v.pos) continue;
+        const [sx, sy] = toScreen(v.pos[0], v.pos[1]);
+        if (sx > 40 && sy > 40 && sx < view.w - 40 && sy < view.h - 40) out.push(v.id);
+        if (out.length >= limit) break;
+      }
+      return out;
+    },
   });
 
   setAuto(true);

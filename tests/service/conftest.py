@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -9,6 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 import uvicorn
@@ -20,6 +22,9 @@ READ_KEY = "read-key-0123456789"
 WRITE_KEY = "write-key-0123456789"
 ADMIN_KEY = "admin-key-0123456789"
 KEYS = {READ_KEY: "trajcast.read", WRITE_KEY: "trajcast.write", ADMIN_KEY: "trajcast.admin"}
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+BROWSER_WAIT_S = 30.0
 START_TIMEOUT_S = 90.0  # the service in a thread: imports, the models, numba's cached kernels, on a busy 2-core machine
 FLEET_START_S = 120.0  # `trajcast fleet` started until the service has its vehicles: an interpreter, imports, take-off; a wait, not what is tested
 
@@ -67,3 +72,31 @@ def serve(tmp_path: Path) -> Iterator[Callable[..., Running]]:
         server.should_exit = True
         thread.join(timeout=15)
         assert not thread.is_alive(), "the service did not stop within 15 s"
+
+
+@pytest.fixture
+def browser(monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
+    """Headless chromium through chromedriver, both from Debian; skipped without them (failed on CI)."""
+    missing = [str(p) for p in (CHROMIUM, CHROMEDRIVER) if not p.exists()]
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        missing.append("the selenium package")
+    if missing:
+        message = f"the web view's browser test needs {', '.join(missing)} (apt-get install chromium chromium-driver)"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    monkeypatch.setenv("SE_OFFLINE", "true")  # never let Selenium Manager download anything
+    options = webdriver.ChromeOptions()
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,900", "--lang=en"):
+        options.add_argument(arg)
+    options.binary_location = str(CHROMIUM)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=options)
+    driver.set_page_load_timeout(BROWSER_WAIT_S)
+    try:
+        yield driver
+    finally:
+        driver.quit()

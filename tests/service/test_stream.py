@@ -256,7 +256,14 @@ def test_snapshot_message_from_a_hand_made_cycle() -> None:
     frame = hub.build(snap, tracked_alerts(found, {}), plans, reference, force=True)
     assert frame is not None
     msg = full_frame(frame, skipped=3)
-    assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped", "full", "q_m")} == {"type": "frame", "seq": 1, "t_s": 100.0, "skipped": 3, "full": True, "q_m": None}
+    assert {k: msg[k] for k in ("type", "seq", "t_s", "skipped", "full", "q_m")} == {
+        "type": "frame",
+        "seq": 1,
+        "t_s": 100.0,
+        "skipped": 3,
+        "full": True,
+        "q_m": None,
+    }
     assert msg["reference"] == {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0, "alt_wgs84_m": None}
     assert [row[1:] for row in msg["vehicles"]] == [[a, 1, "live", "ok"], [b, 2, "live", "ok"], [c, 3, "no_heartbeat", "ok"]]
     keys = [row[0] for row in msg["vehicles"]]
