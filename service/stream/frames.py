@@ -91,24 +91,26 @@ class StreamFrame:
     points_xy: NDArray[np.float64]  # (M, 2) what the area filter looks at: positions and forecast points
     owner: NDArray[np.intp]  # (M,) index of the vehicle of each point
     identities: tuple[str, ...]  # per vehicle: its identity's JSON (see service.stream)
-    _positions: dict[float | None, list[str]] = field(default_factory=dict, repr=False)
+    _positions: dict[float | None, dict[int, str]] = field(default_factory=dict, repr=False)
+    _headings: NDArray[np.float64] | None = field(default=None, repr=False)
     _details: dict[tuple[int, float | None], str] = field(default_factory=dict, repr=False)
     cache: dict[Any, Any] = field(default_factory=dict, repr=False)  # the views' pictures and messages (service.stream.views)
 
     def __len__(self) -> int:
         return len(self.ids)
 
-    def positions(self, q: float | None) -> list[str]:
-        """Every vehicle's ``[k, x, y, z, heading_deg]`` at the quantum q (None: mm), as JSON."""
-        cached = self._positions.get(q)
-        if cached is None:
-            pos = quantise(self.pos_enu_m, q)
-            heading = heading_deg(self.vel_enu_m_s)
-            cached = self._positions[q] = [
-                dumps([k, *(p if all(c is not None for c in p) else (None, None, None)), None if math.isnan(h) else int(h)])
-                for k, p, h in zip(self.keys, pos, heading.tolist(), strict=True)
-            ]
-        return cached
+    def positions(self, q: float | None, idx: Sequence[int]) -> list[str]:
+        """Vehicles idx's ``[k, x, y, z, heading_deg]`` at the quantum q (None: mm), as JSON."""
+        cache = self._positions.setdefault(q, {})
+        missing = [i for i in idx if i not in cache]
+        if missing:
+            if self._headings is None:
+                self._headings = heading_deg(self.vel_enu_m_s)
+            pos = quantise(self.pos_enu_m[missing], q)
+            for i, p, h in zip(missing, pos, self._headings[missing].tolist(), strict=True):
+                xyz = p if all(c is not None for c in p) else (None, None, None)
+                cache[i] = dumps([self.keys[i], *xyz, None if math.isnan(h) else int(h)])
+        return [cache[i] for i in idx]
 
     def detail(self, i: int, q: float | None) -> str:
         """Vehicle i's detail at the quantum q (None: in full), as JSON."""

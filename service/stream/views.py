@@ -49,14 +49,14 @@ def picture(frame: StreamFrame, view: StreamFilter) -> Picture:
         return cached
     in_view, selected, shown = _shown(frame, view)
     q = quantum(view.m_per_px)
-    keys, identities, positions = frame.keys, frame.identities, frame.positions(q)
+    keys, identities = frame.keys, frame.identities
     idx = np.flatnonzero(shown).tolist()
     details = {keys[i]: frame.detail(i, None) for i in np.flatnonzero(selected).tolist()}
     viewed = np.flatnonzero(in_view & ~selected).tolist()
     if int(in_view.sum()) <= view.max_detail:
         details.update((keys[i], frame.detail(i, q)) for i in viewed)
     alerts = {aid: text for (aid, text), (i, j) in zip(frame.alerts, frame.alert_pairs, strict=True) if (i >= 0 and shown[i]) or (j >= 0 and shown[j])}
-    pic = Picture(q, {keys[i]: identities[i] for i in idx}, {keys[i]: positions[i] for i in idx}, details, alerts)
+    pic = Picture(q, {keys[i]: identities[i] for i in idx}, dict(zip((keys[i] for i in idx), frame.positions(q, idx), strict=True)), details, alerts)
     frame.cache[("picture", view)] = pic
     return pic
 

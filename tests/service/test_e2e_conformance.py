@@ -128,8 +128,8 @@ def test_a_vehicle_drifting_off_its_declared_intent_is_warned_before_it_leaves(
         metrics = httpx.get(f"{s.base}/metrics", headers=read, timeout=TIMEOUT).text
         assert 'trajcast_conformance_vehicles{state="nonconforming"} 1.0' in metrics, metrics[-2000:]
         with connect(ws_url(s, f"api_key={READ_KEY}")) as ws:
-            snap = next_of(ws, "snapshot")
-        [v] = snap["vehicles"]
+            snap = next_of(ws, "frame")  # the first: in full, the vehicle's detail with it
+        [v] = snap["details"]
         assert v["conformance"]["state"] == "nonconforming" and v["conformance"]["warned_s"] == pytest.approx(out["warned_s"], abs=1e-3)
         [alert] = [a for a in snap["alerts"] if a.get("kind") == "conformance"]
         assert alert["vehicle"] == uid and alert["level"] == "warning" and alert["state"] == "nonconforming"

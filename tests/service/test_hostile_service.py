@@ -112,9 +112,7 @@ def test_the_fleet_keeps_its_conflict_under_every_hostile_sender(serve: Callable
         assert everything["truncated"] is True and len(everything["conflicts"]) <= s.settings.max_conflicts
         # the stream still flows, with the real pair and the real frame
         with connect(s.base.replace("http://", "ws://") + f"/v1/stream?api_key={READ_KEY}&vehicles=1,2", open_timeout=10) as ws:
-            snap = _wait(
-                "a snapshot with the pair", lambda: (m := json.loads(ws.recv(timeout=10))).get("type") == "snapshot" and len(m["vehicles"]) == 2 and m, 20.0
-            )
+            snap = _wait("a frame with the pair", lambda: (m := json.loads(ws.recv(timeout=10))).get("type") == "frame" and len(m["vehicles"]) == 2 and m, 20.0)
         ref = snap["reference"]
         assert ref["lat_deg"] == pytest.approx(H.REFERENCE[0], abs=1e-4) and ref["lon_deg"] == pytest.approx(H.REFERENCE[1], abs=1e-4)
     finally:

@@ -357,7 +357,7 @@ def _stream_snapshot(base: str, timeout_s: float = 5.0) -> int:
             while time.monotonic() < deadline:
                 raw = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
                 msg = json.loads(raw)
-                if msg.get("type") == "snapshot" and msg.get("vehicles"):
+                if msg.get("type") == "frame" and msg.get("vehicles"):  # the first frame is a full one
                     return len(raw)
     except Exception:
         return 0

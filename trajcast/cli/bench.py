@@ -122,15 +122,21 @@ def run_ingest(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_conflicts(args: argparse.Namespace) -> int:
-    from trajcast.bench.conflicts import bench_conflicts, print_rows
+def _run_rows(module: str, bench: str) -> Callable[[argparse.Namespace], int]:
+    """A bench whose ``bench(quick=...)`` returns JSON-ready rows that its ``print_rows`` prints."""
 
-    rows = bench_conflicts(quick=args.quick)
-    if args.json:
-        _print_json({"rows": rows})
-    else:
-        print_rows(rows)
-    return 0
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        mod = importlib.import_module(f"trajcast.bench.{module}")
+        rows = getattr(mod, bench)(quick=args.quick)
+        if args.json:
+            _print_json({"rows": rows})
+        else:
+            mod.print_rows(rows)
+        return 0
+
+    return run
 
 
 def run_forecast_http(args: argparse.Namespace) -> int:
@@ -249,7 +255,13 @@ BENCHES: tuple[BenchCommand, ...] = (
         "conflicts",
         "conflict detection: forecast-based and state-based vs all-pairs references",
         _json_and_quick("small sizes (a smoke run)"),
-        run_conflicts,
+        _run_rows("conflicts", "bench_conflicts"),
+    ),
+    BenchCommand(
+        "stream",
+        "the live stream per client: bytes/s and CPU per cycle at 200, 1,000, 10,000 vehicles, full snapshots vs deltas of a zoomed view",
+        _json_and_quick("200 and 1,000 vehicles, 3 cycles (a smoke run)"),
+        _run_rows("stream", "bench_stream"),
     ),
     BenchCommand(
         "forecast-http",

@@ -120,7 +120,7 @@ def test_a_mission_is_a_corridor_along_its_legs_at_every_time() -> None:
 def test_the_stream_frame_carries_each_vehicles_conformance_and_an_alert_for_those_off_their_intent() -> None:
     from service.schemas.stream import StreamFilter
     from service.stream.hub import StreamHub
-    from tests.service.test_stream import hand_made_snapshot, strict_json
+    from tests.service.test_stream import hand_made_snapshot, view_of
 
     snap = hand_made_snapshot()
     a, b, _c = (v.uid for v in snap.vehicles)
@@ -130,14 +130,13 @@ def test_the_stream_frame_carries_each_vehicles_conformance_and_an_alert_for_tho
     assert (inside.state, outside.state) == (ConformanceState.CONFORMING, ConformanceState.NONCONFORMING)
     frame = StreamHub().build(snap, (), None, None, force=True, conformance={a: inside, b: outside})
     assert frame is not None
-    msg = strict_json(frame.render(StreamFilter(), skipped=0))
-    va, vb, vc = msg["vehicles"]
+    vehicles, alerts = view_of(frame)
+    va, vb, vc = vehicles
     assert va["conformance"]["state"] == "conforming" and vc["conformance"] is None
     assert vb["conformance"]["state"] == "nonconforming" and vb["conformance"]["distance_m"] == pytest.approx(40.0)
-    [alert] = msg["alerts"]
+    [alert] = alerts
     assert (alert["kind"], alert["vehicle"], alert["level"], alert["state"]) == ("conformance", b, "warning", "nonconforming")
-    only_a = strict_json(frame.render(StreamFilter(vehicles=frozenset({a})), skipped=0))
-    assert only_a["alerts"] == []  # the alert follows its vehicle through the filters
+    assert view_of(frame, StreamFilter(vehicles=frozenset({a})))[1] == []  # the alert follows its vehicle through the filters
 
 
 def test_the_live_cycles_monitor_takes_the_submitted_volumes_then_the_plan_then_the_mission() -> None:
