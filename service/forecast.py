@@ -287,6 +287,11 @@ class ForecastEngine:
             log.info("loaded model %s (%s, step %.3g s)", spec, tm.family, tm.dt_s)
         return loaded
 
+    def forget(self, spec: str) -> bool:
+        """Drop a cached model (a version no longer served); forecasts running with it finish. True if it was cached."""
+        with self._lock:
+            return self._models.pop(spec, None) is not None
+
     # --- one model, many vehicles -------------------------------------------------------------------
 
     def forecast_many(self, spec: str, inputs: Sequence[ForecastInput]) -> list[Forecast]:

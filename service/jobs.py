@@ -8,6 +8,10 @@ that has no ``active.json`` entry yet, the job writes the entry for the version 
 (:meth:`service.forecast.ActiveVersions.pin`), since a type without an entry serves its latest
 version; a failed job, or a finished one, thus leaves the served model untouched.
 
+The routes call the manager's ``submit_*``, ``get``, ``list`` and ``counts`` as coroutines: the
+same calls of a replicated deployment's manager (:mod:`service.scale.jobs`) go to Redis. Here they
+are quick local calls. The job's work itself is :func:`service.finetune_run.run_finetune`.
+
 Job records are kept in SQLite (:class:`JobStore`: by default ``jobs.sqlite`` in the registry's
 root, WAL, one table), so ``GET /v1/jobs`` and ``/v1/jobs/{id}`` outlive a restart. Jobs that were
 queued or running when the process died are marked failed ("interrupted by restart") when the next
@@ -32,8 +36,6 @@ delayed-setpoint and tracking baselines on held-out real data, else the best of 
 from __future__ import annotations
 
 import contextlib
-import enum
-import json
 import logging
 import os
 import sqlite3
@@ -43,18 +45,18 @@ import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 from models import pipeline
-from models.finetune import Method, base_profile_of, finetune_gated
-from models.registry import Registry, parse_spec
-from models.sysid import SIM_DT_S
-from models.train import get_preset
-from service.errors_text import client_text
-from service.forecast import ForecastEngine, UnknownModelError
+from models.finetune import Method
+from models.registry import Registry
+from service.finetune_run import FINISHED, Flights, Job, JobState, run_finetune
+from service.forecast import ForecastEngine
 from sim.flight import Flight
-from trajcast.errors import StorageError, TrajcastError
+from trajcast.errors import StorageError
+
+__all__ = ["FINISHED", "INTERRUPTED", "Job", "JobManager", "JobState", "JobStore", "JobStoreError", "open_job_store"]
 
 try:  # POSIX; without it (Windows) the single-owner lock is skipped
     import fcntl
@@ -72,34 +74,6 @@ INTERRUPTED = "interrupted by restart"
 
 class JobStoreError(StorageError):
     """The job database cannot be opened, read or written (HTTP 500)."""
-
-
-class JobState(enum.StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-
-
-FINISHED = (JobState.SUCCEEDED, JobState.FAILED)
-
-
-@dataclass
-class Job:
-    id: str
-    vehicle_type: str
-    base: str
-    activate: bool = False  # activate the result once the job has succeeded
-    state: JobState = JobState.QUEUED
-    progress: float = 0.0  # 0..1, coarse: loading, training, saving
-    stage: str = "queued"
-    message: str | None = None
-    result: str | None = None  # the saved spec
-    created_s: float = field(default_factory=time.time)
-    started_s: float | None = None
-    finished_s: float | None = None
-    method: str = Method.CALIBRATED.value
-    gate: str | None = None  # JSON: the gate's verdict (models.gate.GateResult.to_json)
 
 
 _COLUMNS = (
@@ -354,7 +328,7 @@ class JobManager:
     def warnings(self) -> list[str]:
         return list(self.store.warnings)
 
-    def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
+    async def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
         """A job on an uploaded flight file (.csv, .ulg or .tlog), kept in a temporary file."""
         tmp = tempfile.NamedTemporaryFile(prefix="trajcast-upload-", suffix=suffix, delete=False)  # noqa: SIM115 - removed after the job
         with tmp:
@@ -369,11 +343,13 @@ class JobManager:
 
         return self._submit(vehicle_type, base, flights, activate, method)
 
-    def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
+    async def submit_flights(
+        self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False, method: Method = Method.CALIBRATED
+    ) -> Job:
         """A job on flights given by a loader (recorded flights), resampled to the simulator's step."""
         return self._submit(vehicle_type, base, lambda dt_s: pipeline.at_step(load(), dt_s), activate, method)
 
-    def _submit(self, vehicle_type: str, base: str, flights: Callable[[float], list[Flight]], activate: bool, method: Method) -> Job:
+    def _submit(self, vehicle_type: str, base: str, flights: Flights, activate: bool, method: Method) -> Job:
         job = Job(uuid.uuid4().hex[:12], vehicle_type, base, activate=activate, method=method.value)
         self.store.add(job)  # JobStoreError before anything runs: the route answers with it
         self._pool.submit(self._run, job, flights)
@@ -389,28 +365,13 @@ class JobManager:
         if self._on_change is not None:
             self._on_change()
 
-    def _pin_served(self, vehicle_type: str) -> None:
-        """Before a new version of the type is saved: make the version served so far explicit, so that
-        "no entry: the latest version" does not switch to the new one."""
-        active = self.engine.active
-        if active.get(vehicle_type) is not None:
-            return
-        try:
-            spec = self.engine.resolve_spec(vehicle_type)
-        except UnknownModelError:
-            return  # a new type: nothing serves yet, its first version will
-        name, version = parse_spec(spec)
-        assert version is not None
-        if active.pin(name, version):  # RegistryError if active.json cannot be written: the job fails, nothing saved
-            log.info("pinned %s, served so far, as the active version of %s before saving a new version", spec, name)
-
-    def _run(self, job: Job, flights: Callable[[float], list[Flight]]) -> None:
+    def _run(self, job: Job, flights: Flights) -> None:
         with self._life:
             if self._closed:
                 return
             self._busy = True
         try:
-            self._run_job(job, flights)
+            run_finetune(self.engine, self.preset, job, flights, lambda **changes: self._set(job, **changes))
         finally:
             with self._life:
                 self._busy = False
@@ -418,45 +379,13 @@ class JobManager:
             if close:
                 self.store.close()
 
-    def _run_job(self, job: Job, flights: Callable[[float], list[Flight]]) -> None:
-        self._set(job, state=JobState.RUNNING, started_s=time.time(), stage="loading", progress=0.05)
-        try:
-            base = pipeline.load(self.registry, job.base)
-            data = flights(SIM_DT_S)  # calibration needs the simulator's step; models resample from it
-            if not data:
-                raise TrajcastError("no usable flight segment in the data")
-            self._set(job, stage="training", progress=0.2)
-            gated = finetune_gated(
-                data, name=job.vehicle_type, method=Method(job.method), base=base, base_profile=base_profile_of(base), preset=get_preset(self.preset)
-            )
-            tm = gated.served
-            self._set(job, stage="saving", progress=0.95, gate=json.dumps(gated.gate.to_json()), message=gated.gate.reason)
-            self._pin_served(job.vehicle_type)
-            info = pipeline.save(self.registry, job.vehicle_type, tm)
-            if job.activate:
-                self._set(job, stage="activating", result=info.spec, progress=0.98)
-                try:
-                    self.engine.model(info.spec)  # it must load before it serves
-                    self.engine.active.set(info.vehicle_type, info.version)
-                except TrajcastError as err:
-                    raise TrajcastError(f"saved {info.spec} but did not activate it: {err}") from err
-                log.info("fine-tune job %s: activated %s", job.id, info.spec)
-            self._set(job, state=JobState.SUCCEEDED, result=info.spec, stage="done", progress=1.0, finished_s=time.time())
-            log.info("fine-tune job %s: saved %s", job.id, info.spec)
-        except TrajcastError as err:
-            self._set(job, state=JobState.FAILED, message=client_text(str(err)), stage="failed", finished_s=time.time())
-            log.info("fine-tune job %s failed: %s", job.id, err)
-        except Exception as err:  # a bug must fail the job, not the worker; the traceback is logged
-            log.exception("fine-tune job %s crashed", job.id)
-            self._set(job, state=JobState.FAILED, message=f"internal error: {type(err).__name__}", stage="failed", finished_s=time.time())
-
-    def get(self, job_id: str) -> Job | None:
+    async def get(self, job_id: str) -> Job | None:
         return self.store.get(job_id)
 
-    def list(self, limit: int = 100) -> list[Job]:
+    async def list(self, limit: int = 100) -> list[Job]:
         return self.store.list(limit)
 
-    def counts(self) -> dict[str, int]:
+    async def counts(self) -> dict[str, int]:
         return self.store.counts()
 
     def shutdown(self) -> None:

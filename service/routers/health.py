@@ -36,6 +36,6 @@ async def metrics(services: ServicesDep) -> Response:
             m.signing.labels(k).set(v)
         for state, n in services.bridge.link_state_counts().items():
             m.vehicles.labels(state.value).set(n)
-    for state, n in services.jobs.counts().items():
+    for state, n in (await services.jobs.counts()).items():
         m.jobs.labels(state).set(n)
     return Response(m.render(), media_type="text/plain; version=0.0.4")

@@ -35,12 +35,12 @@ def job_out(job: Job) -> JobOut:
 
 @router.get("", response_model=JobList, summary="fine-tune jobs, newest first")
 async def list_jobs(services: ServicesDep, _: ReadPrincipal, limit: int = Query(100, ge=1, le=MAX_LIST, description="at most this many")) -> JobList:
-    return JobList(jobs=[job_out(j) for j in services.jobs.list(limit)])
+    return JobList(jobs=[job_out(j) for j in await services.jobs.list(limit)])
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=error_responses(404), summary="a fine-tune job")
 async def get_job(job_id: str, services: ServicesDep, _: ReadPrincipal) -> JobOut:
-    job = services.jobs.get(job_id)
+    job = await services.jobs.get(job_id)
     if job is None:
         raise HTTPException(404, detail=f"unknown job {job_id!r}")
     return job_out(job)

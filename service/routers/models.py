@@ -126,14 +126,14 @@ async def finetune(
         if missing:
             raise HTTPException(404, detail=f"flight_id: unknown recorded flight {missing[0]}")
         ids = list(flight_id)
-        job = services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate, method=method)
+        job = await services.jobs.submit_flights(vehicle_type, base_spec, lambda: [load_flight(db, i) for i in ids], activate=activate, method=method)
         return job_out(job)
     if format not in FORMATS:
         raise HTTPException(422, detail="format: give csv, ulg, tlog or bin for the uploaded body (or flight_id for recorded flights)")
     body = await request.body()
     if not body:
         raise HTTPException(422, detail="body: the flight file is empty")
-    job = services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format], activate=activate, method=method)
+    job = await services.jobs.submit_file(vehicle_type, base_spec, body, FORMATS[format], activate=activate, method=method)
     return job_out(job)
 
 
