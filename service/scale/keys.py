@@ -10,6 +10,13 @@ stay on one shard and the deployment-wide keys on another.
 ``PREFIX:{g}:plans``            vehicle id -> its declared plan (hash; each plan carries its end time)
 ``PREFIX:{g}:intents``          vehicle id -> its declared operational intent (hash)
 ``PREFIX:{g}:events``           pub/sub channel: plans, intents, activations, cycles
+``PREFIX:{g}:models``           pub/sub channel: a replica wrote active.json (service.scale.activation)
+``PREFIX:{jobs}:records``       fine-tune job id -> its record, JSON (hash; service.scale.jobs)
+``PREFIX:{jobs}:by-created``    fine-tune job id -> creation time, wall clock (sorted set)
+``PREFIX:{jobs}:queue``         arq's queue of fine-tune jobs (sorted set); arq's own per-job keys are
+                                ``arq:job:``, ``arq:in-progress:``, ``arq:retry:`` + the arq job id
+                                ``PREFIX:{jobs}:ID`` (arq has no key prefix of its own)
+``PREFIX:{jobs}:health:REPLICA`` a replica's arq worker health (string, expires)
 """
 
 from __future__ import annotations
@@ -51,3 +58,25 @@ class Keys:
     @property
     def events(self) -> str:
         return f"{self.prefix}:{{g}}:events"
+
+    @property
+    def models(self) -> str:
+        return f"{self.prefix}:{{g}}:models"
+
+    @property
+    def job_records(self) -> str:
+        return f"{self.prefix}:{{jobs}}:records"
+
+    @property
+    def jobs_by_created(self) -> str:
+        return f"{self.prefix}:{{jobs}}:by-created"
+
+    @property
+    def job_queue(self) -> str:
+        return f"{self.prefix}:{{jobs}}:queue"
+
+    def arq_job_id(self, job_id: str) -> str:
+        return f"{self.prefix}:{{jobs}}:{job_id}"
+
+    def job_worker_health(self, replica_id: str) -> str:
+        return f"{self.prefix}:{{jobs}}:health:{replica_id}"

@@ -1,0 +1,321 @@
+"""Fine-tune jobs of a replicated deployment: queued in Redis, worked by any replica, their records in
+Redis (:mod:`service.scale.job_records`) so that ``GET /v1/jobs`` on any replica shows every job as it runs.
+
+The queue is arq's (a maintained asyncio job queue on Redis): each replica runs one arq worker in its
+own event loop, one job at a time (``max_jobs=1``); the training runs in a worker thread, off the loop,
+as in the embedded manager (:mod:`service.jobs`), and is :func:`service.finetune_run.run_finetune`.
+arq's messages are JSON, never pickle: nothing read from Redis runs as code. arq speaks to one Redis
+only: with a Redis Cluster, the replica that takes a job runs it itself (records and activations are
+still shared; a replica that dies then leaves its running job ``running``).
+
+Data: an upload (or the recorded flights asked for) is written under ``<registry>/.uploads/<job id>/``
+on the registry volume that every replica shares, before the job is queued, and removed once the job
+has finished. Not in Redis: a flight log may be as large as the request limit (tens of MB of tlog),
+and it would sit in Redis's memory for as long as the job waits; the volume must be shared anyway,
+for the model the job saves.
+
+A replica that dies while it runs a job: arq's in-progress key of the job, which the replica renews
+every third of its lease (:data:`LEASE_S` unless told), expires after the lease; arq then gives the job to the next replica
+whose worker polls (every :data:`POLL_S`), which runs it again from the start (attempt 2, said in the
+record's message). After :data:`MAX_ATTEMPTS` the job is marked failed instead. A replica shut down
+cleanly hands its job back at once (arq queues a cancelled job again); its training thread, which
+cannot be interrupted, stops before it saves anything, as does one whose renewal failed for longer
+than the lease (another replica may run the job by then).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from arq.connections import ArqRedis
+from arq.constants import in_progress_key_prefix
+from arq.worker import Retry, Worker, func
+from redis.exceptions import RedisError
+
+from models import pipeline
+from models.finetune import Method
+from service.finetune_run import FINISHED, Job, JobState, run_finetune
+from service.forecast import ForecastEngine
+from service.scale.config import ScaleConfig
+from service.scale.connection import Client, RedisUnavailableError, client_options
+from service.scale.job_records import RedisJobRecords
+from service.scale.keys import Keys
+from sim.flight import Flight
+from trajcast.errors import TrajcastError
+
+log = logging.getLogger(__name__)
+
+LEASE_S = 15.0  # a dead replica's job passes on after this
+MAX_ATTEMPTS = 3  # runs of one job (a job whose replica dies each time fails after these)
+POLL_S = 0.5  # how often an idle worker looks at the queue
+JOB_TIMEOUT_S = 6 * 3600.0  # a fine-tune running longer fails
+UPLOADS_DIR = ".uploads"  # in the registry's root: not a vehicle type name, so never listed as one
+JOB_FUNCTION = "finetune"
+RETRY_S = 1.0  # wait before polling again after Redis failed
+STALE_UPLOAD_S = 2 * 86400.0  # job data folders older than this (arq forgets a job after a day) are removed
+UPLOAD_NAME = "upload"
+FLIGHT_GLOB = "flight-*.npz"
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return json.dumps(obj).encode("utf-8")
+
+
+def arq_pool(cfg: ScaleConfig) -> ArqRedis:
+    """arq's client for the configured (plain) Redis, with the settings' password, TLS and timeouts; JSON messages."""
+    pool = ArqRedis.from_url(cfg.url, **client_options(cfg))
+    pool.job_serializer = _json_bytes
+    pool.job_deserializer = json.loads
+    return pool
+
+
+def save_flights(flights: list[Flight], folder: Path) -> None:
+    """Recorded flights as ``flight-K.npz`` (arrays and the JSON of their meta; no pickle)."""
+    for k, f in enumerate(flights):
+        meta = json.dumps(f.meta, default=str)
+        np.savez(folder / f"flight-{k}.npz", t_s=f.t_s, pos_d_m=f.pos_d_m, psi_d_rad=f.psi_d_rad, pos_m=f.pos_m, wind_m_s=f.wind_m_s, meta=np.array(meta))
+
+
+def load_flights(folder: Path) -> list[Flight]:
+    out = []
+    for path in sorted(folder.glob(FLIGHT_GLOB)):
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k], dtype=np.float64) for k in ("t_s", "pos_d_m", "psi_d_rad", "pos_m", "wind_m_s")}
+            out.append(Flight(**arrays, meta=json.loads(str(z["meta"]))))
+    return out
+
+
+def job_flights(folder: Path) -> Callable[[float], list[Flight]]:
+    """The job's flights at a step, from its folder on the shared volume."""
+
+    def flights(dt_s: float) -> list[Flight]:
+        uploads = sorted(folder.glob(f"{UPLOAD_NAME}.*"))
+        if uploads:
+            return pipeline.read_for_model(uploads, dt_s)
+        recorded = load_flights(folder)
+        if not recorded:
+            raise TrajcastError("the job's data is gone from the shared registry volume")
+        return pipeline.at_step(recorded, dt_s)
+
+    return flights
+
+
+class SharedJobManager:
+    """The job manager of a replica (the interface of :class:`service.jobs.JobManager` that the routes use)."""
+
+    def __init__(self, engine: ForecastEngine, client: Client, keys: Keys, cfg: ScaleConfig, preset: str = "fast", lease_s: float = LEASE_S) -> None:
+        self.engine = engine
+        self.lease_s = lease_s
+        self.keys = keys
+        self.cfg = cfg
+        self.preset = preset
+        self.records = RedisJobRecords(client, keys)
+        self.uploads = engine.registry.root / UPLOADS_DIR
+        self.queue: ArqRedis | None = None if cfg.cluster else arq_pool(cfg)
+        self._local = asyncio.Semaphore(1)  # Redis Cluster: jobs run where they were submitted, one at a time
+        self._local_tasks: set[asyncio.Task[None]] = set()
+        self._closed = False
+
+    @property
+    def warnings(self) -> list[str]:
+        return []
+
+    # --- what the routes call ------------------------------------------------------------------------
+
+    async def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = False, method: Method = Method.CALIBRATED) -> Job:
+        """A job on an uploaded flight file, kept on the shared volume until the job ends."""
+        job = self._new(vehicle_type, base, activate, method)
+        await asyncio.to_thread(self._write, job.id, lambda d: (d / f"{UPLOAD_NAME}{suffix}").write_bytes(data))
+        return await self._enqueue(job)
+
+    async def submit_flights(
+        self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = False, method: Method = Method.CALIBRATED
+    ) -> Job:
+        """A job on recorded flights: loaded here (the flight recorder is this replica's), kept on the shared volume."""
+        job = self._new(vehicle_type, base, activate, method)
+        flights = await asyncio.to_thread(load)  # RecorderError: the route answers with it, nothing queued
+        await asyncio.to_thread(self._write, job.id, lambda d: save_flights(flights, d))
+        return await self._enqueue(job)
+
+    async def get(self, job_id: str) -> Job | None:
+        return await self.records.get(job_id)
+
+    async def list(self, limit: int = 100) -> list[Job]:
+        return await self.records.list(limit)
+
+    async def counts(self) -> dict[str, int]:
+        return await self.records.counts()
+
+    def shutdown(self) -> None:
+        """Stop taking jobs (the worker task is cancelled by its owner); arq keeps the queued ones for the other replicas."""
+        self._closed = True
+        for t in self._local_tasks:
+            t.cancel()
+
+    # --- submission ----------------------------------------------------------------------------------
+
+    @staticmethod
+    def _new(vehicle_type: str, base: str, activate: bool, method: Method) -> Job:
+        return Job(uuid.uuid4().hex[:12], vehicle_type, base, activate=activate, method=method.value)
+
+    def _folder(self, job_id: str) -> Path:
+        return self.uploads / job_id
+
+    def _write(self, job_id: str, write: Callable[[Path], object]) -> None:
+        folder = self._folder(job_id)
+        folder.mkdir(parents=True, exist_ok=False)
+        write(folder)
+
+    def _forget_data(self, job_id: str) -> None:
+        shutil.rmtree(self._folder(job_id), ignore_errors=True)
+
+    async def _enqueue(self, job: Job) -> Job:
+        try:
+            await self.records.add(job, self.cfg.replica_id)
+            if self.queue is not None:
+                await self.queue.enqueue_job(JOB_FUNCTION, job.id, _job_id=self.keys.arq_job_id(job.id), _queue_name=self.keys.job_queue)
+            else:
+                task = asyncio.create_task(self._run_here(job.id), name=f"finetune-{job.id}")
+                self._local_tasks.add(task)
+                task.add_done_callback(self._local_tasks.discard)
+        except (RedisError, OSError, RedisUnavailableError) as err:
+            await asyncio.to_thread(self._forget_data, job.id)
+            with contextlib.suppress(RedisUnavailableError):
+                await self.records.put(replace(job, state=JobState.FAILED, stage="failed", message="could not be queued", finished_s=time.time()), None, 0)
+            raise err if isinstance(err, RedisUnavailableError) else RedisUnavailableError(f"fine-tune queue: Redis failed: {err}") from err
+        return replace(job)
+
+    # --- running -------------------------------------------------------------------------------------
+
+    async def _run_here(self, job_id: str) -> None:
+        async with self._local:
+            await self.work({"job_try": 1}, job_id)
+
+    async def work(self, ctx: dict[str, Any], job_id: str) -> None:
+        """arq's job function: run the job whose record is ``job_id``, renewing its in-progress key."""
+        attempt = int(ctx.get("job_try", 1))
+        try:
+            job = await self.records.get(job_id)
+        except RedisUnavailableError as err:
+            raise Retry(defer=RETRY_S) from err  # arq queues it again
+        if job is None or job.state in FINISHED:
+            log.info("fine-tune job %s: %s, nothing to run", job_id, "no record" if job is None else f"already {job.state.value}")
+            return
+        if attempt > MAX_ATTEMPTS:
+            message = f"its replica stopped while running it, {MAX_ATTEMPTS} times"
+            await self.records.put(replace(job, state=JobState.FAILED, stage="failed", message=message, finished_s=time.time()), None, attempt)
+            await asyncio.to_thread(self._forget_data, job_id)
+            return
+        job = replace(job, state=JobState.QUEUED, progress=0.0, gate=None, result=None)
+        if attempt > 1:
+            job.message = f"run again (attempt {attempt}) after the replica running it stopped"
+        lost = threading.Event()
+        loop = asyncio.get_running_loop()
+        renew = asyncio.create_task(self._renew(str(ctx.get("job_id", "")), lost)) if self.queue is not None and "job_id" in ctx else None
+
+        def record(**changes: object) -> None:
+            if lost.is_set():
+                return
+            for k, v in changes.items():
+                setattr(job, k, v)
+            try:
+                asyncio.run_coroutine_threadsafe(self.records.put(replace(job), self.cfg.replica_id, attempt), loop).result(timeout=2 * self.cfg.timeout_s + 1)
+            except Exception as err:  # the job goes on; only its record lags
+                log.error("fine-tune job %s: cannot record its state %s: %s", job_id, job.state.value, err)
+
+        try:
+            await asyncio.to_thread(run_finetune, self.engine, self.preset, job, job_flights(self._folder(job_id)), record, lost.is_set)
+        except asyncio.CancelledError:
+            lost.set()  # this replica is shutting down: arq queues the job again, the thread saves nothing
+            with contextlib.suppress(RedisUnavailableError):
+                await asyncio.shield(self.records.put(replace(job, state=JobState.QUEUED, stage="queued", progress=0.0), None, attempt))
+            raise
+        finally:
+            if renew is not None:
+                renew.cancel()
+        if job.state in FINISHED:
+            await asyncio.to_thread(self._forget_data, job_id)
+
+    async def _renew(self, arq_job_id: str, lost: threading.Event) -> None:
+        """Keep the job's in-progress key alive while it runs; set ``lost`` once it may have passed on."""
+        assert self.queue is not None
+        key = in_progress_key_prefix + arq_job_id
+        loop = asyncio.get_running_loop()
+        renewed = loop.time()
+        while True:
+            await asyncio.sleep(self.lease_s / 3)
+            try:
+                if not await self.queue.pexpire(key, int(self.lease_s * 1000)):
+                    log.error("fine-tune job %s: its in-progress key is gone; another replica may run it, this one stops before saving", arq_job_id)
+                    lost.set()
+                    return
+                renewed = loop.time()
+            except (RedisError, OSError) as err:
+                if loop.time() - renewed > self.lease_s:
+                    log.error("fine-tune job %s: cannot renew its lease for %g s (%s); this replica stops before saving", arq_job_id, self.lease_s, err)
+                    lost.set()
+                    return
+
+    def worker(self) -> Worker:
+        """This replica's arq worker (one job at a time); run it with :func:`run_worker`."""
+        assert self.queue is not None
+        worker = Worker(
+            functions=[func(self.work, name=JOB_FUNCTION)],
+            redis_pool=self.queue,
+            queue_name=self.keys.job_queue,
+            max_jobs=1,
+            handle_signals=False,  # inside uvicorn: the app's lifespan stops it
+            job_timeout=JOB_TIMEOUT_S,
+            max_tries=MAX_ATTEMPTS + 1,  # the last try marks the job failed (work)
+            keep_result=0,  # the record is the result
+            poll_delay=POLL_S,
+            health_check_interval=60,
+            health_check_key=self.keys.job_worker_health(self.cfg.replica_id),
+            job_serializer=_json_bytes,
+            job_deserializer=json.loads,
+        )
+        worker.in_progress_timeout_s = self.lease_s  # renewed while the job runs (_renew), so a dead replica's job passes on
+        return worker
+
+
+async def run_worker(worker: Worker) -> None:
+    """Run the worker until cancelled, then close it (a running job goes back to the queue). Redis
+    failing (a restart) does not end it: the worker polls again once Redis answers."""
+    try:
+        while True:
+            try:
+                await worker.main()
+                return
+            except (RedisError, OSError) as err:
+                log.warning("fine-tune worker: Redis failed (%s); polling again in %g s", err, RETRY_S)
+                await asyncio.sleep(RETRY_S)
+    finally:
+        with contextlib.suppress(RedisError, OSError):
+            await worker.close()
+
+
+def clean_stale_uploads(root: Path, max_age_s: float = STALE_UPLOAD_S) -> list[Path]:
+    """Remove job data folders older than arq's job expiry (a record long gone); what was removed."""
+    now = time.time()
+    gone: list[Path] = []
+    with contextlib.suppress(FileNotFoundError):
+        for folder in (root / UPLOADS_DIR).iterdir():
+            with contextlib.suppress(OSError):
+                if now - folder.stat().st_mtime > max_age_s:
+                    shutil.rmtree(folder, ignore_errors=True)
+                    gone.append(folder)
+    if gone:
+        log.info("removed %d stale fine-tune data folder(s) from %s", len(gone), root / UPLOADS_DIR)
+    return gone
