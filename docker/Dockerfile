@@ -32,9 +32,11 @@ RUN pip install . && trajcast models list
 # --- runtime: the venv on a clean slim base, as an unprivileged user ---------------------------------
 FROM python:3.11-slim
 COPY --from=build /opt/venv /opt/venv
+# /data/registry exists (the user's) so that a volume of its own mounted there (the replicas' shared
+# registry, docker/compose.scale.yaml) starts out the user's too: Docker copies a new volume's owner
 RUN useradd --system --uid 10001 --user-group --create-home --home-dir /home/trajcast trajcast \
-    && mkdir -p /data \
-    && chown 10001:10001 /data
+    && mkdir -p /data /data/registry \
+    && chown 10001:10001 /data /data/registry
 # Settings are TRAJCAST_* variables (service/settings.py); the model registry and the flight
 # database live on the /data volume, and so does numba's cache of compiled kernels (kept across
 # restarts). The command line below sets the bind address and the MAVLink listener.
