@@ -47,6 +47,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields, replace
 from pathlib import Path
+from typing import Protocol
 
 from models import pipeline
 from models.finetune import Method
@@ -56,7 +57,7 @@ from service.forecast import ForecastEngine
 from sim.flight import Flight
 from trajcast.errors import StorageError
 
-__all__ = ["FINISHED", "INTERRUPTED", "Job", "JobManager", "JobState", "JobStore", "JobStoreError", "open_job_store"]
+__all__ = ["FINISHED", "INTERRUPTED", "Job", "JobManager", "JobState", "JobStore", "JobStoreError", "Jobs", "open_job_store"]
 
 try:  # POSIX; without it (Windows) the single-owner lock is skipped
     import fcntl
@@ -308,6 +309,26 @@ def open_job_store(path: Path) -> JobStore:
         store = JobStore(None)
         store.warnings.append(message)
         return store
+
+
+class Jobs(Protocol):
+    """What the routes and the app use of a job manager: :class:`JobManager`, or a replicated
+    deployment's :class:`service.scale.jobs.SharedJobManager`."""
+
+    @property
+    def warnings(self) -> list[str]: ...
+
+    async def submit_file(self, vehicle_type: str, base: str, data: bytes, suffix: str, activate: bool = ..., method: Method = ...) -> Job: ...
+
+    async def submit_flights(self, vehicle_type: str, base: str, load: Callable[[], list[Flight]], activate: bool = ..., method: Method = ...) -> Job: ...
+
+    async def get(self, job_id: str) -> Job | None: ...
+
+    async def list(self, limit: int = ...) -> list[Job]: ...
+
+    async def counts(self) -> dict[str, int]: ...
+
+    def shutdown(self) -> None: ...
 
 
 class JobManager:

@@ -219,8 +219,8 @@ class SharedJobManager:
             await asyncio.to_thread(self._forget_data, job_id)
             return
         job = replace(job, state=JobState.QUEUED, progress=0.0, gate=None, result=None)
-        if attempt > 1:
-            job.message = f"run again (attempt {attempt}) after the replica running it stopped"
+        note = f"run again (attempt {attempt}) after the replica running it stopped" if attempt > 1 else None
+        job.message = note
         lost = threading.Event()
         loop = asyncio.get_running_loop()
         renew = asyncio.create_task(self._renew(str(ctx.get("job_id", "")), lost)) if self.queue is not None and "job_id" in ctx else None
@@ -228,6 +228,8 @@ class SharedJobManager:
         def record(**changes: object) -> None:
             if lost.is_set():
                 return
+            if note is not None and changes.get("message"):
+                changes["message"] = f"{note}; {changes['message']}"
             for k, v in changes.items():
                 setattr(job, k, v)
             try:
