@@ -28,6 +28,7 @@ from service.request_guards import BodyGuard, HostPolicy, OriginPolicy, TrustedH
 from service.routers import components, conflicts, conformance, deployment, forecasts, frame, health, intents, jobs, models, rid, stream, vehicles, web
 from service.scale.config import ScaleConfig
 from service.scale.connection import RedisUnavailableError, check_reachable, make_client
+from service.scale.models_jobs import start_shared_models
 from service.scale.node import ScaleNode
 from service.scale.shared import SharedIntents, SharedPlans
 from service.schemas.requests import schema_with_settings
@@ -105,7 +106,8 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
         registry.clean_stale_tmp()  # what a killed save left behind (logged)
         active = ActiveVersions(registry.root / "active.json")  # unusable: logged, last good copy, never a failed start
         engine = ForecastEngine(registry, active)
-        job_store = open_job_store(settings.jobs_db or registry.root / JOBS_DB_NAME)  # marks jobs a dead process left running failed
+        # marks jobs a dead process left running failed; in a Redis deployment job records live in Redis (service.scale.jobs)
+        job_store = open_job_store(settings.jobs_db or registry.root / JOBS_DB_NAME) if settings.redis_url is None else None
         scale_cfg = settings.scale_config() if settings.redis_url is not None else None  # checked with the settings
         services = Services(
             settings=settings,
@@ -215,7 +217,8 @@ async def _join_deployment(services: Services, cfg: ScaleConfig) -> list[asyncio
     plans, intents = services.plans, services.intents
     assert isinstance(plans, SharedPlans) and isinstance(intents, SharedIntents)
     services.scale = node = ScaleNode(cfg, client, services.bridge, plans, intents, services.settings.live_period_s)
-    return node.start()
+    tasks = node.start()
+    return tasks + await start_shared_models(services, client, node.keys, cfg)  # models and fine-tune jobs
 
 
 async def _live_loop(services: Services) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 from service.bridge.bridge import Bridge
 from service.forecast import ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
-from service.jobs import JobManager
+from service.jobs import Jobs
 from service.live.cycle import CycleResult, LiveCycle
 from service.live.plans import PlanStore
 from service.metrics import Metrics
@@ -26,7 +26,7 @@ class Services:
     batcher: MicroBatcher
     plans: PlanStore
     metrics: Metrics
-    jobs: JobManager
+    jobs: Jobs  # fine-tune jobs: embedded (service.jobs.JobManager) or shared by replicas (service.scale.jobs)
     bridge: Bridge | None = None
     live: LiveCycle | None = None  # the live cycle (None without a bridge)
     last_cycle: CycleResult = field(default_factory=CycleResult)  # the live cycle's latest result, published by the app's loop

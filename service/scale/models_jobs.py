@@ -41,7 +41,7 @@ async def start_shared_models(services: Services, client: Client, keys: Keys, cf
     engine.active = SharedActiveVersions(path, announcer(client, keys, cfg.replica_id, asyncio.get_running_loop()))
     services.jobs.shutdown()
     manager = SharedJobManager(engine, client, keys, cfg, preset=services.settings.finetune_preset, lease_s=lease_s)
-    services.jobs = manager  # type: ignore[assignment]  # a service.jobs.Jobs (Services.jobs: JobManager until typed so)
+    services.jobs = manager
     await asyncio.to_thread(clean_stale_uploads, engine.registry.root)
     tasks = [asyncio.create_task(listen_activations(engine, client, keys, cfg), name="model-activations")]
     if manager.queue is not None:
