@@ -165,8 +165,12 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
             for t in tasks:
                 t.cancel()
             for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError):
+                try:
                     await t
+                except asyncio.CancelledError:
+                    pass
+                except Exception:  # one task's failure must not stop the others' shutdown
+                    log.exception("task %s failed", t.get_name())
             if services.scale is not None:
                 await services.scale.stop()
             services.jobs.shutdown()

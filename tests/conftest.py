@@ -88,26 +88,86 @@ def free_tcp_port() -> int:
         return int(sock.getsockname()[1])
 
 
+@dataclass(frozen=True)
+class TlsFiles:
+    ca: Path  # the test CA's certificate (what a client verifies the server with)
+    cert: Path  # the server's certificate for 127.0.0.1, signed by the CA
+    key: Path
+
+
+def make_tls_files(folder: Path, name: str = "ca") -> TlsFiles:
+    """A throwaway CA and a server certificate for 127.0.0.1 (the cryptography package: RSA 2048, one day)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import rsa
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"trajcast test {name}")])
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")]))
+        .issuer_name(ca_name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    files = TlsFiles(folder / f"{name}.crt", folder / "server.crt", folder / "server.key")
+    files.ca.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    files.cert.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.TraditionalOpenSSL, serialization.NoEncryption())
+    files.key.write_bytes(pem)
+    return files
+
+
 class RedisServer:
     """A real redis-server (Debian's package) on a free loopback port, in a folder of its own, without
     persistence: what a restart loses, the replicas must rebuild."""
 
-    def __init__(self, workdir: Path, password: str | None = None) -> None:
+    def __init__(self, workdir: Path, password: str | None = None, tls: TlsFiles | None = None, extra: tuple[str, ...] = ()) -> None:
         self.exe = shutil.which("redis-server")
         if self.exe is None:
             pytest.skip("redis-server is not installed (Debian's redis-server package; .ci/run installs it)")
         self.workdir = workdir
         self.password = password
+        self.tls = tls
+        self.extra = extra
         self.port = free_tcp_port()
         self.proc: subprocess.Popen[bytes] | None = None
 
     @property
     def url(self) -> str:
         auth = f":{self.password}@" if self.password else ""
-        return f"redis://{auth}127.0.0.1:{self.port}/0"
+        return f"{'rediss' if self.tls else 'redis'}://{auth}127.0.0.1:{self.port}/0"
 
     def start(self) -> RedisServer:
-        args = [self.exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no", "--dir", str(self.workdir)]
+        args = [self.exe, "--bind", "127.0.0.1", "--save", "", "--appendonly", "no", "--dir", str(self.workdir), *self.extra]
+        if self.tls is None:
+            args += ["--port", str(self.port)]
+        else:  # TLS only: the plain port off
+            t = self.tls
+            args += ["--port", "0", "--tls-port", str(self.port), "--tls-cert-file", str(t.cert), "--tls-key-file", str(t.key)]
+            args += ["--tls-ca-cert-file", str(t.ca), "--tls-auth-clients", "no"]
         if self.password:
             args += ["--requirepass", self.password]
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
@@ -116,6 +176,8 @@ class RedisServer:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"redis-server exited with {self.proc.returncode}")
             with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.port), timeout=0.5) as sock:
+                if self.tls is not None:
+                    return self  # it accepts connections (a TLS handshake is the client's to do)
                 sock.sendall(b"PING\r\n")
                 if sock.recv(64):  # +PONG, or -NOAUTH with a password: either way it answers
                     return self
@@ -133,6 +195,42 @@ class RedisServer:
         self.stop()
         time.sleep(down_s)
         self.start()
+
+
+class RedisClusterNodes:
+    """A real Redis Cluster on loopback: three redis-server masters (no replicas), their slots assigned
+    by ``redis-cli --cluster create``."""
+
+    def __init__(self, workdir: Path, n: int = 3) -> None:
+        self.nodes = []
+        for k in range(n):
+            folder = workdir / f"node{k}"
+            folder.mkdir(parents=True, exist_ok=True)
+            self.nodes.append(RedisServer(folder, extra=("--cluster-enabled", "yes", "--cluster-config-file", str(folder / "nodes.conf"))))
+
+    @property
+    def url(self) -> str:
+        return self.nodes[0].url
+
+    def start(self) -> RedisClusterNodes:
+        for node in self.nodes:
+            node.start()
+        cli = shutil.which("redis-cli")
+        if cli is None:
+            pytest.skip("redis-cli is not installed (Debian's redis-tools, with redis-server)")
+        hosts = [f"127.0.0.1:{node.port}" for node in self.nodes]
+        subprocess.run([cli, "--cluster", "create", *hosts, "--cluster-replicas", "0", "--cluster-yes"], check=True, capture_output=True, timeout=60)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:  # every node must know every slot before clients use it
+            out = subprocess.run([cli, "-p", str(self.nodes[0].port), "cluster", "info"], check=False, capture_output=True, text=True, timeout=10).stdout
+            if "cluster_state:ok" in out:
+                return self
+            time.sleep(0.2)
+        raise RuntimeError("the cluster did not reach cluster_state:ok within 20 s")
+
+    def stop(self) -> None:
+        for node in self.nodes:
+            node.stop()
 
 
 @pytest.fixture(scope="session")

@@ -25,13 +25,9 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import redis.asyncio as aioredis
-from redis.asyncio.cluster import RedisCluster
-from redis.exceptions import RedisError
-
 from service.forecast import ActiveVersions, ForecastEngine
 from service.scale.config import ScaleConfig
-from service.scale.connection import Client, client_options
+from service.scale.connection import REDIS_ERRORS, Client, publish, subscriber
 from service.scale.keys import Keys
 from trajcast.errors import RegistryStorageError, TrajcastError
 
@@ -108,7 +104,7 @@ def announcer(client: Client, keys: Keys, replica_id: str, loop: asyncio.Abstrac
 
     def announce(active: dict[str, int]) -> None:
         payload = json.dumps({"replica": replica_id, "active": active}, sort_keys=True)
-        future = asyncio.run_coroutine_threadsafe(client.publish(keys.models, payload), loop)
+        future = asyncio.run_coroutine_threadsafe(publish(client, keys.models, payload), loop)
 
         def done(f: object) -> None:
             err = future.exception()
@@ -118,16 +114,6 @@ def announcer(client: Client, keys: Keys, replica_id: str, loop: asyncio.Abstrac
         future.add_done_callback(done)
 
     return announce
-
-
-async def subscriber(client: Client, cfg: ScaleConfig) -> aioredis.Redis:
-    """A client for SUBSCRIBE: a Redis Cluster's asyncio client has no pub/sub, but a message
-    published on any node reaches the subscribers of every node, so one node's own client does."""
-    if not isinstance(client, RedisCluster):
-        return client
-    await client.initialize()
-    node = client.get_default_node()
-    return aioredis.Redis(host=node.host, port=node.port, ssl=cfg.tls, **client_options(cfg))
 
 
 async def refresh(engine: ForecastEngine) -> list[str]:
@@ -163,14 +149,14 @@ async def listen_activations(engine: ForecastEngine, client: Client, keys: Keys,
             while True:
                 await pubsub.get_message(timeout=recheck_s)  # an announcement, or the periodic re-read
                 await refresh(engine)
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             log.warning("activation announcements: Redis failed (%s); subscribing again in %g s", err, RETRY_S)
         except Exception:  # a bug must not end the listener; the traceback is for the log
             log.exception("activation announcements: listener failed; subscribing again in %g s", RETRY_S)
         finally:
-            with contextlib.suppress(RedisError, OSError):
+            with contextlib.suppress(*REDIS_ERRORS):
                 await pubsub.aclose()
             if sub is not client:
-                with contextlib.suppress(RedisError, OSError):
+                with contextlib.suppress(*REDIS_ERRORS):
                     await sub.aclose()
         await asyncio.sleep(RETRY_S)

@@ -9,7 +9,7 @@ from typing import Any
 
 import redis.asyncio as aioredis
 from redis.asyncio.cluster import RedisCluster
-from redis.exceptions import RedisError
+from redis.exceptions import RedisClusterException, RedisError
 
 from service.scale.config import ScaleConfig
 from trajcast.errors import UnavailableError
@@ -17,6 +17,9 @@ from trajcast.errors import UnavailableError
 log = logging.getLogger(__name__)
 
 Client = aioredis.Redis | RedisCluster
+# what a Redis call can raise when Redis is away or refuses: redis-py's errors (its cluster errors are
+# not RedisErrors), and the socket's
+REDIS_ERRORS: tuple[type[BaseException], ...] = (RedisError, RedisClusterException, OSError)
 
 
 class RedisUnavailableError(UnavailableError):
@@ -60,5 +63,24 @@ async def check_reachable(client: Client, cfg: ScaleConfig) -> None:
     """PING once; RedisUnavailableError naming the (redacted) URL and Redis's reason."""
     try:
         await client.ping()
-    except (RedisError, OSError) as err:
+    except REDIS_ERRORS as err:
         raise RedisUnavailableError(f"redis_url: cannot use Redis at {cfg.redacted_url}: {err}") from err
+
+
+async def subscriber(client: Client, cfg: ScaleConfig) -> aioredis.Redis:
+    """A client for SUBSCRIBE: a Redis Cluster's asyncio client has no pub/sub, but a message
+    published on any node reaches the subscribers of every node, so one node's own client does.
+    Close it after use when it is not ``client``."""
+    if not isinstance(client, RedisCluster):
+        return client
+    await client.initialize()
+    node = client.get_default_node()
+    return aioredis.Redis(host=node.host, port=node.port, ssl=cfg.tls, **client_options(cfg))
+
+
+async def publish(client: Client, channel: str, message: str | bytes) -> int:
+    """PUBLISH through either client: a Redis Cluster's asyncio client has no publish method, and a
+    message published on any node reaches every node's subscribers."""
+    if isinstance(client, RedisCluster):
+        return int(await client.execute_command("PUBLISH", channel, message, target_nodes=RedisCluster.RANDOM))
+    return int(await client.publish(channel, message))

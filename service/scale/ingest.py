@@ -33,13 +33,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from redis.exceptions import RedisError, ResponseError
+from redis.exceptions import ResponseError
 
 from service.bridge.bridge import Bridge
 from service.bridge.relay import AcceptedFrames
 from service.scale.cells import Cell
 from service.scale.config import ScaleConfig
-from service.scale.connection import Client
+from service.scale.connection import REDIS_ERRORS, Client
 from service.scale.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -162,7 +162,7 @@ class Relay:
                 n += int(rows.size)
         try:
             await pipe.execute()
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             self.counters.relay_errors += 1
             self._announced.clear()  # Redis may have lost the cells set: announce again
             log.debug("relay: %s", err)
@@ -175,7 +175,10 @@ class Relay:
         while True:
             try:
                 await self.flush()
-            except (RedisError, OSError):
+            except REDIS_ERRORS:
+                await asyncio.sleep(0.5)
+            except Exception:  # a bug must not end the relay; the traceback is for the log
+                log.exception("relay: a flush failed")
                 await asyncio.sleep(0.5)
             await asyncio.sleep(FLUSH_S)
 
@@ -267,10 +270,16 @@ class Mirror:
         while True:
             try:
                 got = await self.read_once()
-            except (RedisError, OSError) as err:
+            except REDIS_ERRORS as err:
                 self.counters.read_errors += 1
                 self._joined.clear()
                 log.debug("mirror: %s", err)
+                await asyncio.sleep(0.5)
+                continue
+            except Exception:  # a bug (or a client library's) must not end the mirror; the traceback is for the log
+                self.counters.read_errors += 1
+                self._joined.clear()
+                log.exception("mirror: a read failed")
                 await asyncio.sleep(0.5)
                 continue
             if not got:

@@ -15,11 +15,9 @@ import math
 from dataclasses import asdict, fields
 from typing import Any
 
-from redis.exceptions import RedisError
-
 from service.finetune_run import FINISHED, Job, JobState
 from service.jobs import MAX_JOBS_KEPT
-from service.scale.connection import Client, RedisUnavailableError
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError
 from service.scale.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -97,7 +95,7 @@ class RedisJobRecords:
             _, _, n = await pipe.execute()
             if n > MAX_JOBS_KEPT:
                 await self._prune()
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise _unavailable(err) from err
 
     async def _prune(self) -> None:
@@ -123,13 +121,13 @@ class RedisJobRecords:
     async def put(self, job: Job, replica: str | None, attempt: int) -> None:
         try:
             await self.client.hset(self.keys.job_records, job.id, dump_record(job, replica, attempt))
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise _unavailable(err) from err
 
     async def get(self, job_id: str) -> Job | None:
         try:
             raw = await self.client.hget(self.keys.job_records, job_id)
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise _unavailable(err) from err
         return None if raw is None else self._parse(job_id, raw)
 
@@ -138,7 +136,7 @@ class RedisJobRecords:
         try:
             ids = await self.client.zrevrange(self.keys.jobs_by_created, 0, max(int(limit), 1) - 1)
             raws = await self.client.hmget(self.keys.job_records, ids) if ids else []
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise _unavailable(err) from err
         jobs = [self._parse(_text(i), raw) for i, raw in zip(ids, raws, strict=True) if raw is not None]
         return [j for j in jobs if j is not None]
@@ -147,7 +145,7 @@ class RedisJobRecords:
         out = {s.value: 0 for s in JobState}
         try:
             raws = await self.client.hvals(self.keys.job_records)
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise _unavailable(err) from err
         for raw in raws:
             job = self._parse("?", raw)

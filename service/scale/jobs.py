@@ -42,14 +42,13 @@ import numpy as np
 from arq.connections import ArqRedis
 from arq.constants import in_progress_key_prefix
 from arq.worker import Retry, Worker, func
-from redis.exceptions import RedisError
 
 from models import pipeline
 from models.finetune import Method
 from service.finetune_run import FINISHED, Job, JobState, run_finetune
 from service.forecast import ForecastEngine
 from service.scale.config import ScaleConfig
-from service.scale.connection import Client, RedisUnavailableError, client_options
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, client_options
 from service.scale.job_records import RedisJobRecords
 from service.scale.keys import Keys
 from sim.flight import Flight
@@ -190,7 +189,7 @@ class SharedJobManager:
                 task = asyncio.create_task(self._run_here(job.id), name=f"finetune-{job.id}")
                 self._local_tasks.add(task)
                 task.add_done_callback(self._local_tasks.discard)
-        except (RedisError, OSError, RedisUnavailableError) as err:
+        except (*REDIS_ERRORS, RedisUnavailableError) as err:
             await asyncio.to_thread(self._forget_data, job.id)
             with contextlib.suppress(RedisUnavailableError):
                 await self.records.put(replace(job, state=JobState.FAILED, stage="failed", message="could not be queued", finished_s=time.time()), None, 0)
@@ -264,7 +263,7 @@ class SharedJobManager:
                     lost.set()
                     return
                 renewed = loop.time()
-            except (RedisError, OSError) as err:
+            except REDIS_ERRORS as err:
                 if loop.time() - renewed > self.lease_s:
                     log.error("fine-tune job %s: cannot renew its lease for %g s (%s); this replica stops before saving", arq_job_id, self.lease_s, err)
                     lost.set()
@@ -300,11 +299,11 @@ async def run_worker(worker: Worker) -> None:
             try:
                 await worker.main()
                 return
-            except (RedisError, OSError) as err:
+            except REDIS_ERRORS as err:
                 log.warning("fine-tune worker: Redis failed (%s); polling again in %g s", err, RETRY_S)
                 await asyncio.sleep(RETRY_S)
     finally:
-        with contextlib.suppress(RedisError, OSError):
+        with contextlib.suppress(*REDIS_ERRORS):
             await worker.close()
 
 

@@ -20,11 +20,9 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from redis.exceptions import RedisError
-
 from service.scale.cells import Cell
 from service.scale.config import ScaleConfig
-from service.scale.connection import Client
+from service.scale.connection import REDIS_ERRORS, Client
 from service.scale.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -126,8 +124,10 @@ class Leases:
         while True:
             try:
                 await self.cycle(active())
-            except (RedisError, OSError) as err:
+            except REDIS_ERRORS as err:
                 log.debug("leases: %s", err)
+            except Exception:  # a bug must not end the leases; the traceback is for the log
+                log.exception("leases: a round failed")
             await asyncio.sleep(self.cfg.lease_s / 3.0)
 
     async def release(self, cell: Cell) -> None:

@@ -29,7 +29,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from redis.exceptions import RedisError
 
 from service.bridge.bridge import Bridge
 from service.conflicts.alerts import AlertLevel
@@ -38,7 +37,7 @@ from service.live.cycle import CycleResult, LiveCycle, WorkScope
 from service.live.forecasts import LiveSnapshot
 from service.scale.cells import Cell, cell_of, outside_by_m
 from service.scale.config import ScaleConfig
-from service.scale.connection import Client, RedisUnavailableError
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError
 from service.scale.dedup import FrameDedup
 from service.scale.ingest import IngestCounters, Mirror, Relay
 from service.scale.keys import Keys
@@ -112,7 +111,7 @@ class ScaleNode:
         return [
             asyncio.create_task(self.relay.run(), name="scale-relay"),
             asyncio.create_task(self.mirror.run(), name="scale-mirror"),
-            asyncio.create_task(listen(self.client, self.keys.events, self.tables, self._on_event), name="scale-events"),
+            asyncio.create_task(listen(self.client, self.cfg, self.keys.events, self.tables, self._on_event), name="scale-events"),
             asyncio.create_task(self.leases.keep(self.active_cells), name="scale-leases"),
         ]
 
@@ -123,9 +122,9 @@ class ScaleNode:
     async def stop(self) -> None:
         """Give the cells back (the others take them at once) and close the client."""
         self.bridge.relay = None
-        with contextlib.suppress(RedisError, OSError, asyncio.TimeoutError):
+        with contextlib.suppress(*REDIS_ERRORS, asyncio.TimeoutError):
             await asyncio.wait_for(self.leases.release_all(), self.cfg.timeout_s)
-        with contextlib.suppress(RedisError, OSError):
+        with contextlib.suppress(*REDIS_ERRORS):
             await self.client.aclose()
 
     def _on_event(self, kind: str, rest: str) -> None:
@@ -141,7 +140,7 @@ class ScaleNode:
             for c in cells:
                 pipe.get(self.keys.cell_lease(c))
             owners = await pipe.execute()
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise RedisUnavailableError(f"cannot read the cells' leases from Redis: {err}") from err
         return {c: (o.decode() if o is not None else None) for c, o in zip(cells, owners, strict=True)}
 
@@ -200,7 +199,7 @@ class ScaleNode:
         t0 = time.perf_counter()
         try:
             scope = await self._prepare()
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             return await self._alone(live, err)
         t_redis = time.perf_counter() - t0
         self._adopt(live, scope)
@@ -208,7 +207,7 @@ class ScaleNode:
         t1 = time.perf_counter()
         try:
             merged = await self._publish_and_merge(live, result)
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             self._down(err)
             return result
         self.status.cycle_redis_s = t_redis + (time.perf_counter() - t1)

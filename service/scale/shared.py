@@ -15,6 +15,7 @@ A write the client was told succeeded is in Redis: when Redis cannot take it, th
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import math
@@ -23,10 +24,10 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
-from redis.exceptions import RedisError
 
 from service.live.plans import DeclaredPlan, PlanStore
-from service.scale.connection import Client, RedisUnavailableError
+from service.scale.config import ScaleConfig
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, publish, subscriber
 from service.utm.declared import DeclaredIntent, DeclaredSource, IntentStore
 from service.utm.volumes import Volume
 
@@ -96,22 +97,28 @@ class SharedTable(Generic[V]):
             pipe = self.client.pipeline(transaction=False)
             pipe.hset(self.key, mapping={MARKER: "1", uid: self.codec.encode(value)})
             pipe.pexpire(self.key, max(self._expiry_ms(), int((self.codec.ends_s(value) - self.clock() + self.ttl_s) * 1000)))
-            pipe.publish(self.channel, f"{self.codec.kind} {uid}")
             await pipe.execute()
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             raise RedisUnavailableError(f"cannot store the {self.codec.kind} in Redis: {err}") from err
         self.local[uid] = value
+        await self._announce(uid)
 
     async def delete(self, uid: str) -> bool:
         try:
-            pipe = self.client.pipeline(transaction=False)
-            pipe.hdel(self.key, uid)
-            pipe.publish(self.channel, f"{self.codec.kind} {uid}")
-            removed, _ = await pipe.execute()
-        except (RedisError, OSError) as err:
+            removed = await self.client.hdel(self.key, uid)
+        except REDIS_ERRORS as err:
             raise RedisUnavailableError(f"cannot delete the {self.codec.kind} in Redis: {err}") from err
         had = self.local.pop(uid, None) is not None
+        await self._announce(uid)
         return bool(removed) or had
+
+    async def _announce(self, uid: str) -> None:
+        """Tell the other replicas (apart from the write: a Redis Cluster pipelines no PUBLISH); one they
+        miss, their next :meth:`sync` reads."""
+        try:
+            await publish(self.client, self.channel, f"{self.codec.kind} {uid}")
+        except REDIS_ERRORS as err:
+            log.info("the %s of %s is stored, but its announcement failed (the others read it at their next cycle): %s", self.codec.kind, uid, err)
 
     async def refresh(self, uid: str) -> None:
         """One entry read back (after an announcement)."""
@@ -190,12 +197,20 @@ class SharedIntents(IntentStore):
         return await self.table.delete(uid)
 
 
-async def listen(client: Client, channel: str, tables: dict[str, SharedTable[Any]], on_other: Callable[[str, str], None] | None = None) -> None:
+async def listen(
+    client: Client, cfg: ScaleConfig, channel: str, tables: dict[str, SharedTable[Any]], on_other: Callable[[str, str], None] | None = None
+) -> None:
     """Announcements on ``channel``: ``KIND UID`` reads that entry of that table back; other kinds go to
     ``on_other(kind, rest)``. Runs until cancelled; while Redis is away it subscribes again every second
     (the cycles' :meth:`SharedTable.sync` covers what it missed)."""
     while True:
-        pubsub = client.pubsub()
+        try:
+            sub = await subscriber(client, cfg)
+        except REDIS_ERRORS as err:
+            log.debug("events: %s", err)
+            await asyncio.sleep(1.0)
+            continue
+        pubsub = sub.pubsub()
         try:
             await pubsub.subscribe(channel)
             while True:
@@ -210,8 +225,15 @@ async def listen(client: Client, channel: str, tables: dict[str, SharedTable[Any
                     await table.refresh(rest)
                 elif on_other is not None:
                     on_other(kind, rest)
-        except (RedisError, OSError) as err:
+        except REDIS_ERRORS as err:
             log.debug("events: %s", err)
             await asyncio.sleep(1.0)
+        except Exception:  # a bug must not end the listener; the traceback is for the log
+            log.exception("events: the listener failed; subscribing again in 1 s")
+            await asyncio.sleep(1.0)
         finally:
-            await pubsub.aclose()
+            with contextlib.suppress(*REDIS_ERRORS):
+                await pubsub.aclose()
+            if sub is not client:
+                with contextlib.suppress(*REDIS_ERRORS):
+                    await sub.aclose()

@@ -52,6 +52,19 @@ class Deployment:
     def survivors(self) -> list[Replica]:
         return [r for r in self.replicas if r.alive()]
 
+    def stop(self) -> None:
+        """Fleets and replicas stopped (SIGTERM: the replicas give their cells back), killed after 20 s."""
+        procs = [*self.fleets, *(r.proc for r in self.replicas)]
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
 
 def replica_env(redis_url: str, prefix: str, name: str, http_port: int, udp_port: int, registry: Path, **extra: str) -> dict[str, str]:
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -120,12 +133,4 @@ def deployment(tmp_path: Path) -> Iterator[Callable[..., Deployment]]:
 
     yield start
     for d in made:
-        for p in [*d.fleets, *(r.proc for r in d.replicas)]:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in [*d.fleets, *(r.proc for r in d.replicas)]:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+        d.stop()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.conftest import RedisServer
+from tests.conftest import RedisClusterNodes, RedisServer
 from tests.service.scale.conftest import HEADERS, Deployment, Replica, wait_for
 
 DATA = Path(__file__).parent / "data"
@@ -192,6 +192,8 @@ def test_replicas_ride_out_a_redis_restart(tmp_path: Path, redis_prefix: str, de
         assert r2.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"] is True
         owners = {c["owner"] for c in r1.get("/v1/deployment").json()["cells"]}
         assert None not in owners and owners <= {"r1", "r2"}
+        d.stop()
+        assert all(r.proc.returncode == 0 for r in d.replicas), [(r.name, r.proc.returncode) for r in d.replicas]
     finally:
         server.stop()
 
@@ -204,3 +206,34 @@ def _plan_in_redis(server: RedisServer, prefix: str, uid: str) -> bool:
         return client.hget(f"{prefix}:{{g}}:plans", uid) is not None
     finally:
         client.close()
+
+
+def test_replicas_on_a_redis_cluster(tmp_path: Path, redis_prefix: str, deployment) -> None:
+    """The same on a real three-node Redis Cluster: a cell's keys share a slot, the replicas share the picture."""
+    import redis
+
+    cluster = RedisClusterNodes(tmp_path / "cluster").start()
+    try:
+        d = deployment(cluster.url, redis_prefix, 2, [(FLEET_A, [0, 1])], skip_s=45.0, TRAJCAST_REDIS_CLUSTER="true")
+        wait_for("every vehicle forecast on both replicas", lambda: all_forecast(d, 3), FLEET_UP_S, 0.5)
+        wait_for("the converging pair on both", lambda: all(alerting(r) == {(1, 2)} for r in d.replicas), 40.0, 0.5)
+        r1, r2 = d.replicas
+        vehicle_3 = next(v["id"] for v in r1.get("/v1/deployment").json()["vehicles"] if sysid(v["id"]) == 3)
+        plan = {"waypoints": [{"t_s": time.time() + k * 10.0, "position_m": [-450.0, 400.0 + k, 25.0]} for k in range(4)]}
+        assert httpx.put(f"{r1.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=5).status_code == 200
+        wait_for("the plan on r2", lambda: r2.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"], 5.0, 0.1)
+        node = redis.Redis(port=cluster.nodes[0].port)
+        try:
+            cells = {c["cell"] for c in r1.get("/v1/deployment").json()["cells"]}
+            assert len(cells) >= 2
+            for tag in cells:
+                keys = [f"{redis_prefix}:{{{tag}}}:{part}" for part in ("in", "lease", "result")]
+                assert len({node.cluster("keyslot", k) for k in keys}) == 1, keys
+            slots = {node.cluster("keyslot", f"{redis_prefix}:{{{tag}}}:in") for tag in cells}
+            assert len(slots) == len(cells)  # cells spread over slots (and so over shards)
+        finally:
+            node.close()
+        d.stop()  # before the cluster: they give their cells back
+        assert all(r.proc.returncode == 0 for r in d.replicas), [(r.name, r.proc.returncode) for r in d.replicas]
+    finally:
+        cluster.stop()
