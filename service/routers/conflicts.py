@@ -19,14 +19,14 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 
-from service.conflicts.alerts import AlertLevel, level_for
+from service.conflicts.alerts import AlertLevel, level_for, pair_key
 from service.conflicts.engine import Conflict, detect_worst
 from service.deps import GeoJSONWanted, ReadPrincipal, ServicesDep, WritePrincipal
 from service.heavy import BusyError, WorkTimeoutError
 from service.live.conflicts import ConflictMode, LiveConflictSet, Minima, find_live_conflicts
 from service.schemas.geojson import GEOJSON_RESPONSES, geojson_response
 from service.schemas.requests import ConflictCheckRequest
-from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, ConflictList, ConflictOut, error_responses
+from service.schemas.responses import AUTH_ERRORS, JSON_BODY_ERRORS, AlertList, AlertOut, ConflictList, ConflictOut, error_responses
 from service.settings import ServiceSettings
 from service.utm.edge import conflict_request_to_enu
 from service.utm.geojson_views import check_conflicts_geojson, live_conflicts_geojson
@@ -150,6 +150,22 @@ def check_limits(req: ConflictCheckRequest, settings: ServiceSettings) -> None:
         raise TooLargeError(f"t_s: at most {settings.max_check_points_per_trajectory} points per trajectory (got {t})")
     if n * t > settings.max_check_points:
         raise TooLargeError(f"trajectories: {n} x {t} = {n * t} points, at most {settings.max_check_points} per request")
+
+
+@router.get("/alerts", response_model=AlertList, summary="the live pairs alerted now: their tracked level (raised M of N, lowered with hysteresis)")
+async def get_alerts(services: ServicesDep, _: ReadPrincipal) -> AlertList:
+    """The alert of each pair as an operator sees it: raised once M of the last N cycles found a
+    conflict, held through a cycle that misses it, lowered after the hysteresis."""
+    cycle = services.last_cycle
+    found = {pair_key(c.a, c.b): c for c in cycle.conflicts.conflicts}
+    out = []
+    for (a, b), level in sorted(cycle.levels.items(), key=lambda kv: (-int(kv[1]), kv[0])):
+        if level <= AlertLevel.NONE:
+            continue
+        c = found.get((a, b))
+        out.append(AlertOut(a=a, b=b, level=level.name.lower(), conflict=_out(c.a, c.b, c.conflict, c.time_to_loss_s, level) if c else None))
+    t_now = cycle.snapshot.t_s if math.isfinite(cycle.snapshot.t_s) else 0.0
+    return AlertList(t_now_s=t_now, alerts=out)
 
 
 @router.post(

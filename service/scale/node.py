@@ -48,8 +48,9 @@ from service.scale.shared import INTENTS, PLANS, SharedIntents, SharedPlans, Sha
 log = logging.getLogger(__name__)
 
 HAND_OVER_SHARE = 0.02  # a vehicle is handed on once outside its cell by this share of a cell (10 m at least)
-# a cell's result outlives its cycle by its lease and two live periods: a dead owner's vehicles keep their
-# last forecasts until the cell's next owner (who takes it within a lease and a period) publishes its own
+# a cell's result outlives its cycle by its lease and two live periods at least (scale_state_ttl_s if
+# longer): a dead or stalled owner's vehicles keep their last forecasts until the cell's next owner (who
+# takes it within a lease and a third) overwrites them; a cell no vehicle is in is left out of the merge
 RESULT_PERIODS = 2.0
 
 
@@ -181,6 +182,7 @@ class ScaleNode:
                 pipe.hset(self.keys.cell_of, uid, cell.tag)
                 cmap[uid] = cell
                 self._handing[uid] = (current, cell, time.monotonic())
+                log.info("%s handed on from %s to %s", uid, current.tag, cell.tag)
         gone = [uid for uid, c in cmap.items() if c in owned and uid not in positions]
         if gone:
             pipe.hdel(self.keys.cell_of, *gone)
@@ -262,7 +264,7 @@ class ScaleNode:
             cell = self.work_cell.get(min(pair))
             if cell in by_cell:
                 by_cell[cell].levels[pair] = level
-        ttl_ms = int((self.cfg.lease_s + RESULT_PERIODS * self.period_s) * 1000)
+        ttl_ms = int(self._result_ttl_s() * 1000)
         pipe = self.client.pipeline(transaction=False)
         for cell, r in by_cell.items():
             pipe.set(self.keys.cell_result(cell), pack(r), px=ttl_ms)
@@ -286,10 +288,14 @@ class ScaleNode:
         for uid, (_old, new, _since) in list(self._handing.items()):
             if m.worked_cell.get(uid) == new.tag:  # its new owner has published it: handed over
                 del self._handing[uid]
+                log.info("%s handed over to %s", uid, new.tag)
         self.status.owner_of, self.status.worked_t_s = m.owner_of, m.worked_t_s
         self.levels = dict(m.levels)
         merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self.bridge.vehicles(), m.duration_s, m.errors)
         return dataclasses.replace(result, snapshot=merged_snap, conflicts=m.conflicts, levels=m.levels, conformance=m.conformance)
+
+    def _result_ttl_s(self) -> float:
+        return max(self.cfg.lease_s + RESULT_PERIODS * self.period_s, self.cfg.state_ttl_s)
 
     def _hold(self, m: Merged, now_s: float) -> None:
         """A vehicle of the cell map that no cell's result holds (its work is passing to another owner

@@ -139,6 +139,18 @@ class ConflictList(BaseModel):
     total_at_least: int = Field(0, description="pairs that lose separation: exact when truncated is false, otherwise a lower bound")
 
 
+class AlertOut(BaseModel):
+    a: str
+    b: str
+    level: str = Field(description="the tracked level: advisory, caution or warning (M of N cycles to raise, hysteresis to lower)")
+    conflict: ConflictOut | None = Field(description="what this cycle found of the pair; null while the level is held by hysteresis")
+
+
+class AlertList(BaseModel):
+    t_now_s: float
+    alerts: list[AlertOut] = Field(description="every pair whose tracked level is above none, the most urgent first")
+
+
 class ModelVersionOut(BaseModel):
     vehicle_type: str
     version: int

@@ -206,6 +206,12 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
         for mode in ("state", "uncertainty"):  # straight lines see the head-on pair too; wider minima, earlier loss
             other = httpx.get(f"{s.base}/v1/conflicts?mode={mode}", headers=s.headers(READ_KEY)).json()["conflicts"]
             assert len(other) == 1, (mode, other)
+        alerts: list[dict[str, object]] = []  # the tracked alert: raised after M of N cycles found the conflict
+        while not alerts and time.monotonic() < seen_at + 10.0:
+            alerts = httpx.get(f"{s.base}/v1/conflicts/alerts", headers=s.headers(READ_KEY)).json()["alerts"]
+            time.sleep(0.2)
+        assert [{a["a"].split(":")[0], a["b"].split(":")[0]} for a in alerts] == [{"1", "2"}], alerts
+        assert alerts[0]["level"] in ("advisory", "caution", "warning")
         wider = httpx.get(f"{s.base}/v1/conflicts?mode=uncertainty", headers=s.headers(READ_KEY)).json()["conflicts"][0]
         plain = httpx.get(f"{s.base}/v1/conflicts", headers=s.headers(READ_KEY)).json()["conflicts"][0]
         assert wider["t_first_loss_s"] <= plain["t_first_loss_s"]

@@ -118,7 +118,7 @@ def deployment(tmp_path: Path) -> Iterator[Callable[..., Deployment]]:
             log = tmp_path / f"{name}.log"
             env = replica_env(redis_url, prefix, name, http_port, udp_port, registry, **extra)
             with log.open("wb") as out:
-                proc = subprocess.Popen([sys.executable, "-m", "trajcast.cli", "serve"], env=env, stdout=out, stderr=subprocess.STDOUT)
+                proc = subprocess.Popen([sys.executable, "-m", "trajcast.cli", "-v", "serve"], env=env, stdout=out, stderr=subprocess.STDOUT)
             d.replicas.append(Replica(name, http_port, udp_port, proc, log))
         for r in d.replicas:
             wait_for(f"{r.name} ready", lambda r=r: r.alive() and r.get("/readyz").status_code == 200, START_S, 0.5)

@@ -7,6 +7,7 @@ they must, never another 5xx), reconnect, and put back what Redis lost."""
 
 from __future__ import annotations
 
+import re
 import signal
 import time
 from collections import defaultdict
@@ -42,21 +43,27 @@ class Watch:
     missing: list[str] = field(default_factory=list)  # a vehicle without a forecast in a replica's picture
     max_age_s: float = 0.0  # the oldest forecast any replica showed (now - the cycle that made it)
     errors: list[str] = field(default_factory=list)
+    trace: dict[str, list[str]] = field(default_factory=lambda: defaultdict(list))  # what each poll saw of the border pair
 
     def poll(self, r: Replica, check_vehicles: bool = True) -> None:
         try:
             conflicts = r.get("/v1/conflicts?horizon_s=10").json()["conflicts"]
+            alerts = r.get("/v1/conflicts/alerts").json()["alerts"]
             dep = r.get("/v1/deployment").json()
         except (httpx.HTTPError, KeyError, ValueError) as err:
             self.errors.append(f"{r.name}: {err!r}")
             return
         now = time.time()
         pairs = [tuple(sorted((sysid(c["a"]), sysid(c["b"])))) for c in conflicts]
-        if len(pairs) != len(set(pairs)):
-            self.duplicates.append(f"{r.name}: {pairs}")
-        self.pairs_seen[r.name].update(pairs)  # type: ignore[arg-type]
+        alerted = [tuple(sorted((sysid(a["a"]), sysid(a["b"])))) for a in alerts]
+        for what, found in (("conflicts", pairs), ("alerts", alerted)):
+            if len(found) != len(set(found)):
+                self.duplicates.append(f"{r.name} {what}: {found}")
+        self.pairs_seen[r.name].update(pairs + alerted)  # type: ignore[arg-type]
+        where = {sysid(v["id"]): (v["cell"], v["owner"]) for v in dep.get("vehicles", [])}
+        self.trace[r.name].append(f"{now:.1f} conflict {(1, 2) in pairs} alert {(1, 2) in alerted} v1={where.get(1)} v2={where.get(2)}")
         for p in PAIRS:
-            self.alerting[r.name][p].append(p in pairs)
+            self.alerting[r.name][p].append(p in alerted)
         if check_vehicles:
             got = {sysid(v["id"]): v for v in dep["vehicles"]}
             for sid, v in got.items():
@@ -93,7 +100,8 @@ def all_forecast(d: Deployment, n: int = N_VEHICLES) -> bool:
 
 
 def alerting(r: Replica) -> set[tuple[int, int]]:
-    return {tuple(sorted((sysid(c["a"]), sysid(c["b"])))) for c in r.get("/v1/conflicts?horizon_s=10").json()["conflicts"]}  # type: ignore[misc]
+    """The pairs a replica alerts now (tracked levels)."""
+    return {tuple(sorted((sysid(a["a"]), sysid(a["b"])))) for a in r.get("/v1/conflicts/alerts").json()["alerts"]}  # type: ignore[misc]
 
 
 def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis_prefix: str, deployment) -> None:
@@ -107,6 +115,12 @@ def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis
             watch.poll(r)
         time.sleep(0.2)
 
+    # every key of the deployment is under its prefix (arq's per-job keys carry it after their own "arq:")
+    # (the session's server holds other tests' keys too, each under a prefix of its own)
+    keys = _keys(redis_server)
+    assert any(k.startswith(f"{redis_prefix}:{{cell:") for k in keys) and any(k.startswith(f"{redis_prefix}:{{g}}:") for k in keys)
+    assert all(re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k) for k in keys), sorted(k for k in keys if not re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k))[:20]
+
     # the victim: the owner of the cell of the border pair's lower id (vehicle 1): it reports that pair
     dep = d.replicas[0].get("/v1/deployment").json()
     cell_1 = next(v["cell"] for v in dep["vehicles"] if sysid(v["id"]) == 1)
@@ -119,7 +133,7 @@ def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis
     assert httpx.put(f"{victim.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=5).status_code == 200
 
     victim.proc.send_signal(signal.SIGKILL)
-    killed = time.monotonic()
+    killed, killed_wall = time.monotonic(), time.time()
     victim.proc.wait(timeout=10)
     survivors = d.survivors()
     taken_s = None
@@ -148,7 +162,9 @@ def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis
         assert watch.pairs_seen[r.name] <= PAIRS, (r.name, watch.pairs_seen[r.name])
     for r in survivors:
         for p in PAIRS:
-            assert watch.raised(r.name, p) == 1, (r.name, p, watch.runs(r.name, p))
+            if watch.raised(r.name, p) != 1:
+                print(f"killed at {killed_wall:.1f}; what {r.name} showed of the pair (1, 2):", *watch.trace[r.name], sep="\n  ")
+            assert watch.raised(r.name, p) == 1, (r.name, p, watch.runs(r.name, p), f"killed at {killed_wall:.1f}", watch.trace[r.name])
     # the forecasts shown are never older than the lease and the results' life (a lost cell's vehicles
     # keep their last forecast until the next owner's cycle)
     assert watch.max_age_s <= LEASE_S + LEASE_S / 3 + 3 * PERIOD_S + 1.0
@@ -237,3 +253,14 @@ def test_replicas_on_a_redis_cluster(tmp_path: Path, redis_prefix: str, deployme
         assert all(r.proc.returncode == 0 for r in d.replicas), [(r.name, r.proc.returncode) for r in d.replicas]
     finally:
         cluster.stop()
+
+
+def _keys(server: RedisServer) -> list[str]:
+    """Every key of the server."""
+    import redis
+
+    client = redis.Redis.from_url(server.url)
+    try:
+        return [k.decode() for k in client.scan_iter(count=1000)]
+    finally:
+        client.close()
