@@ -7,6 +7,7 @@ they must, never another 5xx), reconnect, and put back what Redis lost."""
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import time
@@ -181,6 +182,18 @@ def test_replicas_ride_out_a_redis_restart(tmp_path: Path, redis_prefix: str, de
         plan = {"waypoints": [{"t_s": now + k * 10.0, "position_m": [-450.0, 400.0 + k, 25.0]} for k in range(8)]}
         assert httpx.put(f"{r1.base}/v1/vehicles/{vehicle_3}/plan", json=plan, headers=HEADERS, timeout=5).status_code == 200
         wait_for("the plan on r2", lambda: r2.get(f"/v1/vehicles/{vehicle_3}").json()["has_plan"], 5.0, 0.1)
+        before = _plans_in_redis(server, redis_prefix)
+        hostile = [
+            (vehicle_3, json.dumps({"waypoints": [{"t_s": now, "position_m": [0.0, 0.0, 0.0]}]}).replace("[0.0,", "[1e999,"), 422),  # inf
+            (vehicle_3, {"waypoints": [{"t_s": now + 1, "position_m": [0, 0, 0]}, {"t_s": now, "position_m": [0, 0, 0]}]}, 422),
+            (vehicle_3, {"waypoints": [{"t_s": "soon", "position_m": [0, 0, 0]}]}, 422),
+            ("9:1@127.0.0.1:1}{g", plan, 404),  # an id that is no vehicle, hash tag and all
+        ]
+        for uid, body, status in hostile:
+            data = body if isinstance(body, str) else json.dumps(body)
+            resp = httpx.put(f"{r1.base}/v1/vehicles/{uid}/plan", content=data, headers={**HEADERS, "Content-Type": "application/json"}, timeout=5)
+            assert resp.status_code == status, (uid, body, resp.status_code, resp.text)
+        assert _plans_in_redis(server, redis_prefix) == before  # nothing of them reached Redis
 
         server.stop()
         statuses: dict[str, list[int]] = defaultdict(list)
@@ -262,5 +275,15 @@ def _keys(server: RedisServer) -> list[str]:
     client = redis.Redis.from_url(server.url)
     try:
         return [k.decode() for k in client.scan_iter(count=1000)]
+    finally:
+        client.close()
+
+
+def _plans_in_redis(server: RedisServer, prefix: str) -> dict[bytes, bytes]:
+    import redis
+
+    client = redis.Redis.from_url(server.url)
+    try:
+        return client.hgetall(f"{prefix}:{{g}}:plans")
     finally:
         client.close()
