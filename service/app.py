@@ -234,7 +234,7 @@ async def _live_loop(services: Services) -> None:
         try:
             result = await services.scale.cycle(live) if services.scale is not None else await asyncio.to_thread(live.run_once)
             services.last_cycle = result
-            _count_cycle(services.metrics, result)
+            _count_cycle(services.metrics, result, loop.time() - started)
             if services.stream is not None:
                 await services.stream.publish_cycle(result, services.plans, live.bridge.frame)
         except asyncio.CancelledError:
@@ -244,10 +244,11 @@ async def _live_loop(services: Services) -> None:
         await asyncio.sleep(max(0.0, period - (loop.time() - started)))
 
 
-def _count_cycle(metrics: Metrics, result: CycleResult) -> None:
-    """A live cycle in the metrics: its forecasts' duration, its tracked pairs by alert level."""
+def _count_cycle(metrics: Metrics, result: CycleResult, cycle_s: float) -> None:
+    """A live cycle in the metrics: how long it took (forecasts, conflicts and, in a deployment, its Redis
+    part), its tracked pairs by alert level."""
     snap = result.snapshot
-    metrics.live_cycle.observe(snap.duration_s)
+    metrics.live_cycle.observe(cycle_s)
     for level in ("none", "advisory", "caution", "warning"):
         n = sum(1 for p, lv in result.levels.items() if lv.name.lower() == level and p)
         metrics.conflicts.labels(level).set(n)

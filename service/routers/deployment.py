@@ -28,6 +28,7 @@ async def get_deployment(services: ServicesDep, _: ReadPrincipal) -> DeploymentO
     counters = {k: int(v) for k, v in dataclasses.asdict(node.counters).items()}
     counters |= {f"leases_{k}": int(v) for k, v in dataclasses.asdict(node.leases.counters).items()}
     counters |= {"cycles": st.cycles, "alone_cycles": st.alone_cycles, "redis_errors": st.redis_errors, "duplicates_dropped": node.dedup.dropped}
+    counters["cycle_redis_ms"] = round(1000.0 * st.cycle_redis_total_s)  # the Redis parts of its cycles so far
     return DeploymentOut(
         mode="redis",
         replica_id=node.cfg.replica_id,

@@ -75,6 +75,7 @@ class NodeStatus:
     redis_errors: int = 0
     last_error: str | None = None
     cycle_redis_s: float = 0.0  # the Redis part of the last cycle
+    cycle_redis_total_s: float = 0.0  # the Redis parts of every cycle so far
     owner_of: dict[str, str] = field(default_factory=dict)  # vehicle id -> replica, in the merged picture
     worked_t_s: dict[str, float] = field(default_factory=dict)  # vehicle id -> when its owner last did its work
 
@@ -212,6 +213,7 @@ class ScaleNode:
             self._down(err)
             return result
         self.status.cycle_redis_s = t_redis + (time.perf_counter() - t1)
+        self.status.cycle_redis_total_s += self.status.cycle_redis_s
         self.status.link = RedisLink.UP
         return merged
 

@@ -302,7 +302,8 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
     per_group = len(scenario.vehicles)
     vehicles = [dataclasses.replace(v, home_lat_deg=v.home_lat_deg + 0.02 * g) for g in range(groups) for v in scenario.vehicles][:n_vehicles]
     fleet = Fleet(vehicles, scenario.wind.select(np.arange(len(vehicles)) % per_group))  # the same winds, group by group
-    bridge = Bridge(BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0), clock=lambda: fleet.t_s)
+    settings = BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0, max_vehicles=max(2000, n_vehicles))
+    bridge = Bridge(settings, clock=lambda: fleet.t_s)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
     rx.bind(("127.0.0.1", 0))

@@ -215,6 +215,27 @@ def _run_fit(module: str, size: str, minimum: int, keyword: str) -> Callable[[ar
     return run
 
 
+def _scale_arguments(p: argparse.ArgumentParser) -> None:
+    _json_and_quick("20 fleet vehicles, short windows, a 300-vehicle cycle (a smoke run)")(p)
+    p.add_argument("--vehicles", type=int, default=None, help="vehicles the fleets fly, real time (default: 100; --quick: 20)")
+    p.add_argument("--cycle-vehicles", type=int, nargs="*", default=None, help="sizes of the in-process cycle rows (default: 1000 5000; --quick: 300)")
+
+
+def run_scale(args: argparse.Namespace) -> int:
+    from trajcast.bench.scale import bench_scale, print_rows
+
+    if args.vehicles is not None and not (1 <= args.vehicles <= 2000):
+        raise ConfigError(f"--vehicles must be in 1..2000, got {args.vehicles}")
+    if args.cycle_vehicles is not None and any(not (1 <= n <= 20_000) for n in args.cycle_vehicles):
+        raise ConfigError("--cycle-vehicles: each size must be in 1..20000")
+    rows = bench_scale(quick=args.quick, vehicles=args.vehicles, cycle_sizes=args.cycle_vehicles)
+    if args.json:
+        _print_json({"rows": rows})
+    else:
+        print_rows(rows)
+    return 0
+
+
 BENCHES: tuple[BenchCommand, ...] = (
     BenchCommand("sim", "simulator throughput, batched vs per-vehicle reference", _json_and_quick("fewer steps (a smoke run)"), run_sim),
     BenchCommand(
@@ -270,6 +291,14 @@ BENCHES: tuple[BenchCommand, ...] = (
         run_forecast_http,
         # as `trajcast serve`, so that the in-process rows run the engine as the service does
         needs_torch=True,
+        passive_omp=True,
+    ),
+    BenchCommand(
+        "scale",
+        "CPU, Redis operations and bytes per vehicle-second and the live cycle: one process vs 1, 2, 3 replicas on one redis-server",
+        _scale_arguments,
+        run_scale,
+        needs_torch=True,  # the in-process cycle rows run the engine as `trajcast serve` does
         passive_omp=True,
     ),
 )
