@@ -26,7 +26,7 @@ import math
 import os
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +46,7 @@ from trajcast.bench.scale_probe import (
 from trajcast.errors import ConfigError
 
 FLEET_SPACING_DEG = 0.01  # fleets' origins this far apart in latitude (1.1 km)
-WARM_TIMEOUT_S = 180.0
+WARM_TIMEOUT_S = 300.0
 SKIP_S = 25.0  # each fleet's first seconds flown at once: airborne when it starts sending
 SETTINGS = {  # every service process's, beyond the bench's defaults (scale_probe.ServiceProcess)
     "TRAJCAST_SCALE_CELL_SIZE_M": "700",  # the narrowest the live horizon (60 s) allows at ...
@@ -56,13 +56,13 @@ SETTINGS = {  # every service process's, beyond the bench's defaults (scale_prob
 
 @dataclass(frozen=True)
 class BenchConfig:
-    vehicles: int = 100
+    vehicles: int = 50
     per_fleet: int = 25
     warm_s: float = 10.0  # fleets started until measured (then :func:`warm_up`): interpreters, the live history, the cells taken
     settle_s: float = 8.0  # a replica stopped until measured: its cells taken by the others
-    window_s: float = 30.0
+    window_s: float = 20.0
     cycle_sizes: tuple[int, ...] = (1000, 5000)  # scale_cycle's
-    cycle_repeats: int = 3
+    cycle_repeats: int = 2
 
 
 QUICK = BenchConfig(vehicles=20, per_fleet=10, warm_s=5.0, settle_s=5.0, window_s=8.0, cycle_sizes=(300,), cycle_repeats=1)
@@ -101,16 +101,23 @@ def _cycles(service: ServiceProcess) -> float:
 def warm_up(services: Sequence[ServiceProcess], n: int, timeout_s: float, cycles: int = 3) -> None:
     """Until every service tracks the ``n`` vehicles live and has run ``cycles`` cycles since (the first
     cycles compile and load the models: not what a steady state costs); ConfigError after ``timeout_s``."""
+    import httpx
+
     deadline = time.monotonic() + timeout_s
-    while min(_live_vehicles(s) for s in services) < n:
-        if time.monotonic() > deadline:
-            raise ConfigError(f"the services did not hear the fleets' {n} vehicles within {timeout_s:g} s")
-        time.sleep(1.0)
-    start = [_cycles(s) for s in services]
-    while any(_cycles(s) < c0 + cycles for s, c0 in zip(services, start, strict=True)):
-        if time.monotonic() > deadline:
-            raise ConfigError(f"the services did not run {cycles} live cycles within {timeout_s:g} s")
-        time.sleep(1.0)
+
+    def until(what: str, done: Callable[[], bool]) -> None:
+        while True:
+            with contextlib.suppress(httpx.TimeoutException):  # busy compiling: ask again
+                if done():
+                    return
+            if time.monotonic() > deadline:
+                raise ConfigError(f"the services did not {what} within {timeout_s:g} s")
+            time.sleep(1.0)
+
+    until(f"hear the fleets' {n} vehicles", lambda: min(_live_vehicles(s) for s in services) >= n)
+    start: list[float] = []
+    until("answer /metrics", lambda: start.extend([_cycles(s) for s in services]) is None)
+    until(f"run {cycles} live cycles", lambda: all(_cycles(s) >= c0 + cycles for s, c0 in zip(services, start, strict=True)))
 
 
 def measure(setup: str, services: Sequence[ServiceProcess], fleets: Sequence[FleetProcess], redis: RedisProcess | None, window_s: float) -> dict[str, Any]:

@@ -29,8 +29,8 @@ import numpy as np
 from trajcast.bench.scale_probe import RedisProcess, per_vehicle_s
 
 CELL_SIZE_M = 700.0  # as the replica-process rows (scale.SETTINGS)
-FLEET_S = 8.0  # the fleet flown this long (taken off, climbing) ...
-TELEMETRY_S = 3.0  # ... its last seconds ingested (the live history is 2 s)
+FLEET_S = 4.5  # the fleet flown this long (taking off: 5,000 vehicles take minutes to fly here) ...
+TELEMETRY_S = 2.5  # ... its last seconds ingested (the live history is 2 s)
 PERIOD_S = 1.0
 HORIZON_S, STEP_S = 60.0, 1.0  # the service's live defaults
 
@@ -55,7 +55,7 @@ def _embedded_row(engine: Any, bridge: Any, fleet: Any, n: int, repeats: int) ->
     from service.live.plans import PlanStore
 
     live = LiveCycle(bridge, engine, PlanStore(), HORIZON_S, STEP_S, clock=lambda: fleet.t_s)
-    live.run_once()  # warm: the first cycle compiles and caches
+    live.run_once()  # warm: the first cycle compiles and caches (for the deployment rows too: one engine)
     wall, cpu = [], []
     for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
@@ -88,8 +88,6 @@ async def _deployment_row(engine: Any, bridge: Any, fleet: Any, redis: RedisProc
         for _ in range(2):
             for node in nodes:
                 await node.leases.cycle(node.active_cells())
-        for node, live in zip(nodes, lives, strict=True):
-            await node.cycle(live)  # warm
         wall: list[float] = []
         cpu: list[list[float]] = [[] for _ in nodes]
         redis_s: list[float] = []
@@ -105,6 +103,8 @@ async def _deployment_row(engine: Any, bridge: Any, fleet: Any, redis: RedisProc
                 ops, bytes_in, bytes_out, redis_cpu = ops + d.commands, bytes_in + d.net_in_bytes, bytes_out + d.net_out_bytes, redis_cpu + d.cpu_s
                 redis_s.append(node.status.cycle_redis_s)
         owned = [len(node.leases.owned) for node in nodes]
+        own = [node.status.vehicles_own for node in nodes]
+        halo = [node.status.vehicles_halo for node in nodes]
         forecast = len(result.snapshot.forecasts)
     finally:
         for node in nodes:
@@ -118,6 +118,8 @@ async def _deployment_row(engine: Any, bridge: Any, fleet: Any, redis: RedisProc
         cpu,
         forecast=forecast,
         cells_owned=owned,
+        vehicles_own=own,
+        vehicles_halo=halo,
         redis_ops_per_vs=per_vehicle_s(ops / per, n, PERIOD_S),
         redis_in_bytes_per_vs=per_vehicle_s(bytes_in / per, n, PERIOD_S),
         redis_out_bytes_per_vs=per_vehicle_s(bytes_out / per, n, PERIOD_S),

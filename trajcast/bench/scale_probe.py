@@ -29,6 +29,7 @@ from trajcast.errors import ConfigError
 REFERENCE = (47.397742, 8.545594, 488.0)  # PX4 SITL's home: the service's reference and the fleets' origin
 API_KEY = "bench-scale-key-0123456789"
 HEADERS = {"X-API-Key": API_KEY}
+GET_TIMEOUT_S = 30.0  # a busy replica's answer (its first cycles compile the models, holding the GIL)
 START_S = 180.0  # a service process started until it answers /readyz (torch, numba, on 2 busy cores)
 CYCLE_METRIC = "trajcast_live_cycle_seconds"
 REDIS_FIELDS = ("total_commands_processed", "total_net_input_bytes", "total_net_output_bytes", "used_cpu_sys", "used_cpu_user")
@@ -236,7 +237,7 @@ class ServiceProcess:
     def get(self, path: str) -> Any:
         import httpx
 
-        r = httpx.get(self.base + path, headers=HEADERS, timeout=10.0)
+        r = httpx.get(self.base + path, headers=HEADERS, timeout=GET_TIMEOUT_S)
         r.raise_for_status()
         return r.json() if path != "/metrics" else r.text
 

@@ -217,7 +217,7 @@ def _run_fit(module: str, size: str, minimum: int, keyword: str) -> Callable[[ar
 
 def _scale_arguments(p: argparse.ArgumentParser) -> None:
     _json_and_quick("20 fleet vehicles, short windows, a 300-vehicle cycle (a smoke run)")(p)
-    p.add_argument("--vehicles", type=int, default=None, help="vehicles the fleets fly, real time (default: 100; --quick: 20)")
+    p.add_argument("--vehicles", type=int, default=None, help="vehicles the fleets fly, real time (default: 50; --quick: 20)")
     p.add_argument("--cycle-vehicles", type=int, nargs="*", default=None, help="sizes of the in-process cycle rows (default: 1000 5000; --quick: 300)")
 
 
