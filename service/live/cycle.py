@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 from service.bridge.bridge import Bridge
+from service.bridge.view import VehicleInfo
 from service.conflicts.alerts import AlertLevel, AlertTracker, pair_key
 from service.conflicts.engine import DEFAULT_H_SEP_M, DEFAULT_V_SEP_M
 from service.forecast import ForecastEngine
@@ -133,12 +134,14 @@ class LiveCycle:
         self.conformance = conformance
         self.cycles = 0
 
-    def run_once(self, scope: WorkScope | None = None) -> CycleResult:
+    def run_once(self, scope: WorkScope | None = None, vehicles: list[VehicleInfo] | None = None) -> CycleResult:
         """One cycle: every vehicle's forecast (or why it has none), the conflicts, the alert levels,
-        conformance; with a ``scope``, of its vehicles only (conformance of its own)."""
+        conformance; with a ``scope``, of its vehicles only (conformance of its own). ``vehicles``:
+        the bridge's, read by the caller at the cycle's start (default: read here)."""
         t0 = time.perf_counter()
         now = self.clock()
-        vehicles = self.bridge.vehicles()
+        if vehicles is None:
+            vehicles = self.bridge.vehicles()
         if scope is not None:
             vehicles = [v for v in vehicles if v.uid in scope.own or v.uid in scope.halo]
         forecasts, errors = forecast_vehicles(self.bridge, self.engine, self.plans, vehicles, self.horizon_s, self.step_s, self.limits)

@@ -193,6 +193,7 @@ class Mirror:
         self.bridge = bridge
         self.counters = counters
         self.group = f"mirror:{cfg.replica_id}"
+        self._me = cfg.replica_id.encode()
         self._streams: set[str] = {keys.lobby_stream}
         self._joined: set[str] = set()
         self._refreshed_s = -math.inf
@@ -244,6 +245,9 @@ class Mirror:
             for _stream, entries in reply or []:
                 for entry_id, fields in entries:
                     acks.setdefault(key, []).append(entry_id)
+                    if fields.get(b"r") == self._me:  # its own: applied when it heard them
+                        self.counters.mirrored_entries += 1
+                        continue
                     try:
                         replica, _t, fr, ad = decode_entry(fields)
                     except ValueError as err:

@@ -4,10 +4,10 @@ then takes the cell at its next cycle, so a cell is without an owner for at most
 leases are kept by a task of their own, every third of a lease, apart from the live cycle).
 
 Replicas announce themselves in a sorted set scored by their last heartbeat; each takes about its
-fair share of the cells that have vehicles (ceil(cells / live replicas)), preferring the cells that
-rank highest for it by rendezvous hashing, so that the same replicas share the same cells the same
-way, and a replica that joins or leaves moves only its share. A replica over its share gives the
-surplus back. Every script touches one key, so it runs on a Redis Cluster as well.
+fair share of the cells that have vehicles (ceil(cells / live replicas)), preferring free cells next
+to those it owns (a territory, whose border is all it checks against others' vehicles), then the
+cells that rank highest for it by rendezvous hashing (a replica's first cell, and ties). A replica
+over its share gives back the cells at the edge of its territory. Every script touches one key, so it runs on a Redis Cluster as well.
 """
 
 from __future__ import annotations
@@ -98,23 +98,28 @@ class Leases:
         for c in sorted(self.owned - active_cells):  # no vehicle left in it: nothing to own
             await self.release(c)
         share = math.ceil(len(active_cells) / max(len(replicas), 1)) if active_cells else 0
-        surplus = sorted(self.owned, key=lambda c: rank(me, c))
-        while len(self.owned) > share and surplus:
-            await self.release(surplus.pop(0))
-        free = sorted(active_cells - self.owned, key=lambda c: -rank(me, c))
+        while len(self.owned) > share:  # the surplus from the edge of its territory: the cells with fewest of its own around
+            await self.release(min(self.owned, key=lambda c: (self._touching(c), rank(me, c))))
+        free = sorted(active_cells - self.owned)
         if free and len(self.owned) < share:
             pipe = self.client.pipeline(transaction=False)
             for c in free:
                 pipe.exists(self.keys.cell_lease(c))
-            taken = await pipe.execute()
-            for c, exists in zip(free, taken, strict=True):
-                if len(self.owned) >= share:
-                    break
-                if not exists and await self.client.set(self.keys.cell_lease(c), me, nx=True, px=self.lease_ms):
-                    self.owned.add(c)
+            candidates = [c for c, exists in zip(free, await pipe.execute(), strict=True) if not exists]
+            while len(self.owned) < share and candidates:
+                # next to what it owns first (a territory, not scattered cells: fewer neighbours to check
+                # against), then the cells that rank highest for it
+                best = max(candidates, key=lambda c: (self._touching(c) > 0, rank(me, c)))
+                candidates.remove(best)
+                if await self.client.set(self.keys.cell_lease(best), me, nx=True, px=self.lease_ms):
+                    self.owned.add(best)
                     self.counters.acquired += 1
-                    log.info("took the lease of %s", c.tag)
+                    log.info("took the lease of %s", best.tag)
         return set(self.owned)
+
+    def _touching(self, cell: Cell) -> int:
+        """How many of the cells around ``cell`` this replica owns."""
+        return sum(1 for n in cell.neighbourhood() if n != cell and n in self.owned)
 
     async def keep(self, active: Callable[[], set[Cell]]) -> None:
         """:meth:`cycle` every third of a lease until cancelled, over the cells ``active`` gives: a lease

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.bridge.bridge import Bridge
+from service.bridge.view import VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.forecast import Forecast
 from service.live.cycle import CycleResult, LiveCycle, WorkScope
@@ -100,6 +101,7 @@ class ScaleNode:
         self.event_handlers: dict[str, Callable[[str], None]] = {}  # other announcements, by kind
         self.dedup = FrameDedup()
         self.levels: dict[tuple[str, str], AlertLevel] = {}  # the merged picture's alert levels, last cycle
+        self._vehicles: list[VehicleInfo] = []  # the bridge's vehicles at this cycle's start
         self.work_cell: dict[str, Cell] = {}  # vehicle id -> the cell whose result holds it this cycle
         self._handing: dict[str, tuple[Cell, Cell, float]] = {}  # vehicle id -> (old cell, new cell, since): handed on, not yet taken
         self._held: dict[str, tuple[float, Forecast, str]] = {}  # vehicle id -> (its now, its last merged forecast, owner)
@@ -206,7 +208,7 @@ class ScaleNode:
             return await self._alone(live, err)
         t_redis = time.perf_counter() - t0
         self._adopt(live, scope)
-        result = await asyncio.to_thread(live.run_once, scope)
+        result = await asyncio.to_thread(live.run_once, scope, self._vehicles)
         t1 = time.perf_counter()
         try:
             merged = await self._publish_and_merge(live, result)
@@ -219,7 +221,7 @@ class ScaleNode:
         return merged
 
     async def _prepare(self) -> WorkScope:
-        vehicles = self.bridge.vehicles()
+        self._vehicles = vehicles = await asyncio.to_thread(self.bridge.vehicles)  # once a cycle: ~0.2 ms a vehicle
         positions = {v.uid: v.position_enu_m for v in vehicles if v.position_enu_m is not None and all(math.isfinite(x) for x in v.position_enu_m)}
         cmap = await self._update_cell_map(positions)
         self.cell_map = cmap
@@ -293,7 +295,7 @@ class ScaleNode:
                 log.info("%s handed over to %s", uid, new.tag)
         self.status.owner_of, self.status.worked_t_s = m.owner_of, m.worked_t_s
         self.levels = dict(m.levels)
-        merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self.bridge.vehicles(), m.duration_s, m.errors)
+        merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self._vehicles, m.duration_s, m.errors)
         return dataclasses.replace(result, snapshot=merged_snap, conflicts=m.conflicts, levels=m.levels, conformance=m.conformance)
 
     def _result_ttl_s(self) -> float:
