@@ -197,6 +197,21 @@ class RedisServer:
         self.start()
 
 
+def free_cluster_port() -> int:
+    """A free TCP port P on 127.0.0.1 whose cluster bus port P + 10000 (Redis Cluster's) is free too."""
+    for _ in range(200):
+        port = free_tcp_port()
+        if port + 10000 > 65535:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind(("127.0.0.1", port + 10000))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port pair for a Redis Cluster node")
+
+
 class RedisClusterNodes:
     """A real Redis Cluster on loopback: three redis-server masters (no replicas), their slots assigned
     by ``redis-cli --cluster create``."""
@@ -206,7 +221,9 @@ class RedisClusterNodes:
         for k in range(n):
             folder = workdir / f"node{k}"
             folder.mkdir(parents=True, exist_ok=True)
-            self.nodes.append(RedisServer(folder, extra=("--cluster-enabled", "yes", "--cluster-config-file", str(folder / "nodes.conf"))))
+            node = RedisServer(folder, extra=("--cluster-enabled", "yes", "--cluster-config-file", str(folder / "nodes.conf")))
+            node.port = free_cluster_port()
+            self.nodes.append(node)
 
     @property
     def url(self) -> str:

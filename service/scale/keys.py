@@ -8,6 +8,7 @@ stay on one shard and the deployment-wide keys on another.
 ``PREFIX:{lobby}:in``           frames of vehicles not yet placed in a cell (Redis Stream)
 ``PREFIX:{g}:cells``            the cells whose streams exist (set)
 ``PREFIX:{g}:cell-of``          vehicle id -> the cell that owns its work (hash)
+``PREFIX:{g}:moving``           vehicle id -> the cell it is moving to, until the move is done (hash)
 ``PREFIX:{g}:replicas``         replica id -> last heartbeat, wall clock (sorted set)
 ``PREFIX:{g}:plans``            vehicle id -> its declared plan (hash; each plan carries its end time)
 ``PREFIX:{g}:intents``          vehicle id -> its declared operational intent (hash)
@@ -56,6 +57,10 @@ class Keys:
     @property
     def cell_of(self) -> str:
         return f"{self.prefix}:{{g}}:cell-of"
+
+    @property
+    def moving(self) -> str:
+        return f"{self.prefix}:{{g}}:moving"
 
     @property
     def replicas(self) -> str:

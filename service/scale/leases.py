@@ -139,6 +139,7 @@ class Leases:
         await self._release(keys=[self.keys.cell_lease(cell)], args=[self.cfg.replica_id])
         self.owned.discard(cell)
         self.counters.released += 1
+        log.info("gave back the lease of %s", cell.tag)
 
     async def release_all(self) -> None:
         for c in sorted(self.owned):

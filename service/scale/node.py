@@ -1,8 +1,11 @@
 """One replica's part in a Redis deployment, cycle by cycle (the app's live loop calls :meth:`ScaleNode.cycle`):
 
 1. the cell map (``cell-of``: vehicle id -> the cell whose owner does its work) read, new vehicles
-   placed by where they are (the first replica to place one wins), this replica's vehicles that left
-   their cell by more than a margin handed to the cell they are in, its vanished vehicles removed;
+   placed by where they are (the first replica to place one wins), its vanished vehicles removed.
+   One of its vehicles that left its cell by more than a margin moves in two steps: first marked
+   ``moving`` to the cell it is in, whose owner then works it too (publishing it in that cell), then,
+   once that cell's result holds it, moved in the map: the vehicle and its pairs are in some result
+   all along, and every replica reads the cell the map names;
 2. (the leases are renewed and taken by a task of their own: :mod:`service.scale.leases`)
 3. the live cycle run over its own cells' vehicles, checked against the vehicles of the cells around
    them (:class:`service.live.cycle.WorkScope`);
@@ -81,6 +84,15 @@ class NodeStatus:
     worked_t_s: dict[str, float] = field(default_factory=dict)  # vehicle id -> when its owner last did its work
 
 
+def _cells_of(raw: dict[bytes, bytes]) -> dict[str, Cell]:
+    """A hash of vehicle id -> cell tag, read (entries that are not are left out)."""
+    out: dict[str, Cell] = {}
+    for k, v in raw.items():
+        with contextlib.suppress(ValueError, UnicodeDecodeError):
+            out[k.decode()] = Cell.parse(v.decode())
+    return out
+
+
 class ScaleNode:
     def __init__(self, cfg: ScaleConfig, client: Client, bridge: Bridge, plans: SharedPlans, intents: SharedIntents, period_s: float) -> None:
         self.cfg = cfg
@@ -103,7 +115,9 @@ class ScaleNode:
         self.levels: dict[tuple[str, str], AlertLevel] = {}  # the merged picture's alert levels, last cycle
         self._vehicles: list[VehicleInfo] = []  # the bridge's vehicles at this cycle's start
         self.work_cell: dict[str, Cell] = {}  # vehicle id -> the cell whose result holds it this cycle
-        self._handing: dict[str, tuple[Cell, Cell, float]] = {}  # vehicle id -> (old cell, new cell, since): handed on, not yet taken
+        self.moving: dict[str, Cell] = {}  # vehicle id -> the cell it is moving to (the move not done yet)
+        self._moving_since: dict[str, float] = {}  # when this replica began to move it
+        self._worked_cell: dict[str, str] = {}  # vehicle id -> the cell whose result held it, at the last merge
         self._held: dict[str, tuple[float, Forecast, str]] = {}  # vehicle id -> (its now, its last merged forecast, owner)
 
     # --- life cycle ------------------------------------------------------------------------------------
@@ -120,8 +134,9 @@ class ScaleNode:
         ]
 
     def active_cells(self) -> set[Cell]:
-        """The cells that have vehicles, by the last cycle's cell map."""
-        return set(self.cell_map.values())
+        """The cells that have vehicles, by the last cycle's cell map, and those a vehicle is moving to
+        (someone must own them before the move is done)."""
+        return set(self.cell_map.values()) | set(self.moving.values())
 
     async def stop(self) -> None:
         """Give the cells back (the others take them at once) and close the client."""
@@ -138,7 +153,7 @@ class ScaleNode:
 
     async def lease_owners(self) -> dict[Cell, str | None]:
         """Every active cell's owner now, from its lease (RedisUnavailableError when Redis cannot say)."""
-        cells = sorted(set(self.cell_map.values()) | self.leases.owned)
+        cells = sorted(set(self.cell_map.values()) | set(self.moving.values()) | self.leases.owned)
         try:
             pipe = self.client.pipeline(transaction=False)
             for c in cells:
@@ -164,13 +179,15 @@ class ScaleNode:
     # --- one cycle ------------------------------------------------------------------------------------------
 
     async def _update_cell_map(self, positions: dict[str, tuple[float, float, float]]) -> dict[str, Cell]:
-        raw = await self.client.hgetall(self.keys.cell_of)
-        cmap: dict[str, Cell] = {}
-        for k, v in raw.items():
-            with contextlib.suppress(ValueError, UnicodeDecodeError):
-                cmap[k.decode()] = Cell.parse(v.decode())
+        """The cell map read and kept (see the module); also reads the moves under way (:attr:`moving`)."""
+        pipe = self.client.pipeline(transaction=False)
+        pipe.hgetall(self.keys.cell_of)
+        pipe.hgetall(self.keys.moving)
+        raw, raw_moving = await pipe.execute()
+        cmap, moving = _cells_of(raw), _cells_of(raw_moving)
         owned = self.leases.owned
         margin = max(10.0, HAND_OVER_SHARE * self.cfg.cell_size_m)
+        now = time.monotonic()
         pipe = self.client.pipeline(transaction=False)
         placed: list[tuple[str, Cell]] = []
         for uid, pos in positions.items():
@@ -180,22 +197,45 @@ class ScaleNode:
                 cell = cell_of(p, self.cfg.cell_size_m)
                 pipe.hsetnx(self.keys.cell_of, uid, cell.tag)
                 placed.append((uid, cell))
-            elif current in owned and outside_by_m(p, current, self.cfg.cell_size_m) > margin:
-                cell = cell_of(p, self.cfg.cell_size_m)
+                continue
+            if current not in owned:
+                continue
+            target = moving.get(uid)
+            if outside_by_m(p, current, self.cfg.cell_size_m) <= margin:
+                if target is not None:  # back in its cell: the move is off
+                    pipe.hdel(self.keys.moving, uid)
+                    moving.pop(uid)
+                    self._moving_since.pop(uid, None)
+                continue
+            cell = cell_of(p, self.cfg.cell_size_m)
+            since = self._moving_since.setdefault(uid, now)
+            taken = target == cell and self._worked_cell.get(uid) == cell.tag  # the target's owner has published it
+            if taken or (target == cell and now - since > self._hold_s()):  # (or nobody took the cell in time)
                 pipe.hset(self.keys.cell_of, uid, cell.tag)
+                pipe.hdel(self.keys.moving, uid)
                 cmap[uid] = cell
-                self._handing[uid] = (current, cell, time.monotonic())
-                log.info("%s handed on from %s to %s", uid, current.tag, cell.tag)
+                moving.pop(uid)
+                self._moving_since.pop(uid, None)
+                log.info("%s handed over from %s to %s", uid, current.tag, cell.tag)
+            elif target != cell:
+                pipe.hset(self.keys.moving, uid, cell.tag)
+                moving[uid] = cell
+                self._moving_since[uid] = now
+                log.info("%s moving from %s to %s", uid, current.tag, cell.tag)
         gone = [uid for uid, c in cmap.items() if c in owned and uid not in positions]
         if gone:
             pipe.hdel(self.keys.cell_of, *gone)
+            pipe.hdel(self.keys.moving, *gone)
             for uid in gone:
                 cmap.pop(uid)
+                moving.pop(uid, None)
         pipe.pexpire(self.keys.cell_of, int(self.cfg.state_ttl_s * 1000))
+        pipe.pexpire(self.keys.moving, int(self.cfg.state_ttl_s * 1000))
         replies = await pipe.execute()
         for (uid, cell), won in zip(placed, replies[: len(placed)], strict=True):
             if won:
                 cmap[uid] = cell  # placed by this replica; otherwise another placed it first: read next cycle
+        self.moving = {uid: c for uid, c in moving.items() if uid in cmap}
         return cmap
 
     async def cycle(self, live: LiveCycle) -> CycleResult:
@@ -226,17 +266,16 @@ class ScaleNode:
         cmap = await self._update_cell_map(positions)
         self.cell_map = cmap
         owned = set(self.leases.owned)
+        # a vehicle moving between cells is worked by both owners until the move is done: the target's
+        # (publishing it in the target cell) and the old one's (in the cell the map still names)
         work = dict(cmap)
-        hold_s = self.cfg.lease_s + RESULT_PERIODS * self.period_s
-        for uid, (old, _new, since) in list(self._handing.items()):
-            if old not in owned or uid not in positions or time.monotonic() - since > hold_s:
-                del self._handing[uid]
-            else:
-                work[uid] = old  # handed on, but worked here until the new cell's owner has published it
+        for uid, target in self.moving.items():
+            if target in owned:
+                work[uid] = target
         self.work_cell = work
         around = {n for c in owned for n in c.neighbourhood()} - owned
         own = frozenset(uid for uid, c in work.items() if c in owned and uid in positions)
-        halo = frozenset(uid for uid, c in cmap.items() if c in around and uid in positions)
+        halo = frozenset(uid for uid, c in cmap.items() if (c in around or self.moving.get(uid) in around) and uid in positions) - own
         st = self.status
         st.cells_owned, st.cells_active, st.replicas = len(owned), len(set(cmap.values())), len(self.leases.replicas)
         st.vehicles_own, st.vehicles_halo = len(own), len(halo)
@@ -275,7 +314,7 @@ class ScaleNode:
         await pipe.execute()
         for table in self.tables.values():
             await table.sync()
-        cells = sorted(set(self.cell_map.values()) | owned)
+        cells = sorted(set(self.cell_map.values()) | set(self.moving.values()) | owned)  # a moving vehicle may be in either
         pipe = self.client.pipeline(transaction=False)
         for cell in cells:
             pipe.get(self.keys.cell_result(cell))
@@ -289,10 +328,7 @@ class ScaleNode:
                 log.warning("result of %s cannot be read, left out: %s", cell.tag, err)
         m = merge(results, live.max_conflicts, snap.t_s)
         self._hold(m, snap.t_s)
-        for uid, (_old, new, _since) in list(self._handing.items()):
-            if m.worked_cell.get(uid) == new.tag:  # its new owner has published it: handed over
-                del self._handing[uid]
-                log.info("%s handed over to %s", uid, new.tag)
+        self._worked_cell = dict(m.worked_cell)
         self.status.owner_of, self.status.worked_t_s = m.owner_of, m.worked_t_s
         self.levels = dict(m.levels)
         merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self._vehicles, m.duration_s, m.errors)
@@ -301,10 +337,13 @@ class ScaleNode:
     def _result_ttl_s(self) -> float:
         return max(self.cfg.lease_s + RESULT_PERIODS * self.period_s, self.cfg.state_ttl_s)
 
+    def _hold_s(self) -> float:
+        return self.cfg.lease_s + RESULT_PERIODS * self.period_s
+
     def _hold(self, m: Merged, now_s: float) -> None:
         """A vehicle of the cell map that no cell's result holds (its work is passing to another owner
         between their cycles) keeps its last forecast, for as long as a cell's result would have."""
-        hold_s = self.cfg.lease_s + RESULT_PERIODS * self.period_s
+        hold_s = self._hold_s()
         fresh = dict(m.forecasts)
         for uid in self.cell_map:
             if uid in m.forecasts or uid in m.errors:
