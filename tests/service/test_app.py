@@ -207,7 +207,8 @@ def test_live_vehicles_forecasts_and_conflicts_from_a_fleet(serve: Callable[...,
             other = httpx.get(f"{s.base}/v1/conflicts?mode={mode}", headers=s.headers(READ_KEY)).json()["conflicts"]
             assert len(other) == 1, (mode, other)
         alerts: list[dict[str, object]] = []  # the tracked alert: raised after M of N cycles found the conflict
-        while not alerts and time.monotonic() < seen_at + 10.0:
+        alert_deadline = time.monotonic() + 10.0
+        while not alerts and time.monotonic() < alert_deadline:
             alerts = httpx.get(f"{s.base}/v1/conflicts/alerts", headers=s.headers(READ_KEY)).json()["alerts"]
             time.sleep(0.2)
         assert [{a["a"].split(":")[0], a["b"].split(":")[0]} for a in alerts] == [{"1", "2"}], alerts
