@@ -162,15 +162,7 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
         finally:
             services.ready = False
             services.stream.close()
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                try:
-                    await t
-                except asyncio.CancelledError:
-                    pass
-                except Exception:  # one task's failure must not stop the others' shutdown
-                    log.exception("task %s failed", t.get_name())
+            await _stop_tasks(tasks)
             if services.scale is not None:
                 await services.scale.stop()
             services.jobs.shutdown()
@@ -206,6 +198,30 @@ def create_app(settings: ServiceSettings, clock: Callable[[], float] | None = No
     app.add_middleware(BodySizeLimit, limit=settings.max_request_bytes)
     app.add_middleware(TrustedHosts, policy=HostPolicy(service_hosts(settings.host, settings.allowed_hosts)))
     return app
+
+
+TASK_STOP_S = 5.0  # a cancelled task's time to end at shutdown, twice at most
+
+
+async def _stop_tasks(tasks: list[asyncio.Task[None]]) -> None:
+    """Cancel the lifespan's tasks and wait for them, each failure logged; a task still running after
+    TASK_STOP_S (a client library that turned the cancellation into one of its own errors, which a
+    loop then retried) is cancelled again, and after that left behind, logged: shutdown goes on."""
+    if not tasks:
+        return
+    for t in tasks:
+        t.cancel()
+    done, pending = await asyncio.wait(tasks, timeout=TASK_STOP_S)
+    if pending:
+        for t in pending:
+            t.cancel()
+        more, pending = await asyncio.wait(pending, timeout=TASK_STOP_S)
+        done |= more
+    for t in pending:
+        log.warning("task %s did not stop within %g s of being cancelled twice; left behind", t.get_name(), 2 * TASK_STOP_S)
+    for t in done:
+        if not t.cancelled() and t.exception() is not None:
+            log.error("task %s failed", t.get_name(), exc_info=t.exception())
 
 
 async def _join_deployment(services: Services, cfg: ScaleConfig) -> list[asyncio.Task[None]]:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from service.forecast import ActiveVersions, ForecastEngine
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client, publish, subscriber
+from service.scale.connection import REDIS_ERRORS, Client, close_subscription, publish, raise_if_cancelled, subscriber
 from service.scale.keys import Keys
 from trajcast.errors import RegistryStorageError, TrajcastError
 
@@ -150,13 +150,11 @@ async def listen_activations(engine: ForecastEngine, client: Client, keys: Keys,
                 await pubsub.get_message(timeout=recheck_s)  # an announcement, or the periodic re-read
                 await refresh(engine)
         except REDIS_ERRORS as err:
+            raise_if_cancelled()
             log.warning("activation announcements: Redis failed (%s); subscribing again in %g s", err, RETRY_S)
         except Exception:  # a bug must not end the listener; the traceback is for the log
+            raise_if_cancelled()
             log.exception("activation announcements: listener failed; subscribing again in %g s", RETRY_S)
         finally:
-            with contextlib.suppress(*REDIS_ERRORS):
-                await pubsub.aclose()
-            if sub is not client:
-                with contextlib.suppress(*REDIS_ERRORS):
-                    await sub.aclose()
+            await close_subscription(client, sub, pubsub)
         await asyncio.sleep(RETRY_S)

@@ -4,6 +4,8 @@ asyncio client does the protocol (with hiredis's parser when installed)."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 from typing import Any
 
@@ -84,3 +86,22 @@ async def publish(client: Client, channel: str, message: str | bytes) -> int:
     if isinstance(client, RedisCluster):
         return int(await client.execute_command("PUBLISH", channel, message, target_nodes=RedisCluster.RANDOM))
     return int(await client.publish(channel, message))
+
+
+async def close_subscription(client: Client, sub: aioredis.Redis, pubsub: Any) -> None:
+    """Close what :func:`subscriber` gave for a subscription (its own client too, when it made one),
+    whatever state Redis is in."""
+    with contextlib.suppress(*REDIS_ERRORS):
+        await pubsub.aclose()
+    if sub is not client:
+        with contextlib.suppress(*REDIS_ERRORS):
+            await sub.aclose()
+
+
+def raise_if_cancelled() -> None:
+    """In a retry loop's error handler: raise CancelledError when the task is being cancelled. A client
+    library may turn a cancellation into one of its own errors (redis-py's cluster client can), which
+    the loop would otherwise retry for ever, and shutdown would wait on it."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError

@@ -39,7 +39,7 @@ from service.bridge.bridge import Bridge
 from service.bridge.relay import AcceptedFrames
 from service.scale.cells import Cell
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client
+from service.scale.connection import REDIS_ERRORS, Client, raise_if_cancelled
 from service.scale.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -176,8 +176,10 @@ class Relay:
             try:
                 await self.flush()
             except REDIS_ERRORS:
+                raise_if_cancelled()
                 await asyncio.sleep(0.5)
             except Exception:  # a bug must not end the relay; the traceback is for the log
+                raise_if_cancelled()
                 log.exception("relay: a flush failed")
                 await asyncio.sleep(0.5)
             await asyncio.sleep(FLUSH_S)
@@ -275,12 +277,14 @@ class Mirror:
             try:
                 got = await self.read_once()
             except REDIS_ERRORS as err:
+                raise_if_cancelled()
                 self.counters.read_errors += 1
                 self._joined.clear()
                 log.debug("mirror: %s", err)
                 await asyncio.sleep(0.5)
                 continue
             except Exception:  # a bug (or a client library's) must not end the mirror; the traceback is for the log
+                raise_if_cancelled()
                 self.counters.read_errors += 1
                 self._joined.clear()
                 log.exception("mirror: a read failed")

@@ -48,7 +48,7 @@ from models.finetune import Method
 from service.finetune_run import FINISHED, Job, JobState, run_finetune
 from service.forecast import ForecastEngine
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, client_options
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, client_options, raise_if_cancelled
 from service.scale.job_records import RedisJobRecords
 from service.scale.keys import Keys
 from sim.flight import Flight
@@ -264,6 +264,7 @@ class SharedJobManager:
                     return
                 renewed = loop.time()
             except REDIS_ERRORS as err:
+                raise_if_cancelled()
                 if loop.time() - renewed > self.lease_s:
                     log.error("fine-tune job %s: cannot renew its lease for %g s (%s); this replica stops before saving", arq_job_id, self.lease_s, err)
                     lost.set()
@@ -300,6 +301,7 @@ async def run_worker(worker: Worker) -> None:
                 await worker.main()
                 return
             except REDIS_ERRORS as err:
+                raise_if_cancelled()
                 log.warning("fine-tune worker: Redis failed (%s); polling again in %g s", err, RETRY_S)
                 await asyncio.sleep(RETRY_S)
     finally:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 from service.scale.cells import Cell
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client
+from service.scale.connection import REDIS_ERRORS, Client, raise_if_cancelled
 from service.scale.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -130,8 +130,10 @@ class Leases:
             try:
                 await self.cycle(active())
             except REDIS_ERRORS as err:
+                raise_if_cancelled()
                 log.debug("leases: %s", err)
             except Exception:  # a bug must not end the leases; the traceback is for the log
+                raise_if_cancelled()
                 log.exception("leases: a round failed")
             await asyncio.sleep(self.cfg.lease_s / 3.0)
 

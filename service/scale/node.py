@@ -143,8 +143,8 @@ class ScaleNode:
         self.bridge.relay = None
         with contextlib.suppress(*REDIS_ERRORS, asyncio.TimeoutError):
             await asyncio.wait_for(self.leases.release_all(), self.cfg.timeout_s)
-        with contextlib.suppress(*REDIS_ERRORS):
-            await self.client.aclose()
+        with contextlib.suppress(*REDIS_ERRORS, asyncio.TimeoutError):
+            await asyncio.wait_for(self.client.aclose(), self.cfg.timeout_s)
 
     def _on_event(self, kind: str, rest: str) -> None:
         handler = self.event_handlers.get(kind)

@@ -15,7 +15,6 @@ A write the client was told succeeded is in Redis: when Redis cannot take it, th
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
 import math
@@ -27,7 +26,7 @@ import numpy as np
 
 from service.live.plans import DeclaredPlan, PlanStore
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, publish, subscriber
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, close_subscription, publish, raise_if_cancelled, subscriber
 from service.utm.declared import DeclaredIntent, DeclaredSource, IntentStore
 from service.utm.volumes import Volume
 
@@ -207,6 +206,7 @@ async def listen(
         try:
             sub = await subscriber(client, cfg)
         except REDIS_ERRORS as err:
+            raise_if_cancelled()
             log.debug("events: %s", err)
             await asyncio.sleep(1.0)
             continue
@@ -226,14 +226,12 @@ async def listen(
                 elif on_other is not None:
                     on_other(kind, rest)
         except REDIS_ERRORS as err:
+            raise_if_cancelled()
             log.debug("events: %s", err)
             await asyncio.sleep(1.0)
         except Exception:  # a bug must not end the listener; the traceback is for the log
+            raise_if_cancelled()
             log.exception("events: the listener failed; subscribing again in 1 s")
             await asyncio.sleep(1.0)
         finally:
-            with contextlib.suppress(*REDIS_ERRORS):
-                await pubsub.aclose()
-            if sub is not client:
-                with contextlib.suppress(*REDIS_ERRORS):
-                    await sub.aclose()
+            await close_subscription(client, sub, pubsub)
