@@ -230,6 +230,13 @@ class RedisClusterNodes:
         return self.nodes[0].url
 
     def start(self) -> RedisClusterNodes:
+        try:
+            return self._start()
+        except BaseException:
+            self.stop()  # the nodes started before the failure
+            raise
+
+    def _start(self) -> RedisClusterNodes:
         for node in self.nodes:
             node.start()
         cli = shutil.which("redis-cli")
