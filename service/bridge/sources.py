@@ -66,7 +66,7 @@ class SourceTable:
             if src >= self.vehicles.size:
                 self._grow(2 * self.vehicles.size)
         self.vehicles[src] = 0
-        self.last_s[src] = -math.inf
+        self.last_s[src] = math.nan  # not heard yet: forget_idle starts its idle time when it first sees it
         self._tokens[src], self._tokens_t[src] = 0.0, -math.inf  # a full bucket
         self.index[addr] = src
         return src
@@ -105,6 +105,9 @@ class SourceTable:
         """Forget the sources with no vehicle left and no datagram for more than idle_s; how many."""
         forgotten = 0
         for addr, src in list(self.index.items()):
+            if math.isnan(self.last_s[src]):  # added, its first datagram not applied yet (a receiver or ingest is about to)
+                self.last_s[src] = now_s
+                continue
             if self.vehicles[src] == 0 and now_s - self.last_s[src] > idle_s:
                 del self.index[addr]
                 self._entries[src] = None
