@@ -180,6 +180,9 @@ class ServiceSettings(BaseSettings):
     scale_lease_s: float = Field(2.0, ge=0.2, le=60.0, description="a cell's lease: a replica silent this long loses its cells")
     scale_state_ttl_s: float = Field(10.0, ge=1.0, le=3600.0, description="how long shared live state outlives its last writer (results, the cell map)")
     scale_track_keep_s: float = Field(10.0, ge=2.0, le=600.0, description="how much of each cell's sample stream Redis keeps")
+    scale_mirror: Literal["cells", "all"] = Field(
+        "cells", description="whose samples a replica feeds into its bridge: its cells' and their neighbours' (cells), or every vehicle's (all)"
+    )
 
     @field_validator("allowed_hosts", "allowed_origins")
     @classmethod
@@ -235,7 +238,7 @@ class ServiceSettings(BaseSettings):
     def scale_config(self) -> ScaleConfig:
         """This replica's part in a Redis deployment (ScaleSettingError naming a bad setting)."""
         from service.scale.cells import min_cell_size_m
-        from service.scale.config import ScaleConfig, ScaleSettingError, check_scale_config, default_replica_id
+        from service.scale.config import MirrorScope, ScaleConfig, ScaleSettingError, check_scale_config, default_replica_id
 
         if self.redis_url is None:
             raise ScaleSettingError("redis_url", "not set: this service runs as one process")
@@ -266,6 +269,7 @@ class ServiceSettings(BaseSettings):
                 lease_s=self.scale_lease_s,
                 state_ttl_s=self.scale_state_ttl_s,
                 track_keep_s=self.scale_track_keep_s,
+                mirror=MirrorScope(self.scale_mirror),
                 timeout_s=self.redis_timeout_s,
             )
         )

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from service.bridge.bridge import Bridge
+from service.bridge.view import VehicleHistory, VehicleInfo
 from service.forecast import ForecastEngine, MicroBatcher
 from service.heavy import HeavyWork
 from service.jobs import Jobs
@@ -17,6 +18,7 @@ from service.metrics import Metrics
 from service.settings import ServiceSettings
 from service.stream.hub import StreamHub
 from service.utm.declared import IntentStore
+from trajcast.errors import UnknownVehicleError
 
 
 @dataclass
@@ -36,6 +38,45 @@ class Services:
     heavy: HeavyWork = field(default_factory=HeavyWork)  # conflict detection of requests: bounded threads, timeout
     intents: IntentStore = field(default_factory=IntentStore)  # operational intents declared for live vehicles (conformance)
     scale: Any = None  # the replica's part in a Redis deployment (service.scale.node.ScaleNode), None in one process
+
+    def vehicles(self) -> list[VehicleInfo]:
+        """Every vehicle the service shows: its bridge's, and in a Redis deployment every replica's
+        (:meth:`service.scale.node.ScaleNode.vehicles`)."""
+        if self.scale is not None:
+            return self.scale.vehicles()  # type: ignore[no-any-return]
+        return self.bridge.vehicles() if self.bridge is not None else []
+
+    def vehicle(self, uid: str) -> VehicleInfo:
+        """One vehicle by id (UnknownVehicleError): its bridge's row, or its owner's where that is fresher."""
+        if self.bridge is None:
+            raise UnknownVehicleError(f"unknown vehicle {uid!r}: no MAVLink bridge is running")
+        try:
+            local = self.bridge.vehicle(uid)
+        except UnknownVehicleError:
+            if self.scale is None:
+                raise
+            local = None
+        if self.scale is None:
+            return local
+        return self.scale.row(uid, local)  # type: ignore[no-any-return]
+
+    def history(self, uid: str, duration_s: float, step_s: float) -> VehicleHistory:
+        """A vehicle's recent track: its bridge's, else (a vehicle of a cell this replica does not
+        mirror) the positions its owner published. UnknownVehicleError, VehicleDataError."""
+        if self.bridge is None:
+            raise UnknownVehicleError(f"unknown vehicle {uid!r}: no MAVLink bridge is running")
+        try:
+            return self.bridge.history(uid, duration_s, step_s)
+        except UnknownVehicleError:
+            if self.scale is None:
+                raise
+        return self.scale.picture.history(uid, duration_s, step_s)  # type: ignore[no-any-return]
+
+    async def track_in_bridge(self, uid: str) -> None:
+        """In a Redis deployment, a vehicle this replica does not mirror read into its bridge from its
+        cell's stream (a GET that needs its track: the live forecast, its mission)."""
+        if self.scale is not None:
+            await self.scale.peek(uid)
 
     @property
     def clock(self) -> Callable[[], float]:

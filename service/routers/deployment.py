@@ -27,6 +27,7 @@ async def get_deployment(services: ServicesDep, _: ReadPrincipal) -> DeploymentO
         counts[cell.tag] = counts.get(cell.tag, 0) + 1
     counters = {k: int(v) for k, v in dataclasses.asdict(node.counters).items()}
     counters |= {f"leases_{k}": int(v) for k, v in dataclasses.asdict(node.leases.counters).items()}
+    counters |= {f"results_{k}": int(v) for k, v in dataclasses.asdict(node.feed.counters).items()}
     counters |= {"cycles": st.cycles, "alone_cycles": st.alone_cycles, "redis_errors": st.redis_errors, "duplicates_dropped": node.dedup.dropped}
     counters["cycle_redis_ms"] = round(1000.0 * st.cycle_redis_total_s)  # the Redis parts of its cycles so far
     return DeploymentOut(
@@ -38,6 +39,8 @@ async def get_deployment(services: ServicesDep, _: ReadPrincipal) -> DeploymentO
         lease_s=node.cfg.lease_s,
         replicas=node.leases.replicas,
         cells_owned=sorted(c.tag for c in node.leases.owned),
+        mirror=node.cfg.mirror.value,
+        cells_mirrored=sorted(c.tag for c in node.cells_mirrored()),
         cells=[CellOut(cell=c.tag, owner=o, vehicles=counts.get(c.tag, 0)) for c, o in owners.items()],
         vehicles=[
             WorkOut(

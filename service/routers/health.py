@@ -16,6 +16,8 @@ router = APIRouter(tags=["health"])
 async def healthz(services: ServicesDep) -> HealthOut:
     auth = "on" if services.settings.auth else "OFF: every request is allowed (local demo only)"
     n = services.bridge.vehicle_count() if services.bridge is not None else 0  # a count, not every vehicle read
+    if services.scale is not None:  # a replica's bridge holds its cells' vehicles: the picture's count (as of the last cycle)
+        n = max(n, len(services.last_cycle.snapshot.vehicles))
     m = services.bridge.component_count() if services.bridge is not None else 0
     return HealthOut(status="ok", auth=auth, version=__version__, vehicles=n, components=m)
 

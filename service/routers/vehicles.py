@@ -118,11 +118,11 @@ def find_vehicle(services: ServicesDep, vehicle_id: str) -> VehicleInfo:
     if services.bridge is None:
         raise HTTPException(404, detail=f"vehicle {vehicle_id!r}: no MAVLink bridge is running")
     try:
-        return services.bridge.vehicle(vehicle_id)
+        return services.vehicle(vehicle_id)
     except UnknownVehicleError:
         if not vehicle_id.isdigit():
             raise
-    matches = [v for v in services.bridge.vehicles() if v.sysid == int(vehicle_id)]
+    matches = [v for v in services.vehicles() if v.sysid == int(vehicle_id)]
     if len(matches) > 1:
         raise HTTPException(409, detail=f"system id {vehicle_id} names {len(matches)} vehicles; use the full id")
     if not matches:
@@ -157,7 +157,7 @@ async def list_vehicles(
     frame: FrameQuery = Frame.ENU,
     alt_reference: AltReferenceQuery = AltitudeReference.WGS84,
 ) -> VehicleList | Response:
-    vehicles = services.bridge.vehicles() if services.bridge is not None else []
+    vehicles = services.vehicles()
     if geojson:  # where each is now, and its track
         return geojson_response(vehicles_geojson(services, vehicles))
     out = [vehicle_out(v, services.plans.get(v.uid) is not None, invalid_reason(services, v), conformance_of(services, v)) for v in vehicles]
@@ -178,6 +178,7 @@ async def get_mission(vehicle_id: str, services: ServicesDep, _: ReadPrincipal) 
     v = find_vehicle(services, vehicle_id)
     if services.bridge is None:
         raise HTTPException(404, detail="no MAVLink bridge is running")
+    await services.track_in_bridge(v.uid)
     m, enu = services.bridge.mission_enu(v.uid)
     return mission_out(v.uid, m, enu)
 
@@ -230,6 +231,11 @@ async def live_forecast(services: ServicesDep, vehicle_id: str, horizon_s: float
     v = find_vehicle(services, vehicle_id)
     if services.bridge is None:
         raise HTTPException(404, detail="no MAVLink bridge is running")
+    await services.track_in_bridge(v.uid)  # a vehicle of a cell this replica does not mirror: its track read in
+    try:
+        v = services.bridge.vehicle(v.uid)
+    except UnknownVehicleError as err:
+        raise HTTPException(409, detail=f"vehicle {v.uid!r} cannot be forecast here: Redis keeps none of its track") from err
     limits = services.settings.live_limits()
     why = invalid_reason(services, v)
     if why is not None:

@@ -5,6 +5,7 @@ setting, as every other setting does."""
 
 from __future__ import annotations
 
+import enum
 import os
 import re
 import socket
@@ -17,6 +18,13 @@ from trajcast.errors import ConfigError
 # what a key prefix and a replica id may hold: they go into Redis keys and stream consumer names
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 SCHEMES = ("redis", "rediss", "unix")
+
+
+class MirrorScope(enum.StrEnum):
+    """Which cells' sample streams a replica feeds into its own bridge."""
+
+    CELLS = "cells"  # the cells it owns and their neighbours (and the lobby): what its work needs
+    ALL = "all"  # every cell's: each replica holds every vehicle's full track (up to ~10,000 vehicles)
 
 
 class ScaleSettingError(ConfigError):
@@ -46,6 +54,7 @@ class ScaleConfig:
     state_ttl_s: float = 10.0
     track_keep_s: float = 10.0
     timeout_s: float = 2.0
+    mirror: MirrorScope = MirrorScope.CELLS
 
     @property
     def tls(self) -> bool:

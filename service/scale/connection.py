@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import redis.asyncio as aioredis
@@ -96,6 +97,44 @@ async def close_subscription(client: Client, sub: aioredis.Redis, pubsub: Any) -
     if sub is not client:
         with contextlib.suppress(*REDIS_ERRORS):
             await sub.aclose()
+
+
+async def listen_channel(
+    client: Client, cfg: ScaleConfig, channel: str, handle: Callable[[bytes], Awaitable[None]], what: str, subscribed: Callable[[bool], None] | None = None
+) -> None:
+    """Every message on ``channel`` to ``handle``, until cancelled. While Redis is away it subscribes
+    again every second; ``subscribed`` is told when the subscription holds and when it is lost (what
+    came meanwhile is missed: the callers read the state itself then). ``what`` names it in the log."""
+    while True:
+        try:
+            sub = await subscriber(client, cfg)
+        except REDIS_ERRORS as err:
+            raise_if_cancelled()
+            log.debug("%s: %s", what, err)
+            await asyncio.sleep(1.0)
+            continue
+        pubsub = sub.pubsub()
+        try:
+            await pubsub.subscribe(channel)
+            if subscribed is not None:
+                subscribed(True)
+            while True:
+                msg = await pubsub.get_message(ignore_subscribe_messages=True, timeout=1.0)
+                if msg is not None:
+                    data = msg.get("data")
+                    await handle(data if isinstance(data, bytes) else str(data).encode())
+        except REDIS_ERRORS as err:
+            raise_if_cancelled()
+            log.debug("%s: %s", what, err)
+            await asyncio.sleep(1.0)
+        except Exception:  # a bug must not end the listener; the traceback is for the log
+            raise_if_cancelled()
+            log.exception("%s: the listener failed; subscribing again in 1 s", what)
+            await asyncio.sleep(1.0)
+        finally:
+            if subscribed is not None:
+                subscribed(False)
+            await close_subscription(client, sub, pubsub)
 
 
 def raise_if_cancelled() -> None:

@@ -12,9 +12,12 @@ Only frames the bridge accepted go in (valid MAVLink of a tracked vehicle, value
 :class:`service.bridge.relay.AcceptedFrames`): a hostile sender's garbage stops at the replica that
 heard it. Entries older than ``track_keep_s`` are trimmed, and a stream nobody writes expires.
 
-Each replica reads every stream through a consumer group of its own (``mirror:REPLICA``): every group
-gets every entry (the fan-out a shared picture needs), and a replica restarted under the same id goes
-on from the last entry it acknowledged. Its own entries it skips (its bridge applied them when it
+Each replica reads the streams of the cells it owns and of their neighbours (``scale_mirror=cells``,
+the default; every stream with ``all``) through a consumer group of its own (``mirror:REPLICA``): a
+cell's owner and the owners around it each get every entry of it, and a replica restarted under the
+same id goes on from the last entry it acknowledged. The other vehicles it shows from their owners'
+results (:mod:`service.scale.picture`); a GET that needs one's track reads its cell's stream once
+(:meth:`Mirror.peek`). Its own entries it skips (its bridge applied them when it
 heard them); the duplicates of a vehicle heard by two replicas are dropped by
 :class:`service.scale.dedup.FrameDedup` in the bridge.
 """
@@ -49,6 +52,7 @@ READ_S = 0.02  # how often the mirror reads when a read found nothing
 READ_COUNT = 500  # entries per stream per read
 MAX_QUEUED = 20_000  # accepted batches waiting for Redis; beyond, the oldest go (counted)
 CELLS_REFRESH_S = 1.0  # how often the mirror looks for new cell streams
+EXPIRY_REFRESH_S = 1.0  # how often the relay puts off a stream's expiry (scale_state_ttl_s, at least 1 s) while it writes it
 MAX_ENTRY_FRAMES = 65_535
 
 
@@ -59,6 +63,7 @@ class IngestCounters:
     relay_errors: int = 0
     mirrored_frames: int = 0
     mirrored_entries: int = 0
+    peeked_frames: int = 0  # read for a GET of a vehicle whose cell is not mirrored
     bad_entries: int = 0  # entries that are not what a replica writes: skipped
     read_errors: int = 0
 
@@ -109,6 +114,15 @@ def decode_entry(fields: dict[bytes, bytes]) -> tuple[str, float, list[bytes], l
     return replica, t_s, frames, [addresses[k] for k in veh.tolist()]
 
 
+def frame_sysid(frame: bytes) -> int:
+    """The sender's system id of a MAVLink 1 or 2 frame (-1 when it is neither)."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        return frame[5]
+    if len(frame) >= 6 and frame[0] == 0xFE:
+        return frame[3]
+    return -1
+
+
 class Relay:
     """The bridge's sink (:attr:`Bridge.relay`): accepted frames queued from the receive threads,
     written to their cells' streams by :meth:`run` every FLUSH_S."""
@@ -122,6 +136,7 @@ class Relay:
         self._queue: collections.deque[AcceptedFrames] = collections.deque()
         self._lock = threading.Lock()
         self._announced: dict[str, float] = {}  # stream key -> when it was last added to the cells set
+        self._expiry_set: dict[str, float] = {}  # stream key -> when its expiry was last put off
 
     def __call__(self, frames: AcceptedFrames) -> None:
         with self._lock:
@@ -155,7 +170,9 @@ class Relay:
                 rows = np.flatnonzero(per_frame == k)
                 key = self.keys.stream(cell)
                 pipe.xadd(key, encode_entry(self.cfg.replica_id, frames, rows), minid=min_id, approximate=True)
-                pipe.pexpire(key, ttl_ms)
+                if now - self._expiry_set.get(key, -math.inf) > EXPIRY_REFRESH_S:  # (not every flush: a command saved)
+                    self._expiry_set[key] = now
+                    pipe.pexpire(key, ttl_ms)
                 if now - self._announced.get(key, -math.inf) > CELLS_REFRESH_S * 5:
                     self._announced[key] = now
                     pipe.sadd(self.keys.cells, key)
@@ -165,6 +182,7 @@ class Relay:
         except REDIS_ERRORS as err:
             self.counters.relay_errors += 1
             self._announced.clear()  # Redis may have lost the cells set: announce again
+            self._expiry_set.clear()
             log.debug("relay: %s", err)
             raise
         self.counters.relayed_frames += n
@@ -188,17 +206,37 @@ class Relay:
 class Mirror:
     """Feeds every cell stream's entries of other replicas into this replica's bridge."""
 
-    def __init__(self, client: Client, keys: Keys, cfg: ScaleConfig, bridge: Bridge, counters: IngestCounters) -> None:
+    def __init__(
+        self, client: Client, keys: Keys, cfg: ScaleConfig, bridge: Bridge, counters: IngestCounters, cells: Callable[[], set[Cell]] | None = None
+    ) -> None:
         self.client = client
         self.keys = keys
         self.cfg = cfg
         self.bridge = bridge
         self.counters = counters
+        self.cells = cells  # the cells whose streams to read (and the lobby's); None: every stream
         self.group = f"mirror:{cfg.replica_id}"
         self._me = cfg.replica_id.encode()
-        self._streams: set[str] = {keys.lobby_stream}
+        self._streams: set[str] = {keys.lobby_stream}  # every stream there is, as last refreshed
+        self._reading: set[str] = {keys.lobby_stream}  # the streams the last read read
         self._joined: set[str] = set()
+        self._caught_up: set[str] = set()  # read to their end since this replica last began to read them
+        self._peeked: dict[tuple[str, str], bytes] = {}  # (stream key, vehicle id) -> the last entry :meth:`peek` read for it
         self._refreshed_s = -math.inf
+
+    def reads(self, cell: Cell) -> bool:
+        """Whether this replica's bridge is fed from the cell's stream."""
+        return self.keys.stream(cell) in self._reading
+
+    def caught_up(self, cell: Cell) -> bool:
+        """Whether the bridge holds all Redis keeps of the cell's stream (true of a cell with none)."""
+        key = self.keys.stream(cell)
+        return key in self._caught_up or (key not in self._streams and self._refreshed_s > -math.inf)
+
+    def _wanted(self) -> set[str]:
+        if self.cells is None:
+            return set(self._streams)
+        return {self.keys.lobby_stream} | (self._streams & {self.keys.stream(c) for c in self.cells()})
 
     async def _refresh_streams(self) -> None:
         """The cells set read again; the streams in it that expired (nobody wrote them) taken out of it."""
@@ -228,9 +266,12 @@ class Mirror:
         """One read of every stream; returns the frames applied."""
         if time.monotonic() - self._refreshed_s >= CELLS_REFRESH_S:
             await self._refresh_streams()
-        for key in self._streams - self._joined:
+        wanted = self._wanted()
+        self._caught_up &= wanted
+        self._reading = wanted
+        for key in wanted - self._joined:
             await self._join(key)
-        keys = sorted(self._streams)
+        keys = sorted(wanted)
         pipe = self.client.pipeline(transaction=False)
         for key in keys:
             pipe.xreadgroup(self.group, self.cfg.replica_id, {key: ">"}, count=READ_COUNT)
@@ -241,9 +282,12 @@ class Mirror:
         for key, reply in zip(keys, replies, strict=True):
             if isinstance(reply, ResponseError):  # NOGROUP: the stream expired or Redis restarted
                 self._joined.discard(key)
+                self._caught_up.discard(key)
                 continue
             if isinstance(reply, Exception):
                 raise reply
+            if sum(len(entries) for _stream, entries in reply or []) < READ_COUNT:
+                self._caught_up.add(key)
             for _stream, entries in reply or []:
                 for entry_id, fields in entries:
                     acks.setdefault(key, []).append(entry_id)
@@ -269,6 +313,47 @@ class Mirror:
         if frames:
             await asyncio.to_thread(self.bridge.ingest, frames, addrs, None, relay=False)
             self.counters.mirrored_frames += len(frames)
+        return len(frames)
+
+    async def peek(self, key: str, uid: str, max_entries: int = 20 * READ_COUNT) -> int:
+        """One vehicle's frames in a stream this replica does not read, since the last peek, into the
+        bridge (the others' entries only); returns the frames applied. Raises for Redis."""
+        sysid_text, _, address = uid.partition(":")
+        host, _, port = address.partition("@")[2].rpartition(":")
+        if not (sysid_text.isdigit() and port.isdigit()):
+            return 0
+        sysid, where = int(sysid_text), (host, int(port))
+        start = b"(" + self._peeked[key, uid] if (key, uid) in self._peeked else b"-"
+        frames: list[bytes] = []
+        addrs: list[tuple[str, int]] = []
+        read = 0
+        while read < max_entries:
+            entries = await self.client.xrange(key, min=start, max="+", count=READ_COUNT)
+            if not entries:
+                break
+            read += len(entries)
+            start = b"(" + entries[-1][0]
+            self._peeked[key, uid] = entries[-1][0]
+            for _entry_id, fields in entries:
+                if fields.get(b"r") == self._me:
+                    continue
+                try:
+                    _replica, _t, fr, ad = decode_entry(fields)
+                except ValueError:
+                    self.counters.bad_entries += 1
+                    continue
+                for f, a in zip(fr, ad, strict=True):
+                    if a == where and frame_sysid(f) == sysid:
+                        frames.append(f)
+                        addrs.append(a)
+            if len(entries) < READ_COUNT:
+                break
+        if len(self._peeked) > 4096:  # a bound: the oldest forgotten (a later peek reads its stream anew)
+            self._peeked.pop(next(iter(self._peeked)))
+        log.debug("peek of %s in %s: %d entries read, %d of its frames", uid, key, read, len(frames))
+        if frames:
+            await asyncio.to_thread(self.bridge.ingest, frames, addrs, None, relay=False)
+            self.counters.peeked_frames += len(frames)
         return len(frames)
 
     async def run(self) -> None:

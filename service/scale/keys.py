@@ -14,6 +14,7 @@ stay on one shard and the deployment-wide keys on another.
 ``PREFIX:{g}:intents``          vehicle id -> its declared operational intent (hash)
 ``PREFIX:{g}:events``           pub/sub channel: plans, intents, activations, cycles
 ``PREFIX:{g}:models``           pub/sub channel: a replica wrote active.json (service.scale.activation)
+``PREFIX:{g}:results``          pub/sub channel: each cell's result as its owner writes it (service.scale.feed)
 ``PREFIX:{jobs}:records``       fine-tune job id -> its record, JSON (hash; service.scale.jobs)
 ``PREFIX:{jobs}:by-created``    fine-tune job id -> creation time, wall clock (sorted set)
 ``PREFIX:{jobs}:queue``         arq's queue of fine-tune jobs (sorted set); arq's own per-job keys are
@@ -81,6 +82,10 @@ class Keys:
     @property
     def models(self) -> str:
         return f"{self.prefix}:{{g}}:models"
+
+    @property
+    def results(self) -> str:
+        return f"{self.prefix}:{{g}}:results"
 
     @property
     def job_records(self) -> str:

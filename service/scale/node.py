@@ -40,13 +40,15 @@ from service.forecast import Forecast
 from service.live.cycle import CycleResult, LiveCycle, WorkScope
 from service.live.forecasts import LiveSnapshot
 from service.scale.cells import Cell, cell_of, outside_by_m
-from service.scale.config import ScaleConfig
+from service.scale.config import MirrorScope, ScaleConfig
 from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError
 from service.scale.dedup import FrameDedup
+from service.scale.feed import ResultFeed
 from service.scale.ingest import IngestCounters, Mirror, Relay
 from service.scale.keys import Keys
 from service.scale.leases import Leases
-from service.scale.results import CellResult, Merged, merge, pack, shifted, unpack
+from service.scale.picture import Picture
+from service.scale.results import CellResult, Merged, merge, pack, shifted
 from service.scale.shared import INTENTS, PLANS, SharedIntents, SharedPlans, SharedTable, listen
 
 log = logging.getLogger(__name__)
@@ -105,7 +107,9 @@ class ScaleNode:
         self.cell_map: dict[str, Cell] = {}
         self.leases = Leases(client, self.keys, cfg)
         self.relay = Relay(client, self.keys, cfg, self.cell_for, self.counters)
-        self.mirror = Mirror(client, self.keys, cfg, bridge, self.counters)
+        self.mirror = Mirror(client, self.keys, cfg, bridge, self.counters, None if cfg.mirror is MirrorScope.ALL else self.mirror_cells)
+        self.picture = Picture(period_s)
+        self.feed = ResultFeed(client, self.keys, cfg, period_s)
         clock: Callable[[], float] = bridge.clock
         plans.table = SharedTable(client, self.keys.plans, self.keys.events, PLANS, plans._plans, cfg.state_ttl_s, clock)
         intents.table = SharedTable(client, self.keys.intents, self.keys.events, INTENTS, intents._intents, cfg.state_ttl_s, clock)
@@ -129,6 +133,7 @@ class ScaleNode:
         return [
             asyncio.create_task(self.relay.run(), name="scale-relay"),
             asyncio.create_task(self.mirror.run(), name="scale-mirror"),
+            asyncio.create_task(self.feed.run(), name="scale-results-feed"),
             asyncio.create_task(listen(self.client, self.cfg, self.keys.events, self.tables, self._on_event), name="scale-events"),
             asyncio.create_task(self.leases.keep(self.active_cells), name="scale-leases"),
         ]
@@ -150,6 +155,48 @@ class ScaleNode:
         handler = self.event_handlers.get(kind)
         if handler is not None:
             handler(rest)
+
+    def mirror_cells(self) -> set[Cell]:
+        """The cells whose streams this replica's bridge is fed from (``scale_mirror=cells``): those it
+        owns, their neighbours (its conflict checks look into them) and the cells of vehicles moving
+        into either (their frames still go to the cell the map names)."""
+        owned = self.leases.owned
+        near = {n for c in owned for n in c.neighbourhood()} | set(owned)
+        return near | {self.cell_map[uid] for uid, target in self.moving.items() if target in near and uid in self.cell_map}
+
+    def cells_mirrored(self) -> set[Cell]:
+        """The active cells whose streams this replica's bridge is fed from now."""
+        return {c for c in self.active_cells() if self.mirror.reads(c)}
+
+    def vehicles(self) -> list[VehicleInfo]:
+        """Every vehicle of the picture, the fresher row of the bridge's and its owner's (:mod:`service.scale.picture`)."""
+        return self.picture.vehicles(self.bridge.vehicles(), self.bridge.clock())
+
+    def row(self, uid: str, local: VehicleInfo | None) -> VehicleInfo:
+        """One vehicle's row: the fresher of the bridge's (``local``) and its owner's; UnknownVehicleError."""
+        return self.picture.row(uid, local, self.bridge.clock())
+
+    async def peek(self, uid: str) -> None:
+        """A vehicle this replica does not mirror: its cell's stream read into the bridge (what Redis
+        keeps of it, ``scale_track_keep_s``), for a GET that needs its track. A vehicle the cell map
+        does not name (just placed, or its entry lost) is looked for in the cell its row puts it in,
+        then in the lobby. Raises RedisUnavailableError."""
+        cell = self.cell_map.get(uid)
+        if cell is not None:
+            tries: list[Cell | None] = [cell]
+        else:
+            row = self.picture.rows.get(uid)
+            pos = None if row is None else row.position_enu_m
+            tries = [cell_of(np.asarray(pos), self.cfg.cell_size_m)] if pos is not None and all(math.isfinite(x) for x in pos) else []
+            tries.append(None)
+        try:
+            for c in tries:
+                if c is not None and self.mirror.reads(c) and self.mirror.caught_up(c):
+                    return  # in its bridge already (a cell it has just begun to read is not yet)
+                if await self.mirror.peek(self.keys.stream(c), uid):
+                    return
+        except REDIS_ERRORS as err:
+            raise RedisUnavailableError(f"cannot read vehicle {uid!r}'s track from Redis: {err}") from err
 
     async def lease_owners(self) -> dict[Cell, str | None]:
         """Every active cell's owner now, from its lease (RedisUnavailableError when Redis cannot say)."""
@@ -222,7 +269,9 @@ class ScaleNode:
                 moving[uid] = cell
                 self._moving_since[uid] = now
                 log.info("%s moving from %s to %s", uid, current.tag, cell.tag)
-        gone = [uid for uid, c in cmap.items() if c in owned and uid not in positions]
+        # gone: not in this owner's bridge, which has read all Redis keeps of the cell (a cell just taken
+        # over is not yet: its vehicles are read in within a cycle or two)
+        gone = [uid for uid, c in cmap.items() if c in owned and uid not in positions and self.mirror.caught_up(c)]
         if gone:
             pipe.hdel(self.keys.cell_of, *gone)
             pipe.hdel(self.keys.moving, *gone)
@@ -299,6 +348,7 @@ class ScaleNode:
                 r.errors[v.uid] = snap.errors[v.uid]
             if v.uid in result.conformance:
                 r.conformance[v.uid] = result.conformance[v.uid]
+            r.infos[v.uid] = v
         for c in result.conflicts.conflicts:
             cell = self.work_cell.get(min(c.a, c.b))
             if cell in by_cell:
@@ -307,32 +357,43 @@ class ScaleNode:
             cell = self.work_cell.get(min(pair))
             if cell in by_cell:
                 by_cell[cell].levels[pair] = level
-        ttl_ms = int(self._result_ttl_s() * 1000)
-        pipe = self.client.pipeline(transaction=False)
-        for cell, r in by_cell.items():
-            pipe.set(self.keys.cell_result(cell), pack(r), px=ttl_ms)
-        await pipe.execute()
+        await self.feed.write({cell: pack(r) for cell, r in by_cell.items()}, int(self._result_ttl_s() * 1000))
         for table in self.tables.values():
             await table.sync()
-        cells = sorted(set(self.cell_map.values()) | set(self.moving.values()) | owned)  # a moving vehicle may be in either
-        pipe = self.client.pipeline(transaction=False)
-        for cell in cells:
-            pipe.get(self.keys.cell_result(cell))
-        results = []
-        for cell, blob in zip(cells, await pipe.execute(), strict=True):
-            if blob is None:
-                continue
-            try:
-                results.append(unpack(blob))
-            except ValueError as err:
-                log.warning("result of %s cannot be read, left out: %s", cell.tag, err)
-        m = merge(results, live.max_conflicts, snap.t_s)
+        m = merge(await self._results(by_cell), live.max_conflicts, snap.t_s)
         self._hold(m, snap.t_s)
         self._worked_cell = dict(m.worked_cell)
         self.status.owner_of, self.status.worked_t_s = m.owner_of, m.worked_t_s
         self.levels = dict(m.levels)
-        merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self._vehicles, m.duration_s, m.errors)
+        self.picture.record(m.infos, snap.t_s)
+        merged_snap = LiveSnapshot(snap.t_s, m.forecasts, self.picture.vehicles(self._vehicles, snap.t_s), m.duration_s, m.errors)
         return dataclasses.replace(result, snapshot=merged_snap, conflicts=m.conflicts, levels=m.levels, conformance=m.conformance)
+
+    async def _results(self, own: dict[Cell, CellResult]) -> list[CellResult]:
+        """Every cell's latest result: its own cells' as just made, the others' from the feed where it
+        heard them this period, else from their keys (:mod:`service.scale.feed`)."""
+        cells = set(self.cell_map.values()) | set(self.moving.values()) | set(own)  # a moving vehicle may be in either
+        results = [own[c] for c in sorted(own)]
+        blobs: dict[Cell, bytes] = {}
+        for cell in sorted(cells - set(own)):
+            blob = self.feed.fresh(cell)
+            if blob is not None:
+                blobs[cell] = blob
+        need = sorted(cells - set(own) - set(blobs))
+        if need:
+            pipe = self.client.pipeline(transaction=False)
+            for cell in need:
+                pipe.get(self.keys.cell_result(cell))
+            blobs |= {cell: blob for cell, blob in zip(need, await pipe.execute(), strict=True) if blob is not None}
+        self.feed.counters.from_feed += len(cells) - len(own) - len(need)
+        self.feed.counters.from_keys += len(need)
+        for cell, blob in blobs.items():
+            try:
+                results.append(self.feed.decode(cell.tag, blob))
+            except ValueError as err:
+                log.warning("result of %s cannot be read, left out: %s", cell.tag, err)
+        self.feed.forget({c.tag for c in cells})
+        return results
 
     def _result_ttl_s(self) -> float:
         return max(self.cfg.lease_s + RESULT_PERIODS * self.period_s, self.cfg.state_ttl_s)

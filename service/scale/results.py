@@ -8,7 +8,8 @@ the picture soon after its lease, and a replica's merged picture (:func:`merge`)
 cell's result: the same on every replica.
 
 The value: 4 bytes of header length (little-endian), the header (JSON: everything but the arrays,
-each forecast's array shapes), then the forecasts' float64 arrays one after another.
+each forecast's array shapes, the vehicle rows' texts and integers), then the forecasts' float64
+arrays one after another, then the vehicle rows' numbers (:func:`service.scale.picture.rows_to_wire`).
 """
 
 from __future__ import annotations
@@ -24,11 +25,13 @@ from typing import Any
 
 import numpy as np
 
+from service.bridge.view import VehicleInfo
 from service.conflicts.alerts import AlertLevel
 from service.conflicts.engine import Conflict
 from service.forecast import Forecast, ForecastStatus
 from service.intent import IntentSource
 from service.live.conflicts import LiveConflict, LiveConflictSet
+from service.scale.picture import WIDTH, aged, rows_from_wire, rows_to_wire
 from service.utm.conformance import ConformanceState, ConformanceStatus
 from service.utm.declared import DeclaredSource
 
@@ -51,6 +54,7 @@ class CellResult:
     levels: dict[tuple[str, str], AlertLevel] = field(default_factory=dict)
     conformance: dict[str, ConformanceStatus] = field(default_factory=dict)
     cell: str = ""  # the cell's tag
+    infos: dict[str, VehicleInfo] = field(default_factory=dict)  # each vehicle's row as its owner shows it (ages from t_s)
 
 
 def _opt(x: float | None) -> float | str | None:
@@ -92,6 +96,8 @@ def pack(result: CellResult) -> bytes:
         for c in result.conflicts
     ]
     conformance = {uid: {k: _field(v) for k, v in dataclasses.asdict(st).items()} for uid, st in result.conformance.items()}
+    rows, numbers = rows_to_wire(result.infos.values())
+    arrays.append(numbers.tobytes())
     header = {
         "replica": result.replica,
         "cell": result.cell,
@@ -105,6 +111,7 @@ def pack(result: CellResult) -> bytes:
         "conflicts": conflicts,
         "levels": [[a, b, int(lv)] for (a, b), lv in result.levels.items()],
         "conformance": conformance,
+        "infos": rows,
     }
     head = json.dumps(header, separators=(",", ":")).encode()
     return _LEN.pack(len(head)) + head + b"".join(arrays)
@@ -134,6 +141,11 @@ def unpack(blob: bytes) -> CellResult:
             forecasts[uid] = Forecast(
                 arrs[0], arrs[1], arrs[3] if fh["w"] else None, arrs[2], str(fh["model"]), fh["level"], ForecastStatus(fh["status"]), IntentSource(fh["intent"])
             )
+        rows = h.get("infos", [])
+        size = len(rows) * WIDTH * 8 if isinstance(rows, list) else 0
+        if off + size > len(data):
+            raise ValueError("vehicle rows shorter than their count")
+        infos = {v.uid: v for v in rows_from_wire(rows, np.frombuffer(data[off : off + size], dtype="<f8").reshape(-1, WIDTH))}
         conflicts = [LiveConflict(str(c["a"]), str(c["b"]), _conflict(c["c"]), _num(c["ttl"]), AlertLevel(c["alert"])) for c in h["conflicts"]]
         conformance = {uid: _conformance(d) for uid, d in h["conformance"].items()}
         return CellResult(
@@ -148,6 +160,7 @@ def unpack(blob: bytes) -> CellResult:
             {(str(a), str(b)): AlertLevel(lv) for a, b, lv in h["levels"]},
             conformance,
             str(h.get("cell", "")),
+            infos,
         )
     except (KeyError, TypeError, ValueError, struct.error, json.JSONDecodeError) as err:
         raise ValueError(f"not a cell result: {err}") from err
@@ -189,6 +202,7 @@ class Merged:
     owner_of: dict[str, str] = field(default_factory=dict)  # vehicle id -> the replica that did its work
     worked_t_s: dict[str, float] = field(default_factory=dict)  # vehicle id -> the time of that cycle
     worked_cell: dict[str, str] = field(default_factory=dict)  # vehicle id -> the cell whose result held it
+    infos: dict[str, VehicleInfo] = field(default_factory=dict)  # vehicle id -> its owner's row (ages from now_s)
     cells: int = 0
 
 
@@ -212,7 +226,9 @@ def merge(results: Iterable[CellResult], limit: int | None = None, now_s: float 
             out.owner_of[uid] = r.replica
             out.errors.pop(uid, None)
             out.forecasts.pop(uid, None)
+            out.infos.pop(uid, None)
         by_s = 0.0 if now_s is None else now_s - r.t_s
+        out.infos.update({uid: aged(v, by_s) for uid, v in r.infos.items()})
         out.forecasts.update({uid: shifted(f, by_s) for uid, f in r.forecasts.items()})
         out.errors.update(r.errors)
         out.conformance.update(r.conformance)

@@ -14,7 +14,6 @@ A write the client was told succeeded is in Redis: when Redis cannot take it, th
 
 from __future__ import annotations
 
-import asyncio
 import json
 import logging
 import math
@@ -26,7 +25,7 @@ import numpy as np
 
 from service.live.plans import DeclaredPlan, PlanStore
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, close_subscription, publish, raise_if_cancelled, subscriber
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, listen_channel, publish
 from service.utm.declared import DeclaredIntent, DeclaredSource, IntentStore
 from service.utm.volumes import Volume
 
@@ -202,36 +201,13 @@ async def listen(
     """Announcements on ``channel``: ``KIND UID`` reads that entry of that table back; other kinds go to
     ``on_other(kind, rest)``. Runs until cancelled; while Redis is away it subscribes again every second
     (the cycles' :meth:`SharedTable.sync` covers what it missed)."""
-    while True:
-        try:
-            sub = await subscriber(client, cfg)
-        except REDIS_ERRORS as err:
-            raise_if_cancelled()
-            log.debug("events: %s", err)
-            await asyncio.sleep(1.0)
-            continue
-        pubsub = sub.pubsub()
-        try:
-            await pubsub.subscribe(channel)
-            while True:
-                msg = await pubsub.get_message(ignore_subscribe_messages=True, timeout=1.0)
-                if msg is None:
-                    continue
-                data = msg.get("data")
-                text = data.decode() if isinstance(data, bytes) else str(data)
-                kind, _, rest = text.partition(" ")
-                table = tables.get(kind)
-                if table is not None:
-                    await table.refresh(rest)
-                elif on_other is not None:
-                    on_other(kind, rest)
-        except REDIS_ERRORS as err:
-            raise_if_cancelled()
-            log.debug("events: %s", err)
-            await asyncio.sleep(1.0)
-        except Exception:  # a bug must not end the listener; the traceback is for the log
-            raise_if_cancelled()
-            log.exception("events: the listener failed; subscribing again in 1 s")
-            await asyncio.sleep(1.0)
-        finally:
-            await close_subscription(client, sub, pubsub)
+
+    async def handle(data: bytes) -> None:
+        kind, _, rest = data.decode(errors="replace").partition(" ")
+        table = tables.get(kind)
+        if table is not None:
+            await table.refresh(rest)
+        elif on_other is not None:
+            on_other(kind, rest)
+
+    await listen_channel(client, cfg, channel, handle, "events")

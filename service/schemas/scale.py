@@ -28,6 +28,8 @@ class DeploymentOut(BaseModel):
     lease_s: float | None = None
     replicas: list[str] = Field(default_factory=list, description="the replicas heard within two leases")
     cells_owned: list[str] = Field(default_factory=list, description="this replica's")
+    mirror: str | None = Field(None, description="scale_mirror: cells (its cells' and their neighbours' streams feed its bridge) or all")
+    cells_mirrored: list[str] = Field(default_factory=list, description="the cells whose streams feed its bridge now (with mirror all: every cell's)")
     cells: list[CellOut] = Field(default_factory=list)
     vehicles: list[WorkOut] = Field(default_factory=list)
     counters: dict[str, int] = Field(default_factory=dict)

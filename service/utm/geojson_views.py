@@ -88,7 +88,7 @@ def vehicles_geojson(services: Services, vehicles: list[VehicleInfo]) -> Collect
         now = {"kind": "position", "t_s": v.position_t_s, "time": rfc3339(clock, v.position_t_s)}
         features.append(point_feature(g[0], g[1], g[2], edge.alt_reference, props | now))
         try:
-            h = services.bridge.history(v.uid, TRACK_S, TRACK_STEP_S) if services.bridge is not None else None
+            h = services.history(v.uid, TRACK_S, TRACK_STEP_S)
         except BridgeError:  # gone since listed
             h = None
         if h is not None and h.t_s.size > 1:

@@ -279,15 +279,14 @@ def search_flights(services: Services, area: Area, recent_positions_duration_s: 
     clock = UtcClock(monotonic)
     now_s = monotonic()
     flights: list[api.RIDFlight] = []
-    live = [v for v in bridge.vehicles() if v.position_enu_m is not None and v.invalid_reason is None and in_flight(v)] if bridge is not None else []
+    live = [v for v in services.vehicles() if v.position_enu_m is not None and v.invalid_reason is None and in_flight(v)]
     if live:
-        assert bridge is not None
         ref = service_reference(services)
         for v in live:
             recent = None
             if recent_positions_duration_s > 0.0:
                 try:
-                    h = bridge.history(v.uid, recent_positions_duration_s, RECENT_STEP_S)
+                    h = services.history(v.uid, recent_positions_duration_s, RECENT_STEP_S)
                     recent = (h.t_s, h.pos_enu_m)
                 except BridgeError:  # gone, or unreadable since listed: no recent positions
                     recent = None

@@ -122,6 +122,33 @@ def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis
     assert any(k.startswith(f"{redis_prefix}:{{cell:") for k in keys) and any(k.startswith(f"{redis_prefix}:{{g}}:") for k in keys)
     assert all(re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k) for k in keys), sorted(k for k in keys if not re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k))[:20]
 
+    # each replica mirrors its cells and their neighbours only: the five cells are too far apart for one
+    # replica's to cover them all, yet every replica shows every vehicle, its track and its live forecast
+    unmirrored = 0
+    before = {r.name: r.get("/v1/deployment").json()["counters"] for r in d.replicas}
+    time.sleep(4.0 * PERIOD_S)
+    for r in d.replicas:
+        dep = r.get("/v1/deployment").json()
+        assert dep["mirror"] == "cells"
+        # the other cells' results came over pub/sub: their keys are read only when a message was missed
+        feed = dep["counters"]["results_from_feed"] - before[r.name]["results_from_feed"]
+        keys_read = dep["counters"]["results_from_keys"] - before[r.name]["results_from_keys"]
+        assert feed >= 3 * (5 - len(dep["cells_owned"])) and keys_read <= feed / 4, (r.name, feed, keys_read)
+        listed = {v["id"]: v for v in r.get("/v1/vehicles").json()["vehicles"]}
+        tracks = {f["properties"]["id"] for f in r.get("/v1/vehicles?format=geojson").json()["features"] if f["properties"]["kind"] == "track"}
+        for v in dep["vehicles"]:
+            if v["cell"] in dep["cells_mirrored"]:
+                continue
+            unmirrored += 1
+            shown = listed[v["id"]]
+            assert shown["position_enu_m"] is not None and shown["data_age_s"] < 3.0 * PERIOD_S + 1.0, (r.name, shown)
+            assert v["id"] in tracks, (r.name, v["id"], "no track")
+            fc = r.get(f"/v1/vehicles/{v['id']}/forecast?horizon_s=10")
+            if fc.status_code != 200:
+                print(f"{r.name}: {v} -> {fc.status_code}; its deployment now:", r.get("/v1/deployment").json())
+            assert fc.status_code == 200, (r.name, v["id"], fc.text)
+    assert unmirrored > 0
+
     # the victim: the owner of the cell of the border pair's lower id (vehicle 1): it reports that pair
     dep = d.replicas[0].get("/v1/deployment").json()
     cell_1 = next(v["cell"] for v in dep["vehicles"] if sysid(v["id"]) == 1)
