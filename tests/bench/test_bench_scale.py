@@ -119,3 +119,48 @@ def test_rows_print_as_one_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert len(lines) == 4 and all(c[0] in lines[0] for c in COLUMNS)
     assert "redis x2" in lines[2] and "1.50-2.25" in lines[2] and "real-time 0.99" in lines[2]
     assert lines[3].startswith("embedded") and " 1.00 " in lines[3]
+
+
+def test_mirror_rows_print_as_a_second_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from trajcast.bench.scale_mirror import MIRROR_COLUMNS
+
+    mirror = {
+        "mirror": "cells",
+        "replica": "cells-2",
+        "vehicles": 1000,
+        "cells_read": 12,
+        "cells_active": 40,
+        "vehicles_held": 310,
+        "frames": 123_456,
+        "cpu_ms_per_vs": 0.3456,
+        "redis_out_bytes_per_vs": 4321.0,
+        "redis_cpu_ms_per_vs": 0.02,
+        "ingest_cpu_ms_per_vs": 0.5,
+        "relay_cpu_ms_per_vs": 0.8,
+    }
+    cycle = {
+        "setup": "embedded",
+        "replicas": 1,
+        "vehicles": 100,
+        "cpu_ms_per_vs": [1.0],
+        "cpu_ms_per_vs_total": 1.0,
+        "cycle_mean_ms": 1.0,
+        "cycle_p95_bound_ms": 2.0,
+    }
+    print_rows([cycle, mirror, {**mirror, "mirror": "all", "replica": "all", "cells_read": 40}])
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 3 + 2 + 4 and out[3] == "" and out[4].startswith("the mirror")
+    assert all(c[0] in out[5] for c in MIRROR_COLUMNS)
+    assert "cells-2 of 3" in out[7] and "12 / 40" in out[7] and "0.346" in out[7]
+    assert out[8].split()[1] == "all" and "40 / 40" in out[8]
+
+
+def test_active_cells_split_into_blocks_of_neighbours() -> None:
+    from service.scale.cells import Cell
+    from trajcast.bench.scale_mirror import _blocks
+
+    cells = [Cell(x, y) for x in range(4) for y in range(3)]
+    blocks = _blocks(cells, 3)
+    assert [len(b) for b in blocks] == [4, 4, 4] and set().union(*blocks) == set(cells)
+    assert all(max(c.ix for c in b) - min(c.ix for c in b) <= 1 for b in blocks)  # west to east: adjacent columns
+    assert _blocks(cells[:2], 3) == [{cells[0]}, {cells[1]}]  # fewer cells than replicas: a block each

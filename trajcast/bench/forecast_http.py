@@ -48,6 +48,7 @@ everyone else's).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -57,7 +58,7 @@ import socket
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -284,12 +285,14 @@ def _breakdown(engine: Any, spec: str, bodies: Sequence[dict[str, Any]], seconds
     return out
 
 
-def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: float = LIVE_TELEMETRY_S) -> tuple[Any, Any]:
-    """A bridge holding ``n_vehicles`` simulated vehicles as the live loop finds it: a smooth-turn
-    fleet (sim) flown for ``fleet_s``, its MAVLink datagrams of the last ``telemetry_s`` sent over
-    loopback UDP and ingested (on the fleet's clock). Returns (bridge, fleet)."""
-    from service.bridge.bridge import Bridge
-    from service.bridge.config import BridgeSettings
+def live_datagrams(
+    n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: float = LIVE_TELEMETRY_S, group_size: int = 250, columns: int = 1
+) -> tuple[list[Batch], Any]:
+    """The MAVLink datagrams of ``n_vehicles`` simulated vehicles, as a ground link hears them: a
+    smooth-turn fleet (sim) flown for ``fleet_s``, its datagrams of the last ``telemetry_s`` sent over
+    loopback UDP and received, batch by batch with the fleet's clock. The vehicles fly in groups of
+    ``group_size`` (at most 250), the groups' homes on a grid of ``columns`` columns 2.2 km apart.
+    Returns (batches, fleet)."""
     from sim.fleet.link import FleetLink
     from sim.fleet.scenario import load_scenario
     from sim.fleet.stack import Fleet
@@ -297,23 +300,21 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
 
     # MAVLink has 255 system ids: groups of up to 250 vehicles, each group's homes 2.2 km further
     # north; the bridge tells vehicles apart by (address, sysid), as it does real ones
-    groups = -(-n_vehicles // 250)
+    groups = -(-n_vehicles // min(group_size, 250))
     scenario = load_scenario("smooth-turn", -(-n_vehicles // groups), DEFAULT_VEHICLE_TYPE)
     per_group = len(scenario.vehicles)
-    vehicles = [dataclasses.replace(v, home_lat_deg=v.home_lat_deg + 0.02 * g) for g in range(groups) for v in scenario.vehicles][:n_vehicles]
+    vehicles = [
+        dataclasses.replace(v, home_lat_deg=v.home_lat_deg + 0.02 * (g // columns), home_lon_deg=v.home_lon_deg + 0.03 * (g % columns))
+        for g in range(groups)
+        for v in scenario.vehicles
+    ][:n_vehicles]
     fleet = Fleet(vehicles, scenario.wind.select(np.arange(len(vehicles)) % per_group))  # the same winds, group by group
-    settings = BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0, max_vehicles=max(2000, n_vehicles))
-    bridge = Bridge(settings, clock=lambda: fleet.t_s)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
     rx.bind(("127.0.0.1", 0))
     rx.setblocking(False)
     link = FleetLink(fleet, [rx.getsockname()] * n_vehicles, bind_host="127.0.0.1")
-    # each group reuses system ids 1..250 from other addresses, by design: the bridge's warning for
-    # that (one per vehicle) is not news here
-    bridge_log = logging.getLogger("service.bridge.bridge")
-    level = bridge_log.level
-    bridge_log.setLevel(logging.ERROR)
+    batches: list[Batch] = []
     try:
         while fleet.t_s < fleet_s - telemetry_s - 1e-9:  # airborne first, nothing sent
             fleet.step()
@@ -322,12 +323,47 @@ def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: flo
             link.send_due()
             got = drain(rx)
             if got:
-                bridge.ingest([d for d, _ in got], [a for _, a in got], now_s=fleet.t_s)
+                batches.append(([d for d, _ in got], [a for _, a in got], fleet.t_s))
     finally:
-        bridge_log.setLevel(level)
         link.close()
         rx.close()
+    return batches, fleet
+
+
+def live_bridge(n_vehicles: int, fleet_s: float = LIVE_FLEET_S, telemetry_s: float = LIVE_TELEMETRY_S) -> tuple[Any, Any]:
+    """A bridge holding ``n_vehicles`` simulated vehicles as the live loop finds it: the datagrams of
+    :func:`live_datagrams` ingested on the fleet's clock. Returns (bridge, fleet)."""
+    from service.bridge.bridge import Bridge
+
+    batches, fleet = live_datagrams(n_vehicles, fleet_s, telemetry_s)
+    bridge = Bridge(bench_bridge_settings(n_vehicles), clock=lambda: fleet.t_s)
+    with quiet_sysid_reuse():
+        for datagrams, addresses, t_s in batches:
+            bridge.ingest(datagrams, addresses, now_s=t_s)
     return bridge, fleet
+
+
+Batch = tuple[list[bytes], list[tuple[str, int]], float]  # datagrams, their senders, the fleet's time
+
+
+def bench_bridge_settings(n_vehicles: int) -> Any:
+    """A bridge's settings for the bench's fleets (vehicles kept for the whole bench)."""
+    from service.bridge.config import BridgeSettings
+
+    return BridgeSettings(listen=[("127.0.0.1", 0)], drop_after_s=600.0, max_vehicles=max(2000, n_vehicles))
+
+
+@contextlib.contextmanager
+def quiet_sysid_reuse() -> Iterator[None]:
+    """Each group of the fleet reuses system ids 1..250 from other addresses, by design: the bridge's
+    warning for that (one per vehicle) is not news here."""
+    bridge_log = logging.getLogger("service.bridge.bridge")
+    level = bridge_log.level
+    bridge_log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        bridge_log.setLevel(level)
 
 
 def _live_row(engine: Any, n_vehicles: int, repeats: int, model: str) -> dict[str, Any]:

@@ -16,7 +16,8 @@ percentile; the Redis part from GET /v1/deployment's ``cycle_redis_ms``). The fl
 factor says whether they kept up: a fleet that could not means fewer vehicle-seconds than counted.
 
 :mod:`trajcast.bench.scale_cycle` adds the live cycle of 1,000 and 5,000 vehicles, which this machine
-cannot simulate in real time (see there).
+cannot simulate in real time (see there), and :mod:`trajcast.bench.scale_mirror` the cost of the mirror
+at those sizes, ``scale_mirror=all`` beside ``cells``.
 """
 
 from __future__ import annotations
@@ -228,6 +229,7 @@ def run_deployment(cfg: BenchConfig, workdir: Path, redis: RedisProcess) -> list
 def bench_scale(quick: bool = False, vehicles: int | None = None, cycle_sizes: Sequence[int] | None = None) -> list[dict[str, Any]]:
     """The rows of the module's table: the embedded process, 3, 2 and 1 replicas, then scale_cycle's."""
     from trajcast.bench.scale_cycle import bench_cycle
+    from trajcast.bench.scale_mirror import bench_mirror
 
     cfg = QUICK if quick else BenchConfig()
     if vehicles is not None:
@@ -242,6 +244,9 @@ def bench_scale(quick: bool = False, vehicles: int | None = None, cycle_sizes: S
             with contextlib.suppress(Exception):
                 redis.client.flushall()
             rows += bench_cycle(redis, sizes, cfg.cycle_repeats)
+            with contextlib.suppress(Exception):
+                redis.client.flushall()
+            rows += bench_mirror(redis, sizes)
         finally:
             redis.stop()
     return rows
@@ -271,5 +276,12 @@ COLUMNS = (  # header, format spec, how a row gives it
 
 
 def print_rows(rows: Sequence[dict[str, Any]]) -> None:
-    """The table of :func:`bench_scale` (CLI output)."""
-    print_table([c[0] for c in COLUMNS], [[c[2](r) for c in COLUMNS] for r in rows], [c[1] for c in COLUMNS])
+    """The tables of :func:`bench_scale` (CLI output): the cycles, then the mirror's cost."""
+    from trajcast.bench.scale_mirror import MIRROR_COLUMNS
+
+    cycles = [r for r in rows if "mirror" not in r]
+    mirrors = [r for r in rows if "mirror" in r]
+    print_table([c[0] for c in COLUMNS], [[c[2](r) for c in COLUMNS] for r in cycles], [c[1] for c in COLUMNS])
+    if mirrors:
+        print("\nthe mirror: cell streams read into a replica's bridge, every cell's (all) or its cells' and their neighbours' (cells)")
+        print_table([c[0] for c in MIRROR_COLUMNS], [[c[2](r) for c in MIRROR_COLUMNS] for r in mirrors], [c[1] for c in MIRROR_COLUMNS])
