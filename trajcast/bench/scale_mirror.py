@@ -27,8 +27,8 @@ import numpy as np
 from trajcast.bench.scale_probe import RedisProcess, per_vehicle_s
 
 CELL_SIZE_M = 700.0  # as the other rows
-FLEET_S = 6.0  # flown this long, its last TELEMETRY_S recorded
-TELEMETRY_S = 3.0
+FLEET_S = 4.5  # flown this long, its last TELEMETRY_S recorded (as scale_cycle)
+TELEMETRY_S = 2.5
 SPLIT = 3  # replicas of the cells rows
 GROUP = 50  # vehicles flying around one home, the groups' homes on a square grid 2.2 km apart (a city's spread)
 
