@@ -104,19 +104,13 @@ def rows_from_wire(fields: Sequence[Any], numbers: NDArray[np.float64]) -> list[
         for bit, (name, n) in enumerate(_NUMBERS):
             kw[name] = None if mask & (1 << bit) else x[col] if n == 1 else tuple(x[col : col + n])
             col += n
-        out.append(
-            VehicleInfo(
-                **dict(zip(_TEXTS, texts, strict=True)),
-                **dict(zip(_INTS, ints, strict=True)),
-                **dict(zip(_OPT_INTS, opt_ints, strict=True)),
-                **dict(zip(_OPT_TEXTS, opt_texts, strict=True)),
-                link_state=_LINK[link],
-                landed_state=_LANDED[landed],
-                armed=armed,
-                rejected=rejected,
-                **kw,
-            )
-        )
+        kw.update(zip(_PLAIN, f[: nt + ni + noi + not_], strict=True))
+        kw.update(link_state=_LINK[link], landed_state=_LANDED[landed], armed=armed, rejected=rejected)
+        # every field set, each checked above: the frozen dataclass's __init__ (a guarded setattr per
+        # field, most of the decode's time at thousands of rows a cycle) is not needed to build it
+        v = object.__new__(VehicleInfo)
+        v.__dict__.update(kw)
+        out.append(v)
     return out
 
 

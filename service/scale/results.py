@@ -124,28 +124,33 @@ def unpack(blob: bytes) -> CellResult:
         if n > MAX_HEADER_BYTES or 4 + n > len(blob):
             raise ValueError("header length")
         h = json.loads(blob[4 : 4 + n])
-        data = memoryview(blob)[4 + n :]
-        off = 0
+        tail = len(blob) - 4 - n
+        if tail % 8:
+            raise ValueError("arrays of a partial float64")
+        flat = np.frombuffer(blob, dtype="<f8", offset=4 + n).astype(float)  # one copy, writable; the arrays are views of it
+        off = 0  # in floats
         forecasts: dict[str, Forecast] = {}
         for uid in h["order"]:
             fh = h["forecasts"][uid]
             m = int(fh["m"])
-            shapes = [(m,), (m, 3), (m, 3)] + ([(m, 3)] if fh["w"] else [])
+            if m < 0:
+                raise ValueError("a negative length")
             arrs = []
-            for shape in shapes:
-                size = int(np.prod(shape)) * 8
-                if off + size > len(data):
+            for cols in (1, 3, 3, 3) if fh["w"] else (1, 3, 3):
+                size = m * cols
+                if off + size > flat.size:
                     raise ValueError("arrays shorter than their shapes")
-                arrs.append(np.frombuffer(data[off : off + size], dtype="<f8").reshape(shape).astype(float))
+                part = flat[off : off + size]
+                arrs.append(part if cols == 1 else part.reshape(m, cols))
                 off += size
             forecasts[uid] = Forecast(
                 arrs[0], arrs[1], arrs[3] if fh["w"] else None, arrs[2], str(fh["model"]), fh["level"], ForecastStatus(fh["status"]), IntentSource(fh["intent"])
             )
         rows = h.get("infos", [])
-        size = len(rows) * WIDTH * 8 if isinstance(rows, list) else 0
-        if off + size > len(data):
+        size = len(rows) * WIDTH if isinstance(rows, list) else 0
+        if off + size > flat.size:
             raise ValueError("vehicle rows shorter than their count")
-        infos = {v.uid: v for v in rows_from_wire(rows, np.frombuffer(data[off : off + size], dtype="<f8").reshape(-1, WIDTH))}
+        infos = {v.uid: v for v in rows_from_wire(rows, flat[off : off + size].reshape(-1, WIDTH))}
         conflicts = [LiveConflict(str(c["a"]), str(c["b"]), _conflict(c["c"]), _num(c["ttl"]), AlertLevel(c["alert"])) for c in h["conflicts"]]
         conformance = {uid: _conformance(d) for uid, d in h["conformance"].items()}
         return CellResult(
