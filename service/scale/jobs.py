@@ -1,12 +1,11 @@
 """Fine-tune jobs of a replicated deployment: queued in Redis, worked by any replica, their records in
 Redis (:mod:`service.scale.job_records`) so that ``GET /v1/jobs`` on any replica shows every job as it runs.
 
-The queue is arq's (a maintained asyncio job queue on Redis): each replica runs one arq worker in its
-own event loop, one job at a time (``max_jobs=1``); the training runs in a worker thread, off the loop,
-as in the embedded manager (:mod:`service.jobs`), and is :func:`service.finetune_run.run_finetune`.
-arq's messages are JSON, never pickle: nothing read from Redis runs as code. arq speaks to one Redis
-only: with a Redis Cluster, the replica that takes a job runs it itself (records and activations are
-still shared; a replica that dies then leaves its running job ``running``).
+The queue is a Redis Stream worked through one consumer group (:mod:`service.scale.job_queue`):
+each replica runs one worker task, one job at a time; the training runs in a worker thread, off the
+loop, as in the embedded manager (:mod:`service.jobs`), and is :func:`service.finetune_run.run_finetune`.
+An entry is a job id and a count, never code. The keys are hash-tagged ``{jobs}``: a Redis Cluster
+shares jobs as one Redis does.
 
 Data: an upload (or the recorded flights asked for) is written under ``<registry>/.uploads/<job id>/``
 on the registry volume that every replica shares, before the job is queued, and removed once the job
@@ -14,13 +13,14 @@ has finished. Not in Redis: a flight log may be as large as the request limit (t
 and it would sit in Redis's memory for as long as the job waits; the volume must be shared anyway,
 for the model the job saves.
 
-A replica that dies while it runs a job: arq's in-progress key of the job, which the replica renews
-every third of its lease (:data:`LEASE_S` unless told), expires after the lease; arq then gives the job to the next replica
-whose worker polls (every :data:`POLL_S`), which runs it again from the start (attempt 2, said in the
-record's message). After :data:`MAX_ATTEMPTS` the job is marked failed instead. A replica shut down
-cleanly hands its job back at once (arq queues a cancelled job again); its training thread, which
-cannot be interrupted, stops before it saves anything, as does one whose renewal failed for longer
-than the lease (another replica may run the job by then).
+A replica that dies while it runs a job: its worker claims the job's entry anew every third of the
+lease (:data:`LEASE_S` unless told); once the entry has been idle for a lease, the next worker that
+looks for work (at once when idle: it waits on the stream at most a second) takes it over and runs
+the job again from the start (attempt 2, said in the record's message). After :data:`MAX_ATTEMPTS`
+the job is marked failed instead. A replica shut down cleanly hands its job back at once (a new
+entry that the next free worker takes); its training thread, which cannot be interrupted, stops
+before it saves anything, as does one whose renewal failed for longer than the lease (another
+replica may run the job by then).
 """
 
 from __future__ import annotations
@@ -36,19 +36,16 @@ import uuid
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from arq.connections import ArqRedis
-from arq.constants import in_progress_key_prefix
-from arq.worker import Retry, Worker, func
 
 from models import pipeline
 from models.finetune import Method
 from service.finetune_run import FINISHED, Job, JobState, run_finetune
 from service.forecast import ForecastEngine
 from service.scale.config import ScaleConfig
-from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, client_options, raise_if_cancelled
+from service.scale.connection import REDIS_ERRORS, Client, RedisUnavailableError, raise_if_cancelled
+from service.scale.job_queue import JobQueue, Taken
 from service.scale.job_records import RedisJobRecords
 from service.scale.keys import Keys
 from sim.flight import Flight
@@ -58,26 +55,12 @@ log = logging.getLogger(__name__)
 
 LEASE_S = 15.0  # a dead replica's job passes on after this
 MAX_ATTEMPTS = 3  # runs of one job (a job whose replica dies each time fails after these)
-POLL_S = 0.5  # how often an idle worker looks at the queue
 JOB_TIMEOUT_S = 6 * 3600.0  # a fine-tune running longer fails
 UPLOADS_DIR = ".uploads"  # in the registry's root: not a vehicle type name, so never listed as one
-JOB_FUNCTION = "finetune"
 RETRY_S = 1.0  # wait before polling again after Redis failed
-STALE_UPLOAD_S = 2 * 86400.0  # job data folders older than this (arq forgets a job after a day) are removed
+STALE_UPLOAD_S = 2 * 86400.0  # job data folders older than this (their job long finished or lost) are removed
 UPLOAD_NAME = "upload"
 FLIGHT_GLOB = "flight-*.npz"
-
-
-def _json_bytes(obj: Any) -> bytes:
-    return json.dumps(obj).encode("utf-8")
-
-
-def arq_pool(cfg: ScaleConfig) -> ArqRedis:
-    """arq's client for the configured (plain) Redis, with the settings' password, TLS and timeouts; JSON messages."""
-    pool = ArqRedis.from_url(cfg.url, **client_options(cfg))
-    pool.job_serializer = _json_bytes
-    pool.job_deserializer = json.loads
-    return pool
 
 
 def save_flights(flights: list[Flight], folder: Path) -> None:
@@ -122,9 +105,7 @@ class SharedJobManager:
         self.preset = preset
         self.records = RedisJobRecords(client, keys)
         self.uploads = engine.registry.root / UPLOADS_DIR
-        self.queue: ArqRedis | None = None if cfg.cluster else arq_pool(cfg)
-        self._local = asyncio.Semaphore(1)  # Redis Cluster: jobs run where they were submitted, one at a time
-        self._local_tasks: set[asyncio.Task[None]] = set()
+        self.queue = JobQueue(client, keys, cfg, lease_s)
         self._closed = False
 
     @property
@@ -158,10 +139,8 @@ class SharedJobManager:
         return await self.records.counts()
 
     def shutdown(self) -> None:
-        """Stop taking jobs (the worker task is cancelled by its owner); arq keeps the queued ones for the other replicas."""
+        """Stop taking jobs (the worker task is cancelled by its owner); the queue keeps the queued ones for the other replicas."""
         self._closed = True
-        for t in self._local_tasks:
-            t.cancel()
 
     # --- submission ----------------------------------------------------------------------------------
 
@@ -183,12 +162,8 @@ class SharedJobManager:
     async def _enqueue(self, job: Job) -> Job:
         try:
             await self.records.add(job, self.cfg.replica_id)
-            if self.queue is not None:
-                await self.queue.enqueue_job(JOB_FUNCTION, job.id, _job_id=self.keys.arq_job_id(job.id), _queue_name=self.keys.job_queue)
-            else:
-                task = asyncio.create_task(self._run_here(job.id), name=f"finetune-{job.id}")
-                self._local_tasks.add(task)
-                task.add_done_callback(self._local_tasks.discard)
+            await self.queue.ensure_group()
+            await self.queue.put(job.id)
         except (*REDIS_ERRORS, RedisUnavailableError) as err:
             await asyncio.to_thread(self._forget_data, job.id)
             with contextlib.suppress(RedisUnavailableError):
@@ -198,31 +173,30 @@ class SharedJobManager:
 
     # --- running -------------------------------------------------------------------------------------
 
-    async def _run_here(self, job_id: str) -> None:
-        async with self._local:
-            await self.work({"job_try": 1}, job_id)
-
-    async def work(self, ctx: dict[str, Any], job_id: str) -> None:
-        """arq's job function: run the job whose record is ``job_id``, renewing its in-progress key."""
-        attempt = int(ctx.get("job_try", 1))
+    async def work(self, job_id: str, attempt: int, taken: Taken | None = None) -> None:
+        """Run the job whose record is ``job_id`` (run ``attempt``), keeping its queue entry ``taken``
+        this worker's while it runs, and acknowledging it once the job needs no more runs."""
         try:
             job = await self.records.get(job_id)
-        except RedisUnavailableError as err:
-            raise Retry(defer=RETRY_S) from err  # arq queues it again
+        except RedisUnavailableError:
+            log.warning("fine-tune job %s: its record cannot be read; it is taken again after the lease", job_id)
+            return  # not acknowledged: a worker reclaims the entry once it has been idle for a lease
         if job is None or job.state in FINISHED:
             log.info("fine-tune job %s: %s, nothing to run", job_id, "no record" if job is None else f"already {job.state.value}")
+            await self._done(taken)
             return
         if attempt > MAX_ATTEMPTS:
             message = f"its replica stopped while running it, {MAX_ATTEMPTS} times"
             await self.records.put(replace(job, state=JobState.FAILED, stage="failed", message=message, finished_s=time.time()), None, attempt)
             await asyncio.to_thread(self._forget_data, job_id)
+            await self._done(taken)
             return
         job = replace(job, state=JobState.QUEUED, progress=0.0, gate=None, result=None)
         note = f"run again (attempt {attempt}) after the replica running it stopped" if attempt > 1 else None
         job.message = note
         lost = threading.Event()
         loop = asyncio.get_running_loop()
-        renew = asyncio.create_task(self._renew(str(ctx.get("job_id", "")), lost)) if self.queue is not None and "job_id" in ctx else None
+        renew = asyncio.create_task(self._renew(taken, lost)) if taken is not None else None
 
         def record(**changes: object) -> None:
             if lost.is_set():
@@ -237,80 +211,79 @@ class SharedJobManager:
                 log.error("fine-tune job %s: cannot record its state %s: %s", job_id, job.state.value, err)
 
         try:
-            await asyncio.to_thread(run_finetune, self.engine, self.preset, job, job_flights(self._folder(job_id)), record, lost.is_set)
+            run = asyncio.to_thread(run_finetune, self.engine, self.preset, job, job_flights(self._folder(job_id)), record, lost.is_set)
+            await asyncio.wait_for(run, JOB_TIMEOUT_S)
         except asyncio.CancelledError:
-            lost.set()  # this replica is shutting down: arq queues the job again, the thread saves nothing
-            with contextlib.suppress(RedisUnavailableError):
-                await asyncio.shield(self.records.put(replace(job, state=JobState.QUEUED, stage="queued", progress=0.0), None, attempt))
+            lost.set()  # this replica is shutting down: the job goes back to the queue, the thread saves nothing
+            with contextlib.suppress(RedisUnavailableError, *REDIS_ERRORS):
+                await asyncio.shield(self._hand_back(job, taken, attempt))
             raise
+        except TimeoutError:
+            lost.set()
+            message = f"ran longer than {JOB_TIMEOUT_S:g} s"
+            await self.records.put(replace(job, state=JobState.FAILED, stage="failed", message=message, finished_s=time.time()), None, attempt)
         finally:
             if renew is not None:
                 renew.cancel()
+        if lost.is_set() and job.state not in FINISHED:
+            return  # another worker may run it now: its entry is not this worker's to acknowledge
         if job.state in FINISHED:
             await asyncio.to_thread(self._forget_data, job_id)
+        await self._done(taken)
 
-    async def _renew(self, arq_job_id: str, lost: threading.Event) -> None:
-        """Keep the job's in-progress key alive while it runs; set ``lost`` once it may have passed on."""
-        assert self.queue is not None
-        key = in_progress_key_prefix + arq_job_id
+    async def _done(self, taken: Taken | None) -> None:
+        if taken is not None:
+            with contextlib.suppress(*REDIS_ERRORS):  # unacknowledged, it is taken again after the lease and found finished
+                await self.queue.done(taken.entry_id)
+
+    async def _hand_back(self, job: Job, taken: Taken | None, attempt: int) -> None:
+        await self.records.put(replace(job, state=JobState.QUEUED, stage="queued", progress=0.0), None, attempt)
+        if taken is not None:
+            await self.queue.hand_back(taken)
+
+    async def _renew(self, taken: Taken, lost: threading.Event) -> None:
+        """Keep the job's queue entry this worker's while it runs; set ``lost`` once it may have passed on."""
         loop = asyncio.get_running_loop()
         renewed = loop.time()
         while True:
             await asyncio.sleep(self.lease_s / 3)
             try:
-                if not await self.queue.pexpire(key, int(self.lease_s * 1000)):
-                    log.error("fine-tune job %s: its in-progress key is gone; another replica may run it, this one stops before saving", arq_job_id)
+                if not await self.queue.renew(taken.entry_id):
+                    log.error("fine-tune job %s: its queue entry is another worker's now; this replica stops before saving", taken.job_id)
                     lost.set()
                     return
                 renewed = loop.time()
             except REDIS_ERRORS as err:
                 raise_if_cancelled()
                 if loop.time() - renewed > self.lease_s:
-                    log.error("fine-tune job %s: cannot renew its lease for %g s (%s); this replica stops before saving", arq_job_id, self.lease_s, err)
+                    log.error("fine-tune job %s: cannot renew its lease for %g s (%s); this replica stops before saving", taken.job_id, self.lease_s, err)
                     lost.set()
                     return
 
-    def worker(self) -> Worker:
-        """This replica's arq worker (one job at a time); run it with :func:`run_worker`."""
-        assert self.queue is not None
-        worker = Worker(
-            functions=[func(self.work, name=JOB_FUNCTION)],
-            redis_pool=self.queue,
-            queue_name=self.keys.job_queue,
-            max_jobs=1,
-            handle_signals=False,  # inside uvicorn: the app's lifespan stops it
-            job_timeout=JOB_TIMEOUT_S,
-            max_tries=MAX_ATTEMPTS + 1,  # the last try marks the job failed (work)
-            keep_result=0,  # the record is the result
-            poll_delay=POLL_S,
-            health_check_interval=60,
-            health_check_key=self.keys.job_worker_health(self.cfg.replica_id),
-            job_serializer=_json_bytes,
-            job_deserializer=json.loads,
-        )
-        worker.in_progress_timeout_s = self.lease_s  # renewed while the job runs (_renew), so a dead replica's job passes on
-        return worker
-
-
-async def run_worker(worker: Worker) -> None:
-    """Run the worker until cancelled, then close it (a running job goes back to the queue). Redis
-    failing (a restart) does not end it: the worker polls again once Redis answers."""
-    try:
+    async def run_worker(self) -> None:
+        """This replica's worker, until cancelled (a running job is then handed back): one job at a
+        time. Redis failing (a restart) does not end it: it looks again every RETRY_S."""
         while True:
             try:
-                await worker.main()
-                return
+                await self.queue.ensure_group()
+                taken = await self.queue.take()
             except REDIS_ERRORS as err:
                 raise_if_cancelled()
-                log.warning("fine-tune worker: Redis failed (%s); polling again in %g s", err, RETRY_S)
+                log.warning("fine-tune worker: Redis failed (%s); looking again in %g s", err, RETRY_S)
+                self.queue.lost()
                 await asyncio.sleep(RETRY_S)
-    finally:
-        with contextlib.suppress(*REDIS_ERRORS):
-            await worker.close()
+                continue
+            if taken is not None:
+                log.info("fine-tune job %s: taken (attempt %d)", taken.job_id, taken.attempt)
+                try:
+                    await self.work(taken.job_id, taken.attempt, taken)
+                except (*REDIS_ERRORS, RedisUnavailableError) as err:
+                    raise_if_cancelled()
+                    log.warning("fine-tune job %s: Redis failed while it ran (%s); it is taken again after the lease", taken.job_id, err)
 
 
 def clean_stale_uploads(root: Path, max_age_s: float = STALE_UPLOAD_S) -> list[Path]:
-    """Remove job data folders older than arq's job expiry (a record long gone); what was removed."""
+    """Remove job data folders older than ``max_age_s`` (a job long finished or lost); what was removed."""
     now = time.time()
     gone: list[Path] = []
     with contextlib.suppress(FileNotFoundError):

@@ -17,10 +17,7 @@ stay on one shard and the deployment-wide keys on another.
 ``PREFIX:{g}:results``          pub/sub channel: each cell's result as its owner writes it (service.scale.feed)
 ``PREFIX:{jobs}:records``       fine-tune job id -> its record, JSON (hash; service.scale.jobs)
 ``PREFIX:{jobs}:by-created``    fine-tune job id -> creation time, wall clock (sorted set)
-``PREFIX:{jobs}:queue``         arq's queue of fine-tune jobs (sorted set); arq's own per-job keys are
-                                ``arq:job:``, ``arq:in-progress:``, ``arq:retry:`` + the arq job id
-                                ``PREFIX:{jobs}:ID`` (arq has no key prefix of its own)
-``PREFIX:{jobs}:health:REPLICA`` a replica's arq worker health (string, expires)
+``PREFIX:{jobs}:stream``        the fine-tune jobs to run (Redis Stream, one consumer group; service.scale.job_queue)
 """
 
 from __future__ import annotations
@@ -97,10 +94,4 @@ class Keys:
 
     @property
     def job_queue(self) -> str:
-        return f"{self.prefix}:{{jobs}}:queue"
-
-    def arq_job_id(self, job_id: str) -> str:
-        return f"{self.prefix}:{{jobs}}:{job_id}"
-
-    def job_worker_health(self, replica_id: str) -> str:
-        return f"{self.prefix}:{{jobs}}:health:{replica_id}"
+        return f"{self.prefix}:{{jobs}}:stream"

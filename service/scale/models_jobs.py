@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 from service.scale.activation import SharedActiveVersions, announcer, listen_activations
 from service.scale.config import ScaleConfig
 from service.scale.connection import Client
-from service.scale.jobs import LEASE_S, SharedJobManager, clean_stale_uploads, run_worker
+from service.scale.jobs import LEASE_S, SharedJobManager, clean_stale_uploads
 from service.scale.keys import Keys
 
 if TYPE_CHECKING:
@@ -28,12 +28,12 @@ async def start_shared_models(services: Services, client: Client, keys: Keys, cf
     - ``services.engine.active`` becomes a :class:`~service.scale.activation.SharedActiveVersions`
       on the same ``active.json`` (writes locked across replicas and announced on Redis);
     - ``services.jobs`` is shut down (the embedded manager: it has run nothing yet) and replaced by a
-      :class:`~service.scale.jobs.SharedJobManager` (records in Redis, jobs on arq's queue);
+      :class:`~service.scale.jobs.SharedJobManager` (records in Redis, jobs on a Redis Stream);
     - stale job data folders on the shared registry volume are removed.
 
     Returns the tasks to cancel (and await) at shutdown, before ``services.jobs.shutdown()``: the
-    listener of activations and, unless ``cfg.cluster``, this replica's arq worker (cancelling it
-    hands a running job back to the queue). The registry (``TRAJCAST_REGISTRY``) must be the
+    listener of activations and this replica's job worker (cancelling it hands a running job back
+    to the queue). The registry (``TRAJCAST_REGISTRY``) must be the
     directory every replica shares. ``lease_s``: how long a dead replica's running job waits before
     another replica runs it again (:data:`service.scale.jobs.LEASE_S`)."""
     engine = services.engine
@@ -43,9 +43,7 @@ async def start_shared_models(services: Services, client: Client, keys: Keys, cf
     manager = SharedJobManager(engine, client, keys, cfg, preset=services.settings.finetune_preset, lease_s=lease_s)
     services.jobs = manager
     await asyncio.to_thread(clean_stale_uploads, engine.registry.root)
-    tasks = [asyncio.create_task(listen_activations(engine, client, keys, cfg), name="model-activations")]
-    if manager.queue is not None:
-        tasks.append(asyncio.create_task(run_worker(manager.worker()), name="finetune-worker"))
-    else:
-        log.warning("Redis Cluster: fine-tune jobs run on the replica they were submitted to (arq needs one Redis); records and activations are shared")
-    return tasks
+    return [
+        asyncio.create_task(listen_activations(engine, client, keys, cfg), name="model-activations"),
+        asyncio.create_task(manager.run_worker(), name="finetune-worker"),
+    ]

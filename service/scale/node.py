@@ -9,10 +9,13 @@
 2. (the leases are renewed and taken by a task of their own: :mod:`service.scale.leases`)
 3. the live cycle run over its own cells' vehicles, checked against the vehicles of the cells around
    them (:class:`service.live.cycle.WorkScope`);
-4. its cells' results published, the shared plans and intents read back;
-5. every cell's result merged into the picture this replica's routes and stream show.
+4. its cells' results written and published (:mod:`service.scale.feed`), the shared plans and
+   intents read back;
+5. every cell's result (heard on the results channel, or read from its key) merged into the picture
+   this replica's routes and stream show, its vehicle rows kept (:mod:`service.scale.picture`).
 
-Samples flow on their own, between cycles (:mod:`service.scale.ingest`). While Redis cannot be
+Samples flow on their own, between cycles (:mod:`service.scale.ingest`), from the streams of the
+cells this replica owns and their neighbours (:meth:`ScaleNode.mirror_cells`). While Redis cannot be
 reached, the replica works alone: it forecasts every vehicle its bridge holds (those it hears, and
 what it had mirrored until they go stale), its writes of plans and intents answer 503, and it takes
 part again once Redis answers (its cells' leases are new ones then; the plans it holds are put back

@@ -116,11 +116,12 @@ def test_three_replicas_survive_the_loss_of_one(redis_server: RedisServer, redis
             watch.poll(r)
         time.sleep(0.2)
 
-    # every key of the deployment is under its prefix (arq's per-job keys carry it after their own "arq:")
-    # (the session's server holds other tests' keys too, each under a prefix of its own)
+    # every key of the deployment is under its prefix (the session's server holds other tests' keys
+    # too, each under a prefix of its own)
     keys = _keys(redis_server)
     assert any(k.startswith(f"{redis_prefix}:{{cell:") for k in keys) and any(k.startswith(f"{redis_prefix}:{{g}}:") for k in keys)
-    assert all(re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k) for k in keys), sorted(k for k in keys if not re.match(r"(arq:[a-z:-]*)?t[0-9a-f]{12}:", k))[:20]
+    assert f"{redis_prefix}:{{jobs}}:stream" in keys  # the job queue, made by the workers
+    assert all(re.match(r"t[0-9a-f]{12}:", k) for k in keys), sorted(k for k in keys if not re.match(r"t[0-9a-f]{12}:", k))[:20]
 
     # each replica mirrors its cells and their neighbours only: the five cells are too far apart for one
     # replica's to cover them all, yet every replica shows every vehicle, its track and its live forecast

@@ -1,5 +1,5 @@
-"""Fine-tune jobs across replicas: a job submitted on one replica is worked by whichever replica's arq
-worker takes it, its record seen alike on every replica as it runs; a replica killed (SIGKILL) while it
+"""Fine-tune jobs across replicas: a job submitted on one replica is worked by whichever replica's
+worker takes it from the queue (a Redis Stream), its record seen alike on every replica as it runs; a replica killed (SIGKILL) while it
 runs a job hands it on once its lease expires, and the job is run again to success; a job whose
 replica died too often is marked failed; records that are not ones are never served; a Redis outage is
 a 503 with Retry-After. Real replicas (uvicorn on loopback, real fine-tunes with the quick preset), a
@@ -148,7 +148,7 @@ def test_a_job_whose_replica_is_killed_is_run_again_by_another_replica(
 def test_a_replica_shut_down_cleanly_hands_its_running_job_on_at_once(
     tmp_path: Path, redis_server: RedisServer, redis_prefix: str, stopping: list[Replica], record_property: Callable[[str, object], None]
 ) -> None:
-    """Its worker is cancelled in the lifespan's shutdown: arq queues the job again without waiting
+    """Its worker is cancelled in the lifespan's shutdown: it queues the job again without waiting
     for the lease, and the training thread left behind saves nothing."""
     root = tmp_path / "registry"
     replicas = {name: start_in_thread(root, redis_server.url, redis_prefix, name) for name in ("a", "b")}
@@ -191,7 +191,7 @@ def test_a_job_whose_replica_died_too_often_fails_and_records_that_are_not_ones_
         job = Job("0123456789ab", "paper-quadrotor", "paper-quadrotor@1", state=JobState.RUNNING, stage="training", progress=0.2)
         await records.add(job)
         (manager.uploads / job.id).mkdir(parents=True)
-        await manager.work({"job_try": MAX_ATTEMPTS + 1, "job_id": Keys(redis_prefix).arq_job_id(job.id)}, job.id)
+        await manager.work(job.id, MAX_ATTEMPTS + 1)
         failed = await manager.get(job.id)
         assert failed is not None and failed.state is JobState.FAILED and f"{MAX_ATTEMPTS} times" in str(failed.message)
         assert not (manager.uploads / job.id).exists()
@@ -212,8 +212,6 @@ def test_a_job_whose_replica_died_too_often_fails_and_records_that_are_not_ones_
         assert [j.id for j in await manager.list()] == [job.id]
         assert await manager.counts() == {"queued": 0, "running": 0, "succeeded": 0, "failed": 1}
         await client.aclose()
-        assert manager.queue is not None
-        await manager.queue.aclose()
 
     asyncio.run(run())
 
