@@ -439,7 +439,11 @@ class ScaleNode:
         st.last_error = str(err)
 
     async def _alone(self, live: LiveCycle, err: BaseException) -> CycleResult:
-        """Redis away: every vehicle this replica's bridge holds, forecast here."""
+        """Redis away: every vehicle this replica's bridge holds, forecast here; the others still listed
+        from the last merge, their ages growing, until as long as shared state outlives its writer."""
         self._down(err)
         self.status.alone_cycles += 1
-        return await asyncio.to_thread(live.run_once)
+        result = await asyncio.to_thread(live.run_once)
+        snap = result.snapshot
+        shown = self.picture.vehicles(snap.vehicles, snap.t_s, max_age_s=self.cfg.state_ttl_s)
+        return dataclasses.replace(result, snapshot=dataclasses.replace(snap, vehicles=shown))

@@ -23,8 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.bridge.view import LinkState, TrackSeries, VehicleHistory, VehicleInfo, resample
-from sim.fleet.px4 import LandedState
+from service.bridge.view import LandedState, LinkState, TrackSeries, VehicleHistory, VehicleInfo, resample
 from trajcast.errors import UnknownVehicleError, VehicleDataError
 
 TRACK_KEEP_S = 120.0  # how much of each vehicle's published positions a replica keeps
@@ -151,10 +150,12 @@ class Picture:
         for uid in [u for u, tr in self._tracks.items() if u not in rows and (not tr or now_s - tr[-1][0] > TRACK_KEEP_S)]:
             del self._tracks[uid]
 
-    def vehicles(self, local: Iterable[VehicleInfo], now_s: float) -> list[VehicleInfo]:
-        """Every vehicle, by id: the fresher of the bridge's row and the published one."""
+    def vehicles(self, local: Iterable[VehicleInfo], now_s: float, max_age_s: float | None = None) -> list[VehicleInfo]:
+        """Every vehicle, by id: the fresher of the bridge's row and the published one (the published
+        ones left out once the last merge is more than ``max_age_s`` old: Redis has been away that long)."""
         older = 0.0 if self.merged_at_s is None else now_s - self.merged_at_s
-        out = {uid: aged(v, older) for uid, v in self.rows.items()}
+        stale = max_age_s is not None and older > max_age_s
+        out = {} if stale else {uid: aged(v, older) for uid, v in self.rows.items()}
         for v in local:
             seen = out.get(v.uid)
             out[v.uid] = v if seen is None else fresher(v, seen)

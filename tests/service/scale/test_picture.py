@@ -125,6 +125,8 @@ def test_the_fresher_row_wins_and_published_positions_make_a_track() -> None:
     np.testing.assert_allclose(h.t_s, np.arange(101.0, 104.01, 0.5))
     np.testing.assert_allclose(h.pos_enu_m[:, 0], h.t_s - 100.0)  # x = k at t = 100 + k, linear between
     assert np.isnan(h.setpoint_enu_m).all() and not h.wind_known
+    assert [v.uid for v in p.vehicles([], now_s=115.0, max_age_s=10.0)] == ["7:1@127.0.0.1:5"]  # Redis away 9.5 s: still listed
+    assert p.vehicles([], now_s=116.0, max_age_s=10.0) == []  # 10.5 s: no longer
     p.record({}, now_s=104.0 + TRACK_KEEP_S + 1.0)  # nobody's result holds it, its last sample too old: forgotten
     with pytest.raises(UnknownVehicleError):
         p.history("7:1@127.0.0.1:5", 3.0, 0.5)
