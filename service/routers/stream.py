@@ -266,6 +266,8 @@ async def stream(websocket: WebSocket) -> None:
     try:
         done, _ = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
         outcome = next(iter(done)).result()
+        if outcome.end is _End.DROPPED:
+            hub.dropped += 1  # counted before the client leaves the hub: whoever sees it gone sees it counted
     finally:
         hub.unregister(client)
         for task in (sender, receiver):
@@ -274,7 +276,6 @@ async def stream(websocket: WebSocket) -> None:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
     if outcome.end is _End.DROPPED:
-        hub.dropped += 1
         log.warning("stream client %d (%s) dropped: a send took longer than %g s", client.id, peer, hub.send_timeout_s)
         if not _abort(websocket):
             await _close(websocket, TRY_AGAIN_LATER, "too slow: dropped")
