@@ -27,6 +27,21 @@ log = logging.getLogger(__name__)
 MIN_STORE_SLOTS = 64  # the track store never shrinks below this
 
 
+def vehicle_uid(sysid: int, compid: int, address: tuple[str, int]) -> str:
+    """A vehicle's id: ``SYSID:COMPID@HOST:PORT`` (what it sends as, and where from)."""
+    return f"{sysid}:{compid}@{address[0]}:{address[1]}"
+
+
+def parse_uid(uid: str) -> tuple[int, int, tuple[str, int]] | None:
+    """(sysid, compid, address) of a :func:`vehicle_uid`; None when ``uid`` is not one."""
+    ids, at, address = uid.partition("@")
+    sysid, _, compid = ids.partition(":")
+    host, _, port = address.rpartition(":")
+    if not (at and host and sysid.isdigit() and compid.isdigit() and port.isdigit()):
+        return None
+    return int(sysid), int(compid), (host, int(port))
+
+
 @dataclass
 class Track:
     """One tracked vehicle: who it is, its store slot, and the bridge's bookkeeping of it."""
@@ -45,7 +60,7 @@ class Track:
 
     @property
     def uid(self) -> str:
-        return f"{self.sysid}:{self.compid}@{self.address[0]}:{self.address[1]}"
+        return vehicle_uid(self.sysid, self.compid, self.address)
 
 
 class TrackTable:

@@ -40,6 +40,7 @@ from redis.exceptions import ResponseError
 
 from service.bridge.bridge import Bridge
 from service.bridge.relay import AcceptedFrames
+from service.bridge.vehicles import parse_uid
 from service.scale.cells import Cell
 from service.scale.config import ScaleConfig
 from service.scale.connection import REDIS_ERRORS, Client, raise_if_cancelled
@@ -204,7 +205,8 @@ class Relay:
 
 
 class Mirror:
-    """Feeds every cell stream's entries of other replicas into this replica's bridge."""
+    """Feeds the entries of other replicas in the cell streams it reads (every cell's, or those of its
+    cells and their neighbours: ``cells``) into this replica's bridge."""
 
     def __init__(
         self, client: Client, keys: Keys, cfg: ScaleConfig, bridge: Bridge, counters: IngestCounters, cells: Callable[[], set[Cell]] | None = None
@@ -318,11 +320,10 @@ class Mirror:
     async def peek(self, key: str, uid: str, max_entries: int = 20 * READ_COUNT) -> int:
         """One vehicle's frames in a stream this replica does not read, since the last peek, into the
         bridge (the others' entries only); returns the frames applied. Raises for Redis."""
-        sysid_text, _, address = uid.partition(":")
-        host, _, port = address.partition("@")[2].rpartition(":")
-        if not (sysid_text.isdigit() and port.isdigit()):
+        parsed = parse_uid(uid)
+        if parsed is None:
             return 0
-        sysid, where = int(sysid_text), (host, int(port))
+        sysid, _compid, where = parsed
         start = b"(" + self._peeked[key, uid] if (key, uid) in self._peeked else b"-"
         frames: list[bytes] = []
         addrs: list[tuple[str, int]] = []

@@ -68,13 +68,14 @@ def _embedded_row(engine: Any, bridge: Any, fleet: Any, n: int, repeats: int) ->
 def _bridge_of(batches: Sequence[Any], uids: set[str], fleet: Any, n: int) -> Any:
     """A bridge fed the frames of ``uids`` only (what a replica mirrors), on the fleet's clock."""
     from service.bridge.bridge import Bridge
+    from service.bridge.vehicles import parse_uid
     from service.scale.ingest import frame_sysid
     from trajcast.bench.forecast_http import bench_bridge_settings
 
-    wanted = {(int(u.split(":", 1)[0]), u.partition("@")[2]) for u in uids}
+    wanted = {(p[0], p[2]) for u in uids if (p := parse_uid(u)) is not None}
     bridge = Bridge(bench_bridge_settings(n), clock=lambda: fleet.t_s)
     for datagrams, addresses, t_s in batches:
-        keep = [(d, a) for d, a in zip(datagrams, addresses, strict=True) if (frame_sysid(d), f"{a[0]}:{a[1]}") in wanted]
+        keep = [(d, a) for d, a in zip(datagrams, addresses, strict=True) if (frame_sysid(d), a) in wanted]
         if keep:
             bridge.ingest([d for d, _ in keep], [a for _, a in keep], now_s=t_s)
     return bridge
@@ -154,9 +155,10 @@ async def _deployment_row(engine: Any, bridge: Any, fleet: Any, redis: RedisProc
 
 def _every(batches: Sequence[Any]) -> set[str]:
     """The ids of every vehicle heard in ``batches`` (compid 1, as the fleet's)."""
+    from service.bridge.vehicles import vehicle_uid
     from service.scale.ingest import frame_sysid
 
-    return {f"{frame_sysid(d)}:1@{a[0]}:{a[1]}" for datagrams, addresses, _t in batches for d, a in zip(datagrams, addresses, strict=True)}
+    return {vehicle_uid(frame_sysid(d), 1, a) for datagrams, addresses, _t in batches for d, a in zip(datagrams, addresses, strict=True)}
 
 
 def bench_cycle(redis: RedisProcess, sizes: Sequence[int], repeats: int) -> list[dict[str, Any]]:

@@ -1,4 +1,4 @@
-"""The source table's forgetting: a source just added is never forgotten before its first datagram is
+"""The source table's forgetting, and vehicle ids: a source just added is never forgotten before its first datagram is
 applied (the receive threads and ingest() add a source, then apply its batch under the bridge's lock a
 moment later: an upkeep between the two once made the vehicle "refused: source gone"), and one with no
 vehicle is forgotten after its idle time."""
@@ -27,3 +27,13 @@ def test_a_source_heard_is_forgotten_only_when_idle_and_without_vehicles() -> No
     t.vehicles[src] = 0
     assert t.forget_idle(now_s=559.0, idle_s=60.0) == 0
     assert t.forget_idle(now_s=561.0, idle_s=60.0) == 1
+
+
+def test_a_vehicle_id_parses_back() -> None:
+    from service.bridge.vehicles import parse_uid, vehicle_uid
+
+    uid = vehicle_uid(7, 1, ("127.0.0.1", 14550))
+    assert uid == "7:1@127.0.0.1:14550" and parse_uid(uid) == (7, 1, ("127.0.0.1", 14550))
+    assert parse_uid(vehicle_uid(250, 191, ("::1", 5))) == (250, 191, ("::1", 5))
+    for bad in ("7:1", "7@h:1", "x:1@h:1", "7:1@h:port", "7:1@:1", ""):
+        assert parse_uid(bad) is None, bad
