@@ -34,7 +34,7 @@ from models.base import Mode, predict_open_loop
 from models.envelope import guard
 from models.pipeline import TrainedModel, load
 from models.registry import ArtifactInfo, Registry, parse_spec, validate_vehicle_type, write_atomic
-from service.intent import IntentSource, SpreadTable, guess_setpoints, history_velocity_m_s, intent_half_width_m, spread_table
+from service.intent import IntentSource, SpreadTable, guess_setpoints, history_velocity_m_s, intent_half_width_m, spread_table, turn_rate_rad_s
 from trajcast.errors import NotFoundError, RegistryError, RegistryStorageError, TrajcastError, UnavailableError
 
 log = logging.getLogger(__name__)
@@ -391,7 +391,8 @@ def _output(
     sp = _interp(t_out, grid, x[:, 0:3].astype(np.float64)) + anchor
     half = _interp(t_out, grid, hw) if hw is not None else None
     speed = float(np.linalg.norm(history_velocity_m_s(inp.t_s, inp.pos_m)[:2]))
-    half = intent_half_width_m(half, inp.intent, t_out - now, speed, spread)
+    turn = turn_rate_rad_s(inp.intent, inp.t_s, inp.pos_m, t_out, sp) if spread is not None and half is not None else 0.0
+    half = intent_half_width_m(half, inp.intent, t_out - now, speed, turn, spread)
     level = tm.calibration.level if tm.calibration is not None else None
     return Forecast(t_out, pos, half, sp, spec, level, status, inp.intent)
 

@@ -17,10 +17,7 @@ the 90 % interval (all three axes at once, and per axis) at 10, 30 and 60 s, the
 
 from __future__ import annotations
 
-import datetime
-import json
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -96,78 +93,23 @@ def samples(n_flights: int, seed: int, ds: Any = None) -> Samples:
     return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead, keys)
 
 
-def forecast_all(s: Samples, spread: Any) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]:
-    """Per source: predicted positions (S, M, 3) and 90 % half-widths (S, M, 3)."""
+def forecast_all(s: Samples, spread: Any) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]:
+    """Per source: predicted positions (S, M, 3), 90 % half-widths (S, M, 3), and the turn rate
+    that classes each forecast for the intent spread (S,)."""
     from pathlib import Path
 
     from models.registry import Registry
     from service.forecast import ForecastEngine
+    from service.intent import IntentSource, turn_rate_rad_s
 
     engine = ForecastEngine(Registry(Path("/nonexistent-trajcast-bench-root")), intent_spread=spread)  # the shipped models only
     spec = engine.resolve_spec(DEFAULT_VEHICLE_TYPE)
     out = {}
     for src, inputs in s.inputs.items():
         fcs = engine.forecast_many(spec, inputs)
-        out[src] = (np.array([f.pos_m for f in fcs]), np.array([f.half_width_m for f in fcs]))
+        turn = [turn_rate_rad_s(IntentSource(src), i.t_s, i.pos_m, f.t_s, f.setpoint_m) for i, f in zip(inputs, fcs, strict=True)]
+        out[src] = (np.array([f.pos_m for f in fcs]), np.array([f.half_width_m for f in fcs]), np.array(turn))
     return out
-
-
-def fit_spread(s: Samples, raw: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], seed: int, n_flights: int) -> Any:
-    """k per source and lead: the smallest that makes each axis's interval cover LEVEL of the samples."""
-    from service.intent import MIN_SPEED_M_S, IntentSource, SpreadTable
-
-    scale = np.maximum(s.speed_m_s, MIN_SPEED_M_S)[:, None]  # (S, 1)
-    k_h, k_z = {}, {}
-    for src, (pred, hw) in raw.items():
-        err = np.abs(pred - s.truth_m)  # (S, M, 3)
-        kh, kz = [], []
-        for m in range(s.lead_s.size):
-            h, z = _fit_lead(err[:, m], hw[:, m], scale)
-            kh.append(h)
-            kz.append(z)
-        k_h[IntentSource(src)], k_z[IntentSource(src)] = np.array(kh), np.array(kz)
-    k_h[IntentSource.MISSION], k_z[IntentSource.MISSION] = k_h[IntentSource.DECLARED_PLAN], k_z[IntentSource.DECLARED_PLAN]
-    provenance = {
-        "what": "trajcast bench intent --write",
-        "date": datetime.date.today().isoformat(),
-        "flights": n_flights,
-        "forecasts_per_source": int(s.truth_m.shape[0]),
-        "seed": seed,
-        "profile": DEFAULT_VEHICLE_TYPE,
-        "scenario": "smooth-turn (4 m/s, Dryden wind 0-9 m/s)",
-        "level": LEVEL,
-        "mission": "as declared_plan (a mission flown as planned), until measured on missions",
-    }
-    return SpreadTable(s.lead_s, k_h, k_z, provenance)
-
-
-def _fit_lead(err: NDArray[np.float64], hw: NDArray[np.float64], scale: NDArray[np.float64]) -> tuple[float, float]:
-    """(k_h, k_z) at one lead from errors and model half-widths (S, 3): east and north together to
-    LEVEL_HORIZONTAL first, then up so that all three axes are inside together for LEVEL."""
-    h = _smallest_k(lambda k: _inside(err[:, :2], hw[:, :2], k * scale).all(axis=1), LEVEL_HORIZONTAL)
-    inside_h = _inside(err[:, :2], hw[:, :2], h * scale).all(axis=1)
-    z = _smallest_k(lambda k: inside_h & _inside(err[:, 2], hw[:, 2], np.full(err.shape[0], k)), LEVEL)
-    return h, z
-
-
-def _inside(err: NDArray[np.float64], hw: NDArray[np.float64], spread: NDArray[np.float64]) -> NDArray[np.bool_]:
-    return err <= np.sqrt(hw**2 + spread**2)
-
-
-def _smallest_k(inside: Callable[[float], NDArray[np.bool_]], level: float) -> float:
-    """The smallest k >= 0 whose ``inside(k)`` holds for ``level`` of the samples (bisection; it grows with k)."""
-    if np.mean(inside(0.0)) >= level:
-        return 0.0
-    lo, hi = 0.0, 1.0
-    while np.mean(inside(hi)) < level and hi < 1e6:
-        hi *= 2.0
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if np.mean(inside(mid)) >= level:
-            hi = mid
-        else:
-            lo = mid
-    return hi
 
 
 def score(s: Samples, fc: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]]) -> dict[str, Any]:
@@ -177,7 +119,7 @@ def score(s: Samples, fc: dict[str, tuple[NDArray[np.float64], NDArray[np.float6
     def rmse(pred: NDArray[np.float64], m: int) -> float:
         return float(np.sqrt(np.mean(np.sum((pred[:, m] - s.truth_m[:, m]) ** 2, axis=-1))))
 
-    for src, (pred, hw) in fc.items():
+    for src, (pred, hw, _) in fc.items():
         inside = np.abs(pred - s.truth_m) <= hw
         rows[src] = {
             f"{h:g}s": {"rmse_m": rmse(pred, m), "coverage_xyz": float(inside[:, m].all(axis=-1).mean()), "coverage_axis": float(inside[:, m].mean())}
@@ -189,13 +131,18 @@ def score(s: Samples, fc: dict[str, tuple[NDArray[np.float64], NDArray[np.float6
     return rows
 
 
-def run(n_flights: int = 60, fit_seed: int = 11, test_seed: int = 12, write: bool = False) -> dict[str, Any]:
+DEFAULT_FLIGHTS = 400
+FIT_SEED = 11
+
+
+def run(n_flights: int = DEFAULT_FLIGHTS, fit_seed: int = FIT_SEED, test_seed: int = 12, write: bool = False) -> dict[str, Any]:
     from service.intent import SPREAD_FILE, spread_table
 
-    if write:  # fitted on the first seed and stored; else the shipped table is scored
-        fit = samples(n_flights, fit_seed)
-        table = fit_spread(fit, forecast_all(fit, False), fit_seed, n_flights)
-        SPREAD_FILE.write_text(json.dumps(table.to_json(), indent=1) + "\n")
+    if write:  # fitted on the first seeds (these flights and the missions bench's) and stored; else the shipped table is scored
+        from trajcast.bench.intent_fit import fit_and_write
+        from trajcast.bench.missions import DEFAULT_VEHICLES, FIT_SEED
+
+        table = fit_and_write(n_flights, DEFAULT_VEHICLES, fit_seed, FIT_SEED)
     else:
         table = spread_table()
     test = samples(n_flights, test_seed)

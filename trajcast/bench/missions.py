@@ -17,14 +17,13 @@ positions inside the 90 % interval at 10, 30, 60 s.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from trajcast.bench.intent import LEADS_REPORTED_S, Samples, _fit_lead, forecast_all, print_tables, score
+from trajcast.bench.intent import LEADS_REPORTED_S, Samples, forecast_all, print_tables, score
 from trajcast.defaults import DEFAULT_VEHICLE_TYPE
 
 HISTORY_S = 2.0
@@ -118,7 +117,8 @@ def samples(n_vehicles: int, seed: int, flown: dict[str, Any] | None = None) -> 
     n_hist = round(HISTORY_S * HISTORY_HZ) + 1
     lead = STEP_S * np.arange(1, math.floor(HORIZON_S / STEP_S + 1e-9) + 1)
     params = mission_params({})
-    inputs: dict[str, list[Any]] = {s.value: [] for s in (IntentSource.MISSION, IntentSource.SETPOINTS, IntentSource.NONE)}
+    sources = (IntentSource.DECLARED_PLAN, IntentSource.MISSION, IntentSource.SETPOINTS, IntentSource.NONE)
+    inputs: dict[str, list[Any]] = {s.value: [] for s in sources}
     truth, last_sp, cv, speed = [], [], [], []
     keys: list[tuple[int, float]] = []
     for i, plan in enumerate(f["plans"]):
@@ -135,6 +135,11 @@ def samples(n_vehicles: int, seed: int, flown: dict[str, Any] | None = None) -> 
             if mref is None:
                 continue
             ahead = mref[0] > 1e-9
+            t_plan = now + np.arange(1.0, HORIZON_S + 1e-9, 1.0)  # the operator's declared plan: where the vehicle was to be every 1 s
+            ip = np.clip(np.searchsorted(t, t_plan - 1e-6), 0, t.size - 1)
+            inputs[IntentSource.DECLARED_PLAN.value].append(
+                ForecastInput(th, ph, sp, plan_t_s=t_plan, plan_m=ref[ip, i, 0:3], intent=IntentSource.DECLARED_PLAN, **common)
+            )
             inputs[IntentSource.MISSION.value].append(
                 ForecastInput(th, ph, sp, plan_t_s=now + mref[0][ahead], plan_m=mref[1][ahead], intent=IntentSource.MISSION, **common)
             )
@@ -150,40 +155,23 @@ def samples(n_vehicles: int, seed: int, flown: dict[str, Any] | None = None) -> 
     return Samples(inputs, np.array(truth), np.array(last_sp), np.array(cv), np.array(speed), lead, keys)
 
 
-def _fit_into(base: Any, fit: Samples, n_vehicles: int, fit_seed: int) -> Any:
-    """The table with its mission rows fitted on mission traffic, and its setpoints and none rows
-    widened where mission traffic needs more than the smooth turns they were fitted on."""
-    from service.intent import MIN_SPEED_M_S, IntentSource, SpreadTable
-
-    raw = forecast_all(fit, False)
-    scale = np.maximum(fit.speed_m_s, MIN_SPEED_M_S)[:, None]
-    k_h, k_z = dict(base.k_h), dict(base.k_z)
-    for src in (IntentSource.MISSION, IntentSource.SETPOINTS, IntentSource.NONE):
-        pred, hw = raw[src.value]
-        err = np.abs(pred - fit.truth_m)
-        fitted = [_fit_lead(err[:, m], hw[:, m], scale) for m in range(fit.lead_s.size)]
-        h = np.interp(base.lead_s, fit.lead_s, [a for a, _ in fitted])
-        z = np.interp(base.lead_s, fit.lead_s, [b for _, b in fitted])
-        if src is IntentSource.MISSION:
-            k_h[src], k_z[src] = h, z
-        else:
-            k_h[src], k_z[src] = np.maximum(k_h[src], h), np.maximum(k_z[src], z)
-    provenance = dict(base.provenance)
-    n_fit = fit.truth_m.shape[0]
-    provenance["mission"] = f"trajcast bench missions --write: {n_vehicles} fleet vehicles flying random missions (seed {fit_seed}), {n_fit} forecasts"
-    provenance["setpoints, none"] = "the larger of the smooth-turn fit and the mission fit at each lead"
-    return SpreadTable(base.lead_s, k_h, k_z, provenance)
+DEFAULT_VEHICLES = 36
+FIT_SEED = 21
 
 
-def run(n_vehicles: int = 24, fit_seed: int = 21, test_seed: int = 22, write: bool = False) -> dict[str, Any]:
+def run(n_vehicles: int = DEFAULT_VEHICLES, fit_seed: int = FIT_SEED, test_seed: int = 22, write: bool = False) -> dict[str, Any]:
     from service.intent import SPREAD_FILE, spread_table
 
-    table = spread_table()
+    if write:  # fitted on the first half (and the intent bench's fit flights) and stored; else the shipped table is scored
+        from trajcast.bench.intent import DEFAULT_FLIGHTS
+        from trajcast.bench.intent import FIT_SEED as FLIGHTS_SEED
+        from trajcast.bench.intent_fit import fit_and_write
+
+        table = fit_and_write(DEFAULT_FLIGHTS, n_vehicles, FLIGHTS_SEED, fit_seed)
+    else:
+        table = spread_table()
     if table is None:
         raise RuntimeError(f"no intent spread table at {SPREAD_FILE}: run trajcast bench intent --write first")
-    if write:  # fitted on the first half and stored; else the shipped table is scored
-        table = _fit_into(table, samples(n_vehicles, fit_seed), n_vehicles, fit_seed)
-        SPREAD_FILE.write_text(json.dumps(table.to_json(), indent=1) + "\n")
     test = samples(n_vehicles, test_seed)
     return {
         "vehicles": n_vehicles,

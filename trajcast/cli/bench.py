@@ -252,14 +252,24 @@ BENCHES: tuple[BenchCommand, ...] = (
     BenchCommand(
         "intent",
         "forecasts by intent source (declared plan, streamed setpoints, nothing) with their interval coverage; fits the intent spread",
-        _fit_arguments("flights", 100, "simulated flights per seed, 3 forecasts each", "store the fitted intent spread as service/intent_spread.json"),
+        _fit_arguments(
+            "flights",
+            400,
+            "simulated flights per seed, 3 forecasts each",
+            "fit the intent spread on these flights and the missions bench's, and store it as service/intent_spread.json",
+        ),
         _run_fit("intent", "flights", 10, "n_flights"),
         needs_torch=True,
     ),
     BenchCommand(
         "missions",
         "forecasts of simulated vehicles flying missions: the mission known (intent: mission) or not, beside the baselines, with interval coverage",
-        _fit_arguments("vehicles", 24, "simulated vehicles per half (fit, test), each flying its own mission", "store the mission rows of the intent spread"),
+        _fit_arguments(
+            "vehicles",
+            36,
+            "simulated vehicles per half (fit, test), each flying its own mission",
+            "fit the intent spread on these missions and the intent bench's flights, and store it",
+        ),
         _run_fit("missions", "vehicles", 2, "n_vehicles"),
         needs_torch=True,
     ),
