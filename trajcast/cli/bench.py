@@ -188,6 +188,25 @@ def run_real_flights(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cascade_arguments(p: argparse.ArgumentParser) -> None:
+    default = Path(__file__).resolve().parents[3] / "shared" / "flights" / "nanobench"
+    p.add_argument("--flights", type=Path, default=default, help="folder of real flight CSVs (default: ../shared/flights/nanobench beside the checkout)")
+    p.add_argument("--train", action="append", default=None, help="a flight to fit on, repeatable: one fit each (default: the circle, then the Lissajous)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(train_default=["B2_circle_medium_rep1", "B10_lissajous_fast_rep1"])
+
+
+def run_cascade(args: argparse.Namespace) -> int:
+    from trajcast.bench.cascade import bench_cascade, print_report
+
+    report = bench_cascade(args.flights, args.train or args.train_default)
+    if args.json:
+        _print_json(report)
+    else:
+        print_report(report)
+    return 0
+
+
 def _fit_arguments(size: str, size_default: int, size_help: str, write_help: str) -> Callable[[argparse.ArgumentParser], None]:
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{size}", type=int, default=size_default, help=f"{size_help} (default: {size_default})")
@@ -248,6 +267,12 @@ BENCHES: tuple[BenchCommand, ...] = (
         _real_flights_arguments,
         run_real_flights,
         needs_torch=True,
+    ),
+    BenchCommand(
+        "cascade",
+        "the PID-cascade physics and the calibrated profile, each fitted on one real flight, against the baselines on every other",
+        _cascade_arguments,
+        run_cascade,
     ),
     BenchCommand(
         "intent",
