@@ -37,11 +37,14 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from models.base import POS, POS_D, OpenLoopModel
 from sim.flight import Flight
 from trajcast.errors import ModelError
 
@@ -50,7 +53,10 @@ log = logging.getLogger(__name__)
 DT_S = 0.01  # the model's integration step (s); flights are resampled to it
 G_M_S2 = 9.81
 MAX_THRUST_G = 2.5  # thrust command cap, in g
-INITIAL_VELOCITY_ROWS = 3  # the initial velocity from the first rows' displacement
+INITIAL_VELOCITY_ROWS = 10  # a fitted flight's initial velocity and acceleration from its first 2 x 10 rows (0.2 s: noise)
+REST_SPEED_M_S = 0.1  # slower than this at the start counts as at rest
+GROUND_SETPOINT_MARGIN_M = 0.01  # on the ground, the setpoint is at or below the vehicle (the Crazyflie's sits 2-5 cm below its marker)
+TAKE_OFF_CLIMB_M = 0.1  # and a take-off climbs at least this much above it later
 
 
 @dataclass(frozen=True)
@@ -93,57 +99,109 @@ def _name(flight: Flight) -> str:
 
 
 @dataclass(frozen=True)
+class Start:
+    """Where B flights start: position, velocity and acceleration (B, 3), and whether each sits on
+    the ground there (at rest: the thrust builds up from zero, the ground is that height) or flies
+    (its controller's integrators and thrust at the equilibrium of that motion; no ground)."""
+
+    pos_m: NDArray[np.float64]
+    vel_m_s: NDArray[np.float64]
+    acc_m_s2: NDArray[np.float64]
+    on_ground: NDArray[np.bool_]  # (B,)
+
+
+def starts_on_ground(sp_z_m: NDArray[np.float64], z0_m: float, speed_m_s: float) -> bool:
+    """The take-off test: at rest, its setpoint at or below it, and a climb commanded later (a
+    vehicle hovering at rest in the air has its setpoint where it is and no climb after)."""
+    return bool(speed_m_s < REST_SPEED_M_S and sp_z_m[0] <= z0_m + GROUND_SETPOINT_MARGIN_M and sp_z_m.max() > z0_m + TAKE_OFF_CLIMB_M)
+
+
+@dataclass(frozen=True)
 class Grid:
-    """One flight on the model's step: setpoints and measured positions (N, 3), and where it starts."""
+    """One flight on the model's step: setpoints and measured positions (N, 3), and its start."""
 
     t_s: NDArray[np.float64]  # (N,) from 0, DT_S apart
     sp_m: NDArray[np.float64]  # (N, 3)
     pos_m: NDArray[np.float64]  # (N, 3) measured
-    p0_m: NDArray[np.float64]  # (3,)
-    v0_m_s: NDArray[np.float64]  # (3,)
+    start: Start  # of one flight (B = 1)
 
     @classmethod
     def of(cls, flight: Flight) -> Grid:
         t = flight.t_s - flight.t_s[0]
-        if t.size < 2 * INITIAL_VELOCITY_ROWS or not np.all(np.diff(t) > 0):
-            raise ModelError(f"{_name(flight)}: a cascade fit needs a flight of increasing times, at least {2 * INITIAL_VELOCITY_ROWS} rows")
+        if t.size < 2 * INITIAL_VELOCITY_ROWS + 1 or not np.all(np.diff(t) > 0):
+            raise ModelError(f"{_name(flight)}: a cascade fit needs a flight of increasing times, at least {2 * INITIAL_VELOCITY_ROWS + 1} rows")
         grid = np.arange(0.0, t[-1] + 1e-9, DT_S)
         sp = np.column_stack([np.interp(grid, t, flight.pos_d_m[:, i]) for i in range(3)])
         pos = np.column_stack([np.interp(grid, t, flight.pos_m[:, i]) for i in range(3)])
         k = INITIAL_VELOCITY_ROWS
-        v0 = (flight.pos_m[k] - flight.pos_m[0]) / (t[k] - t[0])
-        return cls(grid, sp, pos, flight.pos_m[0].astype(np.float64), v0)
+        p0, p1, p2 = flight.pos_m[0], flight.pos_m[k], flight.pos_m[2 * k]
+        dt = float(t[k] - t[0])
+        v0 = (-3.0 * p0 + 4.0 * p1 - p2) / (2.0 * dt)  # one-sided second order: exact for a constant acceleration
+        a0 = (p0 - 2.0 * p1 + p2) / dt**2
+        ground = starts_on_ground(sp[:, 2], float(p0[2]), float(np.linalg.norm(v0)))
+        if ground:
+            v0, a0 = np.zeros(3), np.zeros(3)
+        return cls(grid, sp, pos, Start(p0[None].astype(np.float64), v0[None], a0[None], np.array([ground])))
 
 
-def simulate(theta: NDArray[np.float64], grid: Grid, gains: CascadeGains = CascadeGains()) -> NDArray[np.float64]:
-    """Open-loop positions of B parameter sets along one flight: theta (B, P) -> (B, N, 3)."""
+def _delayed(sp_m: NDArray[np.float64], steps: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(B, N, 3) setpoints ``steps`` (B,) grid steps earlier, linear between steps, the first held before the start."""
+    n = sp_m.shape[1]
+    rows = np.clip(np.arange(n)[None, :] - steps[:, None], 0.0, n - 1)  # (B, N)
+    i0 = np.minimum(np.floor(rows).astype(np.intp), max(n - 2, 0))
+    w = (rows - i0)[..., None]
+    i1 = np.minimum(i0 + 1, n - 1)
+    take = np.take_along_axis
+    return take(sp_m, i0[..., None], axis=1) * (1.0 - w) + take(sp_m, i1[..., None], axis=1) * w
+
+
+def simulate(theta: NDArray[np.float64], sp_m: NDArray[np.float64], start: Start, k0: int = 0, gains: CascadeGains = CascadeGains()) -> NDArray[np.float64]:
+    """Open-loop positions of B flights, each its own parameter set, from grid step ``k0`` on:
+    theta (B, P), setpoints (N, 3) shared or (B, N, 3) on the DT_S grid -> (B, N, 3) (rows before k0
+    are the start position)."""
     theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
-    b, n = theta.shape[0], grid.t_s.size
-    h = DT_S
-    # inputs per candidate: the delayed setpoint, its derivative, the step the motors cut at
-    lag_t = grid.t_s[None, :] - theta[:, I_LAT, None]  # (B, N)
-    sp = np.stack([np.interp(lag_t.ravel(), grid.t_s, grid.sp_m[:, i]).reshape(b, n) for i in range(3)], axis=-1)  # (B, N, 3)
-    vsp = np.gradient(sp, h, axis=1)
-    z_ground = float(grid.p0_m[2])
-    above = sp[..., 2] > z_ground + theta[:, I_CUT, None]  # (B, N)
-    last_above = np.where(above.any(axis=1), n - 1 - np.argmax(above[:, ::-1], axis=1), -1)
-    cut = last_above + 1  # (B,) from this step on, no thrust
+    b = theta.shape[0]
+    sp_m = np.broadcast_to(sp_m, (b, *sp_m.shape[-2:])) if sp_m.ndim == 2 else sp_m
+    n = sp_m.shape[1]
+    h, gn = DT_S, gains
+    # inputs: the delayed setpoint, its derivative, the step the motors cut at (a landing, only where there is a ground)
+    sp = _delayed(sp_m, theta[:, I_LAT] / h)
+    vsp = np.gradient(sp, h, axis=1) if n > 1 else np.zeros_like(sp)
+    on_ground = np.broadcast_to(start.on_ground, (b,))
+    z_ground = np.where(on_ground, np.broadcast_to(start.pos_m[:, 2], (b,)), -np.inf)
+    above = (sp[..., 2] > z_ground[:, None] + theta[:, I_CUT, None]) & (np.arange(n) >= k0)[None]  # (B, N)
+    last_above = np.where(above.any(axis=1), n - 1 - np.argmax(above[:, ::-1], axis=1), k0 - 1)
+    cut = np.where(on_ground, last_above + 1, n + 1)  # (B,) from this step on, no thrust
 
     a_ff = h / (theta[:, I_TFF] + h)  # (B,)
     a_f = h / (theta[:, I_TF] + h)
     wa = theta[:, I_WA]
     kff, cd = theta[:, I_FF], theta[:, I_CD]
     kpvz, kivz, u0 = theta[:, I_KPVZ], theta[:, I_KIVZ], theta[:, I_U0]
-    gn = gains
 
-    p = np.repeat(grid.p0_m[None], b, axis=0)  # (B, 3)
-    v = np.repeat(grid.v0_m_s[None], b, axis=0)
-    att, datt, i_v = np.zeros((b, 2)), np.zeros((b, 2)), np.zeros((b, 2))
-    i_zp, i_zv, f = np.zeros(b), np.zeros(b), np.zeros(b)
-    vff = np.zeros((b, 3))
-    grounded = np.ones(b, dtype=bool)
+    p = np.array(np.broadcast_to(start.pos_m, (b, 3)), dtype=np.float64)
+    v = np.array(np.broadcast_to(start.vel_m_s, (b, 3)), dtype=np.float64)
+    acc0 = np.broadcast_to(start.acc_m_s2, (b, 3))
+    # the equilibrium of the start's motion: thrust and tilt that make its acceleration, the
+    # integrators that hold them, the feed-forward settled
+    f = np.linalg.norm(acc0 + np.column_stack([cd[:, None] * v[:, :2], np.full(b, G_M_S2)]), axis=1)
+    att = np.clip(np.arcsin(np.clip((acc0[:, :2] + cd[:, None] * v[:, :2]) / np.maximum(f, 1e-9)[:, None], -1.0, 1.0)), -gn.tilt_max_rad, gn.tilt_max_rad)
+    vff = vsp[:, 0].copy()
+    for j in range(k0):  # the feed-forward's low-pass, run over the setpoints before the start
+        vff += a_ff[:, None] * (vsp[:, j] - vff)
+    i_v = np.zeros((b, 2))  # not the tilt's equilibrium: tracking, the velocity error is the P term's, the slow integrator's mean is about 0
+    i_zp = (v[:, 2] - gn.kp_z_per_s * (sp[:, k0, 2] - p[:, 2])) / gn.ki_z_per_s2
+    i_zv = np.where(kivz > 1e-9, (f / G_M_S2 - u0) / np.maximum(kivz, 1e-9), 0.0)
+    datt = np.zeros((b, 2))
+    grounded = on_ground.copy()
+    rest = on_ground
+    for arr in (v, att, i_v, vff):
+        arr[rest] = 0.0
+    f[rest], i_zp[rest], i_zv[rest] = 0.0, 0.0, 0.0
+
     out = np.empty((b, n, 3))
-    for k in range(n):
+    out[:, :k0] = p[:, None]
+    for k in range(k0, n):
         out[:, k] = p
         vff += a_ff[:, None] * (vsp[:, k] - vff)
         # xy: P position (capped) + feed-forward -> PI velocity -> tilt (capped) -> attitude
@@ -171,11 +229,16 @@ def simulate(theta: NDArray[np.float64], grid: Grid, gains: CascadeGains = Casca
         p += v * h
         below = p[:, 2] < z_ground
         if below.any():  # touch-down: it stops on the ground
-            p[below, 2] = z_ground
+            p[below, 2] = z_ground[below]
             v[below, 2] = np.maximum(v[below, 2], 0.0)
             v[below, :2] = 0.0
             grounded |= below
     return out
+
+
+def simulate_grid(theta: NDArray[np.float64], grid: Grid, gains: CascadeGains = CascadeGains()) -> NDArray[np.float64]:
+    """B parameter sets along one flight: theta (B, P) -> (B, N, 3)."""
+    return simulate(theta, grid.sp_m, grid.start, 0, gains)
 
 
 def rmse_m(pred: NDArray[np.float64], true: NDArray[np.float64]) -> float:
@@ -206,7 +269,7 @@ class CascadeFit:
     def predict(self, flight: Flight) -> NDArray[np.float64]:
         """(N, 3) the open-loop positions at the flight's own times."""
         grid = Grid.of(flight)
-        pos = simulate(self.theta[None], grid, self.gains)[0]
+        pos = simulate_grid(self.theta[None], grid, self.gains)[0]
         t = flight.t_s - flight.t_s[0]
         return np.column_stack([np.interp(t, grid.t_s, pos[:, i]) for i in range(3)])
 
@@ -224,7 +287,7 @@ def fit(flights: Sequence[Flight], gains: CascadeGains = CascadeGains(), starts:
     def residuals(thetas: NDArray[np.float64]) -> NDArray[np.float64]:  # (B, P) -> (B, R)
         nonlocal evaluations
         evaluations += thetas.shape[0]
-        parts = [(simulate(thetas, g, gains)[:, 1:] - g.pos_m[None, 1:]).reshape(thetas.shape[0], -1) for g in grids]
+        parts = [(simulate_grid(thetas, g, gains)[:, 1:] - g.pos_m[None, 1:]).reshape(thetas.shape[0], -1) for g in grids]
         r = np.concatenate(parts, axis=1)
         return np.where(np.isfinite(r), r, 10.0)
 
@@ -273,3 +336,87 @@ def _sigma(x: NDArray[np.float64], jac: NDArray[np.float64], res: NDArray[np.flo
     d = np.diag(cov)
     sigma[inside] = np.where(d > 0, np.sqrt(np.abs(d)), np.inf)
     return sigma
+
+
+# --- the model family: a fitted cascade as a forecaster ------------------------------------------
+
+
+@dataclass(frozen=True)
+class CascadeConfig:
+    theta: tuple[float, ...] = tuple(float(x) for x in X0)  # the fitted parameters, in FREE's order
+    gains: dict[str, float] = dataclasses.field(default_factory=lambda: dataclasses.asdict(CascadeGains()))
+    dt_s: float = 0.1  # the row step; it flies at DT_S between rows
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "theta", tuple(float(x) for x in self.theta))  # a JSON list rebuilds the same config
+        k = self.dt_s / DT_S
+        if not (self.dt_s > 0 and abs(k - round(k)) < 1e-6 and round(k) >= 1):
+            raise ModelError(f"cascade model step must be a whole multiple of {DT_S} s, got {self.dt_s}")
+        theta = np.asarray(self.theta, dtype=float)
+        if theta.shape != X0.shape or not np.all(np.isfinite(theta)) or np.any(theta < LOWER - 1e-9) or np.any(theta > UPPER + 1e-9):
+            raise ModelError(f"cascade parameters must be {X0.size} finite values within their bounds, got {list(self.theta)}")
+        try:
+            CascadeGains(**self.gains)
+        except TypeError as err:
+            raise ModelError(f"bad cascade gains: {err}") from err
+
+
+class CascadeModel(OpenLoopModel):
+    """The ``cascade`` family: a fitted :func:`fit` flown from the vehicle's state at the last known row.
+
+    State at row n_known - 1 (rows dt_s apart): position; velocity and acceleration by backward
+    differences of the known positions (at rest with one row); on the ground by
+    :func:`starts_on_ground` only when a single row is known (a flight predicted from its first
+    sample), else flying, its controller at the equilibrium of that motion. Between rows the
+    setpoints are interpolated linearly onto the 0.01 s grid."""
+
+    family: ClassVar[str] = "cascade"
+
+    def __init__(self, config: CascadeConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.dt_s = config.dt_s
+        self.substeps = round(config.dt_s / DT_S)
+        self.gains = CascadeGains(**config.gains)
+        self.register_buffer("theta", torch.tensor(config.theta, dtype=torch.float64))  # (P,) the fitted parameters
+        self.history = math.ceil(float(config.theta[I_LAT]) / self.dt_s) + 3
+
+    @classmethod
+    def from_fit(cls, fit: CascadeFit, dt_s: float = 0.1) -> CascadeModel:
+        return cls(CascadeConfig(tuple(float(x) for x in fit.theta), dataclasses.asdict(fit.gains), dt_s))
+
+    def hparams(self) -> dict[str, Any]:
+        return dataclasses.asdict(self.config)
+
+    @torch.inference_mode()
+    def rollout_fast(self, x: torch.Tensor, n_known: int = 1) -> torch.Tensor:
+        """Open loop from the state at row n_known - 1: (B, N, 10) -> (B, N, 3)."""
+        if n_known < 1:
+            raise ModelError(f"open-loop prediction needs at least the initial position (n_known >= 1), got {n_known}")
+        xn = x.detach().double().numpy()
+        b, n, _ = xn.shape
+        out = xn[..., POS].copy()
+        if n_known >= n:
+            return torch.from_numpy(out).to(x.dtype)
+        origin = xn[:, 0, POS].copy()  # relative to it: the same motion anywhere
+        sp_rows = xn[..., POS_D] - origin[:, None]
+        pos_rows = xn[..., POS] - origin[:, None]
+        sub = self.substeps
+        g = np.arange((n - 1) * sub + 1) / sub  # grid steps in rows
+        i0 = np.minimum(np.floor(g).astype(np.intp), max(n - 2, 0))
+        w = (g - i0)[None, :, None]
+        sp_grid = sp_rows[:, i0] * (1.0 - w) + sp_rows[:, np.minimum(i0 + 1, n - 1)] * w  # (B, G, 3)
+        k = n_known - 1
+        p = pos_rows[:, : k + 1]
+        vel, acc = np.zeros((b, 3)), np.zeros((b, 3))
+        if k >= 2:
+            vel = (3.0 * p[:, k] - 4.0 * p[:, k - 1] + p[:, k - 2]) / (2.0 * self.dt_s)
+            acc = (p[:, k] - 2.0 * p[:, k - 1] + p[:, k - 2]) / self.dt_s**2
+        elif k == 1:
+            vel = (p[:, 1] - p[:, 0]) / self.dt_s
+        ground = np.array([n_known == 1 and starts_on_ground(sp_rows[i, :, 2], float(p[i, k, 2]), 0.0) for i in range(b)], dtype=bool)
+        start = Start(p[:, k].copy(), vel, acc, ground)
+        theta = np.repeat(self.theta.numpy()[None], b, axis=0)
+        flown = simulate(theta, sp_grid, start, k * sub, self.gains)  # (B, G, 3)
+        out[:, n_known:] = flown[:, n_known * sub :: sub] + origin[:, None]
+        return torch.from_numpy(out).to(x.dtype)

@@ -7,6 +7,7 @@ from typing import Any
 
 from torch import nn
 
+from models.cascade import CascadeConfig, CascadeModel
 from models.delta import DeltaConfig, DeltaMLP
 from models.hybrid import HybridConfig, HybridModel
 from models.paper_lstm import PaperLSTM, PaperLSTMConfig
@@ -20,6 +21,7 @@ FAMILIES: dict[str, tuple[type[nn.Module], type]] = {
     PaperLSTM.family: (PaperLSTM, PaperLSTMConfig),
     DeltaMLP.family: (DeltaMLP, DeltaConfig),
     PhysicsModel.family: (PhysicsModel, PhysicsConfig),  # identified by models.sysid, not trained
+    CascadeModel.family: (CascadeModel, CascadeConfig),  # a PID cascade fitted to flights (models.cascade), not trained
     HybridModel.family: (HybridModel, HybridConfig),  # calibrated physics + learned correction (models.finetune)
     SetpointModel.family: (SetpointModel, SetpointConfig),  # the delayed-setpoint baseline, when the gate picks it
 }

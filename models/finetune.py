@@ -114,6 +114,16 @@ def _physics(
     return tm, cal, ""
 
 
+def _cascade(train_sim: Sequence[Flight], dt_s: float, seed: int) -> tuple[TrainedModel | None, str]:
+    """The PID cascade fitted on the training part, a candidate of every gate (None, and why, when
+    the flights cannot fit it or the model step is no whole number of its 0.01 s steps)."""
+    try:
+        return pipeline.fit_cascade(train_sim, dt_s=dt_s, seed=seed), ""
+    except (CalibrationError, ModelError) as err:
+        log.info("gate: no cascade: %s", err)
+        return None, f"no cascade: {err}"
+
+
 def _finish(new_name: str, new_tm: TrainedModel, extra: dict[str, TrainedModel], hold: gate.Holdout, delay_s: float, t0: float, note: str) -> GatedResult:
     candidates = {new_name: new_tm, **extra}
     result = gate.judge(new_name, {k: tm.model for k, tm in candidates.items()}, hold, delay_s)
@@ -180,6 +190,12 @@ def _finetune_gated(
         _held_out_intervals(physics_tm, hold.held_out)
         physics_tm.metadata["method"] = "calibrate"
         extra["physics"] = physics_tm
+    cascade_tm, cascade_note = _cascade(hold_sim.train, dt_s, seed)
+    if cascade_tm is not None:
+        _held_out_intervals(cascade_tm, hold.held_out)
+        cascade_tm.metadata["method"] = "fit"
+        extra["cascade"] = cascade_tm
+    note = "; ".join(x for x in (note, cascade_note) if x)
     if method is Method.PAPER:
         assert base is not None
         new = pipeline.finetune(base, hold.train, preset, seed=seed, progress=progress, extra={"method": Method.PAPER.value})
@@ -192,7 +208,8 @@ def _finetune_gated(
     if not bool(torch.any(new.model.out.weight != 0)):  # validation kept no correction: the hybrid is the physics
         why = "the learned correction did not lower the held-out error, so it is removed: the calibrated physics serves"
         physics_tm.metadata["residual"] = new.metadata["training"]["residual"]
-        return _finish("physics", physics_tm, {}, hold, delay, t0, "; ".join(x for x in (note, why) if x))
+        others = {k: v for k, v in extra.items() if k != "physics"}
+        return _finish("physics", physics_tm, others, hold, delay, t0, "; ".join(x for x in (note, why) if x))
     _held_out_intervals(new, hold.held_out)
     return _finish("physics-residual", new, extra, hold, delay, t0, note)
 
@@ -274,5 +291,11 @@ def train_gated(
     if physics_tm is not None:
         _held_out_intervals(physics_tm, hold.held_out)
         extra["physics"] = physics_tm
+    if abs(steps - round(steps)) < 1e-6 and round(steps) >= 1:
+        cascade_tm, cascade_note = _cascade(hold_sim.train, dt_s, seed)
+        if cascade_tm is not None:
+            _held_out_intervals(cascade_tm, hold.held_out)
+            extra["cascade"] = cascade_tm
+        note = "; ".join(x for x in (note, cascade_note) if x)
     delay = cal.delay_baseline_s if cal is not None else sysid.fit_setpoint_delay(hold.train)
     return _finish(new.family, new, extra, hold, delay, t0, note)

@@ -147,6 +147,47 @@ def fit(
     return TrainedModel(model, meta, cal)
 
 
+def fit_cascade(flights: Sequence[Flight], *, dt_s: float = PHYSICS_DT_S, seed: int = 0) -> TrainedModel:
+    """Fit the PID cascade (:mod:`models.cascade`) to ``flights`` (on its 0.01 s step) and wrap it as a
+    ``cascade`` model stepping at ``dt_s``, its intervals calibrated on the same flights (in-sample;
+    a fine-tune recalibrates them on its held-out part)."""
+    import time
+
+    from models import cascade
+
+    t0 = time.perf_counter()
+    fit = cascade.fit(flights, seed=seed)
+    seconds = time.perf_counter() - t0
+    model = cascade.CascadeModel.from_fit(fit, dt_s)
+    data = at_step(flights, dt_s)
+    intervals = calibrate(model, data)
+    delay = sysid.fit_setpoint_delay(flights)
+    meta = finite_or_none(
+        {
+            "family": model.family,
+            "hparams": model.hparams(),
+            "dt_s": float(model.dt_s),
+            "history": int(model.history),
+            "frame": "ENU, metres, z up; seconds",
+            "preset": "fit",
+            "training": {"seconds": seconds, "evaluations": fit.evaluations, "stopped": "finished"},
+            "training_data": describe_data(data),
+            "parent": None,
+            "metrics": {
+                "val_one_step_mse_m2": validation_mse(model, data, open_loop=False),
+                "val_open_loop_mse_m2": validation_mse(model, data, open_loop=True),
+                "validated_on": "the fitted flights (in-sample)",
+            },
+            "calibration": intervals.to_json(),
+            "calibrated_on": "the fitted flights (in-sample)",
+            "delay_baseline_s": delay,
+            "training_envelope": Envelope.from_flights(data, delay).to_json(),
+            "cascade_fit": fit.to_json(),
+        }
+    )
+    return TrainedModel(model, meta, intervals)
+
+
 def fit_physics(
     flights: Sequence[Flight],
     base_profile: VehicleParams,

@@ -426,6 +426,7 @@ def trained(tiny_flights: list, tiny_preset) -> dict:
     out["physics"] = pipeline.fit_physics(tiny_flights, load_profile("paper-table1"), name="sim-quad", dt_s=0.01)[0]
     out["physics-residual"] = _hybrid_on(tiny_flights, out["physics"])
     out["delayed-setpoint"] = _setpoint_on(tiny_flights)
+    out["cascade"] = pipeline.fit_cascade(tiny_flights, dt_s=0.01)
     return out
 
 

@@ -24,7 +24,7 @@ def _flight(theta: np.ndarray, duration_s: float = 18.0, radius_m: float = 1.0, 
     circling = (t > 4.0) & (t < duration_s - 5.0)
     sp = np.column_stack([radius_m * np.sin(w * t) * circling, radius_m * (1 - np.cos(w * t)) * circling, 1.0 * on])
     base = Flight(t, sp, np.zeros(t.size), np.zeros_like(sp), np.zeros_like(sp), {"source": "synthetic"})
-    pos = cascade.simulate(theta[None], cascade.Grid.of(base))[0]
+    pos = cascade.simulate_grid(theta[None], cascade.Grid.of(base))[0]
     pos += 0.001 * np.random.default_rng(seed).standard_normal(pos.shape)
     return Flight(t, sp, np.zeros(t.size), pos, np.zeros_like(sp), {"source": "synthetic"})
 
@@ -33,14 +33,14 @@ def test_a_batch_flies_each_candidate_as_it_flies_alone() -> None:
     f = _flight(TRUTH)
     grid = cascade.Grid.of(f)
     thetas = np.vstack([TRUTH, cascade.X0, np.clip(TRUTH * 1.3, cascade.LOWER, cascade.UPPER)])
-    batch = cascade.simulate(thetas, grid)
+    batch = cascade.simulate_grid(thetas, grid)
     for k in range(3):
-        np.testing.assert_array_equal(batch[k], cascade.simulate(thetas[k : k + 1], grid)[0])
+        np.testing.assert_array_equal(batch[k], cascade.simulate_grid(thetas[k : k + 1], grid)[0])
 
 
 def test_it_sits_on_the_ground_until_the_thrust_lifts_it_and_lands_there_again() -> None:
     f = _flight(TRUTH)
-    pos = cascade.simulate(TRUTH[None], cascade.Grid.of(f))[0]
+    pos = cascade.simulate_grid(TRUTH[None], cascade.Grid.of(f))[0]
     assert pos[:, 2].min() >= f.pos_m[0, 2] - 1e-12  # never below the ground it started on
     assert np.allclose(pos[:50], pos[0])  # still on the ground in the first half second
     assert pos[:, 2].max() == pytest.approx(1.0, abs=0.35)  # it climbed to the setpoint's metre
