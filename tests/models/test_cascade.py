@@ -73,16 +73,31 @@ def test_flights_that_identify_nothing_are_refused_in_one_line() -> None:
         cascade.fit([])
 
 
-def test_fitted_on_one_real_flight_it_halves_the_delayed_setpoints_error_on_the_others(shared_flights) -> None:
-    """Issue 15's headline target, measured: fitted on the circle, median open-loop RMSE over the
-    other same-type flights <= 0.6x the delayed setpoint (fitted on the same flight), <= 0.2x tracking."""
+def test_fine_tuned_on_one_real_flight_the_gate_serves_the_cascade_at_half_the_delayed_setpoints_error(shared_flights) -> None:
+    """Issue 15's headline targets, through what ``trajcast finetune`` registers: fine-tuned on the
+    circle, open loop over the other same-type flights, the median RMSE of the served model is
+    <= 0.6x the delayed setpoint (its delay fitted on the circle) and <= 0.2x tracking."""
+    from models.base import FlightBatch, predict_open_loop
+    from models.finetune import Method, finetune_gated
+    from models.train import get_preset
+    from sim.params import load_profile
+
     nano = shared_flights / "nanobench"
-    flights = {p.stem: read_flights(p, sysid.SIM_DT_S)[0] for p in sorted(nano.glob("*.csv"))}
     train = "B2_circle_medium_rep1"
-    fit = cascade.fit([flights[train]])
-    delay = sysid.fit_setpoint_delay([flights[train]])
-    held = [f for n, f in flights.items() if n != train and "mell" not in n]
-    model = statistics.median(cascade.rmse_m(fit.predict(f), f.pos_m) for f in held)
-    delayed = statistics.median(cascade.rmse_m(sysid.delayed_setpoint(f, delay), f.pos_m) for f in held)
-    tracking = statistics.median(cascade.rmse_m(f.pos_d_m, f.pos_m) for f in held)
-    assert model <= 0.6 * delayed and model <= 0.2 * tracking, (model, delayed, tracking)
+    flights = read_flights(nano / f"{train}.csv", sysid.SIM_DT_S)
+    gated = finetune_gated(flights, name="crazyflie", method=Method.CALIBRATED, base_profile=load_profile("paper-quadrotor"), preset=get_preset("fast"))
+    served = gated.served
+    assert served.family == "cascade" and gated.gate.chosen == "cascade", gated.gate.reason
+    scores = gated.gate.rmse_m
+    assert scores["cascade"] < min(v for k, v in scores.items() if k != "cascade")
+    model, delayed, tracking = [], [], []
+    for path in sorted(nano.glob("*.csv")):
+        if path.stem == train or "mell" in path.stem:
+            continue
+        f = read_flights(path, served.dt_s)[0]
+        pred = predict_open_loop(served.model, FlightBatch.from_flights([f]).x)[0].double().numpy()
+        model.append(cascade.rmse_m(pred, f.pos_m))
+        delayed.append(cascade.rmse_m(sysid.delayed_setpoint(f, gated.gate.delay_s), f.pos_m))
+        tracking.append(cascade.rmse_m(f.pos_d_m, f.pos_m))
+    m, d, t = (statistics.median(v) for v in (model, delayed, tracking))
+    assert len(model) == 11 and m <= 0.6 * d and m <= 0.2 * t, (m, d, t)
