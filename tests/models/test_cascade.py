@@ -76,11 +76,18 @@ def test_flights_that_identify_nothing_are_refused_in_one_line() -> None:
 def test_fine_tuned_on_one_real_flight_the_gate_serves_the_cascade_at_half_the_delayed_setpoints_error(shared_flights) -> None:
     """Issue 15's headline targets, through what ``trajcast finetune`` registers: fine-tuned on the
     circle, open loop over the other same-type flights, the median RMSE of the served model is
-    <= 0.6x the delayed setpoint (its delay fitted on the circle) and <= 0.2x tracking."""
+    <= 0.6x the delayed setpoint (its delay fitted on the circle) and <= 0.2x tracking, and it beats
+    the sim-only model (the shipped paper-quadrotor@1) on at least 80 % of them."""
+    from pathlib import Path
+
+    from models import pipeline
     from models.base import FlightBatch, predict_open_loop
     from models.finetune import Method, finetune_gated
+    from models.registry import Registry
     from models.train import get_preset
     from sim.params import load_profile
+
+    sim_only = pipeline.load(Registry(Path("/nonexistent-trajcast-test-root")), "paper-quadrotor@1")
 
     nano = shared_flights / "nanobench"
     train = "B2_circle_medium_rep1"
@@ -90,7 +97,7 @@ def test_fine_tuned_on_one_real_flight_the_gate_serves_the_cascade_at_half_the_d
     assert served.family == "cascade" and gated.gate.chosen == "cascade", gated.gate.reason
     scores = gated.gate.rmse_m
     assert scores["cascade"] < min(v for k, v in scores.items() if k != "cascade")
-    model, delayed, tracking = [], [], []
+    model, delayed, tracking, beats_sim_only = [], [], [], 0
     for path in sorted(nano.glob("*.csv")):
         if path.stem == train or "mell" in path.stem:
             continue
@@ -99,5 +106,9 @@ def test_fine_tuned_on_one_real_flight_the_gate_serves_the_cascade_at_half_the_d
         model.append(cascade.rmse_m(pred, f.pos_m))
         delayed.append(cascade.rmse_m(sysid.delayed_setpoint(f, gated.gate.delay_s), f.pos_m))
         tracking.append(cascade.rmse_m(f.pos_d_m, f.pos_m))
+        g = read_flights(path, sim_only.dt_s)[0]
+        sim = predict_open_loop(sim_only.model, FlightBatch.from_flights([g]).x)[0].double().numpy()
+        beats_sim_only += model[-1] < cascade.rmse_m(sim, g.pos_m)
     m, d, t = (statistics.median(v) for v in (model, delayed, tracking))
     assert len(model) == 11 and m <= 0.6 * d and m <= 0.2 * t, (m, d, t)
+    assert beats_sim_only >= 0.8 * len(model)
