@@ -30,6 +30,7 @@ measurement.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import math
@@ -120,6 +121,8 @@ def turn_rate_rad_s(
     return rate
 
 
+CONFIDENCES = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)  # where the box's scale for other confidences is measured
+
 # the four numbers of a spread cell, per lead time: half-width = sqrt((a * model)^2 + spread^2)
 A_H, K_H, A_Z, K_Z = range(4)  # model's scale east/north, k_h (m per m/s of speed), model's scale up, k_z (m)
 
@@ -134,6 +137,17 @@ class SpreadTable:
     turn_edges_rad_s: tuple[float, ...]  # inner edges: T = len + 1 turn classes
     cells: dict[IntentSource, NDArray[np.float64]]  # (L, S, T, 4) per source: A_H, K_H, A_Z, K_Z
     provenance: dict[str, object]
+    # per source: the factor on the 90 % box that holds a share p of the flown positions, at CONFIDENCES
+    confidence_scales: dict[IntentSource, NDArray[np.float64]] = dataclasses.field(default_factory=dict)
+
+    def confidence_scale(self, source: IntentSource, confidence: float) -> float | None:
+        """The measured factor on this table's box for a box at ``confidence`` (linear in ln(1 - p)
+        between the measured confidences; None for a source without them or one outside their range)."""
+        scales = self.confidence_scales.get(source)
+        if scales is None or not CONFIDENCES[0] <= confidence <= CONFIDENCES[-1]:
+            return None
+        x = -np.log1p(-np.asarray(CONFIDENCES))
+        return float(np.interp(-math.log1p(-confidence), x, scales))
 
     def cell(self, speed_m_s: float, turn_rad_s: float) -> tuple[int, int]:
         """The (speed class, turn class) of a vehicle (a non-finite speed or turn counts as 0)."""
@@ -167,6 +181,8 @@ class SpreadTable:
             "turn_edges_rad_s": list(self.turn_edges_rad_s),
             "cell_columns": ["model_scale_h", "k_h_per_m_s", "model_scale_z", "k_z_m"],
             "cells": {s.value: np.round(v, 6).tolist() for s, v in self.cells.items()},
+            "confidences": list(CONFIDENCES),
+            "confidence_scales": {s.value: np.round(v, 4).tolist() for s, v in self.confidence_scales.items()},
             "provenance": self.provenance,
         }
 
@@ -180,7 +196,13 @@ class SpreadTable:
         for src, v in cells.items():
             if v.shape != shape or not np.all(np.isfinite(v)) or np.any(v < 0):
                 raise ValueError(f"intent spread: {src.value} cells have shape {v.shape}, want {shape}, finite and >= 0")
-        return cls(lead, speed, turn, cells, dict(d.get("provenance", {})))  # type: ignore[call-overload]
+        scales = {IntentSource(s): np.asarray(v, dtype=float) for s, v in dict(d.get("confidence_scales", {})).items()}  # type: ignore[call-overload]
+        if d.get("confidences", list(CONFIDENCES)) != list(CONFIDENCES):
+            raise ValueError(f"intent spread: confidences {d.get('confidences')} are not {list(CONFIDENCES)}")
+        for src, v in scales.items():
+            if v.shape != (len(CONFIDENCES),) or not np.all(np.isfinite(v)) or np.any(np.diff(v) < 0) or np.any(v <= 0):
+                raise ValueError(f"intent spread: {src.value} confidence scales must be {len(CONFIDENCES)} positive values growing with confidence")
+        return cls(lead, speed, turn, cells, dict(d.get("provenance", {})), scales)  # type: ignore[call-overload]
 
 
 @lru_cache(maxsize=1)

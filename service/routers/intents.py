@@ -62,13 +62,13 @@ def intent_body(
 ) -> tuple[dict[str, Any], Intent]:
     """The OperationalIntentOut fields of a forecast's intent (IntentError 422, NoReferenceError and GeoidUnknownError 409)."""
     ref = service_reference(services)  # before the work: 409 without a reference
-    intent: Intent = forecast_intent(t_now_s, pos_now, fc.t_s, fc.pos_m, fc.half_width_m, fc.level, confidence, max_added_share)
+    intent: Intent = forecast_intent(t_now_s, pos_now, fc.t_s, fc.pos_m, fc.half_width_m, fc.level, confidence, max_added_share, fc.intent)
     volumes = to_volume4d(intent.volumes, ref, clock)
     return {
         "volumes": [json.loads(json.dumps(v)) for v in volumes],
         "confidence": confidence,
         "interval_level": fc.level,
-        "scale": confidence_scale(confidence, float(fc.level or 0.0)),
+        "scale": confidence_scale(confidence, float(fc.level or 0.0), fc.intent),
         "horizon_s": float(fc.t_s[-1] - t_now_s),
         "t_now_s": t_now_s,
         "model": fc.model,

@@ -8,7 +8,11 @@ intent spread of :mod:`service.intent` added, fitted so that all three axes are 
 two boxes (position +- half-width), which holds the straight path between them; from now to the
 first forecast time, the hull of the vehicle's position (+- ``now_half_width_m``) and the first box.
 
-**Other confidences.** The interval exists at its calibrated level only, so it is scaled. Each axis
+**Other confidences.** The interval exists at its calibrated level only, so it is scaled. Where the
+intent spread table (:mod:`service.intent`) has them, the factors are measured per intent source: on
+the simulated traffic its fit pools, the factor on the 90 % box that holds each confidence's share of
+the flown positions (for 0.95 and 0.99: 1.11 and 1.54 with nothing known, 1.33 and 2.17 along a
+mission, 2026-12-18). Else each axis
 is taken equally likely to be outside (``q^3 = level`` for the box, ``q`` per axis) and its error
 Laplace-distributed, whose quantile of ``|e|`` at ``q`` is ``-b ln(1 - q)``: the box at confidence
 ``p`` is the calibrated box times ``ln(1 - p^(1/3)) / ln(1 - level^(1/3))`` (1.21 for 0.95, 1.69 for
@@ -37,6 +41,7 @@ import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
+from service.intent import IntentSource, spread_table
 from service.utm.volumes import Volume, space_time_m3s
 from trajcast.errors import TrajcastError
 
@@ -50,12 +55,19 @@ class IntentError(TrajcastError):
     """An intent cannot be drawn from this forecast (no interval, confidence out of range)."""
 
 
-def confidence_scale(confidence: float, level: float) -> float:
-    """The factor on a box calibrated at ``level`` for a box at ``confidence`` (see the module)."""
+def confidence_scale(confidence: float, level: float, source: IntentSource | None = None) -> float:
+    """The factor on a box calibrated at ``level`` for a box at ``confidence``: measured for the
+    forecast's intent ``source`` where the intent spread table has it, else the Laplace assumption
+    (see the module)."""
     if not MIN_CONFIDENCE <= confidence <= MAX_CONFIDENCE:
         raise IntentError(f"confidence must be in [{MIN_CONFIDENCE}, {MAX_CONFIDENCE}], got {confidence}", field="confidence")
     if not 0.0 < level < 1.0:
         raise IntentError(f"the forecast's interval level {level} is not in (0, 1)")
+    table = spread_table() if source is not None else None
+    if table is not None and source is not None:
+        at, of_level = table.confidence_scale(source, confidence), table.confidence_scale(source, level)
+        if at is not None and of_level is not None:
+            return at / of_level
 
     def tail(p: float) -> float:
         return -math.log1p(-(p ** (1.0 / 3.0)))
@@ -163,11 +175,13 @@ def forecast_intent(
     level: float | None,
     confidence: float,
     max_added_share: float = DEFAULT_MAX_ADDED_SHARE,
+    source: IntentSource | None = None,
 ) -> Intent:
-    """The intent of a forecast at ``confidence`` (IntentError when it has no interval)."""
+    """The intent of a forecast at ``confidence``, its scale measured for the forecast's intent
+    ``source`` where known (IntentError when it has no interval)."""
     if half_width_m is None or level is None or not np.isfinite(np.asarray(half_width_m, dtype=float)).all():
         raise IntentError("the forecast has no finite interval (its model is not calibrated), so it has no intent at a confidence")
-    scale = confidence_scale(confidence, level)
+    scale = confidence_scale(confidence, level, source)
     return tube_volumes(*forecast_tube(t_now_s, pos_now_m, t_s, pos_m, half_width_m, scale), max_added_share)
 
 

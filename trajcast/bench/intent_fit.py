@@ -56,9 +56,29 @@ def fit_table(pools: list[tuple[Samples, Raw]], provenance: dict[str, object]) -
                     out[m, i, j] = fit_cell(err[sel, m], hw[sel, m], scale[sel])
         cells[src] = out
     counts = {src.value: sum(s.truth_m.shape[0] for s, raw in pools if src.value in raw) for src in cells}
+    table = SpreadTable(lead, SPEED_EDGES_M_S, TURN_EDGES_RAD_S, cells, {})
+    scales = {src: confidence_scales(table, src, [(s, raw) for s, raw in pools if src.value in raw]) for src in cells}
     info = {"what": "trajcast bench intent --write (or missions --write): smooth turns and missions pooled", "date": datetime.date.today().isoformat()}
     info |= {"profile": DEFAULT_VEHICLE_TYPE, "level": LEVEL, "forecasts_per_source": counts, "min_cell": MIN_CELL} | provenance
-    return SpreadTable(lead, SPEED_EDGES_M_S, TURN_EDGES_RAD_S, cells, info)
+    return SpreadTable(lead, SPEED_EDGES_M_S, TURN_EDGES_RAD_S, cells, info, scales)
+
+
+def confidence_scales(table: Any, src: Any, pools: list[tuple[Samples, Raw]]) -> NDArray[np.float64]:
+    """(C,) per confidence of service.intent.CONFIDENCES: the factor on the fitted 90 % box that holds
+    that share of the samples, all three axes at once, over every lead (the 'higher' quantile, made
+    non-decreasing)."""
+    from service.intent import CONFIDENCES, intent_half_width_m
+
+    ratios = []
+    for s, raw in pools:
+        pred, hw, turn = raw[src.value]
+        for k in range(pred.shape[0]):
+            box = intent_half_width_m(hw[k], src, s.lead_s, float(s.speed_m_s[k]), float(turn[k]), table)
+            assert box is not None
+            ratios.append(np.max(np.abs(pred[k] - s.truth_m[k]) / np.maximum(box, 1e-9), axis=-1))  # (M,)
+    r = np.concatenate(ratios)
+    q = np.quantile(r, CONFIDENCES, method="higher")
+    return np.maximum.accumulate(np.maximum(q, 1e-6))
 
 
 def fit_cell(err: NDArray[np.float64], hw: NDArray[np.float64], scale: NDArray[np.float64]) -> tuple[float, float, float, float]:

@@ -132,9 +132,11 @@ def score(tr: Traffic, source: str) -> list[dict[str, Any]]:
     paths = [(np.concatenate([[inp.t_s[-1]], f.t_s]), np.vstack([inp.pos_m[-1], f.pos_m])) for inp, f in zip(inputs, fcs, strict=True)]
     rows = []
     for p in CONFIDENCES:
-        intents = [forecast_intent(inp.t_s[-1], inp.pos_m[-1], f.t_s, f.pos_m, f.half_width_m, f.level, p) for inp, f in zip(inputs, fcs, strict=True)]
+        intents = [
+            forecast_intent(inp.t_s[-1], inp.pos_m[-1], f.t_s, f.pos_m, f.half_width_m, f.level, p, source=f.intent) for inp, f in zip(inputs, fcs, strict=True)
+        ]
         cov = _coverage(intents, tr)
-        scale = confidence_scale(p, float(fcs[0].level))
+        scale = confidence_scale(p, float(fcs[0].level), fcs[0].intent)
         box = float(np.mean(np.all(np.abs(np.array([f.pos_m for f in fcs]) - tr.at_steps_m) <= scale * hw, axis=-1)))
         buffer_m, fixed = _tuned_buffer(paths, ratio, cov, tr)
         ours, theirs = float(np.mean([it.space_time_m3s for it in intents])), float(np.mean([it.space_time_m3s for it in fixed]))

@@ -207,6 +207,25 @@ def run_cascade(args: argparse.Namespace) -> int:
     return 0
 
 
+def _live_intent_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=int, default=6, help="smooth-turn fleet vehicles per path (default: 6)")
+    p.add_argument("--seconds", type=float, default=120.0, help="how long forecasts are asked for (default: 120)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+
+def run_live_intent(args: argparse.Namespace) -> int:
+    from trajcast.bench.live_intent import bench_live_intent, print_report
+
+    if args.vehicles < 1 or not args.seconds > 0:
+        raise ConfigError(f"--vehicles must be at least 1 and --seconds positive, got {args.vehicles} and {args.seconds}")
+    report = bench_live_intent(args.vehicles, args.seconds)
+    if args.json:
+        _print_json(report)
+    else:
+        print_report(report)
+    return 0
+
+
 def _fit_arguments(size: str, size_default: int, size_help: str, write_help: str) -> Callable[[argparse.ArgumentParser], None]:
     def add(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{size}", type=int, default=size_default, help=f"{size_help} (default: {size_default})")
@@ -297,6 +316,12 @@ BENCHES: tuple[BenchCommand, ...] = (
         ),
         _run_fit("missions", "vehicles", 2, "n_vehicles"),
         needs_torch=True,
+    ),
+    BenchCommand(
+        "live-intent",
+        "live forecasts of undeclared smooth-turn fleet traffic through trajcast serve, direct and through MAVProxy: error and interval coverage",
+        _live_intent_arguments,
+        run_live_intent,
     ),
     BenchCommand(
         "intents",

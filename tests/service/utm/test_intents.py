@@ -11,6 +11,21 @@ from service.utm.intents import IntentError, buffered_intent, confidence_scale, 
 from service.utm.volumes import contains
 
 
+def test_for_a_known_intent_source_the_scale_is_the_measured_one() -> None:
+    from service.intent import CONFIDENCES, IntentSource, spread_table
+
+    table = spread_table()
+    assert table is not None and set(table.confidence_scales) == set(IntentSource)
+    for src in IntentSource:
+        scales = table.confidence_scales[src]
+        assert scales.shape == (len(CONFIDENCES),) and np.all(np.diff(scales) >= 0)
+        assert 0.8 < table.confidence_scale(src, 0.9) < 1.25  # the box was fitted to hold 0.9
+        measured = [confidence_scale(p, 0.9, src) for p in (0.5, 0.95, 0.99)]
+        assert measured[0] < 1.0 < measured[1] < measured[2]
+        assert measured[2] == pytest.approx(table.confidence_scale(src, 0.99) / table.confidence_scale(src, 0.9))
+    assert confidence_scale(0.99, 0.9, None) == pytest.approx(confidence_scale(0.99, 0.9))  # no source: the Laplace assumption
+
+
 def curved_forecast(n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t = np.arange(1.0, n + 1.0)
     pos = np.column_stack([40.0 * np.sin(t / 15.0), 40.0 * (1 - np.cos(t / 15.0)), 30.0 + 0.1 * t])
