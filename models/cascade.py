@@ -24,10 +24,11 @@ on the ground too: their wind-up is the take-off's lag and overshoot. Fitted on 
 scored on eleven others of other shapes (``trajcast bench cascade``), it is about half the delayed
 setpoint's error, where the profile of :mod:`models.sysid` is 0.9x.
 
-Everything is batched over candidates (B): one call flies B parameter sets along one flight,
-``simulate`` (B, P) -> (B, N, 3), a Python loop over time steps only. The fit (:func:`fit`) is
-scipy's ``least_squares`` on the open-loop position error, its Jacobian's candidates flown as one
-batch.
+Everything is batched (B): :func:`simulate` flies B flights, each with its own parameter set,
+setpoints and start, theta (B, P) -> (B, N, 3), a Python loop over time steps only. The fit
+(:func:`fit`) is scipy's ``least_squares`` on the open-loop position error, its Jacobian's candidates
+flown as one batch along each flight. :class:`CascadeModel` (the ``cascade`` family) serves a fit:
+the same simulator, B vehicles with one parameter set, from their state at the last known row.
 """
 
 from __future__ import annotations

@@ -9,10 +9,10 @@ two boxes (position +- half-width), which holds the straight path between them; 
 first forecast time, the hull of the vehicle's position (+- ``now_half_width_m``) and the first box.
 
 **Other confidences.** The interval exists at its calibrated level only, so it is scaled. Where the
-intent spread table (:mod:`service.intent`) has them, the factors are measured per intent source: on
-the simulated traffic its fit pools, the factor on the 90 % box that holds each confidence's share of
-the flown positions (for 0.95 and 0.99: 1.11 and 1.54 with nothing known, 1.33 and 2.17 along a
-mission, 2026-12-18). Else each axis
+intent spread table (:mod:`service.intent`) has them, the factors are measured per intent source: the
+factor on the 90 % box that holds each confidence's share of the flown positions, on smooth turns and
+on missions each, the larger of the two (for 0.95 and 0.99: 1.26 and 2.43 with nothing known, 1.33
+and 2.17 along a mission; 2026-12-18). Else each axis
 is taken equally likely to be outside (``q^3 = level`` for the box, ``q`` per axis) and its error
 Laplace-distributed, whose quantile of ``|e|`` at ``q`` is ``-b ln(1 - q)``: the box at confidence
 ``p`` is the calibrated box times ``ln(1 - p^(1/3)) / ln(1 - level^(1/3))`` (1.21 for 0.95, 1.69 for

@@ -65,19 +65,21 @@ def fit_table(pools: list[tuple[Samples, Raw]], provenance: dict[str, object]) -
 
 def confidence_scales(table: Any, src: Any, pools: list[tuple[Samples, Raw]]) -> NDArray[np.float64]:
     """(C,) per confidence of service.intent.CONFIDENCES: the factor on the fitted 90 % box that holds
-    that share of the samples, all three axes at once, over every lead (the 'higher' quantile, made
-    non-decreasing)."""
+    that share of the samples, all three axes at once, over every lead (the 'higher' quantile), on
+    each kind of traffic: the larger of the pools' (an intent at a confidence is a reservation, so it
+    must hold on missions and on smooth turns alike, not on their mix), made non-decreasing."""
     from service.intent import CONFIDENCES, intent_half_width_m
 
-    ratios = []
+    per_pool = []
     for s, raw in pools:
         pred, hw, turn = raw[src.value]
+        ratios = []
         for k in range(pred.shape[0]):
             box = intent_half_width_m(hw[k], src, s.lead_s, float(s.speed_m_s[k]), float(turn[k]), table)
             assert box is not None
             ratios.append(np.max(np.abs(pred[k] - s.truth_m[k]) / np.maximum(box, 1e-9), axis=-1))  # (M,)
-    r = np.concatenate(ratios)
-    q = np.quantile(r, CONFIDENCES, method="higher")
+        per_pool.append(np.quantile(np.concatenate(ratios), CONFIDENCES, method="higher"))
+    q = np.max(per_pool, axis=0)
     return np.maximum.accumulate(np.maximum(q, 1e-6))
 
 
