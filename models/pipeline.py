@@ -147,6 +147,40 @@ def fit(
     return TrainedModel(model, meta, cal)
 
 
+def _identified(
+    model: nn.Module, flights: Sequence[Flight], *, preset: str, seconds: float, evaluations: int, delay_s: float, on: str, extra: dict[str, Any]
+) -> TrainedModel:
+    """A model identified (not trained) on ``flights``, wrapped with its intervals and metrics, both
+    in-sample on ``on`` flights."""
+    dt_s = float(model.dt_s)
+    data = at_step(flights, dt_s)
+    intervals = calibrate(model, data)
+    meta = finite_or_none(
+        {
+            "family": model.family,
+            "hparams": model.hparams(),
+            "dt_s": dt_s,
+            "history": int(model.history),
+            "frame": "ENU, metres, z up; seconds",
+            "preset": preset,
+            "training": {"seconds": seconds, "evaluations": evaluations, "stopped": "finished"},
+            "training_data": describe_data(data),
+            "parent": None,
+            "metrics": {
+                "val_one_step_mse_m2": validation_mse(model, data, open_loop=False),
+                "val_open_loop_mse_m2": validation_mse(model, data, open_loop=True),
+                "validated_on": f"the {on} flights (in-sample)",
+            },
+            "calibration": intervals.to_json(),
+            "calibrated_on": f"the {on} flights (in-sample)",
+            "delay_baseline_s": delay_s,
+            "training_envelope": Envelope.from_flights(data, delay_s).to_json(),
+            **extra,
+        }
+    )
+    return TrainedModel(model, meta, intervals)
+
+
 def fit_cascade(flights: Sequence[Flight], *, dt_s: float = PHYSICS_DT_S, seed: int = 0) -> TrainedModel:
     """Fit the PID cascade (:mod:`models.cascade`) to ``flights`` (on its 0.01 s step) and wrap it as a
     ``cascade`` model stepping at ``dt_s``, its intervals calibrated on the same flights (in-sample;
@@ -159,33 +193,10 @@ def fit_cascade(flights: Sequence[Flight], *, dt_s: float = PHYSICS_DT_S, seed: 
     fit = cascade.fit(flights, seed=seed)
     seconds = time.perf_counter() - t0
     model = cascade.CascadeModel.from_fit(fit, dt_s)
-    data = at_step(flights, dt_s)
-    intervals = calibrate(model, data)
     delay = sysid.fit_setpoint_delay(flights)
-    meta = finite_or_none(
-        {
-            "family": model.family,
-            "hparams": model.hparams(),
-            "dt_s": float(model.dt_s),
-            "history": int(model.history),
-            "frame": "ENU, metres, z up; seconds",
-            "preset": "fit",
-            "training": {"seconds": seconds, "evaluations": fit.evaluations, "stopped": "finished"},
-            "training_data": describe_data(data),
-            "parent": None,
-            "metrics": {
-                "val_one_step_mse_m2": validation_mse(model, data, open_loop=False),
-                "val_open_loop_mse_m2": validation_mse(model, data, open_loop=True),
-                "validated_on": "the fitted flights (in-sample)",
-            },
-            "calibration": intervals.to_json(),
-            "calibrated_on": "the fitted flights (in-sample)",
-            "delay_baseline_s": delay,
-            "training_envelope": Envelope.from_flights(data, delay).to_json(),
-            "cascade_fit": fit.to_json(),
-        }
+    return _identified(
+        model, flights, preset="fit", seconds=seconds, evaluations=fit.evaluations, delay_s=delay, on="fitted", extra={"cascade_fit": fit.to_json()}
     )
-    return TrainedModel(model, meta, intervals)
 
 
 def fit_physics(
@@ -202,33 +213,11 @@ def fit_physics(
     same flights (in-sample: the physics has 7 parameters, not thousands)."""
     cal = sysid.calibrate(flights, base_profile, name=name, seed=seed)
     model = PhysicsModel.from_profile(cal.profile, dt_s)
-    data = at_step(flights, dt_s)
-    intervals = calibrate(model, data)
-    meta = finite_or_none(
-        {
-            "family": model.family,
-            "hparams": model.hparams(),
-            "dt_s": float(model.dt_s),
-            "history": int(model.history),
-            "frame": "ENU, metres, z up; seconds",
-            "preset": "calibrate",
-            "training": {"seconds": cal.seconds, "evaluations": cal.evaluations, "stopped": "finished"},
-            "training_data": describe_data(data),
-            "parent": None,
-            "metrics": {
-                "val_one_step_mse_m2": validation_mse(model, data, open_loop=False),
-                "val_open_loop_mse_m2": validation_mse(model, data, open_loop=True),
-                "validated_on": "the calibration flights (in-sample)",
-            },
-            "calibration": intervals.to_json(),
-            "calibrated_on": "the calibration flights (in-sample)",
-            "delay_baseline_s": cal.delay_baseline_s,
-            "training_envelope": Envelope.from_flights(data, cal.delay_baseline_s).to_json(),
-            "system_identification": cal.to_json(),
-            **(extra or {}),
-        }
+    info = {"system_identification": cal.to_json(), **(extra or {})}
+    tm = _identified(
+        model, flights, preset="calibrate", seconds=cal.seconds, evaluations=cal.evaluations, delay_s=cal.delay_baseline_s, on="calibration", extra=info
     )
-    return TrainedModel(model, meta, intervals), cal
+    return tm, cal
 
 
 def finetune(
