@@ -10,8 +10,8 @@
 - ``paper``: the paper's hybrid as trajcast did it so far: the base model (``--base``) fine-tuned on
   the flights (models/pipeline.py ``finetune``).
 
-Either way the gate (:mod:`models.gate`) scores the new model against the calibrated physics and
-the delayed-setpoint and tracking baselines on the held-out part, and what wins is what is returned
+Either way the gate (:mod:`models.gate`) scores the new model against the calibrated physics, the
+PID cascade (:mod:`models.cascade`) and the delayed-setpoint and tracking baselines on the held-out part, and what wins is what is returned
 to be registered. ``train`` on real flight logs runs the same gate (:func:`train_gated`).
 """
 

@@ -10,6 +10,7 @@ from rest):
 
 - the new model;
 - the calibrated physics (``trajcast calibrate`` on the training part);
+- the PID cascade fitted on the training part (:mod:`models.cascade`);
 - the setpoint delayed by the delay fitted on the training part, and the setpoint itself (tracking).
 
 The best one is what gets registered and served: when the new model loses, the job result and the
